@@ -1,0 +1,9 @@
+//! Host side of the Navi-Robot control stack: the `navi` library and CLI.
+//!
+//! Layers, bottom up:
+//! - [`navi_protocol`] (re-exported as [`protocol`]): the wire formats;
+//! - `cli`: the `navi` command-line tool, one module per command group.
+
+pub use navi_protocol as protocol;
+
+pub mod cli;
