@@ -2,8 +2,12 @@
 //!
 //! Layers, bottom up:
 //! - [`navi_protocol`] (re-exported as [`protocol`]): the wire formats;
+//! - [`kinematics`]: the robot model, Jacobians, IK, calibration, targeting;
+//! - [`link`]: the USB link client (handshake, retransmission, heartbeats);
 //! - `cli`: the `navi` command-line tool, one module per command group.
 
 pub use navi_protocol as protocol;
 
 pub mod cli;
+pub mod kinematics;
+pub mod link;

@@ -1,2 +1,89 @@
-//! placeholder
+//! Chain master firmware core of the Navi-Robot: bridges the USB host link
+//! to the I2C chain of six joint controllers. `no_std`, no heap, generic
+//! over `embedded_hal::i2c::I2c`, time passed in: the board image
+//! (`firmware/boards/`), the emulator (`hil/`) and the tests all drive the
+//! same [`Master`].
+//!
+//! # Call protocol
+//! - [`Master::on_host_bytes`]`(bytes, now_us)`: bytes from USB CDC, any
+//!   split. Frames are checked (COBS, CRC-32, version) and refused with a
+//!   `Nak` carrying the reason; garbage never reaches the bus.
+//! - [`Master::poll`]`(i2c, now_us) -> next_us`: does the bus work. The first
+//!   call runs discovery (IDENTIFY every configured address). Then each call
+//!   does *one* of: pending STOP/ESTOP general calls, a watchdog trip, the
+//!   full-state cycle when due (LATCH + one 4-byte read per joint), or at
+//!   most one command step if it fits the budget (see [`budget`]). It
+//!   returns when it wants to be called again (`<= now_us`: at once).
+//! - [`Master::poll_tx`]`(out) -> Option<len>`: the next encoded frame for
+//!   the host (replies and events first, then telemetry).
+//!
+//! # Behaviour (choices where the issue left room)
+//! - Handshake: every request before a compatible `Hello` gets
+//!   `Error { code: NotHandshaken }`, except `Stop` and `Estop`, which are
+//!   always obeyed (safety beats protocol). A `Hello` of another version
+//!   (header or body) gets our `HelloReply` (layout frozen across versions,
+//!   so the host reads our version and refuses with both numbers) and the
+//!   session stays closed. Unsolicited messages (telemetry, `Fault`,
+//!   `MoveDone`) are only sent within a session.
+//! - Retransmission: a request with the seq of the last answered request
+//!   gets the cached reply and is not executed again; a request still
+//!   running is ignored (its reply will come).
+//! - Watchdog: any valid host frame of our version counts as a heartbeat.
+//!   Armed from the first `Hello`; trips when no frame came for
+//!   `watchdog_ms` while the arm is active (a move under way, a brake
+//!   released, a joint moving or not answering): STOP, then ESTOP (joints
+//!   lock their brakes), the session closes, and the next `Hello` is
+//!   followed by `WatchdogTripped` with the trip time.
+//! - Moves: PREPARE_MOVE to every joint (Accepted or Duplicate = prepared),
+//!   then one START, then READ_STATUS of every joint: a joint still
+//!   `Prepared` missed START and START is re-sent (joints that started
+//!   ignore a repeat), at most `retries` times. `Ack` once all started,
+//!   `MoveDone` when no joint reports moving. A rejection answers `Error
+//!   { JointRejected(reason), joint, detail }` and START is never sent.
+//! - A joint that fails every retry is marked lost (latched until a
+//!   successful `ClearFault`), reported once as `Fault` with
+//!   [`motion::FAULT_NOT_ANSWERING`], and STOP is sent to every joint.
+//! - Telemetry: after `Hello`, one `Telemetry` per cycle (change with
+//!   `SetTelemetry`; the master sends every `ceil(cycle_hz / rate_hz)`-th).
+//!
+//! # Example
+//! ```
+//! use navi_master::{Master, MasterConfig};
+//! # use embedded_hal::i2c::{ErrorKind, ErrorType, I2c, NoAcknowledgeSource, Operation};
+//! # struct EmptyBus;
+//! # impl ErrorType for EmptyBus { type Error = ErrorKind; }
+//! # impl I2c for EmptyBus {
+//! #     fn transaction(&mut self, _: u8, _: &mut [Operation<'_>]) -> Result<(), ErrorKind> {
+//! #         Err(ErrorKind::NoAcknowledge(NoAcknowledgeSource::Address))
+//! #     }
+//! # }
+//! let mut cfg = MasterConfig::default_arm(0x0001_0000);
+//! cfg.cycle_hz = 500;
+//! let mut master = Master::new(cfg).expect("valid config");
+//! let mut bus = EmptyBus; // no joint answers
+//! let mut now_us = 0;
+//! for _ in 0..10 {
+//!     let next = master.poll(&mut bus, now_us);
+//!     now_us = now_us.max(next) + 1;
+//! }
+//! assert!(!master.discovery().complete()); // every joint is missing
+//! let mut frame = [0u8; navi_protocol::link::MAX_LINK_FRAME];
+//! assert_eq!(master.poll_tx(&mut frame), None); // no host yet: nothing to send
+//! ```
 #![no_std]
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+
+pub mod budget;
+pub mod bus;
+pub mod config;
+pub mod discovery;
+mod master;
+pub mod motion;
+
+pub use config::{ConfigError, MasterConfig};
+pub use discovery::{Discovery, JointPresence};
+pub use master::{
+    Master, MasterStats, Phase, Session, JOB_QUEUE_LEN, TELEMETRY_QUEUE_LEN, TX_QUEUE_LEN,
+};
+pub use motion::MotionState;

@@ -4,11 +4,17 @@
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
+mod arm;
 mod bus;
+mod kin;
 
 /// Command-line interface of the Navi-Robot host.
 #[derive(Debug, Parser)]
-#[command(name = "navi", version, about = "Navi-Robot host: drive the arm, plan needle paths, check the bus")]
+#[command(
+    name = "navi",
+    version,
+    about = "Navi-Robot host: drive the arm, plan needle paths, check the bus"
+)]
 pub struct Cli {
     /// Serial port of the chain master (e.g. /dev/ttyACM0, or the pty printed by `navi sim`).
     #[arg(long, global = true)]
@@ -25,6 +31,26 @@ pub struct Cli {
 pub enum Command {
     /// Wire time of one full-state bus cycle (LATCH + read every joint) from the timing model.
     BusBudget(bus::BusBudgetArgs),
+
+    // Arm commands: talk to the chain master on --port (or auto-detected).
+    /// Every joint's angle, mode, brake/clutch state and faults.
+    Status,
+    /// Synchronised move of every joint to --q-rad in --time-s, then lock.
+    Move(arm::MoveArgs),
+    /// Set every joint's mode (locked, active, passive).
+    Mode(arm::ModeArgs),
+    /// Emergency stop: every joint stops at once and locks its brake.
+    Estop,
+
+    // Kinematics (issue 6): pure computations, no arm needed.
+    /// Forward kinematics: tool pose for --q-rad.
+    Fk(kin::FkArgs),
+    /// Inverse kinematics: every joint solution for a tool pose.
+    Ik(kin::IkArgs),
+    /// Needle targeting: joint angles and depth for an entry and a target point.
+    Target(kin::TargetArgs),
+    /// Kinematic calibration: identify the error parameters from measured poses.
+    Calibrate(kin::CalibrateArgs),
 }
 
 /// Options shared by every command.
@@ -42,5 +68,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     };
     match cli.command {
         Command::BusBudget(args) => bus::run(&args, &ctx),
+        Command::Status => arm::status(&ctx),
+        Command::Move(args) => arm::run_move(&args, &ctx),
+        Command::Mode(args) => arm::mode(&args, &ctx),
+        Command::Estop => arm::estop(&ctx),
+        Command::Fk(args) => kin::fk(&args, &ctx),
+        Command::Ik(args) => kin::ik(&args, &ctx),
+        Command::Target(args) => kin::target(&args, &ctx),
+        Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
     }
 }

@@ -1,0 +1,5 @@
+include!("../common/build_link.rs");
+
+fn main() {
+    link_setup();
+}

@@ -1,0 +1,452 @@
+//! `JointConfig`: every tunable of one joint, with the project's defaults in
+//! ONE place ([`JointConfig::DEFAULT`]). CONFIGURE edits this struct through
+//! [`JointConfig::set`]; the board persists it across resets.
+//!
+//! Values marked *assumed* come from `shared/spec/hardware.md` and
+//! `kinematics.md` (not from the thesis).
+
+/// Step-interrupt rate: the board's timer calls
+/// [`crate::JointController::step_tick`] at this rate (10 us period).
+/// A compile-time constant because the step generator's fixed-point profile
+/// and the board's timer set-up both derive from it.
+pub const STEP_TICK_HZ: u32 = 100_000;
+
+/// Encoder counts per joint revolution (16-bit absolute encoder).
+pub const COUNTS_PER_REV: u32 = 65_536;
+
+/// Sense of a signal relative to the positive joint direction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Direction {
+    /// Raw value / DIR pin high means positive joint motion.
+    Normal,
+    /// Raw value / DIR pin high means negative joint motion.
+    Inverted,
+}
+
+/// Full steps per motor revolution (*assumed*, hardware.md).
+pub const FULL_STEPS_PER_REV: u16 = 200;
+/// Driver microstepping (*assumed*, hardware.md).
+pub const MICROSTEPS: u16 = 16;
+
+/// Drive train: stepper, driver microstepping and reducer (*assumed*).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct MotorConfig {
+    /// Microsteps per motor revolution (full steps x microstepping).
+    pub usteps_per_motor_rev: u16,
+    /// Reducer ratio (motor revolutions per joint revolution).
+    pub reducer_ratio: u16,
+    /// DIR pin level that moves the joint in the positive direction:
+    /// `Normal` = high.
+    pub direction: Direction,
+}
+
+impl MotorConfig {
+    /// Microsteps per joint revolution (200 * 16 * 50 = 160 000 by default,
+    /// i.e. 2.44 microsteps per encoder count).
+    pub const fn usteps_per_rev(&self) -> u32 {
+        self.usteps_per_motor_rev as u32 * self.reducer_ratio as u32
+    }
+
+    /// Encoder counts -> microsteps, rounded to nearest (`counts` signed).
+    pub const fn counts_to_usteps(&self, counts: i32) -> i64 {
+        let num = counts as i64 * self.usteps_per_rev() as i64;
+        let half = COUNTS_PER_REV as i64 / 2;
+        if num >= 0 {
+            (num + half) / COUNTS_PER_REV as i64
+        } else {
+            (num - half) / COUNTS_PER_REV as i64
+        }
+    }
+
+    /// Microsteps -> encoder counts, rounded to nearest (signed).
+    pub const fn usteps_to_counts(&self, usteps: i64) -> i32 {
+        let per_rev = self.usteps_per_rev() as i64;
+        if per_rev == 0 {
+            return 0;
+        }
+        let num = usteps * COUNTS_PER_REV as i64;
+        let q = if num >= 0 {
+            (num + per_rev / 2) / per_rev
+        } else {
+            (num - per_rev / 2) / per_rev
+        };
+        q as i32
+    }
+}
+
+/// Encoder mounting.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct EncoderConfig {
+    /// Raw reading at joint angle zero.
+    pub zero_offset_counts: u16,
+    /// Whether raw counts grow with the joint angle.
+    pub direction: Direction,
+    /// Largest plausible change between two consecutive samples; a bigger
+    /// jump is a sensor or wiring fault, not motion.
+    pub max_jump_counts: u16,
+}
+
+/// Motion limits of one joint, in encoder counts (1 count = 360/65536 deg).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct LimitsConfig {
+    /// Lowest allowed joint angle.
+    pub min_angle_counts: i16,
+    /// Highest allowed joint angle.
+    pub max_angle_counts: i16,
+    /// Speed limit.
+    pub max_speed_counts_per_s: u16,
+    /// Acceleration limit.
+    pub max_accel_counts_per_s2: u16,
+    /// Commanded-vs-encoder difference that stops and faults a move.
+    pub following_error_counts: u16,
+    /// Final error that is accepted without correction.
+    pub position_tolerance_counts: u16,
+    /// Largest final error that is still corrected; beyond it: fault.
+    pub correction_max_counts: u16,
+}
+
+/// One brake/clutch unit (the two units are identical hardware; the
+/// thresholds are calibrated per unit).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct BrakeConfig {
+    /// Current that means "shoes are on the drum": stop driving.
+    pub threshold_ma: u16,
+    /// Current that is a fault (jam, short) at any time after blanking.
+    pub over_current_ma: u16,
+}
+
+/// Timing shared by both brake units (*assumed*, hardware.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct BrakeTimingConfig {
+    /// Inrush blanking after switching the motor on.
+    pub blanking_ms: u16,
+    /// Locking gives up with a fault after this long without the threshold.
+    pub lock_timeout_ms: u16,
+    /// Reverse drive time to release.
+    pub release_ms: u16,
+    /// A reading at or below `zero_current_ma` for this long while driving
+    /// (after blanking) is a fault: open motor lead or dead sense amplifier.
+    pub zero_current_ms: u16,
+    /// Readings at or below this count as zero.
+    pub zero_current_ma: u16,
+}
+
+/// Everything one joint controller is configured with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct JointConfig {
+    /// 7-bit I2C target address.
+    pub i2c_address: u8,
+    /// Joint index 0..6 (reported by IDENTIFY).
+    pub joint_index: u8,
+    /// Drive train.
+    pub motor: MotorConfig,
+    /// Encoder mounting.
+    pub encoder: EncoderConfig,
+    /// Motion limits.
+    pub limits: LimitsConfig,
+    /// Clutch (index 0) and brake (index 1).
+    pub brakes: [BrakeConfig; 2],
+    /// Brake motor timing.
+    pub brake_timing: BrakeTimingConfig,
+    /// No valid frame for this long while active or moving: controlled stop,
+    /// lock the brake, latch a fault.
+    pub watchdog_ms: u16,
+}
+
+pub use navi_protocol::i2c::ConfigItem;
+use navi_protocol::i2c::JOINT_BASE_ADDR as DEFAULT_I2C_BASE_ADDR;
+
+impl JointConfig {
+    /// The project's defaults: the single source of truth.
+    pub const DEFAULT: JointConfig = JointConfig {
+        i2c_address: DEFAULT_I2C_BASE_ADDR,
+        joint_index: 0,
+        motor: MotorConfig {
+            usteps_per_motor_rev: FULL_STEPS_PER_REV * MICROSTEPS,
+            reducer_ratio: 50,
+            direction: Direction::Normal,
+        },
+        encoder: EncoderConfig {
+            zero_offset_counts: 0,
+            direction: Direction::Normal,
+            // 30 deg/s max speed sampled at >= 10 Hz moves < 1000 counts;
+            // 2000 leaves margin and still catches bit errors in high bits.
+            max_jump_counts: 2000,
+        },
+        limits: LimitsConfig {
+            // +-150 deg (kinematics.md q2/q3; per-joint values via CONFIGURE).
+            min_angle_counts: -27_307,
+            max_angle_counts: 27_307,
+            // 30 deg/s, 60 deg/s^2: slow, needle-guide positioning speeds.
+            max_speed_counts_per_s: 5461,
+            max_accel_counts_per_s2: 10_923,
+            // 0.5 deg: many microsteps (1 count = 2.44 usteps) but far below
+            // what a stall or collision produces within a poll period.
+            following_error_counts: 91,
+            // +-2 counts (0.011 deg): encoder noise plus one microstep.
+            position_tolerance_counts: 2,
+            // 0.25 deg: larger residuals mean lost steps, not rounding.
+            correction_max_counts: 45,
+        },
+        brakes: [
+            BrakeConfig {
+                threshold_ma: 600,
+                over_current_ma: 1500,
+            },
+            BrakeConfig {
+                threshold_ma: 600,
+                over_current_ma: 1500,
+            },
+        ],
+        brake_timing: BrakeTimingConfig {
+            blanking_ms: 30,
+            lock_timeout_ms: 1500,
+            release_ms: 1000,
+            zero_current_ms: 100,
+            zero_current_ma: 5,
+        },
+        watchdog_ms: 500,
+    };
+
+    /// Default configuration for joint `index` (address base + index).
+    pub const fn for_joint(index: u8) -> Self {
+        let mut c = Self::DEFAULT;
+        c.joint_index = index;
+        c.i2c_address = DEFAULT_I2C_BASE_ADDR.wrapping_add(index);
+        c
+    }
+
+    /// Speed limit in microsteps per second.
+    pub fn max_speed_usteps_per_s(&self) -> u32 {
+        self.motor
+            .counts_to_usteps(self.limits.max_speed_counts_per_s as i32)
+            .clamp(0, u32::MAX as i64) as u32
+    }
+
+    /// Acceleration limit in microsteps per second squared.
+    pub fn max_accel_usteps_per_s2(&self) -> u32 {
+        self.motor
+            .counts_to_usteps(self.limits.max_accel_counts_per_s2 as i32)
+            .clamp(0, u32::MAX as i64) as u32
+    }
+
+    /// Checks the invariants the planner and the step generator rely on.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let upr = self.motor.usteps_per_rev();
+        if upr == 0 || upr > MAX_USTEPS_PER_REV {
+            return Err(ConfigError::UstepsPerRev {
+                usteps: upr,
+                max: MAX_USTEPS_PER_REV,
+            });
+        }
+        if self.limits.min_angle_counts >= self.limits.max_angle_counts {
+            return Err(ConfigError::AngleRange {
+                min: self.limits.min_angle_counts,
+                max: self.limits.max_angle_counts,
+            });
+        }
+        let v = self.max_speed_usteps_per_s();
+        // STEP is high for one tick and low for at least one: at most one
+        // step every two ticks.
+        let v_max = STEP_TICK_HZ / 2;
+        if v == 0 || v > v_max {
+            return Err(ConfigError::Speed {
+                usteps_per_s: v,
+                max: v_max,
+            });
+        }
+        if self.max_accel_usteps_per_s2() == 0 {
+            return Err(ConfigError::ZeroAccel);
+        }
+        for b in &self.brakes {
+            if b.threshold_ma <= self.brake_timing.zero_current_ma
+                || b.threshold_ma >= b.over_current_ma
+            {
+                return Err(ConfigError::BrakeThreshold {
+                    threshold_ma: b.threshold_ma,
+                    over_current_ma: b.over_current_ma,
+                });
+            }
+        }
+        if self.brake_timing.blanking_ms >= self.brake_timing.lock_timeout_ms {
+            return Err(ConfigError::BrakeTiming);
+        }
+        if self.i2c_address < 0x08 || self.i2c_address > 0x77 {
+            return Err(ConfigError::Address(self.i2c_address));
+        }
+        Ok(())
+    }
+
+    /// Applies one CONFIGURE item. The change is applied only if the whole
+    /// configuration stays valid; otherwise `self` is left untouched.
+    /// [`ConfigItem::Address`] is validated here; the controller applies it
+    /// only after the reply has been read (the reply's PEC uses the old
+    /// address).
+    pub fn set(&mut self, item: ConfigItem, value: u16) -> Result<(), ConfigError> {
+        let mut next = *self;
+        match item {
+            ConfigItem::MinCounts => next.limits.min_angle_counts = value as i16,
+            ConfigItem::MaxCounts => next.limits.max_angle_counts = value as i16,
+            ConfigItem::MaxSpeedCountsPerS => next.limits.max_speed_counts_per_s = value,
+            ConfigItem::MaxAccelCountsPerS2 => next.limits.max_accel_counts_per_s2 = value,
+            ConfigItem::ClutchThresholdMa => next.brakes[0].threshold_ma = value,
+            ConfigItem::BrakeThresholdMa => next.brakes[1].threshold_ma = value,
+            ConfigItem::Address => {
+                next.i2c_address = u8::try_from(value).map_err(|_| ConfigError::Address(0xFF))?
+            }
+            ConfigItem::WatchdogMs => next.watchdog_ms = value,
+            ConfigItem::ZeroOffsetCounts => next.encoder.zero_offset_counts = value,
+            ConfigItem::Direction => {
+                next.motor.direction = match value {
+                    0 => Direction::Normal,
+                    1 => Direction::Inverted,
+                    _ => return Err(ConfigError::DirectionCode(value)),
+                }
+            }
+            ConfigItem::PositionToleranceCounts => next.limits.position_tolerance_counts = value,
+            ConfigItem::FollowingErrorCounts => next.limits.following_error_counts = value,
+            ConfigItem::GearRatio => next.motor.reducer_ratio = value,
+            ConfigItem::MicrostepsPerRev => next.motor.usteps_per_motor_rev = value,
+        }
+        next.validate()?;
+        *self = next;
+        Ok(())
+    }
+}
+
+impl Default for JointConfig {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// Largest microsteps per joint revolution the step generator's fixed-point
+/// format holds (a full revolution must fit in 2^18 microsteps).
+pub const MAX_USTEPS_PER_REV: u32 = 1 << 18;
+
+/// Why a configuration is refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// Drive train ratio out of the step generator's range.
+    UstepsPerRev {
+        /// Configured microsteps per joint revolution.
+        usteps: u32,
+        /// Largest supported.
+        max: u32,
+    },
+    /// `min_angle_counts` must be below `max_angle_counts`.
+    AngleRange {
+        /// Configured minimum.
+        min: i16,
+        /// Configured maximum.
+        max: i16,
+    },
+    /// Speed limit zero or beyond what the step interrupt can generate.
+    Speed {
+        /// Configured limit in microsteps/s.
+        usteps_per_s: u32,
+        /// Largest supported.
+        max: u32,
+    },
+    /// Acceleration limit rounds to zero microsteps/s^2.
+    ZeroAccel,
+    /// A brake threshold must lie between the zero-current level and the
+    /// over-current limit.
+    BrakeThreshold {
+        /// Configured threshold.
+        threshold_ma: u16,
+        /// Configured over-current limit.
+        over_current_ma: u16,
+    },
+    /// Blanking must be shorter than the lock timeout.
+    BrakeTiming,
+    /// Not a usable 7-bit target address (0x08..=0x77).
+    Address(u8),
+    /// Direction must be 0 (as wired) or 1 (reversed).
+    DirectionCode(u16),
+}
+
+impl core::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match *self {
+            ConfigError::UstepsPerRev { usteps, max } => {
+                write!(f, "{usteps} microsteps per revolution, at most {max} supported")
+            }
+            ConfigError::AngleRange { min, max } => {
+                write!(f, "angle range empty: min {min} counts >= max {max} counts")
+            }
+            ConfigError::Speed { usteps_per_s, max } => write!(
+                f,
+                "speed limit {usteps_per_s} usteps/s outside 1..={max} (step interrupt limit)"
+            ),
+            ConfigError::ZeroAccel => write!(f, "acceleration limit rounds to zero"),
+            ConfigError::BrakeThreshold {
+                threshold_ma,
+                over_current_ma,
+            } => write!(
+                f,
+                "brake threshold {threshold_ma} mA must be above zero level and below over-current {over_current_ma} mA"
+            ),
+            ConfigError::BrakeTiming => write!(f, "brake blanking must be shorter than lock timeout"),
+            ConfigError::Address(a) => write!(f, "I2C address {a:#04x} outside 0x08..=0x77"),
+            ConfigError::DirectionCode(v) => write!(f, "direction {v} is neither 0 nor 1"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_match_the_spec() {
+        let c = JointConfig::DEFAULT;
+        assert_eq!(c.validate(), Ok(()));
+        assert_eq!(c.motor.usteps_per_rev(), 200 * 16 * 50);
+        assert_eq!(c.motor.counts_to_usteps(65_536), 160_000);
+        assert_eq!(c.motor.usteps_to_counts(160_000), 65_536);
+        assert_eq!(c.motor.counts_to_usteps(-1), -2);
+        assert_eq!(JointConfig::for_joint(3).i2c_address, 0x23);
+    }
+
+    #[test]
+    fn set_validates_and_leaves_config_untouched_on_error() {
+        let mut c = JointConfig::DEFAULT;
+        assert_eq!(c.set(ConfigItem::MaxSpeedCountsPerS, 1000), Ok(()));
+        assert_eq!(c.limits.max_speed_counts_per_s, 1000);
+        let before = c;
+        // 60000 counts/s = 146k usteps/s > 50k step-interrupt limit.
+        assert!(matches!(
+            c.set(ConfigItem::MaxSpeedCountsPerS, 60_000),
+            Err(ConfigError::Speed { .. })
+        ));
+        assert_eq!(
+            c.set(ConfigItem::MinCounts, 30_000),
+            Err(ConfigError::AngleRange {
+                min: 30_000,
+                max: 27_307
+            })
+        );
+        assert_eq!(
+            c.set(ConfigItem::Address, 0x80),
+            Err(ConfigError::Address(0x80))
+        );
+        assert_eq!(
+            c.set(ConfigItem::Direction, 2),
+            Err(ConfigError::DirectionCode(2))
+        );
+        assert!(c.set(ConfigItem::BrakeThresholdMa, 2000).is_err());
+        assert_eq!(c, before);
+        assert_eq!(c.set(ConfigItem::MinCounts, (-100i16) as u16), Ok(()));
+        assert_eq!(c.limits.min_angle_counts, -100);
+    }
+}

@@ -1,0 +1,1128 @@
+//! [`JointController`]: owns the encoder, stepper pins, both brake units and
+//! the I2C target, and runs the supervisor state machine.
+//!
+//! Entry points and who calls them:
+//! - [`JointController::step_tick`]: the step timer ISR, at
+//!   [`STEP_TICK_HZ`] (every 10 us);
+//! - [`JointController::poll`]: the main loop, every ~1 ms (at most 10 ms:
+//!   the encoder jump limit and brake blanking assume it);
+//! - `i2c_*`: the I2C event interrupt.
+//!
+//! All take `&mut self`; the board serialises them (e.g. one
+//! critical-section mutex).
+
+use embedded_hal::digital::OutputPin;
+use embedded_hal::spi::SpiDevice;
+use navi_protocol::i2c::{
+    BrakeAction, CommandReply, CommandResult, FaultCode, FrameError, GeneralCall, IdentifyReply,
+    JointCommand, JointMode, JointReply, JointState, LatchedReply, LatchedStatus, RejectReason,
+    StatusReply, NO_MOVE_ID,
+};
+
+use crate::brake::{
+    unit_index, BrakeCommand, BrakeEvent, BrakeFault, BrakeSm, BrakeState, BrakeUnit, CurrentSense,
+    Drive, HBridge,
+};
+use crate::config::{ConfigError, ConfigItem, Direction, JointConfig, STEP_TICK_HZ};
+use crate::encoder::{Encoder, EncoderError};
+use crate::i2c::{I2cTarget, WriteFrame};
+use crate::ramp::{self, MotionLimits, PlanError, Profile, StepGen, StepOutput};
+use crate::time::Ticks;
+
+/// Firmware version reported by IDENTIFY.
+pub const FIRMWARE_VERSION: [u8; 2] = [0, 1];
+/// Consecutive bad encoder samples that latch a fault (one glitch is
+/// tolerated, a broken sensor is not).
+pub const ENCODER_ERRORS_TO_FAULT: u8 = 3;
+
+/// The hardware a joint controller drives.
+pub struct JointHardware<SPI, STEP, DIR, EN, HB, ADC> {
+    /// Absolute encoder.
+    pub encoder: SPI,
+    /// Stepper driver STEP input.
+    pub step: STEP,
+    /// Stepper driver DIR input.
+    pub dir: DIR,
+    /// Stepper driver enable, driven high = enabled (boards with an
+    /// active-low nENBL wrap the pin).
+    pub enable: EN,
+    /// Clutch motor H-bridge (unit 1).
+    pub clutch: HB,
+    /// Brake motor H-bridge (unit 2).
+    pub brake: HB,
+    /// Current sense of both units.
+    pub current: ADC,
+}
+
+/// Rejected-frame counters (saturating).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Counters {
+    /// Frames with a PEC mismatch.
+    pub bad_pec: u16,
+    /// Frames of the wrong length (incl. overflow).
+    pub bad_length: u16,
+    /// Frames with an unknown command (valid PEC).
+    pub unknown_command: u16,
+    /// Frames with a bad field value or a reserved general-call byte.
+    pub bad_value: u16,
+    /// Well-formed commands refused (state, limits, ...).
+    pub rejected_commands: u16,
+}
+
+impl Counters {
+    /// Frames refused as frames (READ_STATUS `rejected_frames`).
+    pub fn rejected_frames(&self) -> u8 {
+        let sum = self.bad_pec as u32
+            + self.bad_length as u32
+            + self.unknown_command as u32
+            + self.bad_value as u32;
+        sum.min(u8::MAX as u32) as u8
+    }
+
+    fn count(&mut self, e: &FrameError) {
+        let c = match e {
+            FrameError::BadPec { .. } => &mut self.bad_pec,
+            FrameError::UnknownCommand(_) => &mut self.unknown_command,
+            FrameError::BadValue { .. } | FrameError::ReservedGeneralCall(_) => &mut self.bad_value,
+            _ => &mut self.bad_length,
+        };
+        *c = c.saturating_add(1);
+    }
+}
+
+/// A planned move waiting for START.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct PreparedMove {
+    /// Id from PREPARE_MOVE.
+    pub move_id: u8,
+    /// Angle the plan starts from.
+    pub start_counts: i16,
+    /// Target angle.
+    pub target_counts: i16,
+    /// The profile.
+    pub profile: Profile,
+}
+
+/// A move being executed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Run {
+    /// Id of the move.
+    pub move_id: u8,
+    /// Angle at the start of the current profile.
+    pub start_counts: i16,
+    /// Final target angle.
+    pub target_counts: i16,
+    /// Profile direction: increasing angle.
+    pub positive: bool,
+    /// Running the residual-correction profile.
+    pub correcting: bool,
+}
+
+/// One step of a brake sequence.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+enum SeqStep {
+    Brake(BrakeUnit, BrakeCommand),
+    Enable(bool),
+    /// Enable the stepper iff the clutch is locked (it then holds the joint
+    /// before the brake lets go).
+    EnableIfCoupled,
+}
+
+/// Up to three steps run in order (mode changes, SET_BRAKE, calibration).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Sequence {
+    steps: [Option<SeqStep>; 3],
+    next: u8,
+}
+
+impl Sequence {
+    fn new(steps: [Option<SeqStep>; 3]) -> Self {
+        Sequence { steps, next: 0 }
+    }
+}
+
+/// What follows a controlled stop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum AfterStop {
+    /// Back to active idle (STOP general call).
+    Idle,
+    /// Latch this fault (watchdog).
+    Fault(FaultCode),
+}
+
+/// Supervisor state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum State {
+    /// Nothing running; the mode follows from the brake states.
+    Idle,
+    /// Brake units moving (mode change, SET_BRAKE, CALIBRATE_BRAKE).
+    Transition(Sequence),
+    /// A move waits for START.
+    Prepared(PreparedMove),
+    /// Executing a move (or its residual correction).
+    Moving(Run),
+    /// Decelerating.
+    Stopping {
+        /// The interrupted move.
+        run: Run,
+        /// What comes after.
+        then: AfterStop,
+    },
+    /// Fault latched: no motion until CLEAR_FAULT; the brake is (being)
+    /// locked.
+    Faulted {
+        /// Which fault.
+        code: FaultCode,
+        /// When.
+        at: Ticks,
+    },
+}
+
+fn brake_fault_code(f: BrakeFault) -> FaultCode {
+    match f {
+        BrakeFault::Timeout { .. } | BrakeFault::Calibration { .. } => FaultCode::BrakeTimeout,
+        BrakeFault::OverCurrent { .. } => FaultCode::BrakeOverCurrent,
+        BrakeFault::ZeroCurrent => FaultCode::BrakeZeroCurrent,
+        BrakeFault::Sense | BrakeFault::Drive => FaultCode::Internal,
+    }
+}
+
+fn encoder_fault_code(e: EncoderError) -> FaultCode {
+    match e {
+        EncoderError::Jump { .. } => FaultCode::EncoderJump,
+        _ => FaultCode::EncoderError,
+    }
+}
+
+fn wire_brake_state(s: BrakeState) -> navi_protocol::i2c::BrakeState {
+    use navi_protocol::i2c::BrakeState as W;
+    match s {
+        BrakeState::Unknown => W::Unknown,
+        BrakeState::Released => W::Released,
+        BrakeState::Locked => W::Locked,
+        BrakeState::Locking { .. } => W::Locking,
+        BrakeState::Releasing { .. } => W::Releasing,
+        BrakeState::Fault(_) => W::Fault,
+    }
+}
+
+fn rejected(reason: RejectReason, detail: u8) -> CommandResult {
+    CommandResult::Rejected { reason, detail }
+}
+
+/// The joint controller.
+pub struct JointController<SPI, STEP, DIR, EN, HB, ADC> {
+    cfg: JointConfig,
+    encoder: Encoder<SPI>,
+    step_pin: STEP,
+    dir_pin: DIR,
+    enable_pin: EN,
+    bridges: [HB; 2],
+    current: ADC,
+    units: [BrakeSm; 2],
+    gen: StepGen,
+    state: State,
+    /// Set in poll/START, read by the ISR: stepping allowed right now.
+    motion_permitted: bool,
+    enabled: bool,
+    angle_counts: Option<i16>,
+    encoder_errors: u8,
+    latched: LatchedReply,
+    pending_reply: Option<JointReply>,
+    pending_address: Option<u8>,
+    i2c: I2cTarget,
+    counters: Counters,
+    last_valid_frame: Ticks,
+    last_now: Ticks,
+    /// Last prepared or started move id (READ_STATUS).
+    move_id: u8,
+    /// Last started move id: a retried PREPARE/START with it never moves.
+    started_move_id: u8,
+    step_base_usteps: i32,
+    step_positive: bool,
+    pin_error: bool,
+}
+
+impl<SPI, STEP, DIR, EN, HB, ADC> JointController<SPI, STEP, DIR, EN, HB, ADC>
+where
+    SPI: SpiDevice,
+    STEP: OutputPin,
+    DIR: OutputPin,
+    EN: OutputPin,
+    HB: HBridge,
+    ADC: CurrentSense,
+{
+    /// Takes the hardware, switches every output off and starts in `Idle`
+    /// with both units `Unknown`. `now` starts the watchdog. An invalid
+    /// `cfg` is replaced by the defaults for the same joint index and a
+    /// `ConfigInvalid` fault is latched.
+    pub fn new(
+        cfg: JointConfig,
+        hw: JointHardware<SPI, STEP, DIR, EN, HB, ADC>,
+        now: Ticks,
+    ) -> Self {
+        let (cfg, cfg_ok) = match cfg.validate() {
+            Ok(()) => (cfg, true),
+            Err(_) => (JointConfig::for_joint(cfg.joint_index), false),
+        };
+        let mut c = JointController {
+            cfg,
+            encoder: Encoder::new(hw.encoder),
+            step_pin: hw.step,
+            dir_pin: hw.dir,
+            enable_pin: hw.enable,
+            bridges: [hw.clutch, hw.brake],
+            current: hw.current,
+            units: [BrakeSm::new(), BrakeSm::new()],
+            gen: StepGen::new(),
+            state: State::Idle,
+            motion_permitted: false,
+            enabled: false,
+            angle_counts: None,
+            encoder_errors: 0,
+            latched: LatchedReply {
+                angle_counts: 0,
+                status: LatchedStatus::new(0),
+            },
+            pending_reply: None,
+            pending_address: None,
+            i2c: I2cTarget::new(),
+            counters: Counters::default(),
+            last_valid_frame: now,
+            last_now: now,
+            move_id: NO_MOVE_ID,
+            started_move_id: NO_MOVE_ID,
+            step_base_usteps: 0,
+            step_positive: true,
+            pin_error: false,
+        };
+        c.pin_error |= c.step_pin.set_low().is_err();
+        c.set_enable(false);
+        for b in &mut c.bridges {
+            c.pin_error |= b.coast().is_err();
+        }
+        if !cfg_ok {
+            c.enter_fault(FaultCode::ConfigInvalid, now);
+        }
+        c
+    }
+
+    // ---- accessors ------------------------------------------------------
+
+    /// The configuration in force (CONFIGURE edits it; persist it from here).
+    pub fn config(&self) -> &JointConfig {
+        &self.cfg
+    }
+
+    /// Supervisor state.
+    pub fn state(&self) -> State {
+        self.state
+    }
+
+    /// State of one brake unit.
+    pub fn brake_state(&self, unit: BrakeUnit) -> BrakeState {
+        self.units[unit_index(unit)].state()
+    }
+
+    /// Last good encoder angle.
+    pub fn angle_counts(&self) -> Option<i16> {
+        self.angle_counts
+    }
+
+    /// Rejected-frame counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The 7-bit address the I2C peripheral must answer to (changes after
+    /// a CONFIGURE(Address) reply has been read: re-check after each STOP).
+    pub fn i2c_address(&self) -> u8 {
+        self.cfg.i2c_address
+    }
+
+    /// Stepper ENABLE as last written.
+    pub fn stepper_enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// Whether the ISR may step now (clutch locked, brake released,
+    /// enabled, a move running).
+    pub fn motion_permitted(&self) -> bool {
+        self.motion_permitted
+    }
+
+    /// Latched fault, if any.
+    pub fn fault(&self) -> FaultCode {
+        match self.state {
+            State::Faulted { code, .. } => code,
+            _ => FaultCode::None,
+        }
+    }
+
+    /// Step generator position in microsteps (READ_STATUS).
+    pub fn step_position_usteps(&self) -> i32 {
+        let done = self.gen.steps_done() as i32;
+        if self.step_positive {
+            self.step_base_usteps.wrapping_add(done)
+        } else {
+            self.step_base_usteps.wrapping_sub(done)
+        }
+    }
+
+    /// The mode the brake states amount to.
+    pub fn derived_mode(&self) -> JointMode {
+        let clutch = &self.units[0];
+        let brake = &self.units[1];
+        if brake.is_released() && clutch.is_locked() {
+            JointMode::Active
+        } else if brake.is_released() && clutch.is_released() {
+            JointMode::Passive
+        } else {
+            JointMode::Locked
+        }
+    }
+
+    /// State as reported on the wire.
+    pub fn joint_state(&self) -> JointState {
+        match self.state {
+            State::Idle => match self.derived_mode() {
+                JointMode::Active => JointState::Active,
+                JointMode::Passive => JointState::Passive,
+                JointMode::Locked => JointState::Locked,
+            },
+            State::Transition(_) => JointState::Transition,
+            State::Prepared(_) => JointState::Prepared,
+            State::Moving(_) => JointState::Moving,
+            State::Stopping { .. } => JointState::Stopping,
+            State::Faulted { .. } => JointState::Faulted,
+        }
+    }
+
+    /// READ_STATUS reply.
+    pub fn status(&self) -> StatusReply {
+        StatusReply {
+            state: self.joint_state(),
+            fault: self.fault(),
+            brake: wire_brake_state(self.units[1].state()),
+            clutch: wire_brake_state(self.units[0].state()),
+            move_id: self.move_id,
+            step_position: self.step_position_usteps(),
+            rejected_frames: self.counters.rejected_frames(),
+        }
+    }
+
+    /// The sample taken at the last LATCH.
+    pub fn latched(&self) -> LatchedReply {
+        self.latched
+    }
+
+    // ---- ISR ------------------------------------------------------------
+
+    /// Step timer ISR body, at [`STEP_TICK_HZ`]. Decides whether to pulse
+    /// STEP this tick and writes the pin. Never steps unless
+    /// [`Self::motion_permitted`].
+    #[inline]
+    pub fn step_tick(&mut self) -> StepOutput {
+        if !self.motion_permitted {
+            self.gen.abort();
+        }
+        let out = self.gen.step_tick();
+        let r = match out {
+            StepOutput::StepHigh => self.step_pin.set_high(),
+            StepOutput::StepLow | StepOutput::Done => self.step_pin.set_low(),
+            StepOutput::Idle | StepOutput::Hold => Ok(()),
+        };
+        self.pin_error |= r.is_err();
+        out
+    }
+
+    // ---- poll -----------------------------------------------------------
+
+    /// Main-loop step at `now`: samples the encoder, runs the brake units,
+    /// supervises the move and the watchdog.
+    pub fn poll(&mut self, now: Ticks) {
+        self.last_now = now;
+        self.sample_encoder(now);
+        self.poll_brakes(now);
+        if self.pin_error {
+            self.pin_error = false;
+            self.enter_fault(FaultCode::Internal, now);
+        }
+        self.supervise(now);
+        self.check_watchdog(now);
+        self.update_permission();
+    }
+
+    fn sample_encoder(&mut self, now: Ticks) {
+        match self.encoder.sample(&self.cfg.encoder) {
+            Ok(a) => {
+                self.angle_counts = Some(a);
+                self.encoder_errors = 0;
+            }
+            Err(e) => {
+                self.encoder_errors = self.encoder_errors.saturating_add(1);
+                if self.encoder_errors >= ENCODER_ERRORS_TO_FAULT {
+                    self.enter_fault(encoder_fault_code(e), now);
+                }
+            }
+        }
+    }
+
+    fn poll_brakes(&mut self, now: Ticks) {
+        for unit in [BrakeUnit::Clutch, BrakeUnit::Brake] {
+            let i = unit_index(unit);
+            let reading = if self.units[i].wants_current() {
+                self.current.read_ma(unit).ok()
+            } else {
+                None
+            };
+            let event =
+                self.units[i].poll(now, reading, &self.cfg.brakes[i], &self.cfg.brake_timing);
+            self.apply_drive(i);
+            match event {
+                Some(BrakeEvent::Fault(f)) => self.enter_fault(brake_fault_code(f), now),
+                Some(BrakeEvent::Calibrated { threshold_ma, .. }) => {
+                    self.cfg.brakes[i].threshold_ma = threshold_ma;
+                }
+                Some(BrakeEvent::Locked) | Some(BrakeEvent::Released) | None => {}
+            }
+        }
+    }
+
+    fn apply_drive(&mut self, i: usize) {
+        let drive = self.units[i].drive();
+        let Some(bridge) = self.bridges.get_mut(i) else {
+            return;
+        };
+        let r = match drive {
+            Drive::Forward => bridge.forward(),
+            Drive::Reverse => bridge.reverse(),
+            Drive::Coast => bridge.coast(),
+        };
+        if r.is_err() {
+            let _ = bridge.coast();
+            if let Some(u) = self.units.get_mut(i) {
+                u.fail(BrakeFault::Drive);
+            }
+            self.pin_error = true;
+        }
+    }
+
+    fn supervise(&mut self, now: Ticks) {
+        match self.state {
+            // Brake sequence: advance when the running step is done.
+            State::Transition(_) => self.advance_sequence(now),
+            State::Moving(run) => self.supervise_run(run, None, now),
+            State::Stopping { run, then } => self.supervise_run(run, Some(then), now),
+            // Make sure the brake ends locked, then stop holding.
+            State::Faulted { .. } => {
+                let brake = &self.units[1];
+                let clutch = &self.units[0];
+                let brake_failed = matches!(brake.state(), BrakeState::Fault(_));
+                if brake.is_locked() || (brake_failed && !clutch.is_locked()) {
+                    self.set_enable(false);
+                }
+            }
+            // Nothing time-driven.
+            State::Idle | State::Prepared(_) => {}
+        }
+    }
+
+    fn supervise_run(&mut self, mut run: Run, stopping: Option<AfterStop>, now: Ticks) {
+        let Some(angle) = self.angle_counts else {
+            return;
+        };
+        let steps = self.gen.steps_done() as i64;
+        let moved = self.cfg.motor.usteps_to_counts(steps);
+        let commanded = if run.positive {
+            run.start_counts as i32 + moved
+        } else {
+            run.start_counts as i32 - moved
+        };
+        let err = (angle as i32 - commanded).unsigned_abs();
+        if err > self.cfg.limits.following_error_counts as u32 {
+            self.enter_fault(FaultCode::FollowingError, now);
+            return;
+        }
+        let lim = &self.cfg.limits;
+        let slack = lim.correction_max_counts as i32;
+        if (angle as i32) < lim.min_angle_counts as i32 - slack
+            || (angle as i32) > lim.max_angle_counts as i32 + slack
+        {
+            self.enter_fault(FaultCode::LimitExceeded, now);
+            return;
+        }
+        if self.gen.is_running() {
+            return;
+        }
+        match stopping {
+            Some(AfterStop::Idle) => self.finish_motion(),
+            Some(AfterStop::Fault(code)) => self.enter_fault(code, now),
+            None => {
+                let residual = run.target_counts as i32 - angle as i32;
+                let abs = residual.unsigned_abs();
+                if abs <= lim.position_tolerance_counts as u32 {
+                    self.finish_motion();
+                } else if !run.correcting && abs <= lim.correction_max_counts as u32 {
+                    let usteps = self.cfg.motor.counts_to_usteps(abs as i32) as u32;
+                    match ramp::plan_fastest(usteps, &self.motion_limits()) {
+                        Ok(profile) => {
+                            run.correcting = true;
+                            run.start_counts = angle;
+                            run.positive = residual > 0;
+                            self.begin_profile(&profile, angle, run.positive);
+                            self.set_state(State::Moving(run));
+                        }
+                        Err(_) => self.enter_fault(FaultCode::PositionTolerance, now),
+                    }
+                } else {
+                    self.enter_fault(FaultCode::PositionTolerance, now);
+                }
+            }
+        }
+    }
+
+    fn finish_motion(&mut self) {
+        self.motion_permitted = false;
+        self.set_state(State::Idle);
+    }
+
+    fn check_watchdog(&mut self, now: Ticks) {
+        let ms = self.cfg.watchdog_ms;
+        if ms == 0 || now.us_since(self.last_valid_frame) < ms as u64 * 1000 {
+            return;
+        }
+        match self.state {
+            // Controlled stop first, the fault (and brake) follows.
+            State::Moving(run) => {
+                self.gen.stop(ramp::stop_half_accel(&self.motion_limits()));
+                self.set_state(State::Stopping {
+                    run,
+                    then: AfterStop::Fault(FaultCode::Watchdog),
+                });
+            }
+            // Already stopping: make sure the fault follows.
+            State::Stopping { run, .. } => self.set_state(State::Stopping {
+                run,
+                then: AfterStop::Fault(FaultCode::Watchdog),
+            }),
+            State::Prepared(_) => self.enter_fault(FaultCode::Watchdog, now),
+            State::Idle if self.derived_mode() == JointMode::Active => {
+                self.enter_fault(FaultCode::Watchdog, now)
+            }
+            // Passive (hand-guided), locked, transitions, faults: no
+            // master needed.
+            State::Idle | State::Transition(_) | State::Faulted { .. } => {}
+        }
+    }
+
+    fn update_permission(&mut self) {
+        let moving = matches!(self.state, State::Moving(_) | State::Stopping { .. });
+        self.motion_permitted = moving && self.coupled_and_free() && self.enabled;
+    }
+
+    fn coupled_and_free(&self) -> bool {
+        self.units[0].is_locked() && self.units[1].is_released()
+    }
+
+    fn motion_limits(&self) -> MotionLimits {
+        MotionLimits {
+            max_speed_usteps_per_s: self.cfg.max_speed_usteps_per_s(),
+            max_accel_usteps_per_s2: self.cfg.max_accel_usteps_per_s2(),
+        }
+    }
+
+    fn set_enable(&mut self, on: bool) {
+        let r = if on {
+            self.enable_pin.set_high()
+        } else {
+            self.enable_pin.set_low()
+        };
+        self.pin_error |= r.is_err();
+        self.enabled = on;
+        if !on {
+            self.motion_permitted = false;
+        }
+    }
+
+    /// The only writer of `state`; logs changes of kind.
+    fn set_state(&mut self, next: State) {
+        if core::mem::discriminant(&self.state) != core::mem::discriminant(&next) {
+            crate::log::trace_transition("joint", &self.state, &next);
+        }
+        self.state = next;
+    }
+
+    /// Latches `code` (the first fault wins): no steps from now on, brake
+    /// locking. The stepper keeps holding until the brake is locked, unless
+    /// it is decoupled anyway.
+    fn enter_fault(&mut self, code: FaultCode, now: Ticks) {
+        if let State::Faulted { .. } = self.state {
+            return;
+        }
+        self.gen.abort();
+        self.motion_permitted = false;
+        let _ = self.units[1].command(BrakeCommand::Lock, now);
+        self.apply_drive(1);
+        self.set_state(State::Faulted { code, at: now });
+    }
+
+    fn advance_sequence(&mut self, now: Ticks) {
+        // At most one pass per step; a no-op step completes at once.
+        for _ in 0..4 {
+            let State::Transition(mut seq) = self.state else {
+                return;
+            };
+            let running = seq
+                .next
+                .checked_sub(1)
+                .and_then(|i| seq.steps.get(i as usize).copied().flatten());
+            if let Some(SeqStep::Brake(unit, _)) = running {
+                if self.units[unit_index(unit)].is_busy() {
+                    return;
+                }
+            }
+            let Some(step) = seq.steps.get(seq.next as usize).copied().flatten() else {
+                self.set_state(State::Idle);
+                return;
+            };
+            seq.next += 1;
+            self.set_state(State::Transition(seq));
+            match step {
+                SeqStep::Brake(unit, cmd) => {
+                    let i = unit_index(unit);
+                    if let Err(crate::brake::BrakeBusy::Faulted(f)) =
+                        self.units[i].command(cmd, now)
+                    {
+                        self.enter_fault(brake_fault_code(f), now);
+                        return;
+                    }
+                    self.apply_drive(i);
+                }
+                SeqStep::Enable(on) => self.set_enable(on),
+                SeqStep::EnableIfCoupled => {
+                    let on = self.units[0].is_locked();
+                    self.set_enable(on);
+                }
+            }
+        }
+    }
+
+    fn begin_profile(&mut self, profile: &Profile, start_counts: i16, positive: bool) {
+        let dir_high = positive == (self.cfg.motor.direction == Direction::Normal);
+        let r = if dir_high {
+            self.dir_pin.set_high()
+        } else {
+            self.dir_pin.set_low()
+        };
+        self.pin_error |= r.is_err();
+        self.step_base_usteps = self.cfg.motor.counts_to_usteps(start_counts as i32) as i32;
+        self.step_positive = positive;
+        self.gen.start(profile);
+        self.motion_permitted = self.coupled_and_free() && self.enabled;
+    }
+
+    // ---- commands -------------------------------------------------------
+
+    /// Gate for commands that need a quiet joint. Cancels a prepared move.
+    fn require_quiet(&mut self) -> Result<(), CommandResult> {
+        match self.state {
+            State::Faulted { code, .. } => Err(rejected(RejectReason::Faulted, code.code())),
+            State::Transition(_) | State::Moving(_) | State::Stopping { .. } => {
+                Err(rejected(RejectReason::Busy, self.joint_state().code()))
+            }
+            State::Prepared(_) => {
+                self.set_state(State::Idle);
+                Ok(())
+            }
+            State::Idle => Ok(()),
+        }
+    }
+
+    fn start_sequence(&mut self, steps: [Option<SeqStep>; 3], now: Ticks) -> CommandResult {
+        if let Err(r) = self.require_quiet() {
+            return r;
+        }
+        self.set_state(State::Transition(Sequence::new(steps)));
+        self.advance_sequence(now);
+        CommandResult::Accepted
+    }
+
+    fn set_mode(&mut self, mode: JointMode, now: Ticks) -> CommandResult {
+        use SeqStep::*;
+        let steps = match mode {
+            // Couple first, hold with the stepper, then free the shaft.
+            JointMode::Active => [
+                Some(Brake(BrakeUnit::Clutch, BrakeCommand::Lock)),
+                Some(Enable(true)),
+                Some(Brake(BrakeUnit::Brake, BrakeCommand::Release)),
+            ],
+            // Decouple the motor, then free the shaft.
+            JointMode::Passive => [
+                Some(Enable(false)),
+                Some(Brake(BrakeUnit::Clutch, BrakeCommand::Release)),
+                Some(Brake(BrakeUnit::Brake, BrakeCommand::Release)),
+            ],
+            // Hold the shaft, then stop powering the stepper.
+            JointMode::Locked => [
+                Some(Brake(BrakeUnit::Brake, BrakeCommand::Lock)),
+                Some(Enable(false)),
+                None,
+            ],
+        };
+        self.start_sequence(steps, now)
+    }
+
+    fn set_brake(&mut self, unit: BrakeUnit, action: BrakeAction, now: Ticks) -> CommandResult {
+        use SeqStep::*;
+        let steps = match (unit, action) {
+            // Never leave an enabled stepper decoupled.
+            (BrakeUnit::Clutch, BrakeAction::Release) => [
+                Some(Enable(false)),
+                Some(Brake(unit, BrakeCommand::Release)),
+                None,
+            ],
+            (BrakeUnit::Clutch, BrakeAction::Lock) => {
+                [Some(Brake(unit, BrakeCommand::Lock)), None, None]
+            }
+            // Hold with the stepper if coupled before the brake lets go.
+            (BrakeUnit::Brake, BrakeAction::Release) => [
+                Some(EnableIfCoupled),
+                Some(Brake(unit, BrakeCommand::Release)),
+                None,
+            ],
+            (BrakeUnit::Brake, BrakeAction::Lock) => [
+                Some(Brake(unit, BrakeCommand::Lock)),
+                Some(Enable(false)),
+                None,
+            ],
+        };
+        self.start_sequence(steps, now)
+    }
+
+    fn calibrate(&mut self, unit: BrakeUnit, now: Ticks) -> CommandResult {
+        use SeqStep::*;
+        let steps = match unit {
+            BrakeUnit::Clutch => [Some(Brake(unit, BrakeCommand::Calibrate)), None, None],
+            BrakeUnit::Brake => [
+                Some(Brake(unit, BrakeCommand::Calibrate)),
+                Some(Enable(false)),
+                None,
+            ],
+        };
+        self.start_sequence(steps, now)
+    }
+
+    fn prepare_move(&mut self, target: u16, duration_ms: u16, move_id: u8) -> CommandResult {
+        if move_id == NO_MOVE_ID {
+            return rejected(RejectReason::BadValue, 5);
+        }
+        match self.state {
+            State::Faulted { code, .. } => return rejected(RejectReason::Faulted, code.code()),
+            // Retry of the prepared or of the started move: nothing new.
+            State::Prepared(p) if p.move_id == move_id => return CommandResult::Duplicate,
+            _ if move_id == self.started_move_id => return CommandResult::Duplicate,
+            State::Transition(_) | State::Moving(_) | State::Stopping { .. } => {
+                return rejected(RejectReason::Busy, self.joint_state().code())
+            }
+            State::Idle if self.derived_mode() != JointMode::Active => {
+                return rejected(RejectReason::WrongMode, self.joint_state().code())
+            }
+            State::Idle | State::Prepared(_) => {}
+        }
+        if duration_ms == 0 {
+            return rejected(RejectReason::BadValue, 3);
+        }
+        let target_counts = target as i16;
+        let lim = &self.cfg.limits;
+        if target_counts < lim.min_angle_counts {
+            return rejected(RejectReason::OutsideLimits, 0);
+        }
+        if target_counts > lim.max_angle_counts {
+            return rejected(RejectReason::OutsideLimits, 1);
+        }
+        let Some(start_counts) = self.angle_counts else {
+            return rejected(RejectReason::Faulted, FaultCode::EncoderError.code());
+        };
+        let distance = (target_counts as i32 - start_counts as i32).unsigned_abs();
+        let usteps = self.cfg.motor.counts_to_usteps(distance as i32) as u32;
+        match ramp::plan(usteps, duration_ms, &self.motion_limits()) {
+            Ok(profile) => {
+                self.move_id = move_id;
+                self.set_state(State::Prepared(PreparedMove {
+                    move_id,
+                    start_counts,
+                    target_counts,
+                    profile,
+                }));
+                CommandResult::Accepted
+            }
+            Err(PlanError::TooFast {
+                min_duration_ms, ..
+            }) => {
+                let tens = min_duration_ms.div_ceil(10).min(u8::MAX as u16) as u8;
+                rejected(RejectReason::Infeasible, tens)
+            }
+            Err(PlanError::TooFar { .. }) | Err(PlanError::Impossible) => {
+                rejected(RejectReason::Infeasible, u8::MAX)
+            }
+        }
+    }
+
+    fn configure(&mut self, item: ConfigItem, value: u16) -> CommandResult {
+        match self.state {
+            State::Faulted { .. } | State::Idle => {}
+            _ => return rejected(RejectReason::Busy, self.joint_state().code()),
+        }
+        let mut next = self.cfg;
+        match next.set(item, value) {
+            Ok(()) if item == ConfigItem::Address => {
+                // The reply goes out from the old address.
+                self.pending_address = Some(next.i2c_address);
+                CommandResult::Accepted
+            }
+            Ok(()) => {
+                self.cfg = next;
+                CommandResult::Accepted
+            }
+            Err(ConfigError::Address(_)) => rejected(RejectReason::BadValue, 2),
+            Err(ConfigError::DirectionCode(_)) => rejected(RejectReason::BadValue, 2),
+            Err(ConfigError::AngleRange { .. }) | Err(ConfigError::BrakeThreshold { .. }) => {
+                rejected(RejectReason::OutsideLimits, 1)
+            }
+            Err(ConfigError::Speed { usteps_per_s, .. }) => {
+                rejected(RejectReason::OutsideLimits, (usteps_per_s != 0) as u8)
+            }
+            Err(_) => rejected(RejectReason::OutsideLimits, 0),
+        }
+    }
+
+    fn clear_fault(&mut self, now: Ticks) -> CommandResult {
+        match self.state {
+            State::Faulted { .. } => {
+                if self.units.iter().any(|u| u.is_busy()) {
+                    return rejected(RejectReason::Busy, JointState::Faulted.code());
+                }
+                for u in &mut self.units {
+                    u.clear();
+                }
+                self.encoder.reset_reference();
+                self.encoder_errors = 0;
+                // The master is evidently there: restart the watchdog.
+                self.last_valid_frame = now;
+                self.set_state(State::Idle);
+                CommandResult::Accepted
+            }
+            _ => CommandResult::Accepted,
+        }
+    }
+
+    fn handle_command(&mut self, cmd: JointCommand, now: Ticks) -> JointReply {
+        let result = match cmd {
+            JointCommand::ReadLatched => return JointReply::Latched(self.latched),
+            JointCommand::ReadStatus => return JointReply::Status(self.status()),
+            JointCommand::Identify => {
+                return JointReply::Identify(IdentifyReply {
+                    protocol_version: navi_protocol::PROTOCOL_VERSION,
+                    firmware_version: FIRMWARE_VERSION,
+                    joint_index: self.cfg.joint_index,
+                })
+            }
+            JointCommand::PrepareMove {
+                target_counts,
+                duration_ms,
+                move_id,
+            } => self.prepare_move(target_counts, duration_ms, move_id),
+            JointCommand::SetBrake { unit, action } => self.set_brake(unit, action, now),
+            JointCommand::SetMode { mode } => self.set_mode(mode, now),
+            JointCommand::Configure { item, value } => self.configure(item, value),
+            JointCommand::CalibrateBrake { unit } => self.calibrate(unit, now),
+            JointCommand::ClearFault => self.clear_fault(now),
+        };
+        if let CommandResult::Rejected { .. } = result {
+            self.counters.rejected_commands = self.counters.rejected_commands.saturating_add(1);
+        }
+        JointReply::Command(CommandReply {
+            opcode: cmd.opcode(),
+            result,
+        })
+    }
+
+    fn latch(&mut self, sample_seq: u8, now: Ticks) {
+        let sample = self.encoder.sample(&self.cfg.encoder);
+        let ok = sample.is_ok();
+        if let Ok(a) = sample {
+            self.angle_counts = Some(a);
+        }
+        let _ = now;
+        let angle = self.angle_counts.unwrap_or(0);
+        self.latched = LatchedReply {
+            angle_counts: angle as u16,
+            status: LatchedStatus::new(sample_seq)
+                .with_encoder_ok(ok)
+                .with_fault(matches!(self.state, State::Faulted { .. }))
+                .with_moving(matches!(
+                    self.state,
+                    State::Moving(_) | State::Stopping { .. }
+                ))
+                .with_brake_locked(self.units[1].is_locked())
+                .with_clutch_locked(self.units[0].is_locked()),
+        };
+    }
+
+    fn start(&mut self, move_id: u8) {
+        let State::Prepared(p) = self.state else {
+            // Not prepared (or already started: a retried START): ignore.
+            return;
+        };
+        if p.move_id != move_id || !(self.coupled_and_free() && self.enabled) {
+            return;
+        }
+        let positive = p.target_counts >= p.start_counts;
+        self.begin_profile(&p.profile, p.start_counts, positive);
+        self.started_move_id = move_id;
+        self.set_state(State::Moving(Run {
+            move_id,
+            start_counts: p.start_counts,
+            target_counts: p.target_counts,
+            positive,
+            correcting: false,
+        }));
+    }
+
+    fn handle_general_call(&mut self, call: GeneralCall, now: Ticks) {
+        match call {
+            GeneralCall::Latch { sample_seq } => self.latch(sample_seq, now),
+            GeneralCall::Start { move_id } => self.start(move_id),
+            GeneralCall::Stop => match self.state {
+                State::Moving(run) => {
+                    self.gen.stop(ramp::stop_half_accel(&self.motion_limits()));
+                    self.set_state(State::Stopping {
+                        run,
+                        then: AfterStop::Idle,
+                    });
+                }
+                State::Prepared(_) => self.set_state(State::Idle),
+                // Nothing moving.
+                _ => {}
+            },
+            GeneralCall::Estop => {
+                self.gen.abort();
+                self.enter_fault(FaultCode::Estop, now);
+            }
+        }
+    }
+
+    fn handle_write(&mut self, frame: WriteFrame, now: Ticks) {
+        let bytes = frame.bytes();
+        if frame.general_call {
+            if frame.overflowed {
+                self.counters.count(&FrameError::TooLong {
+                    len: bytes.len() + 1,
+                    max: GeneralCall::LEN,
+                });
+                return;
+            }
+            match GeneralCall::decode(bytes) {
+                Ok(call) => {
+                    self.last_valid_frame = now;
+                    self.handle_general_call(call, now);
+                }
+                // Not for us to answer: count and ignore.
+                Err(e) => self.counters.count(&e),
+            }
+            return;
+        }
+        let opcode = bytes.first().copied().unwrap_or(0);
+        let decoded = if frame.overflowed {
+            Err(FrameError::TooLong {
+                len: bytes.len() + 1,
+                max: navi_protocol::i2c::MAX_FRAME_LEN,
+            })
+        } else {
+            JointCommand::decode(self.cfg.i2c_address, bytes)
+        };
+        match decoded {
+            Ok(cmd) => {
+                self.last_valid_frame = now;
+                let reply = self.handle_command(cmd, now);
+                self.pending_reply = Some(reply);
+            }
+            Err(e) => {
+                self.counters.count(&e);
+                self.pending_reply = Some(JointReply::Command(CommandReply {
+                    opcode,
+                    result: rejected(RejectReason::BadFrame, e.code()),
+                }));
+            }
+        }
+        self.update_permission_after_command();
+    }
+
+    fn update_permission_after_command(&mut self) {
+        // START sets it in begin_profile; anything else may only clear it.
+        if !matches!(self.state, State::Moving(_) | State::Stopping { .. }) {
+            self.motion_permitted = false;
+        }
+    }
+
+    // ---- I2C events -----------------------------------------------------
+
+    /// Address match (own address or, with `general_call`, 0x00), for a
+    /// write or a read. A match while a write is open is a repeated START:
+    /// the write frame is processed first (with the time of the last
+    /// `poll`/`i2c_stop`).
+    pub fn i2c_address_matched(&mut self, general_call: bool, read: bool) {
+        if let Some(frame) = self.i2c.address_matched(general_call, read) {
+            self.handle_write(frame, self.last_now);
+        }
+        if read {
+            let reply = if general_call {
+                // Nobody reads from the general-call address.
+                navi_protocol::i2c::Frame::new()
+            } else {
+                let r = self
+                    .pending_reply
+                    .take()
+                    .unwrap_or(JointReply::Latched(self.latched));
+                r.encode(self.cfg.i2c_address)
+            };
+            self.i2c.load_reply(reply);
+        }
+    }
+
+    /// A byte was written to us; `false` = NAK (only past the longest frame).
+    pub fn i2c_byte_written(&mut self, byte: u8) -> bool {
+        self.i2c.byte_written(byte)
+    }
+
+    /// The master reads a byte.
+    pub fn i2c_byte_requested(&mut self) -> u8 {
+        self.i2c.byte_requested()
+    }
+
+    /// STOP: a write frame is complete (parse, check PEC, act, prepare the
+    /// reply), or a read ended (a pending address change takes effect).
+    pub fn i2c_stop(&mut self, now: Ticks) {
+        self.last_now = now;
+        let (frame, read_done) = self.i2c.stop();
+        if let Some(frame) = frame {
+            self.handle_write(frame, now);
+        }
+        if read_done {
+            if let Some(addr) = self.pending_address.take() {
+                self.cfg.i2c_address = addr;
+            }
+        }
+    }
+}
+
+/// Step timer period in microseconds (for boards and the emulator).
+pub const STEP_TICK_US: u32 = 1_000_000 / STEP_TICK_HZ;

@@ -1,0 +1,636 @@
+//! Scenario tests of the whole controller on a simulated joint.
+
+mod common;
+
+use common::Rig;
+use navi_joint::brake::BrakeState;
+use navi_joint::config::JointConfig;
+use navi_joint::controller::State;
+use navi_protocol::i2c::{
+    BrakeAction, BrakeUnit, CommandReply, CommandResult, ConfigItem, FaultCode, GeneralCall,
+    JointCommand, JointMode, JointReply, JointState, RejectReason,
+};
+use proptest::prelude::*;
+
+fn result(r: JointReply) -> CommandResult {
+    match r {
+        JointReply::Command(CommandReply { result, .. }) => result,
+        other => panic!("expected a command reply, got {other:?}"),
+    }
+}
+
+fn active_rig() -> Rig {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(5);
+    assert_eq!(
+        result(rig.command(JointCommand::SetMode {
+            mode: JointMode::Active
+        })),
+        CommandResult::Accepted
+    );
+    let took = rig
+        .run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("reaches Active");
+    // Clutch lock ~200 ms of travel, brake release 1 s.
+    assert!((1100..1400).contains(&took), "took {took} ms");
+    assert!(rig.ctrl.stepper_enabled());
+    rig
+}
+
+fn prepare(rig: &mut Rig, target: i16, ms: u16, id: u8) -> CommandResult {
+    result(rig.command(JointCommand::PrepareMove {
+        target_counts: target as u16,
+        duration_ms: ms,
+        move_id: id,
+    }))
+}
+
+#[test]
+fn move_arrives_at_t_to_the_tick() {
+    let mut rig = active_rig();
+    assert_eq!(prepare(&mut rig, 1820, 2000, 1), CommandResult::Accepted);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Prepared);
+    rig.step_ticks.clear();
+    let start_tick = rig.tick;
+    rig.general(GeneralCall::Start { move_id: 1 });
+    assert_eq!(rig.ctrl.joint_state(), JointState::Moving);
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("move ends");
+    let expected_usteps = rig.cfg.motor.counts_to_usteps(1820);
+    assert_eq!(rig.step_ticks.len() as i64, expected_usteps);
+    // The last STEP edge is exactly T = 2 s (200 000 ticks) after START.
+    assert_eq!(rig.step_ticks.last().copied(), Some(start_tick + 200_000));
+    let angle = rig.plant.borrow().angle_counts(&rig.cfg);
+    assert!((angle - 1820).abs() <= 1, "angle {angle}");
+    assert_eq!(rig.plant.borrow().violations, 0);
+    assert_eq!(rig.ctrl.status().move_id, 1);
+    assert_eq!(rig.ctrl.status().step_position as i64, expected_usteps);
+}
+
+#[test]
+fn negative_move_and_inverted_motor() {
+    let mut cfg = JointConfig::DEFAULT;
+    cfg.motor.direction = navi_joint::config::Direction::Inverted;
+    let mut rig = Rig::new(cfg);
+    rig.run_ms(2);
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    // The simulated plant moves + on DIR high: inverted wiring means the
+    // plant turns the other way, so the encoder disagrees and the
+    // following-error check catches the miswiring.
+    assert_eq!(prepare(&mut rig, -500, 1000, 1), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+
+    let mut rig = active_rig();
+    assert_eq!(prepare(&mut rig, -500, 1000, 2), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 2 });
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    assert!((rig.plant.borrow().angle_counts(&rig.cfg) + 500).abs() <= 1);
+}
+
+#[test]
+fn infeasible_and_out_of_limit_moves_are_rejected_before_start() {
+    let mut rig = active_rig();
+    // 20 deg (3641 counts) in 0.3 s at 30 deg/s max: needs ~1.17 s.
+    match prepare(&mut rig, 3641, 300, 1) {
+        CommandResult::Rejected {
+            reason: RejectReason::Infeasible,
+            detail,
+        } => assert!((115..=120).contains(&detail), "min {detail}0 ms"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        prepare(&mut rig, 30_000, 9000, 2),
+        CommandResult::Rejected {
+            reason: RejectReason::OutsideLimits,
+            detail: 1
+        }
+    );
+    assert_eq!(
+        prepare(&mut rig, -30_000, 9000, 2),
+        CommandResult::Rejected {
+            reason: RejectReason::OutsideLimits,
+            detail: 0
+        }
+    );
+    assert_eq!(
+        prepare(&mut rig, 100, 1000, 0),
+        CommandResult::Rejected {
+            reason: RejectReason::BadValue,
+            detail: 5
+        }
+    );
+    assert_eq!(rig.ctrl.joint_state(), JointState::Active);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(50);
+    assert_eq!(rig.plant.borrow().step_edges, 0);
+}
+
+#[test]
+fn no_motion_unless_clutch_locked_and_brake_released() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(2);
+    // Unknown/locked: PREPARE refused.
+    assert!(matches!(
+        prepare(&mut rig, 100, 1000, 1),
+        CommandResult::Rejected {
+            reason: RejectReason::WrongMode,
+            ..
+        }
+    ));
+    // Passive: both released, stepper off, still no moves.
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Passive,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Passive)
+        .unwrap();
+    assert!(!rig.ctrl.stepper_enabled());
+    assert!(matches!(
+        prepare(&mut rig, 100, 1000, 1),
+        CommandResult::Rejected {
+            reason: RejectReason::WrongMode,
+            ..
+        }
+    ));
+    // Active, prepared, then the clutch is released behind it: START does
+    // nothing (SET_BRAKE cancels the prepared move).
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    assert_eq!(prepare(&mut rig, 100, 1000, 2), CommandResult::Accepted);
+    rig.command(JointCommand::SetBrake {
+        unit: BrakeUnit::Clutch,
+        action: BrakeAction::Release,
+    });
+    assert!(!rig.ctrl.stepper_enabled());
+    rig.general(GeneralCall::Start { move_id: 2 });
+    rig.run_ms(1500);
+    assert_eq!(rig.plant.borrow().step_edges, 0);
+    assert_eq!(rig.plant.borrow().violations, 0);
+    // LOCKED locks the brake and disables the stepper.
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Locked,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Locked)
+        .unwrap();
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Locked);
+    assert!(!rig.ctrl.stepper_enabled());
+}
+
+#[test]
+fn commands_while_moving_are_refused() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 1000, 1000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(10);
+    for cmd in [
+        JointCommand::SetMode {
+            mode: JointMode::Passive,
+        },
+        JointCommand::SetBrake {
+            unit: BrakeUnit::Clutch,
+            action: BrakeAction::Release,
+        },
+        JointCommand::CalibrateBrake {
+            unit: BrakeUnit::Brake,
+        },
+        JointCommand::Configure {
+            item: ConfigItem::MaxSpeedCountsPerS,
+            value: 100,
+        },
+    ] {
+        assert!(
+            matches!(
+                result(rig.command(cmd)),
+                CommandResult::Rejected {
+                    reason: RejectReason::Busy,
+                    ..
+                }
+            ),
+            "{cmd:?}"
+        );
+    }
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    assert_eq!(rig.plant.borrow().violations, 0);
+}
+
+#[test]
+fn repeated_move_id_never_moves_twice() {
+    let mut rig = active_rig();
+    assert_eq!(prepare(&mut rig, 500, 500, 7), CommandResult::Accepted);
+    assert_eq!(prepare(&mut rig, 500, 500, 7), CommandResult::Duplicate);
+    rig.general(GeneralCall::Start { move_id: 7 });
+    rig.general(GeneralCall::Start { move_id: 7 });
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    let edges = rig.plant.borrow().step_edges;
+    // Retried PREPARE and START after completion: nothing moves.
+    assert_eq!(prepare(&mut rig, 1500, 2000, 7), CommandResult::Duplicate);
+    rig.general(GeneralCall::Start { move_id: 7 });
+    rig.run_ms(2500);
+    assert_eq!(rig.plant.borrow().step_edges, edges);
+    // A different START id does not start a prepared move.
+    assert_eq!(prepare(&mut rig, 0, 500, 8), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 9 });
+    rig.run_ms(700);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Prepared);
+    rig.general(GeneralCall::Start { move_id: 8 });
+    rig.run_until(1000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    assert!(rig.plant.borrow().angle_counts(&rig.cfg).abs() <= 1);
+}
+
+#[test]
+fn bad_frames_never_cause_motion_and_are_counted() {
+    let mut rig = active_rig();
+    let addr = rig.addr;
+    let good = JointCommand::PrepareMove {
+        target_counts: 1000,
+        duration_ms: 1000,
+        move_id: 3,
+    }
+    .encode(addr);
+    // Bad PEC.
+    let mut bad = good.clone();
+    let last = bad.len() - 1;
+    bad[last] ^= 0x01;
+    rig.write_raw(false, &bad);
+    // Wrong length (PEC recomputed so only the length is wrong).
+    let body = &good[..good.len() - 2];
+    let mut short = body.to_vec();
+    short.push(navi_protocol::pec::write_pec(addr, body));
+    rig.write_raw(false, &short);
+    // Unknown command with a valid PEC.
+    let unk = [
+        0x5A,
+        0,
+        0,
+        navi_protocol::pec::write_pec(addr, &[0x5A, 0, 0]),
+    ];
+    rig.write_raw(false, &unk);
+    // The reply to the last one says why.
+    let reply = CommandReply::decode(addr, &rig.read_raw(4)).unwrap();
+    assert_eq!(reply.opcode, 0x5A);
+    assert!(matches!(
+        reply.result,
+        CommandResult::Rejected {
+            reason: RejectReason::BadFrame,
+            detail: 5
+        }
+    ));
+    // Bad general calls: START with bad PEC, an overlong frame.
+    let mut start = GeneralCall::Start { move_id: 3 }.encode();
+    start[2] ^= 0x80;
+    rig.write_raw(true, &start);
+    rig.write_raw(true, &[0x12; 20]);
+    let c = rig.ctrl.counters();
+    assert_eq!(c.bad_pec, 2);
+    assert_eq!(c.bad_length, 2);
+    assert_eq!(c.unknown_command, 1);
+    assert_eq!(rig.ctrl.status().rejected_frames, 5);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Active);
+    rig.general(GeneralCall::Start { move_id: 3 });
+    rig.run_ms(1200);
+    assert_eq!(rig.plant.borrow().step_edges, 0);
+}
+
+#[test]
+fn repeated_start_ends_a_write_frame() {
+    let mut rig = active_rig();
+    let f = JointCommand::Identify.encode(rig.addr);
+    rig.ctrl.i2c_address_matched(false, false);
+    for b in &f {
+        assert!(rig.ctrl.i2c_byte_written(*b));
+    }
+    // Repeated START for the read, no STOP in between.
+    rig.ctrl.i2c_address_matched(false, true);
+    let bytes: Vec<u8> = (0..5).map(|_| rig.ctrl.i2c_byte_requested()).collect();
+    let now = rig.now();
+    rig.ctrl.i2c_stop(now);
+    let id = navi_protocol::i2c::IdentifyReply::decode(rig.addr, &bytes).unwrap();
+    assert_eq!(id.protocol_version, navi_protocol::PROTOCOL_VERSION);
+    assert_eq!(id.joint_index, 0);
+}
+
+#[test]
+fn latch_samples_and_plain_read_returns_it() {
+    let mut rig = active_rig();
+    rig.plant.borrow_mut().usteps = 2441; // ~1000 counts
+    rig.ms();
+    rig.general(GeneralCall::Latch { sample_seq: 13 });
+    rig.plant.borrow_mut().usteps = 2500; // moves after the latch instant
+    rig.ms();
+    let l = rig.read_latched();
+    assert_eq!(l.angle_counts, 1000);
+    assert!(l.status.matches_seq(13));
+    assert!(l.status.encoder_ok() && l.status.clutch_locked() && !l.status.brake_locked());
+    assert!(!l.status.fault() && !l.status.moving());
+    // READ_LATCHED gives the same sample.
+    assert_eq!(
+        rig.command(JointCommand::ReadLatched),
+        JointReply::Latched(l)
+    );
+}
+
+#[test]
+fn watchdog_stops_then_locks_brake() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 3000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.keepalive_ms = None; // master goes silent
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Stopping)
+        .unwrap();
+    let stop_edges = rig.plant.borrow().step_edges;
+    assert!(stop_edges > 0);
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::Watchdog);
+    rig.run_until(3000, |r| {
+        r.ctrl.brake_state(BrakeUnit::Brake) == BrakeState::Locked
+    })
+    .expect("brake locks");
+    rig.run_ms(2);
+    assert!(!rig.ctrl.stepper_enabled());
+    // Did not complete the move: it was stopped.
+    assert!(rig.plant.borrow().angle_counts(&rig.cfg) < 2900);
+    // Latched: no moves until CLEAR_FAULT.
+    rig.keepalive_ms = Some(100);
+    assert!(matches!(
+        prepare(&mut rig, 0, 3000, 2),
+        CommandResult::Rejected {
+            reason: RejectReason::Faulted,
+            detail: 8
+        }
+    ));
+    assert_eq!(
+        result(rig.command(JointCommand::ClearFault)),
+        CommandResult::Accepted
+    );
+    assert_eq!(rig.ctrl.joint_state(), JointState::Locked);
+}
+
+#[test]
+fn watchdog_in_active_idle_locks_brake() {
+    let mut rig = active_rig();
+    rig.keepalive_ms = None;
+    rig.run_until(1000, |r| r.ctrl.fault() == FaultCode::Watchdog)
+        .unwrap();
+    rig.run_until(2000, |r| {
+        r.ctrl.brake_state(BrakeUnit::Brake) == BrakeState::Locked
+    })
+    .unwrap();
+}
+
+#[test]
+fn estop_stops_at_once_and_locks_brake() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 3000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(500);
+    rig.general(GeneralCall::Estop);
+    let edges = rig.plant.borrow().step_edges;
+    rig.run_ms(10);
+    assert_eq!(rig.plant.borrow().step_edges, edges, "no step after ESTOP");
+    assert_eq!(rig.ctrl.fault(), FaultCode::Estop);
+    rig.run_until(2000, |r| {
+        r.ctrl.brake_state(BrakeUnit::Brake) == BrakeState::Locked
+    })
+    .unwrap();
+}
+
+#[test]
+fn stop_general_call_decelerates_to_active() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 3000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(1500);
+    rig.general(GeneralCall::Stop);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Stopping);
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    let a = rig.plant.borrow().angle_counts(&rig.cfg);
+    assert!(a > 1000 && a < 3000, "stopped at {a}");
+}
+
+#[test]
+fn following_error_stops_and_faults() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 2000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(300);
+    // Stall: the next 1000 microsteps (~410 counts) are lost.
+    rig.plant.borrow_mut().skip_steps = 1000;
+    rig.run_until(1000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+    let edges = rig.plant.borrow().step_edges;
+    rig.run_ms(100);
+    assert_eq!(rig.plant.borrow().step_edges, edges);
+}
+
+#[test]
+fn small_residual_is_corrected_large_one_faults() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 2000, 2000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(1000);
+    // 25 lost microsteps ~ 10 counts: inside following error, corrected.
+    rig.plant.borrow_mut().skip_steps = 25;
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    let a = rig.plant.borrow().angle_counts(&rig.cfg);
+    assert!((a - 2000).abs() <= 2, "corrected to {a}");
+
+    prepare(&mut rig, 0, 2000, 2);
+    rig.general(GeneralCall::Start { move_id: 2 });
+    rig.run_ms(1000);
+    // 180 lost microsteps ~ 74 counts: beyond correction (45), within
+    // following error (91).
+    rig.plant.borrow_mut().skip_steps = 180;
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::PositionTolerance);
+}
+
+#[test]
+fn brake_faults_latch_and_lock() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(2);
+    // Clutch motor lead open: zero current.
+    rig.plant.borrow_mut().units[0].current_override = Some(0);
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    rig.run_until(1000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::BrakeZeroCurrent);
+    assert!(matches!(
+        rig.ctrl.brake_state(BrakeUnit::Clutch),
+        BrakeState::Fault(_)
+    ));
+    rig.run_until(1000, |r| {
+        r.ctrl.brake_state(BrakeUnit::Brake) == BrakeState::Locked
+    })
+    .unwrap();
+    rig.plant.borrow_mut().units[0].current_override = None;
+    assert_eq!(
+        result(rig.command(JointCommand::ClearFault)),
+        CommandResult::Accepted
+    );
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Clutch), BrakeState::Unknown);
+
+    // Brake never reaches threshold: timeout.
+    rig.command(JointCommand::SetBrake {
+        unit: BrakeUnit::Brake,
+        action: BrakeAction::Release,
+    });
+    rig.run_until(2000, |r| {
+        r.ctrl.brake_state(BrakeUnit::Brake) == BrakeState::Released
+    })
+    .unwrap();
+    rig.plant.borrow_mut().units[1].current_override = Some(200);
+    rig.command(JointCommand::SetBrake {
+        unit: BrakeUnit::Brake,
+        action: BrakeAction::Lock,
+    });
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::BrakeTimeout);
+}
+
+#[test]
+fn calibrate_brake_stores_threshold() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(2);
+    assert_eq!(
+        result(rig.command(JointCommand::CalibrateBrake {
+            unit: BrakeUnit::Brake
+        })),
+        CommandResult::Accepted
+    );
+    rig.run_until(3000, |r| {
+        r.ctrl.joint_state() == JointState::Locked && matches!(r.ctrl.state(), State::Idle)
+    })
+    .unwrap();
+    // Running 150 mA, stall 1000 mA -> 150 + 3/4 * 850.
+    assert_eq!(rig.ctrl.config().brakes[1].threshold_ma, 150 + 212 * 3);
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Locked);
+}
+
+#[test]
+fn configure_and_address_change_after_reply() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(2);
+    assert_eq!(
+        result(rig.command(JointCommand::Configure {
+            item: ConfigItem::MaxSpeedCountsPerS,
+            value: 2000
+        })),
+        CommandResult::Accepted
+    );
+    assert_eq!(rig.ctrl.config().limits.max_speed_counts_per_s, 2000);
+    assert!(matches!(
+        result(rig.command(JointCommand::Configure {
+            item: ConfigItem::MaxSpeedCountsPerS,
+            value: 0
+        })),
+        CommandResult::Rejected {
+            reason: RejectReason::OutsideLimits,
+            detail: 0
+        }
+    ));
+    // Reply comes from the old address, then the new one is in force.
+    assert_eq!(
+        result(rig.command(JointCommand::Configure {
+            item: ConfigItem::Address,
+            value: 0x30
+        })),
+        CommandResult::Accepted
+    );
+    assert_eq!(rig.ctrl.i2c_address(), 0x30);
+    rig.addr = 0x30;
+    assert!(matches!(
+        rig.command(JointCommand::ReadStatus),
+        JointReply::Status(_)
+    ));
+}
+
+#[test]
+fn encoder_errors_fault_after_three() {
+    let mut rig = active_rig();
+    rig.plant.borrow_mut().encoder_error = true;
+    rig.run_ms(2);
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    rig.ms();
+    assert_eq!(rig.ctrl.fault(), FaultCode::EncoderError);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+    /// Arbitrary frames with a wrong PEC, to the joint or the general-call
+    /// address, change nothing but the counters.
+    #[test]
+    fn garbage_frames_change_nothing(
+        frames in proptest::collection::vec((any::<bool>(), proptest::collection::vec(any::<u8>(), 1..20)), 1..8)
+    ) {
+        let mut rig = Rig::new(JointConfig::DEFAULT);
+        rig.ctrl.poll(rig.now());
+        let before = rig.ctrl.state();
+        for (gc, mut bytes) in frames {
+            let addr = if gc { 0 } else { rig.addr };
+            let n = bytes.len();
+            let good_pec = navi_protocol::pec::write_pec(addr, &bytes[..n - 1]);
+            if bytes[n - 1] == good_pec {
+                bytes[n - 1] ^= 0x55;
+            }
+            rig.write_raw(gc, &bytes);
+            rig.ctrl.poll(rig.now());
+        }
+        prop_assert_eq!(rig.ctrl.state(), before);
+        prop_assert_eq!(rig.plant.borrow().step_edges, 0);
+        prop_assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Unknown);
+    }
+}
+
+#[test]
+fn joints_started_together_arrive_together() {
+    // Three joints, different distances and directions, one START.
+    let targets = [300i16, 1820, -2500];
+    let mut rigs: Vec<Rig> = targets.iter().map(|_| active_rig()).collect();
+    for (rig, t) in rigs.iter_mut().zip(targets) {
+        assert_eq!(prepare(rig, t, 1500, 4), CommandResult::Accepted);
+        rig.step_ticks.clear();
+    }
+    let starts: Vec<u64> = rigs
+        .iter_mut()
+        .map(|r| {
+            r.general(GeneralCall::Start { move_id: 4 });
+            r.tick
+        })
+        .collect();
+    for _ in 0..1700 {
+        for r in rigs.iter_mut() {
+            r.ms();
+        }
+    }
+    for ((rig, start), t) in rigs.iter().zip(starts).zip(targets) {
+        assert_eq!(rig.ctrl.joint_state(), JointState::Active);
+        // Last STEP edge exactly T = 1.5 s = 150 000 ticks after START.
+        assert_eq!(
+            rig.step_ticks.last().copied(),
+            Some(start + 150_000),
+            "joint to {t}"
+        );
+        assert!((rig.plant.borrow().angle_counts(&rig.cfg) - t).abs() <= 1);
+    }
+}

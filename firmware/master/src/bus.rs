@@ -1,0 +1,181 @@
+//! Bus transactions with the protocol's frames, PEC checks and bounded
+//! retries, generic over `embedded_hal::i2c::I2c`.
+//!
+//! Retry rule: a failed attempt (NAK, bus error, bad PEC, wrong length,
+//! reply to another opcode) is retried from the *write*, never by re-reading:
+//! the joint hands out a reply once, and a second read would return the
+//! latched sample, whose 4 bytes carry a valid PEC and could pass for a
+//! `CommandReply`. Re-writing is safe for moves because PREPARE_MOVE and
+//! START are idempotent per move id (a repeat answers `Duplicate` or is
+//! ignored), and the motion code treats `Duplicate` as accepted.
+
+use core::fmt;
+
+use embedded_hal::i2c::{ErrorKind, I2c};
+use navi_protocol::i2c::{
+    CommandReply, FrameError, GeneralCall, JointCommand, JointReply, LatchedReply, ReplyKind,
+    GENERAL_CALL_ADDR, MAX_FRAME_LEN,
+};
+
+/// What went wrong in one bus attempt.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum BusFault {
+    /// The address or a data byte was not acknowledged (joint absent, busy
+    /// or wrong address).
+    Nak,
+    /// Another I2C error reported by the HAL (arbitration loss, bus error,
+    /// overrun, ...).
+    Hal(ErrorKind),
+    /// The reply failed to decode (bad PEC, length, field value).
+    Frame(FrameError),
+    /// The reply answers another command (the joint lost our write).
+    WrongReply {
+        /// Opcode we wrote.
+        expected: u8,
+        /// Opcode in the reply.
+        got: u8,
+    },
+}
+
+impl BusFault {
+    fn from_hal<E: embedded_hal::i2c::Error>(e: E) -> Self {
+        match e.kind() {
+            ErrorKind::NoAcknowledge(_) => Self::Nak,
+            other => Self::Hal(other),
+        }
+    }
+}
+
+impl fmt::Display for BusFault {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Nak => write!(f, "no acknowledge (joint absent or not answering)"),
+            Self::Hal(kind) => write!(f, "I2C error: {kind}"),
+            Self::Frame(e) => write!(f, "bad reply: {e}"),
+            Self::WrongReply { expected, got } => write!(
+                f,
+                "reply answers command {got:#04x}, expected {expected:#04x} (write lost)"
+            ),
+        }
+    }
+}
+
+/// Every attempt of one transaction failed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BusFailure {
+    /// 7-bit address (0 for a general call).
+    pub addr: u8,
+    /// Attempts made (1 + retries).
+    pub attempts: u8,
+    /// The last attempt's fault.
+    pub last: BusFault,
+}
+
+impl fmt::Display for BusFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "I2C address {:#04x}: {} attempts failed, last: {}",
+            self.addr, self.attempts, self.last
+        )
+    }
+}
+
+impl core::error::Error for BusFailure {}
+
+/// Counters for diagnostics (and for tests to assert that retries happened).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BusStats {
+    /// Attempts that failed and were retried or given up.
+    pub failed_attempts: u32,
+    /// Transactions that failed after every retry.
+    pub failures: u32,
+}
+
+/// Runs `attempt` up to `1 + retries` times.
+fn with_retries<T>(
+    addr: u8,
+    retries: u8,
+    stats: &mut BusStats,
+    mut attempt: impl FnMut() -> Result<T, BusFault>,
+) -> Result<T, BusFailure> {
+    let attempts = retries.saturating_add(1);
+    let mut last = BusFault::Nak;
+    for _ in 0..attempts {
+        match attempt() {
+            Ok(v) => return Ok(v),
+            Err(e) => {
+                stats.failed_attempts = stats.failed_attempts.saturating_add(1);
+                last = e;
+            }
+        }
+    }
+    stats.failures = stats.failures.saturating_add(1);
+    Err(BusFailure {
+        addr,
+        attempts,
+        last,
+    })
+}
+
+/// Sends a general call. A NAK means no joint acknowledged it.
+pub fn general_call<I: I2c>(
+    i2c: &mut I,
+    call: GeneralCall,
+    retries: u8,
+    stats: &mut BusStats,
+) -> Result<(), BusFailure> {
+    let frame = call.encode();
+    with_retries(GENERAL_CALL_ADDR, retries, stats, || {
+        i2c.write(GENERAL_CALL_ADDR, &frame)
+            .map_err(BusFault::from_hal)
+    })
+}
+
+/// Plain read of the latched sample (no write phase).
+pub fn read_latched<I: I2c>(
+    i2c: &mut I,
+    addr: u8,
+    retries: u8,
+    stats: &mut BusStats,
+) -> Result<LatchedReply, BusFailure> {
+    // A re-read is fine here: with no write since the last read, every read
+    // returns the same latched sample.
+    with_retries(addr, retries, stats, || {
+        let mut buf = [0u8; LatchedReply::LEN];
+        i2c.read(addr, &mut buf).map_err(BusFault::from_hal)?;
+        LatchedReply::decode(addr, &buf).map_err(BusFault::Frame)
+    })
+}
+
+/// Writes `cmd` to the joint at `addr` and reads its reply.
+pub fn command<I: I2c>(
+    i2c: &mut I,
+    addr: u8,
+    cmd: JointCommand,
+    retries: u8,
+    stats: &mut BusStats,
+) -> Result<JointReply, BusFailure> {
+    let frame = cmd.encode(addr);
+    let kind = cmd.reply_kind();
+    let len = cmd.reply_len().min(MAX_FRAME_LEN);
+    with_retries(addr, retries, stats, || {
+        i2c.write(addr, &frame).map_err(BusFault::from_hal)?;
+        let mut buf = [0u8; MAX_FRAME_LEN];
+        let reply = buf.get_mut(..len).ok_or(BusFault::Nak)?;
+        i2c.read(addr, reply).map_err(BusFault::from_hal)?;
+        let decoded = JointReply::decode(kind, addr, reply).map_err(BusFault::Frame)?;
+        if let (ReplyKind::Command, JointReply::Command(CommandReply { opcode, .. })) =
+            (kind, decoded)
+        {
+            if opcode != cmd.opcode() {
+                return Err(BusFault::WrongReply {
+                    expected: cmd.opcode(),
+                    got: opcode,
+                });
+            }
+        }
+        Ok(decoded)
+    })
+}

@@ -1,0 +1,1050 @@
+//! The chain master: host session, cycle scheduler, jobs, watchdog.
+
+use embedded_hal::i2c::I2c;
+use heapless::{Deque, Vec};
+use navi_protocol::i2c::{
+    CommandResult, ConfigItem, FaultCode, GeneralCall, JointCommand, JointReply, LatchedStatus,
+    StatusReply,
+};
+use navi_protocol::link::{
+    check_compatible, decode_body, decode_frame_raw, encode_frame, ArmSample, ErrorCode, FeedEvent,
+    FrameAccumulator, Header, HostToMaster, JointReport, JointSel, LinkError, MasterToHost,
+    NakReason, MAX_LINK_FRAME,
+};
+use navi_protocol::{MAX_JOINTS, PROTOCOL_VERSION};
+
+use crate::budget;
+use crate::bus::{self, BusStats};
+use crate::config::{ConfigError, MasterConfig};
+use crate::discovery::{self, Discovery};
+use crate::motion::{
+    Motion, MotionEvent, MotionOutput, MotionState, MovePlan, Step, StepOutcome,
+    FAULT_NOT_ANSWERING,
+};
+
+/// Replies and events waiting for [`Master::poll_tx`].
+pub const TX_QUEUE_LEN: usize = 8;
+/// Telemetry samples waiting for [`Master::poll_tx`]; the oldest is dropped
+/// when the host does not keep up (replies are never dropped for telemetry).
+pub const TELEMETRY_QUEUE_LEN: usize = 4;
+/// Host requests that need the bus, queued behind the running one.
+pub const JOB_QUEUE_LEN: usize = 4;
+
+/// Host session state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Session {
+    /// No successful `Hello` yet (or the watchdog dropped the session).
+    AwaitingHello,
+    /// Handshake done; the watchdog is armed.
+    Connected,
+}
+
+/// Master life-cycle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// Discovery runs on the first `poll`.
+    Boot,
+    /// Discovery done; the next `poll` starts the cycle grid (discovery
+    /// takes a few ms, which must not count as missed cycles).
+    Discovered,
+    /// Cycling.
+    Running,
+}
+
+/// Counters for diagnostics and tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MasterStats {
+    /// Full-state cycles run.
+    pub cycles: u32,
+    /// Grid slots skipped because `poll` was called too late.
+    pub missed_cycles: u32,
+    /// Cycles whose LATCH started after its grid time.
+    pub late_cycles: u32,
+    /// Largest LATCH delay behind the grid, us.
+    pub max_latch_delay_us: u64,
+    /// Command steps run between cycles.
+    pub steps: u32,
+    /// Frames refused with a NAK.
+    pub naks: u32,
+    /// Requests answered from the retransmission cache.
+    pub cached_replies: u32,
+    /// Telemetry samples dropped because the queue was full.
+    pub telemetry_dropped: u32,
+    /// Replies or events dropped because the queue was full.
+    pub tx_dropped: u32,
+    /// Watchdog trips.
+    pub watchdog_trips: u32,
+    /// Bus counters.
+    pub bus: BusStats,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum JobKind {
+    /// The same command to the selected joints; `Ack` when all accepted.
+    Joints { cmd: JointCommand, sel: JointSel },
+    /// READ_STATUS every joint; answered by `Status`.
+    Status,
+    /// IDENTIFY one joint; answered by `Identity`.
+    Identify { joint: u8 },
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+struct Job {
+    seq: u16,
+    kind: JobKind,
+    next: u8,
+    reports: Vec<JointReport, MAX_JOINTS>,
+}
+
+/// Who asked for the step being run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Owner {
+    Probe(u8),
+    Motion,
+    Job,
+}
+
+/// The chain master core. See the crate docs for the call protocol.
+pub struct Master {
+    cfg: MasterConfig,
+    period_us: u64,
+    max_late_us: u64,
+    phase: Phase,
+    discovery: Discovery,
+    // Scheduler.
+    next_cycle_at_us: u64,
+    sample_seq: u32,
+    last_sample: ArmSample,
+    telemetry_every: u32,
+    telemetry_countdown: u32,
+    // Joint health, latched until the host's ClearFault succeeds.
+    lost: [bool; MAX_JOINTS],
+    fault_seen: [bool; MAX_JOINTS],
+    probe_mask: u8,
+    // Work.
+    motion: Motion,
+    jobs: Deque<Job, JOB_QUEUE_LEN>,
+    urgent_stop: bool,
+    urgent_estop: bool,
+    urgent_acks: Vec<u16, 4>,
+    // Host link.
+    session: Session,
+    acc: FrameAccumulator<MAX_LINK_FRAME>,
+    last_rx_us: u64,
+    cache: Option<MasterToHost>,
+    tx: Deque<MasterToHost, TX_QUEUE_LEN>,
+    telemetry: Deque<ArmSample, TELEMETRY_QUEUE_LEN>,
+    tx_seq: u16,
+    tripped_at_us: Option<u64>,
+    stats: MasterStats,
+}
+
+impl Master {
+    /// A master for `cfg` (checked with [`MasterConfig::validate`]).
+    /// Nothing touches the bus until the first [`Master::poll`].
+    pub fn new(cfg: MasterConfig) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let period_us = cfg.cycle_period_us();
+        let cycle_us = budget::cycle_us(cfg.joint_count(), cfg.bus_hz);
+        let joint_count = cfg.joint_count() as u8;
+        Ok(Self {
+            period_us,
+            max_late_us: period_us.saturating_sub(cycle_us),
+            phase: Phase::Boot,
+            discovery: Discovery::new(joint_count),
+            next_cycle_at_us: 0,
+            sample_seq: 0,
+            last_sample: ArmSample {
+                joint_count,
+                ..ArmSample::default()
+            },
+            telemetry_every: 0,
+            telemetry_countdown: 0,
+            lost: [false; MAX_JOINTS],
+            fault_seen: [false; MAX_JOINTS],
+            probe_mask: 0,
+            motion: Motion::new(cfg.retries),
+            jobs: Deque::new(),
+            urgent_stop: false,
+            urgent_estop: false,
+            urgent_acks: Vec::new(),
+            session: Session::AwaitingHello,
+            acc: FrameAccumulator::new(),
+            last_rx_us: 0,
+            cache: None,
+            tx: Deque::new(),
+            telemetry: Deque::new(),
+            tx_seq: 0,
+            tripped_at_us: None,
+            stats: MasterStats::default(),
+            cfg,
+        })
+    }
+
+    // ---- accessors ------------------------------------------------------
+
+    /// The configuration in use (joint addresses follow CONFIGURE(Address)).
+    pub fn config(&self) -> &MasterConfig {
+        &self.cfg
+    }
+    /// Discovery result (all `NotProbed` before the first `poll`).
+    pub fn discovery(&self) -> &Discovery {
+        &self.discovery
+    }
+    /// Life-cycle phase.
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+    /// Host session state.
+    pub fn session(&self) -> Session {
+        self.session
+    }
+    /// Motion state.
+    pub fn motion_state(&self) -> &MotionState {
+        self.motion.state()
+    }
+    /// The latest full-state sample.
+    pub fn last_sample(&self) -> &ArmSample {
+        &self.last_sample
+    }
+    /// Whether joint `joint` is marked as not answering.
+    pub fn joint_lost(&self, joint: u8) -> bool {
+        self.lost.get(usize::from(joint)).copied().unwrap_or(false)
+    }
+    /// Counters.
+    pub fn stats(&self) -> &MasterStats {
+        &self.stats
+    }
+    /// Time of the next cycle on the grid, us.
+    pub fn next_cycle_at_us(&self) -> u64 {
+        self.next_cycle_at_us
+    }
+
+    // ---- host side ------------------------------------------------------
+
+    /// Feeds bytes received from the host (any split, any garbage).
+    pub fn on_host_bytes(&mut self, bytes: &[u8], now_us: u64) {
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let mut frame = [0u8; MAX_LINK_FRAME];
+            let (used, len) = match self.acc.feed(rest) {
+                (used, FeedEvent::Pending) => (used, None),
+                (used, FeedEvent::Overflow) => (used, Some(Err(()))),
+                (used, FeedEvent::Frame(f)) => {
+                    let n = f.len().min(frame.len());
+                    if let (Some(dst), Some(src)) = (frame.get_mut(..n), f.get(..n)) {
+                        dst.copy_from_slice(src);
+                    }
+                    (used, Some(Ok(n)))
+                }
+            };
+            rest = rest.get(used.max(1)..).unwrap_or(&[]);
+            match len {
+                None => {}
+                Some(Err(())) => self.nak(0, NakReason::Overflow),
+                Some(Ok(n)) => {
+                    if let Some(f) = frame.get_mut(..n) {
+                        self.on_frame(f, now_us);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Encodes the next outgoing frame (replies and events first, then
+    /// telemetry) into `out`; returns its length, or `None` when idle.
+    pub fn poll_tx(&mut self, out: &mut [u8; MAX_LINK_FRAME]) -> Option<usize> {
+        loop {
+            let n = if let Some(msg) = self.tx.pop_front() {
+                self.encode(&msg, out)
+            } else if let Some(sample) = self.telemetry.pop_front() {
+                self.encode(&MasterToHost::Telemetry(sample), out)
+            } else {
+                return None;
+            };
+            match n {
+                Some(n) => return Some(n),
+                // Cannot happen with MAX_LINK_FRAME (the protocol tests every
+                // worst case); drop the message rather than stall the queue.
+                None => self.stats.tx_dropped = self.stats.tx_dropped.saturating_add(1),
+            }
+        }
+    }
+
+    fn encode(&mut self, msg: &MasterToHost, out: &mut [u8]) -> Option<usize> {
+        let header = Header::new(self.tx_seq);
+        self.tx_seq = self.tx_seq.wrapping_add(1);
+        encode_frame(&header, msg, out).ok()
+    }
+
+    fn push_tx(&mut self, msg: MasterToHost) {
+        if self.tx.is_full() {
+            // Keep the newest: the host retries requests whose reply it
+            // missed and gets them from the cache.
+            let _ = self.tx.pop_front();
+            self.stats.tx_dropped = self.stats.tx_dropped.saturating_add(1);
+        }
+        let _ = self.tx.push_back(msg);
+    }
+
+    /// Queues an unsolicited message; dropped without a session (nobody
+    /// listens; the host reads the state with `GetStatus` after `Hello`).
+    fn event(&mut self, msg: MasterToHost) {
+        if self.session == Session::Connected {
+            self.push_tx(msg);
+        }
+    }
+
+    /// Queues a reply and remembers it for a retransmitted request.
+    fn reply(&mut self, msg: MasterToHost) {
+        if msg.reply_to().is_some() && !matches!(msg, MasterToHost::Nak { .. }) {
+            self.cache = Some(msg.clone());
+        }
+        self.push_tx(msg);
+    }
+
+    fn nak(&mut self, reply_to: u16, reason: NakReason) {
+        self.stats.naks = self.stats.naks.saturating_add(1);
+        // Not cached: the request was not executed, a retry must run it.
+        self.push_tx(MasterToHost::Nak { reply_to, reason });
+    }
+
+    fn error(&mut self, reply_to: u16, code: ErrorCode, joint: Option<u8>, detail: i32) {
+        self.reply(MasterToHost::Error {
+            reply_to,
+            code,
+            joint,
+            detail,
+        });
+    }
+
+    fn on_frame(&mut self, frame: &mut [u8], now_us: u64) {
+        let (header, body) = match decode_frame_raw(frame) {
+            Ok(v) => v,
+            Err(e) => {
+                let reason = match e {
+                    LinkError::Crc { .. } => NakReason::Crc,
+                    LinkError::Decode => NakReason::Decode,
+                    _ => NakReason::Framing,
+                };
+                return self.nak(0, reason);
+            }
+        };
+        let msg = match decode_body::<HostToMaster>(body) {
+            Ok(m) => m,
+            Err(_) if header.version != PROTOCOL_VERSION => {
+                return self.nak(header.seq, NakReason::Version)
+            }
+            Err(_) => return self.nak(header.seq, NakReason::Decode),
+        };
+        if let HostToMaster::Hello {
+            protocol_version, ..
+        } = msg
+        {
+            return self.on_hello(header, protocol_version, now_us);
+        }
+        if check_compatible(header.version).is_err() {
+            return self.nak(header.seq, NakReason::Version);
+        }
+        // Any valid frame of our version feeds the watchdog.
+        self.last_rx_us = now_us;
+        // Safety first: STOP and ESTOP are obeyed even without a session.
+        let stop = matches!(msg, HostToMaster::Stop | HostToMaster::Estop);
+        if self.session != Session::Connected && !stop {
+            return self.error(header.seq, ErrorCode::NotHandshaken, None, 0);
+        }
+        // Retransmission: the same seq as the last answered request gets
+        // the cached reply; a request still running gets nothing new.
+        if let Some(cached) = &self.cache {
+            if cached.reply_to() == Some(header.seq) {
+                let again = cached.clone();
+                self.stats.cached_replies = self.stats.cached_replies.saturating_add(1);
+                return self.push_tx(again);
+            }
+        }
+        if self.in_progress(header.seq) {
+            return;
+        }
+        self.on_request(header.seq, msg, now_us);
+    }
+
+    fn in_progress(&self, seq: u16) -> bool {
+        self.motion.pending_seq() == Some(seq)
+            || self.jobs.iter().any(|j| j.seq == seq)
+            || self.urgent_acks.contains(&seq)
+    }
+
+    /// Handshake. A peer of another version gets our `HelloReply` (its
+    /// layout is frozen across versions, so the peer can read our version
+    /// and print both) and the session stays closed.
+    fn on_hello(&mut self, header: Header, host_version: u8, now_us: u64) {
+        let compatible =
+            check_compatible(header.version).is_ok() && check_compatible(host_version).is_ok();
+        self.cache = None;
+        self.reply(MasterToHost::HelloReply {
+            reply_to: header.seq,
+            protocol_version: PROTOCOL_VERSION,
+            firmware_build_id: self.cfg.firmware_build_id,
+            joint_count: self.discovery.usable_count(),
+            bus_clock_hz: self.cfg.bus_hz,
+        });
+        if !compatible {
+            self.session = Session::AwaitingHello;
+            return;
+        }
+        self.last_rx_us = now_us;
+        self.session = Session::Connected;
+        self.telemetry_every = 1;
+        self.telemetry_countdown = 1;
+        if let Some(at) = self.tripped_at_us.take() {
+            self.push_tx(MasterToHost::WatchdogTripped { master_time_us: at });
+        }
+    }
+
+    fn joint_ok(&self, joint: u8) -> Result<(), (ErrorCode, i32)> {
+        let count = self.cfg.joint_count();
+        if usize::from(joint) >= count {
+            return Err((ErrorCode::BadJoint, count as i32));
+        }
+        match self.discovery.joints.get(usize::from(joint)) {
+            Some(p) if p.usable() => Ok(()),
+            _ => Err((ErrorCode::JointMissing, 0)),
+        }
+    }
+
+    fn on_request(&mut self, seq: u16, msg: HostToMaster, now_us: u64) {
+        let joint_job = |joint: u8, cmd: JointCommand| JobKind::Joints {
+            cmd,
+            sel: JointSel::One(joint),
+        };
+        let kind = match msg {
+            HostToMaster::Hello { .. } => return,
+            HostToMaster::Heartbeat => return self.reply(MasterToHost::Ack { reply_to: seq }),
+            HostToMaster::SetTelemetry { rate_hz } => {
+                self.telemetry_every = if rate_hz == 0 {
+                    0
+                } else {
+                    self.cfg.cycle_hz.div_ceil(u32::from(rate_hz)).max(1)
+                };
+                self.telemetry_countdown = self.telemetry_every;
+                return self.reply(MasterToHost::Ack { reply_to: seq });
+            }
+            HostToMaster::Stop | HostToMaster::Estop => {
+                if matches!(msg, HostToMaster::Estop) {
+                    self.urgent_estop = true;
+                } else {
+                    self.urgent_stop = true;
+                }
+                // The pending Move (if any) learns it was stopped: Busy.
+                self.abort_motion(ErrorCode::Busy, None, 0, now_us);
+                if self.urgent_acks.push(seq).is_err() {
+                    // Four stops queued already: answer at once, the
+                    // general call is pending anyway.
+                    self.reply(MasterToHost::Ack { reply_to: seq });
+                }
+                return;
+            }
+            HostToMaster::Move {
+                move_id,
+                duration_ms,
+                targets_counts,
+            } => return self.begin_move(seq, move_id, duration_ms, &targets_counts, now_us),
+            HostToMaster::GetStatus => JobKind::Status,
+            HostToMaster::Identify { joint } => JobKind::Identify { joint },
+            HostToMaster::SetMode { joint, mode } => JobKind::Joints {
+                cmd: JointCommand::SetMode { mode },
+                sel: joint,
+            },
+            HostToMaster::SetBrake {
+                joint,
+                unit,
+                action,
+            } => joint_job(joint, JointCommand::SetBrake { unit, action }),
+            HostToMaster::ClearFault { joint } => JobKind::Joints {
+                cmd: JointCommand::ClearFault,
+                sel: joint,
+            },
+            HostToMaster::Configure { joint, item, value } => {
+                joint_job(joint, JointCommand::Configure { item, value })
+            }
+            HostToMaster::CalibrateBrake { joint, unit } => {
+                joint_job(joint, JointCommand::CalibrateBrake { unit })
+            }
+            _ => return self.error(seq, ErrorCode::Unsupported, None, 0),
+        };
+        // Check the joint index now, so a bad request never reaches the bus.
+        let single = match kind {
+            JobKind::Joints {
+                sel: JointSel::One(j),
+                ..
+            }
+            | JobKind::Identify { joint: j } => Some(j),
+            _ => None,
+        };
+        if let Some(j) = single {
+            if let Err((code, detail)) = self.joint_ok(j) {
+                return self.error(seq, code, Some(j), detail);
+            }
+        }
+        let first = match kind {
+            JobKind::Joints {
+                sel: JointSel::One(j),
+                ..
+            }
+            | JobKind::Identify { joint: j } => j,
+            _ => 0,
+        };
+        let job = Job {
+            seq,
+            kind,
+            next: first,
+            reports: Vec::new(),
+        };
+        if self.jobs.push_back(job).is_err() {
+            self.error(seq, ErrorCode::Busy, None, JOB_QUEUE_LEN as i32);
+        }
+    }
+
+    fn begin_move(
+        &mut self,
+        seq: u16,
+        move_id: u8,
+        duration_ms: u16,
+        targets: &[u16],
+        now_us: u64,
+    ) {
+        let count = self.cfg.joint_count();
+        if targets.len() != count {
+            return self.error(seq, ErrorCode::BadTargetCount, None, count as i32);
+        }
+        if self.motion.busy() {
+            return self.error(seq, ErrorCode::Busy, None, 0);
+        }
+        for j in 0..count as u8 {
+            if let Err((code, detail)) = self.joint_ok(j) {
+                return self.error(seq, code, Some(j), detail);
+            }
+            if self.joint_lost(j) {
+                return self.error(seq, ErrorCode::JointMissing, Some(j), 0);
+            }
+            if self
+                .fault_seen
+                .get(usize::from(j))
+                .copied()
+                .unwrap_or(false)
+            {
+                return self.error(seq, ErrorCode::Faulted, Some(j), 0);
+            }
+        }
+        let mut targets_counts = [0u16; MAX_JOINTS];
+        for (dst, src) in targets_counts.iter_mut().zip(targets) {
+            *dst = *src;
+        }
+        let plan = MovePlan {
+            seq,
+            move_id,
+            duration_ms,
+            targets_counts,
+            joint_count: count as u8,
+        };
+        let out = self.motion.on_event(MotionEvent::Begin(plan), now_us);
+        self.apply_motion(out, now_us);
+    }
+
+    fn abort_motion(&mut self, code: ErrorCode, joint: Option<u8>, detail: i32, now_us: u64) {
+        let out = self.motion.on_event(
+            MotionEvent::Abort {
+                code,
+                joint,
+                detail,
+            },
+            now_us,
+        );
+        self.apply_motion(out, now_us);
+    }
+
+    fn apply_motion(&mut self, out: MotionOutput, now_us: u64) {
+        if let Some(seq) = out.ack {
+            self.reply(MasterToHost::Ack { reply_to: seq });
+        }
+        if let Some((seq, code, joint, detail)) = out.error {
+            self.error(seq, code, joint, detail);
+        }
+        if let Some(j) = out.lost {
+            self.mark_lost(j, now_us);
+        }
+        if let Some((joint, code)) = out.fault {
+            self.event(MasterToHost::Fault {
+                joint,
+                code,
+                master_time_us: now_us,
+            });
+        }
+        if let Some(move_id) = out.done {
+            self.event(MasterToHost::MoveDone { move_id });
+        }
+        if out.stop {
+            self.urgent_stop = true;
+        }
+    }
+
+    /// Marks a joint as not answering (once) and stops every motion.
+    fn mark_lost(&mut self, joint: u8, now_us: u64) {
+        let Some(flag) = self.lost.get_mut(usize::from(joint)) else {
+            return;
+        };
+        if *flag {
+            return;
+        }
+        *flag = true;
+        self.event(MasterToHost::Fault {
+            joint,
+            code: FAULT_NOT_ANSWERING,
+            master_time_us: now_us,
+        });
+        let attempts = i32::from(self.cfg.retries) + 1;
+        self.abort_motion(ErrorCode::BusError, Some(joint), attempts, now_us);
+        // Stop the other joints even if no move of ours runs: a joint may
+        // still be moving from a move the master already reported done.
+        self.urgent_stop = true;
+    }
+
+    // ---- bus side -------------------------------------------------------
+
+    /// Runs the master: discovery on the first call, then safety general
+    /// calls, the watchdog, the full-state cycle when due and at most one
+    /// command step if it fits the budget. Returns the master time (us) at
+    /// which it wants the next call; a value `<= now_us` means "at once".
+    pub fn poll<I: I2c>(&mut self, i2c: &mut I, now_us: u64) -> u64 {
+        if self.phase == Phase::Boot {
+            self.discovery = discovery::discover(
+                i2c,
+                &self.cfg.joint_addrs,
+                self.cfg.retries,
+                &mut self.stats.bus,
+            );
+            self.phase = Phase::Discovered;
+            return now_us;
+        }
+        if self.phase == Phase::Discovered {
+            self.phase = Phase::Running;
+            self.next_cycle_at_us = now_us;
+        }
+        if self.run_urgent(i2c) {
+            return now_us;
+        }
+        if self.watchdog_due(now_us) {
+            self.trip_watchdog(i2c, now_us);
+            return now_us;
+        }
+        if now_us >= self.next_cycle_at_us {
+            self.run_cycle(i2c, now_us);
+            return now_us;
+        }
+        if let Some((owner, step)) = self.next_step() {
+            let cost = match step {
+                Step::Command { cmd, .. } => budget::command_us(&cmd, self.cfg.bus_hz),
+                Step::General(_) => budget::general_call_us(self.cfg.bus_hz),
+            };
+            if now_us + cost <= self.next_cycle_at_us + self.max_late_us {
+                self.run_step(i2c, owner, step, now_us);
+                return now_us;
+            }
+        }
+        let mut next = self.next_cycle_at_us;
+        if let Some(deadline) = self.watchdog_deadline() {
+            next = next.min(deadline);
+        }
+        next
+    }
+
+    fn run_urgent<I: I2c>(&mut self, i2c: &mut I) -> bool {
+        if !self.urgent_stop && !self.urgent_estop {
+            return false;
+        }
+        let retries = self.cfg.retries;
+        if core::mem::take(&mut self.urgent_stop) {
+            let _ = bus::general_call(i2c, GeneralCall::Stop, retries, &mut self.stats.bus);
+        }
+        if core::mem::take(&mut self.urgent_estop) {
+            let _ = bus::general_call(i2c, GeneralCall::Estop, retries, &mut self.stats.bus);
+        }
+        let acks = core::mem::take(&mut self.urgent_acks);
+        for seq in acks {
+            self.reply(MasterToHost::Ack { reply_to: seq });
+        }
+        true
+    }
+
+    /// Whether any joint may move or be moved: a move is under way, a
+    /// brake is released (active or passive), a joint reports moving, or a
+    /// joint's state is unknown because it stopped answering.
+    fn arm_active(&self) -> bool {
+        if self.motion.busy() {
+            return true;
+        }
+        let n = self.cfg.joint_count().min(MAX_JOINTS);
+        (0..n).any(|j| {
+            let usable = self.discovery.joints.get(j).is_some_and(|p| p.usable());
+            let status = self.last_sample.status.get(j).copied().unwrap_or_default();
+            let lost = self.lost.get(j).copied().unwrap_or(false);
+            usable && (lost || !status.brake_locked() || status.moving())
+        })
+    }
+
+    fn watchdog_deadline(&self) -> Option<u64> {
+        (self.session == Session::Connected && self.arm_active())
+            .then(|| self.last_rx_us.saturating_add(self.cfg.watchdog_us()))
+    }
+
+    fn watchdog_due(&self, now_us: u64) -> bool {
+        self.watchdog_deadline().is_some_and(|d| now_us >= d)
+    }
+
+    /// STOP then ESTOP (brakes locked), drop the session and the pending
+    /// work, remember the trip for the next `Hello`.
+    fn trip_watchdog<I: I2c>(&mut self, i2c: &mut I, now_us: u64) {
+        let retries = self.cfg.retries;
+        let _ = bus::general_call(i2c, GeneralCall::Stop, retries, &mut self.stats.bus);
+        let _ = bus::general_call(i2c, GeneralCall::Estop, retries, &mut self.stats.bus);
+        self.stats.watchdog_trips = self.stats.watchdog_trips.saturating_add(1);
+        let abort = MotionEvent::Abort {
+            code: ErrorCode::Busy,
+            joint: None,
+            detail: 0,
+        };
+        let _ = self.motion.on_event(abort, now_us);
+        self.urgent_stop = false;
+        self.jobs.clear();
+        self.tx.clear();
+        self.telemetry.clear();
+        self.urgent_acks.clear();
+        self.session = Session::AwaitingHello;
+        self.telemetry_every = 0;
+        self.tripped_at_us = Some(now_us);
+    }
+
+    fn run_cycle<I: I2c>(&mut self, i2c: &mut I, now_us: u64) {
+        let delay = now_us - self.next_cycle_at_us;
+        if delay > 0 {
+            self.stats.late_cycles = self.stats.late_cycles.saturating_add(1);
+            self.stats.max_latch_delay_us = self.stats.max_latch_delay_us.max(delay);
+        }
+        // Keep the grid; skip slots we are already past (a slow caller).
+        self.next_cycle_at_us += self.period_us;
+        while self.next_cycle_at_us <= now_us {
+            self.next_cycle_at_us += self.period_us;
+            self.stats.missed_cycles = self.stats.missed_cycles.saturating_add(1);
+        }
+        let seq8 = self.sample_seq as u8;
+        let retries = self.cfg.retries;
+        // A failed LATCH is not fatal: the reads below then return samples
+        // whose sequence bits do not match, which the host can see.
+        let _ = bus::general_call(
+            i2c,
+            GeneralCall::Latch { sample_seq: seq8 },
+            retries,
+            &mut self.stats.bus,
+        );
+        let n = self.cfg.joint_count().min(MAX_JOINTS);
+        let mut sample = ArmSample {
+            sample_seq: self.sample_seq,
+            master_time_us: now_us,
+            joint_count: n as u8,
+            ..ArmSample::default()
+        };
+        for j in 0..n {
+            let usable = self.discovery.joints.get(j).is_some_and(|p| p.usable());
+            let Some(&addr) = self.cfg.joint_addrs.get(j) else {
+                continue;
+            };
+            if !usable {
+                continue;
+            }
+            let lost = self.lost.get(j).copied().unwrap_or(false);
+            // A lost joint gets one attempt per cycle, so a dead joint does
+            // not eat the budget of the others.
+            let tries = if lost { 0 } else { retries };
+            match bus::read_latched(i2c, addr, tries, &mut self.stats.bus) {
+                Ok(r) => {
+                    if let (Some(a), Some(s)) =
+                        (sample.angles_counts.get_mut(j), sample.status.get_mut(j))
+                    {
+                        *a = r.angle_counts;
+                        *s = r.status;
+                    }
+                    self.track_fault(j, r.status);
+                }
+                Err(_) => self.mark_lost(j as u8, now_us),
+            }
+        }
+        self.sample_seq = self.sample_seq.wrapping_add(1);
+        self.stats.cycles = self.stats.cycles.saturating_add(1);
+        self.last_sample = sample;
+        let out = self.motion.on_event(MotionEvent::Sample(&sample), now_us);
+        self.apply_motion(out, now_us);
+        self.stream(sample);
+    }
+
+    /// A rising fault bit queues a READ_STATUS probe for the fault code.
+    fn track_fault(&mut self, joint: usize, status: LatchedStatus) {
+        let Some(seen) = self.fault_seen.get_mut(joint) else {
+            return;
+        };
+        if status.fault() && !*seen {
+            self.probe_mask |= 1 << joint;
+        }
+        *seen = status.fault();
+    }
+
+    fn stream(&mut self, sample: ArmSample) {
+        if self.session != Session::Connected || self.telemetry_every == 0 {
+            return;
+        }
+        self.telemetry_countdown = self.telemetry_countdown.saturating_sub(1);
+        if self.telemetry_countdown > 0 {
+            return;
+        }
+        self.telemetry_countdown = self.telemetry_every;
+        if self.telemetry.is_full() {
+            let _ = self.telemetry.pop_front();
+            self.stats.telemetry_dropped = self.stats.telemetry_dropped.saturating_add(1);
+        }
+        let _ = self.telemetry.push_back(sample);
+    }
+
+    /// Next step: fault probes first (safety information), then the move,
+    /// then the oldest host job.
+    fn next_step(&mut self) -> Option<(Owner, Step)> {
+        if self.probe_mask != 0 {
+            let j = self.probe_mask.trailing_zeros() as u8;
+            return Some((
+                Owner::Probe(j),
+                Step::Command {
+                    joint: j,
+                    cmd: JointCommand::ReadStatus,
+                },
+            ));
+        }
+        if let Some(step) = self.motion.next_step() {
+            return Some((Owner::Motion, step));
+        }
+        loop {
+            let count = self.cfg.joint_count() as u8;
+            let job = self.jobs.front_mut()?;
+            let (cmd, last) = match job.kind {
+                JobKind::Joints {
+                    cmd,
+                    sel: JointSel::One(j),
+                } => (cmd, j),
+                JobKind::Joints {
+                    cmd,
+                    sel: JointSel::All,
+                } => (cmd, count.saturating_sub(1)),
+                JobKind::Status => (JointCommand::ReadStatus, count.saturating_sub(1)),
+                JobKind::Identify { joint } => (JointCommand::Identify, joint),
+            };
+            if job.next > last {
+                // Finished (can only happen for an empty arm): answer now.
+                let done = self.jobs.pop_front();
+                if let Some(job) = done {
+                    self.finish_job(job);
+                }
+                continue;
+            }
+            return Some((
+                Owner::Job,
+                Step::Command {
+                    joint: job.next,
+                    cmd,
+                },
+            ));
+        }
+    }
+
+    fn run_step<I: I2c>(&mut self, i2c: &mut I, owner: Owner, step: Step, now_us: u64) {
+        self.stats.steps = self.stats.steps.saturating_add(1);
+        let retries = self.cfg.retries;
+        let outcome = match step {
+            Step::General(call) => {
+                StepOutcome::General(bus::general_call(i2c, call, retries, &mut self.stats.bus))
+            }
+            Step::Command { joint, cmd } => {
+                let usable = self
+                    .discovery
+                    .joints
+                    .get(usize::from(joint))
+                    .is_some_and(|p| p.usable());
+                match self.cfg.joint_addrs.get(usize::from(joint)) {
+                    Some(&addr) if usable => StepOutcome::Command(bus::command(
+                        i2c,
+                        addr,
+                        cmd,
+                        retries,
+                        &mut self.stats.bus,
+                    )),
+                    // Not found at discovery: never addressed. Jobs report it.
+                    _ => StepOutcome::Command(Err(bus::BusFailure {
+                        addr: self
+                            .cfg
+                            .joint_addrs
+                            .get(usize::from(joint))
+                            .copied()
+                            .unwrap_or(0),
+                        attempts: 0,
+                        last: bus::BusFault::Nak,
+                    })),
+                }
+            }
+        };
+        match owner {
+            Owner::Probe(j) => {
+                self.probe_mask &= !(1u8 << j);
+                match outcome {
+                    StepOutcome::Command(Ok(JointReply::Status(s))) => {
+                        self.event(MasterToHost::Fault {
+                            joint: j,
+                            code: s.fault,
+                            master_time_us: now_us,
+                        })
+                    }
+                    StepOutcome::Command(Err(_)) => self.mark_lost(j, now_us),
+                    _ => self.event(MasterToHost::Fault {
+                        joint: j,
+                        code: FaultCode::Internal,
+                        master_time_us: now_us,
+                    }),
+                }
+            }
+            Owner::Motion => {
+                let out = self.motion.on_event(MotionEvent::Step(outcome), now_us);
+                self.apply_motion(out, now_us);
+            }
+            Owner::Job => self.job_outcome(outcome, now_us),
+        }
+    }
+
+    fn job_outcome(&mut self, outcome: StepOutcome, now_us: u64) {
+        let count = self.cfg.joint_count() as u8;
+        let Some(job) = self.jobs.front_mut() else {
+            return;
+        };
+        let joint = job.next;
+        let StepOutcome::Command(result) = outcome else {
+            return;
+        };
+        let seq = job.seq;
+        let (last, failure) = match (job.kind, result) {
+            (JobKind::Status, r) => {
+                let status: Option<StatusReply> = match r {
+                    Ok(JointReply::Status(s)) => Some(s),
+                    _ => None,
+                };
+                let latched = status.map(|_| navi_protocol::i2c::LatchedReply {
+                    angle_counts: self
+                        .last_sample
+                        .angles_counts
+                        .get(usize::from(joint))
+                        .copied()
+                        .unwrap_or(0),
+                    status: self
+                        .last_sample
+                        .status
+                        .get(usize::from(joint))
+                        .copied()
+                        .unwrap_or_default(),
+                });
+                let _ = job.reports.push(JointReport {
+                    joint,
+                    status,
+                    latched,
+                });
+                (count.saturating_sub(1), None)
+            }
+            (JobKind::Identify { joint: j }, Ok(JointReply::Identify(identity))) => {
+                self.reply(MasterToHost::Identity {
+                    reply_to: seq,
+                    joint: j,
+                    identity,
+                });
+                let _ = self.jobs.pop_front();
+                return;
+            }
+            (JobKind::Joints { cmd, sel }, Ok(JointReply::Command(reply))) => {
+                let last = match sel {
+                    JointSel::One(j) => j,
+                    JointSel::All => count.saturating_sub(1),
+                };
+                match reply.result {
+                    CommandResult::Accepted | CommandResult::Duplicate => {
+                        self.on_command_accepted(joint, cmd);
+                        (last, None)
+                    }
+                    CommandResult::Rejected { reason, detail } => (
+                        last,
+                        Some((ErrorCode::JointRejected(reason), i32::from(detail))),
+                    ),
+                }
+            }
+            (_, Err(f)) if f.attempts == 0 => (0, Some((ErrorCode::JointMissing, 0))),
+            (_, Err(f)) => {
+                self.mark_lost(joint, now_us);
+                (0, Some((ErrorCode::BusError, i32::from(f.attempts))))
+            }
+            (_, Ok(_)) => (0, Some((ErrorCode::BusError, 0))),
+        };
+        if let Some((code, detail)) = failure {
+            let _ = self.jobs.pop_front();
+            return self.error(seq, code, Some(joint), detail);
+        }
+        let Some(job) = self.jobs.front_mut() else {
+            return;
+        };
+        if joint >= last {
+            if let Some(job) = self.jobs.pop_front() {
+                self.finish_job(job);
+            }
+        } else {
+            job.next = joint + 1;
+        }
+    }
+
+    fn on_command_accepted(&mut self, joint: u8, cmd: JointCommand) {
+        let j = usize::from(joint);
+        match cmd {
+            JointCommand::ClearFault => {
+                if let Some(l) = self.lost.get_mut(j) {
+                    *l = false;
+                }
+                if let Some(f) = self.fault_seen.get_mut(j) {
+                    *f = false;
+                }
+            }
+            // The joint answers from its new address from now on.
+            JointCommand::Configure {
+                item: ConfigItem::Address,
+                value,
+            } => {
+                if let (Some(addr), Ok(new)) =
+                    (self.cfg.joint_addrs.get_mut(j), u8::try_from(value))
+                {
+                    *addr = new;
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn finish_job(&mut self, job: Job) {
+        match job.kind {
+            JobKind::Status => self.reply(MasterToHost::Status {
+                reply_to: job.seq,
+                joints: job.reports,
+            }),
+            JobKind::Joints { .. } => self.reply(MasterToHost::Ack { reply_to: job.seq }),
+            JobKind::Identify { joint } => {
+                self.error(job.seq, ErrorCode::JointMissing, Some(joint), 0)
+            }
+        }
+    }
+}

@@ -1,0 +1,312 @@
+//! Host link: handshake, refusal, NAKs, retransmission cache, garbage.
+
+mod common;
+
+use common::{Host, LogEntry, Rig};
+use navi_master::Session;
+use navi_protocol::i2c::{opcode, GeneralCall, JointMode};
+use navi_protocol::link::{ErrorCode, Header, HostToMaster, JointSel, MasterToHost, NakReason};
+use navi_protocol::PROTOCOL_VERSION;
+use proptest::prelude::*;
+
+fn booted() -> Rig {
+    let mut rig = Rig::new(6);
+    rig.run_for(5_000);
+    rig
+}
+
+fn motion_on_bus(rig: &Rig) -> bool {
+    rig.bus.log.iter().any(|e| match e {
+        LogEntry::Write { bytes, .. } => bytes[0] == opcode::PREPARE_MOVE,
+        LogEntry::General(GeneralCall::Start { .. }) => true,
+        _ => false,
+    })
+}
+
+#[test]
+fn hello_reply_carries_version_build_joints_and_clock() {
+    let mut rig = booted();
+    let now = rig.now_us();
+    let seq = rig.host.hello(&mut rig.master, now);
+    rig.run_for(1_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::HelloReply {
+            reply_to: seq,
+            protocol_version: PROTOCOL_VERSION,
+            firmware_build_id: 0xB1D0,
+            joint_count: 6,
+            bus_clock_hz: 400_000,
+        }]
+    );
+    assert_eq!(rig.master.session(), Session::Connected);
+    // Telemetry streams once connected.
+    rig.run_for(10_000);
+    assert!(rig.host.telemetry_count() >= 9);
+}
+
+#[test]
+fn commands_before_the_handshake_are_refused() {
+    let mut rig = booted();
+    let seq = rig.send(HostToMaster::Move {
+        move_id: 1,
+        duration_ms: 10,
+        targets_counts: heapless::Vec::from_slice(&[0; 6]).expect("fits"),
+    });
+    rig.run_for(5_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Error {
+            reply_to: seq,
+            code: ErrorCode::NotHandshaken,
+            joint: None,
+            detail: 0
+        }]
+    );
+    assert!(!motion_on_bus(&rig));
+    assert_eq!(
+        rig.host.telemetry_count(),
+        0,
+        "no telemetry before the handshake"
+    );
+}
+
+#[test]
+fn incompatible_hello_is_refused_and_session_stays_closed() {
+    let mut rig = booted();
+    // Body says v+1.
+    let now = rig.now_us();
+    let seq = rig.host.send(
+        &mut rig.master,
+        HostToMaster::Hello {
+            protocol_version: PROTOCOL_VERSION + 1,
+            host_build: 1,
+        },
+        now,
+    );
+    rig.run_for(1_000);
+    // Our HelloReply (frozen layout) tells the host our version.
+    assert!(matches!(
+        rig.host.replies_to(seq).as_slice(),
+        [MasterToHost::HelloReply {
+            protocol_version: PROTOCOL_VERSION,
+            ..
+        }]
+    ));
+    assert_eq!(rig.master.session(), Session::AwaitingHello);
+    let hb = rig.send(HostToMaster::Heartbeat);
+    rig.run_for(1_000);
+    assert!(matches!(
+        rig.host.replies_to(hb).as_slice(),
+        [MasterToHost::Error {
+            code: ErrorCode::NotHandshaken,
+            ..
+        }]
+    ));
+
+    // Header says v+1 (a newer host): same refusal.
+    let bytes = Host::frame(
+        Header {
+            version: PROTOCOL_VERSION + 1,
+            seq: 77,
+        },
+        &HostToMaster::Hello {
+            protocol_version: PROTOCOL_VERSION + 1,
+            host_build: 1,
+        },
+    );
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&bytes, now);
+    rig.run_for(1_000);
+    assert!(matches!(
+        rig.host.replies_to(77).as_slice(),
+        [MasterToHost::HelloReply {
+            protocol_version: PROTOCOL_VERSION,
+            ..
+        }]
+    ));
+    assert_eq!(rig.master.session(), Session::AwaitingHello);
+
+    // A non-Hello frame of another version is NAKed as such.
+    let bytes = Host::frame(
+        Header {
+            version: PROTOCOL_VERSION + 1,
+            seq: 78,
+        },
+        &HostToMaster::Heartbeat,
+    );
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&bytes, now);
+    rig.run_for(1_000);
+    assert_eq!(
+        rig.host.replies_to(78),
+        vec![MasterToHost::Nak {
+            reply_to: 78,
+            reason: NakReason::Version
+        }]
+    );
+}
+
+#[test]
+fn retransmitted_request_is_answered_from_cache_not_re_executed() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let set_mode = |rig: &Rig| {
+        rig.bus
+            .log
+            .iter()
+            .filter(|e| matches!(e, LogEntry::Write { bytes, .. } if bytes[0] == opcode::SET_MODE))
+            .count()
+    };
+    let now = rig.now_us();
+    let msg = HostToMaster::SetMode {
+        joint: JointSel::All,
+        mode: JointMode::Active,
+    };
+    rig.host.send_seq(&mut rig.master, 40, msg.clone(), now);
+    rig.run_for(20_000);
+    assert_eq!(set_mode(&rig), 6);
+    let now = rig.now_us();
+    rig.host.send_seq(&mut rig.master, 40, msg, now);
+    rig.run_for(5_000);
+    assert_eq!(set_mode(&rig), 6, "not executed twice");
+    assert_eq!(
+        rig.host.replies_to(40),
+        vec![
+            MasterToHost::Ack { reply_to: 40 },
+            MasterToHost::Ack { reply_to: 40 }
+        ]
+    );
+    assert_eq!(rig.master.stats().cached_replies, 1);
+}
+
+#[test]
+fn status_reports_every_joint() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let seq = rig.send(HostToMaster::GetStatus);
+    rig.run_for(20_000);
+    let replies = rig.host.replies_to(seq);
+    let [MasterToHost::Status { joints, .. }] = replies.as_slice() else {
+        panic!("expected one Status, got {replies:?}");
+    };
+    assert_eq!(joints.len(), 6);
+    assert!(joints
+        .iter()
+        .enumerate()
+        .all(|(i, r)| usize::from(r.joint) == i && r.status.is_some()));
+}
+
+#[test]
+fn bad_joint_index_is_refused_before_the_bus() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let seq = rig.send(HostToMaster::Identify { joint: 6 });
+    rig.run_for(2_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Error {
+            reply_to: seq,
+            code: ErrorCode::BadJoint,
+            joint: Some(6),
+            detail: 6
+        }]
+    );
+}
+
+#[test]
+fn corrupted_frame_is_naked_and_link_resyncs() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let mut bytes = Host::frame(Header::new(90), &HostToMaster::Heartbeat);
+    bytes[2] ^= 0x01; // inside the COBS payload: CRC (or COBS) fails
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&bytes, now);
+    rig.run_for(1_000);
+    let naks: Vec<_> = rig
+        .host
+        .replies()
+        .into_iter()
+        .filter(|m| matches!(m, MasterToHost::Nak { .. }))
+        .collect();
+    assert_eq!(naks.len(), 1, "{naks:?}");
+    assert!(matches!(
+        naks[0],
+        MasterToHost::Nak {
+            reason: NakReason::Crc | NakReason::Framing | NakReason::Decode,
+            ..
+        }
+    ));
+    // The next good frame is understood.
+    let seq = rig.send(HostToMaster::Heartbeat);
+    rig.run_for(1_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+}
+
+#[test]
+fn overlong_frame_is_naked_as_overflow() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&[0x55; 1_000], now);
+    rig.master.on_host_bytes(&[0x00], now);
+    rig.run_for(1_000);
+    assert!(rig.host.replies().contains(&MasterToHost::Nak {
+        reply_to: 0,
+        reason: NakReason::Overflow
+    }));
+    let seq = rig.send(HostToMaster::Heartbeat);
+    rig.run_for(1_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+
+    /// Arbitrary bytes on the link (in arbitrary chunks) never cause a move
+    /// and never break the link: a good frame after a delimiter is answered.
+    #[test]
+    fn garbage_never_moves_and_link_recovers(
+        chunks in proptest::collection::vec(proptest::collection::vec(any::<u8>(), 0..80), 0..8)
+    ) {
+        let mut rig = Rig::new(6);
+        rig.connect();
+        for chunk in &chunks {
+            let now = rig.now_us();
+            rig.master.on_host_bytes(chunk, now);
+            rig.run_for(500);
+        }
+        prop_assert!(!motion_on_bus(&rig));
+        let now = rig.now_us();
+        rig.master.on_host_bytes(&[0x00], now);
+        // A garbage frame may have been a (CRC-valid) request only with
+        // negligible probability; the fresh seq below is never cached.
+        let seq = rig.host.send(&mut rig.master, HostToMaster::Heartbeat, now);
+        rig.run_for(1_000);
+        let ack = MasterToHost::Ack { reply_to: seq };
+        prop_assert!(rig.host.replies_to(seq).contains(&ack), "no Ack for seq {}", seq);
+    }
+}
+
+#[test]
+fn estop_is_obeyed_even_before_the_handshake() {
+    let mut rig = booted();
+    let seq = rig.send(HostToMaster::Estop);
+    rig.run_for(2_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Estop), 1);
+    assert!(rig
+        .bus
+        .joints
+        .iter()
+        .all(|j| j.estops == 1 && j.brake_locked));
+}

@@ -1,0 +1,457 @@
+//! Synchronised motion against the fake bus: one START after every joint
+//! accepted, rejections, retries without double motion, a joint that stops
+//! answering.
+
+mod common;
+
+use common::{Inject, LogEntry, Rig};
+use navi_master::motion::FAULT_NOT_ANSWERING;
+use navi_master::MotionState;
+use navi_protocol::i2c::{opcode, GeneralCall, JointState, RejectReason, JOINT_BASE_ADDR};
+use navi_protocol::link::{ErrorCode, HostToMaster, MasterToHost};
+
+fn move_msg(move_id: u8, duration_ms: u16) -> HostToMaster {
+    HostToMaster::Move {
+        move_id,
+        duration_ms,
+        targets_counts: heapless::Vec::from_slice(&[100, 200, 300, 400, 500, 600])
+            .expect("6 targets"),
+    }
+}
+
+fn starts(rig: &Rig, move_id: u8) -> usize {
+    rig.bus
+        .count_general(|g| *g == GeneralCall::Start { move_id })
+}
+
+#[test]
+fn synchronised_start_prepares_all_then_one_start() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let log_start = rig.bus.log.len();
+    let seq = rig.send(move_msg(5, 50));
+    rig.run_for(100_000);
+
+    // Every PREPARE_MOVE precedes the single START in the bus log.
+    let log = &rig.bus.log[log_start..];
+    let start_at = log
+        .iter()
+        .position(|e| *e == LogEntry::General(GeneralCall::Start { move_id: 5 }))
+        .expect("START sent");
+    let prepares: Vec<usize> = log
+        .iter()
+        .enumerate()
+        .filter(
+            |(_, e)| matches!(e, LogEntry::Write { bytes, .. } if bytes[0] == opcode::PREPARE_MOVE),
+        )
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(prepares.len(), 6);
+    assert!(prepares.iter().all(|&i| i < start_at));
+    assert_eq!(starts(&rig, 5), 1);
+
+    for j in &rig.bus.joints {
+        assert_eq!(j.started, vec![5], "joint {} started once", j.index);
+        assert_eq!(j.angle_counts, 100 * (u16::from(j.index) + 1));
+    }
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert!(rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 5 }));
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+}
+
+#[test]
+fn move_done_only_after_every_joint_finished() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.send(move_msg(9, 40));
+    rig.run_for(20_000);
+    // Mid-move: acknowledged, not done.
+    assert!(!rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 9 }));
+    assert!(matches!(
+        rig.master.motion_state(),
+        MotionState::Moving { .. }
+    ));
+    rig.run_for(40_000);
+    assert!(rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 9 }));
+}
+
+#[test]
+fn one_rejection_means_no_start_and_host_told_joint_and_reason() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.joint(3).reject_prepare = Some((RejectReason::Infeasible, 42));
+    let seq = rig.send(move_msg(7, 10));
+    rig.run_for(50_000);
+
+    assert_eq!(starts(&rig, 7), 0, "no START after a rejection");
+    assert!(rig.bus.joints.iter().all(|j| j.started.is_empty()));
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Error {
+            reply_to: seq,
+            code: ErrorCode::JointRejected(RejectReason::Infeasible),
+            joint: Some(3),
+            detail: 42,
+        }]
+    );
+    // Joints after the refusing one were never asked.
+    assert_eq!(rig.bus.joints[4].prepares_received, 0);
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+}
+
+#[test]
+fn retries_on_prepare_and_start_never_move_a_joint_twice() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    // PREPARE to joint 1 NAKed once; joint 2's PREPARE reply corrupted (the
+    // joint did prepare, the retry answers Duplicate); START NAKed once
+    // (nobody saw it); joint 4 misses the next START (its PEC corrupted).
+    rig.bus.inject.push_back(Inject::NakWrite {
+        addr: JOINT_BASE_ADDR + 1,
+        opcode: opcode::PREPARE_MOVE,
+    });
+    rig.bus.inject.push_back(Inject::CorruptReply {
+        addr: JOINT_BASE_ADDR + 2,
+    });
+    rig.bus.inject.push_back(Inject::NakGeneral {
+        opcode: opcode::START,
+    });
+    rig.bus.inject.push_back(Inject::MissGeneral {
+        addr: JOINT_BASE_ADDR + 4,
+        opcode: opcode::START,
+    });
+    let seq = rig.send(move_msg(11, 30));
+    rig.run_for(100_000);
+
+    assert!(rig.bus.inject.is_empty(), "every fault was injected");
+    assert_eq!(
+        rig.bus.joints[2].prepares_received, 2,
+        "joint 2 got the retried PREPARE"
+    );
+    // START re-sent after joint 4 was found still Prepared.
+    assert!(starts(&rig, 11) >= 2);
+    for j in &rig.bus.joints {
+        assert_eq!(j.started, vec![11], "joint {} moved exactly once", j.index);
+    }
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert!(rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 11 }));
+    assert!(rig.master.stats().bus.failed_attempts >= 3);
+}
+
+#[test]
+fn retransmitted_move_does_not_move_twice() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let now = rig.now_us();
+    rig.host
+        .send_seq(&mut rig.master, 500, move_msg(12, 20), now);
+    rig.run_for(5_000);
+    // Host did not see the Ack in time and resends the same seq: during and
+    // after the move.
+    let now = rig.now_us();
+    rig.host
+        .send_seq(&mut rig.master, 500, move_msg(12, 20), now);
+    rig.run_for(50_000);
+    let now = rig.now_us();
+    rig.host
+        .send_seq(&mut rig.master, 500, move_msg(12, 20), now);
+    rig.run_for(5_000);
+    for j in &rig.bus.joints {
+        assert_eq!(j.started, vec![12]);
+    }
+    assert_eq!(starts(&rig, 12), 1);
+    let acks = rig.host.replies_to(500);
+    assert!(acks
+        .iter()
+        .all(|m| *m == MasterToHost::Ack { reply_to: 500 }));
+    assert!(
+        acks.len() >= 2,
+        "the retransmission was answered from the cache"
+    );
+}
+
+#[test]
+fn joint_that_stops_answering_is_reported_and_others_stopped() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.send(move_msg(3, 200));
+    rig.run_for(20_000);
+    assert!(matches!(
+        rig.master.motion_state(),
+        MotionState::Moving { .. }
+    ));
+    let stops_before = rig.bus.count_general(|g| *g == GeneralCall::Stop);
+
+    rig.bus.joint(2).dead = true;
+    rig.run_for(5_000);
+
+    assert!(rig.master.joint_lost(2));
+    let faults: Vec<_> = rig
+        .host
+        .replies()
+        .into_iter()
+        .filter(|m| matches!(m, MasterToHost::Fault { joint: 2, code, .. } if *code == FAULT_NOT_ANSWERING))
+        .collect();
+    assert_eq!(faults.len(), 1, "reported once, not every cycle");
+    assert!(
+        rig.bus.count_general(|g| *g == GeneralCall::Stop) > stops_before,
+        "STOP sent"
+    );
+    for (i, j) in rig.bus.joints.iter().enumerate() {
+        if i != 2 {
+            assert_eq!(j.state, JointState::Active, "joint {i} stopped");
+        }
+    }
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+
+    // A new move is refused while the joint is lost, naming it.
+    let seq = rig.send(move_msg(4, 10));
+    rig.run_for(5_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Error {
+            reply_to: seq,
+            code: ErrorCode::JointMissing,
+            joint: Some(2),
+            detail: 0
+        }]
+    );
+    assert_eq!(starts(&rig, 4), 0);
+}
+
+#[test]
+fn joint_dead_during_prepare_reports_and_never_starts() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.joint(5).dead = true;
+    let seq = rig.send(move_msg(8, 10));
+    rig.run_for(20_000);
+    assert_eq!(starts(&rig, 8), 0);
+    let replies = rig.host.replies_to(seq);
+    assert!(
+        matches!(
+            replies.as_slice(),
+            [MasterToHost::Error {
+                code: ErrorCode::BusError,
+                joint: Some(5),
+                ..
+            }]
+        ),
+        "{replies:?}"
+    );
+    assert!(rig.master.joint_lost(5));
+}
+
+#[test]
+fn move_with_wrong_target_count_is_refused_before_the_bus() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let log_len = rig.bus.log.len();
+    let seq = rig.send(HostToMaster::Move {
+        move_id: 1,
+        duration_ms: 10,
+        targets_counts: heapless::Vec::from_slice(&[1, 2]).expect("fits"),
+    });
+    rig.run_for(3_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Error {
+            reply_to: seq,
+            code: ErrorCode::BadTargetCount,
+            joint: None,
+            detail: 6
+        }]
+    );
+    let prepares = rig.bus.log[log_len..]
+        .iter()
+        .filter(|e| matches!(e, LogEntry::Write { bytes, .. } if bytes[0] == opcode::PREPARE_MOVE))
+        .count();
+    assert_eq!(prepares, 0);
+}
+
+#[test]
+fn host_stop_aborts_a_move() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.send(move_msg(20, 500));
+    rig.run_for(20_000);
+    let seq = rig.send(HostToMaster::Stop);
+    rig.run_for(3_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert!(rig
+        .bus
+        .joints
+        .iter()
+        .all(|j| j.stops >= 1 && j.state == JointState::Active));
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+    assert!(!rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 20 }));
+}
+
+mod property {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn injection() -> impl Strategy<Value = Inject> {
+        let addr = (0u8..6).prop_map(|j| JOINT_BASE_ADDR + j);
+        prop_oneof![
+            addr.clone().prop_map(|addr| Inject::NakWrite {
+                addr,
+                opcode: opcode::PREPARE_MOVE
+            }),
+            addr.clone().prop_map(|addr| Inject::CorruptReply { addr }),
+            addr.clone().prop_map(|addr| Inject::CorruptSample { addr }),
+            addr.prop_map(|addr| Inject::MissGeneral {
+                addr,
+                opcode: opcode::START
+            }),
+            Just(Inject::NakGeneral {
+                opcode: opcode::START
+            }),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+
+        /// Whatever bus faults hit a move, no joint ever starts it twice;
+        /// an `Ack` means every joint started it exactly once, an `Error`
+        /// means no joint is left moving.
+        #[test]
+        fn bus_faults_never_cause_double_motion(faults in proptest::collection::vec(injection(), 0..10)) {
+            let mut rig = Rig::new(6);
+            rig.connect();
+            rig.bus.inject.extend(faults.iter().copied());
+            let seq = rig.send(move_msg(33, 20));
+            rig.run_with_heartbeat(200_000, 50_000);
+            for j in &rig.bus.joints {
+                prop_assert!(j.started.len() <= 1, "joint {} started {:?}", j.index, j.started);
+            }
+            let replies = rig.host.replies_to(seq);
+            prop_assert_eq!(replies.len(), 1, "one reply: {:?}", replies);
+            match &replies[0] {
+                MasterToHost::Ack { .. } => {
+                    prop_assert!(rig.bus.joints.iter().all(|j| j.started == vec![33]));
+                }
+                MasterToHost::Error { .. } => {
+                    prop_assert!(rig.bus.joints.iter().all(|j| j.state != JointState::Moving));
+                }
+                other => prop_assert!(false, "unexpected reply {:?}", other),
+            }
+        }
+    }
+}
+
+#[test]
+fn joint_fault_mid_move_stops_the_arm_and_reports_its_code() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.send(move_msg(21, 300));
+    rig.run_for(20_000);
+    assert!(matches!(
+        rig.master.motion_state(),
+        MotionState::Moving { .. }
+    ));
+    {
+        let j = rig.bus.joint(1);
+        j.state = JointState::Faulted;
+        j.fault = navi_protocol::i2c::FaultCode::FollowingError;
+        j.moving_until_ns = None;
+    }
+    rig.run_for(5_000);
+    assert!(rig.host.replies().iter().any(|m| matches!(
+        m,
+        MasterToHost::Fault {
+            joint: 1,
+            code: navi_protocol::i2c::FaultCode::FollowingError,
+            ..
+        }
+    )));
+    assert!(rig
+        .bus
+        .joints
+        .iter()
+        .enumerate()
+        .all(|(i, j)| i == 1 || j.state == JointState::Active));
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+    // Moves are refused until the fault is cleared.
+    let seq = rig.send(move_msg(22, 10));
+    rig.run_for(3_000);
+    assert!(matches!(
+        rig.host.replies_to(seq).as_slice(),
+        [MasterToHost::Error {
+            code: ErrorCode::Faulted,
+            joint: Some(1),
+            ..
+        }]
+    ));
+    let clear = rig.send(HostToMaster::ClearFault {
+        joint: navi_protocol::link::JointSel::One(1),
+    });
+    rig.run_for(5_000);
+    assert_eq!(
+        rig.host.replies_to(clear),
+        vec![MasterToHost::Ack { reply_to: clear }]
+    );
+    let seq = rig.send(move_msg(23, 10));
+    rig.run_for(40_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+}
+
+#[test]
+fn lost_joint_is_cleared_by_clear_fault_once_it_answers_again() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.joint(0).dead = true;
+    rig.run_for(3_000);
+    assert!(rig.master.joint_lost(0));
+    let clear = rig.send(HostToMaster::ClearFault {
+        joint: navi_protocol::link::JointSel::One(0),
+    });
+    rig.run_for(3_000);
+    assert!(matches!(
+        rig.host.replies_to(clear).as_slice(),
+        [MasterToHost::Error {
+            code: ErrorCode::BusError,
+            joint: Some(0),
+            ..
+        }]
+    ));
+    assert!(rig.master.joint_lost(0), "still lost while dead");
+    rig.bus.joint(0).dead = false;
+    let clear = rig.send(HostToMaster::ClearFault {
+        joint: navi_protocol::link::JointSel::One(0),
+    });
+    rig.run_for(3_000);
+    assert_eq!(
+        rig.host.replies_to(clear),
+        vec![MasterToHost::Ack { reply_to: clear }]
+    );
+    assert!(!rig.master.joint_lost(0));
+}

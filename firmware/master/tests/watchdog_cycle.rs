@@ -1,0 +1,243 @@
+//! Watchdog and cycle scheduler over emulated bus time.
+
+mod common;
+
+use common::Rig;
+use navi_master::budget;
+use navi_master::{MasterConfig, Session};
+use navi_protocol::i2c::{GeneralCall, JointMode, JointState};
+use navi_protocol::link::{HostToMaster, JointSel, MasterToHost};
+
+fn active_rig() -> Rig {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.send(HostToMaster::SetMode {
+        joint: JointSel::All,
+        mode: JointMode::Active,
+    });
+    rig.run_with_heartbeat(30_000, 50_000);
+    assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Active));
+    rig
+}
+
+#[test]
+fn watchdog_trips_after_200_ms_without_host_while_active() {
+    let mut rig = active_rig();
+    // Heartbeats keep it quiet for a long time.
+    rig.run_with_heartbeat(600_000, 50_000);
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Estop), 0);
+    rig.send(HostToMaster::Heartbeat);
+    let silent_from = rig.now_us();
+
+    // Silence: trips just after 200 ms.
+    rig.run_for(190_000);
+    assert_eq!(
+        rig.bus.count_general(|g| *g == GeneralCall::Estop),
+        0,
+        "not before 200 ms"
+    );
+    rig.run_for(20_000);
+    let calls = rig.bus.general_calls();
+    let estop = calls
+        .iter()
+        .position(|g| *g == GeneralCall::Estop)
+        .expect("ESTOP sent");
+    assert!(
+        calls[..estop].contains(&GeneralCall::Stop),
+        "STOP before ESTOP"
+    );
+    assert_eq!(
+        calls.iter().filter(|g| **g == GeneralCall::Estop).count(),
+        1
+    );
+    assert!(
+        rig.bus.joints.iter().all(|j| j.brake_locked),
+        "brakes locked"
+    );
+    assert_eq!(rig.master.session(), Session::AwaitingHello);
+
+    // Reported on reconnect, after the HelloReply.
+    rig.run_for(500_000);
+    let before = rig.host.rx.len();
+    let now = rig.now_us();
+    rig.host.hello(&mut rig.master, now);
+    rig.run_for(2_000);
+    let after: Vec<_> = rig.host.rx[before..]
+        .iter()
+        .filter(|m| !matches!(m, MasterToHost::Telemetry(_)))
+        .cloned()
+        .collect();
+    assert!(
+        matches!(after.first(), Some(MasterToHost::HelloReply { .. })),
+        "{after:?}"
+    );
+    assert!(
+        matches!(after.get(1), Some(MasterToHost::WatchdogTripped { master_time_us })
+            if (200_000..=201_000).contains(&(*master_time_us - silent_from))),
+        "{after:?}"
+    );
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+}
+
+#[test]
+fn watchdog_quiet_while_every_joint_is_locked() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.run_for(1_000_000);
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Estop), 0);
+    assert_eq!(rig.master.stats().watchdog_trips, 0);
+}
+
+#[test]
+fn watchdog_timeout_is_configurable() {
+    let mut cfg = MasterConfig::default_arm(1);
+    cfg.watchdog_ms = 50;
+    let mut rig = Rig::with_config(6, cfg);
+    rig.connect();
+    rig.send(HostToMaster::SetMode {
+        joint: JointSel::All,
+        mode: JointMode::Active,
+    });
+    rig.run_for(45_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 0);
+    rig.run_for(20_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+}
+
+#[test]
+fn cycle_rate_holds_at_1_khz_with_six_joints_at_400_khz() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let start_cycles = rig.master.stats().cycles;
+    let t0 = rig.now_us();
+    rig.run_with_heartbeat(1_000_000, 50_000);
+    let cycles = rig.master.stats().cycles - start_cycles;
+    let elapsed_ms = (rig.now_us() - t0) / 1_000;
+    assert!(
+        (elapsed_ms as u32).abs_diff(cycles) <= 1,
+        "{cycles} cycles in {elapsed_ms} ms"
+    );
+    assert_eq!(rig.master.stats().missed_cycles, 0);
+}
+
+#[test]
+fn commands_interleave_without_breaking_the_rate() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let start_cycles = rig.master.stats().cycles;
+    let t0 = rig.now_us();
+    // Keep the job queue busy for a full second: status reads, mode
+    // changes and moves between cycles.
+    let mut move_id = 1u8;
+    while rig.now_us() - t0 < 1_000_000 {
+        rig.send(HostToMaster::GetStatus);
+        rig.send(HostToMaster::SetMode {
+            joint: JointSel::All,
+            mode: JointMode::Active,
+        });
+        rig.send(HostToMaster::Move {
+            move_id,
+            duration_ms: 5,
+            targets_counts: heapless::Vec::from_slice(&[7; 6]).expect("fits"),
+        });
+        move_id = move_id.wrapping_add(1).max(1);
+        rig.run_for(40_000);
+    }
+    let cycles = rig.master.stats().cycles - start_cycles;
+    let elapsed_ms = (rig.now_us() - t0) / 1_000;
+    assert!(
+        (elapsed_ms as u32).abs_diff(cycles) <= 1,
+        "{cycles} cycles in {elapsed_ms} ms"
+    );
+    assert_eq!(rig.master.stats().missed_cycles, 0);
+    let done = rig
+        .host
+        .replies()
+        .iter()
+        .filter(|m| matches!(m, MasterToHost::MoveDone { .. }))
+        .count();
+    assert!(done >= 20, "{done} moves done");
+    assert!(
+        rig.master.stats().steps >= 400,
+        "steps {}",
+        rig.master.stats().steps
+    );
+    // A late LATCH is never later than the slack P - C.
+    let slack = 1_000 - budget::cycle_us(6, 400_000);
+    assert!(
+        rig.master.stats().max_latch_delay_us <= slack,
+        "{:?}",
+        rig.master.stats()
+    );
+}
+
+#[test]
+fn telemetry_carries_sequence_and_master_time() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.run_with_heartbeat(20_000, 50_000);
+    let samples: Vec<_> = rig
+        .host
+        .rx
+        .iter()
+        .filter_map(|m| match m {
+            MasterToHost::Telemetry(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    assert!(samples.len() >= 19);
+    for w in samples.windows(2) {
+        assert_eq!(w[1].sample_seq, w[0].sample_seq + 1);
+        assert_eq!(w[1].master_time_us - w[0].master_time_us, 1_000);
+    }
+    let last = samples.last().expect("samples");
+    assert_eq!(last.joint_count, 6);
+    for j in 0..6 {
+        assert_eq!(last.angles_counts[j], 1000 * j as u16);
+        assert!(last.status[j].matches_seq(last.sample_seq as u8));
+        assert!(last.status[j].encoder_ok());
+    }
+}
+
+#[test]
+fn telemetry_rate_is_decimated() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.send(HostToMaster::SetTelemetry { rate_hz: 100 });
+    rig.run_for(1_000);
+    let before = rig.host.telemetry_count();
+    rig.run_with_heartbeat(100_000, 50_000);
+    let n = rig.host.telemetry_count() - before;
+    assert!((9..=11).contains(&n), "{n} samples in 100 ms at 100 Hz");
+}
+
+#[test]
+fn config_refuses_a_rate_above_the_bus_limit() {
+    let mut cfg = MasterConfig::default_arm(1);
+    cfg.cycle_hz = 2_000;
+    assert!(matches!(
+        cfg.validate(),
+        Err(navi_master::ConfigError::CycleRateTooHigh {
+            cycle_hz: 2_000,
+            ..
+        })
+    ));
+    cfg.bus_hz = 1_000_000;
+    assert_eq!(
+        cfg.validate(),
+        Ok(()),
+        "2 kHz fits at 1 MHz (max {} Hz)",
+        cfg.max_cycle_hz()
+    );
+    let at_400k = MasterConfig::default_arm(1).max_cycle_hz();
+    assert!(at_400k >= 1_000, "max {at_400k} Hz");
+}
+
+#[test]
+fn master_state_fits_the_ram_budget() {
+    // The board image has 16 KiB of static RAM for everything; the core
+    // keeps its queues small. Printed for the README (`--nocapture`).
+    let size = core::mem::size_of::<navi_master::Master>();
+    eprintln!("size_of::<Master>() = {size} bytes");
+    assert!(size <= 6 * 1024, "Master is {size} bytes");
+}

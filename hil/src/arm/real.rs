@@ -1,0 +1,180 @@
+//! The real firmware cores on the emulated hardware: `navi_joint`'s
+//! `JointController` on the emulated pins, encoder and current sense, and
+//! `navi_master`'s `Master` on the emulated bus; [`EmulatedArm`] is the arm
+//! built from them.
+
+use std::collections::VecDeque;
+use std::convert::Infallible;
+
+use embedded_hal::i2c::I2c;
+use navi_joint::brake::{unit_index, BrakeUnit, CurrentSense, PinHBridge};
+use navi_joint::{JointConfig, JointController, JointHardware, Ticks};
+use navi_master::config::MasterConfig;
+use navi_master::Master;
+use navi_protocol::link::MAX_LINK_FRAME;
+use navi_protocol::timing::BusTiming;
+
+use super::engine::{ArmConfig, ArmEngine, ArmError, JointCore, MasterCore};
+use crate::i2c::{I2cTarget, ProtocolTiming};
+use crate::physics::{DriverPolarity, EmuCurrentSense, EmuEncoder, EmuPin, JointIo, JointParams};
+use crate::pty::LinkEndpoint;
+
+/// Firmware build id the emulated master reports (0xE = emulator).
+pub const EMULATOR_BUILD_ID: u32 = 0xE000_0001;
+
+/// Stepper-driver polarity the joint firmware drives: ENABLE high = on,
+/// DIR high = positive with `Direction::Normal`.
+pub const JOINT_POLARITY: DriverPolarity = DriverPolarity {
+    dir_high_positive: true,
+    enable_active_high: true,
+};
+
+/// The joint firmware's encoder frame (one definition: `navi_joint::encoder`).
+pub fn joint_encoder_frame(raw: u16, sensor_error: bool, out: &mut [u8]) {
+    let f = navi_joint::encoder::encode_frame(raw, sensor_error);
+    for (slot, b) in out.iter_mut().zip(f) {
+        *slot = b;
+    }
+}
+
+/// The emulated current sense behind the joint firmware's trait.
+pub struct Sense(pub EmuCurrentSense);
+
+impl CurrentSense for Sense {
+    type Error = Infallible;
+    fn read_ma(&mut self, unit: BrakeUnit) -> Result<u16, Infallible> {
+        Ok(self.0.read_unit_ma(unit_index(unit)))
+    }
+}
+
+/// One H-bridge from two emulated pins.
+pub type Bridge = PinHBridge<EmuPin, EmuPin>;
+
+/// The joint controller type on emulated hardware.
+pub type EmuJointController = JointController<EmuEncoder, EmuPin, EmuPin, EmuPin, Bridge, Sense>;
+
+/// A real joint core as an arm [`JointCore`].
+pub struct RealJoint(pub EmuJointController);
+
+fn ticks(now_ns: u64) -> Ticks {
+    Ticks::from_us(now_ns / 1000)
+}
+
+impl RealJoint {
+    /// Joint `index` with the default firmware configuration on `io`.
+    pub fn new(index: usize, io: JointIo) -> Self {
+        let [[c1, c2], [b1, b2]] = io.bridge;
+        let hw = JointHardware {
+            encoder: io.encoder,
+            step: io.step,
+            dir: io.dir,
+            enable: io.enable,
+            clutch: PinHBridge::new(c1, c2),
+            brake: PinHBridge::new(b1, b2),
+            current: Sense(io.current),
+        };
+        let cfg = JointConfig::for_joint(index as u8);
+        Self(JointController::new(cfg, hw, Ticks::ZERO))
+    }
+}
+
+impl I2cTarget for RealJoint {
+    fn address(&self) -> u8 {
+        self.0.i2c_address()
+    }
+    fn address_matched(&mut self, general_call: bool, read: bool) {
+        self.0.i2c_address_matched(general_call, read)
+    }
+    fn byte_written(&mut self, byte: u8) -> bool {
+        self.0.i2c_byte_written(byte)
+    }
+    fn byte_requested(&mut self) -> u8 {
+        self.0.i2c_byte_requested()
+    }
+    fn stop(&mut self, now_ns: u64) {
+        self.0.i2c_stop(ticks(now_ns))
+    }
+}
+
+impl JointCore for RealJoint {
+    fn step_tick(&mut self) {
+        let _ = self.0.step_tick();
+    }
+    fn poll(&mut self, now_ns: u64) {
+        self.0.poll(ticks(now_ns))
+    }
+}
+
+/// The real master core as the arm's [`MasterCore`] and link endpoint.
+pub struct RealMaster {
+    /// The core.
+    pub master: Master,
+    /// Encoded frames not yet taken by the pty.
+    pending: VecDeque<u8>,
+}
+
+impl RealMaster {
+    /// A master for `joints` joints (addresses from the default arm).
+    pub fn new(joints: usize) -> Result<Self, ArmError> {
+        let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
+        cfg.joint_addrs.truncate(joints);
+        let master = Master::new(cfg).map_err(|e| ArmError::Core(format!("{e:?}")))?;
+        Ok(Self {
+            master,
+            pending: VecDeque::new(),
+        })
+    }
+}
+
+impl LinkEndpoint for RealMaster {
+    fn on_host_bytes(&mut self, bytes: &[u8], now_ns: u64) {
+        self.master.on_host_bytes(bytes, now_ns / 1000);
+    }
+
+    fn poll_host_bytes(&mut self, out: &mut [u8]) -> usize {
+        if self.pending.is_empty() {
+            let mut frame = [0u8; MAX_LINK_FRAME];
+            if let Some(n) = self.master.poll_tx(&mut frame) {
+                self.pending.extend(frame.iter().take(n));
+            }
+        }
+        let n = out.len().min(self.pending.len());
+        for (slot, b) in out.iter_mut().zip(self.pending.drain(..n)) {
+            *slot = b;
+        }
+        n
+    }
+}
+
+impl<B: I2c> MasterCore<B> for RealMaster {
+    fn poll(&mut self, bus: &mut B, now_ns: u64) -> u64 {
+        self.master.poll(bus, now_ns / 1000).saturating_mul(1000)
+    }
+}
+
+/// The emulated arm with the real cores.
+pub type EmulatedArm = ArmEngine<RealJoint, RealMaster>;
+
+impl ArmEngine<RealJoint, RealMaster> {
+    /// Builds the arm: `config.joints` joints with the firmware defaults,
+    /// physics from `config.joint_params` (stepper polarity forced to what
+    /// the joint firmware drives), the protocol crate's 400 kHz timing.
+    pub fn new(config: ArmConfig) -> Result<Self, ArmError> {
+        let mut config = config;
+        let n = config.joints;
+        let mut params = config.joint_params.clone();
+        params.resize(n.max(params.len()), JointParams::DEFAULT);
+        for p in &mut params {
+            p.polarity = JOINT_POLARITY;
+        }
+        config.joint_params = params;
+        let master = RealMaster::new(n.min(navi_protocol::MAX_JOINTS))?;
+        ArmEngine::build(
+            &config,
+            Box::new(ProtocolTiming(BusTiming::FAST)),
+            |i, io| Ok(RealJoint::new(i, io)),
+            master,
+            joint_encoder_frame,
+        )
+    }
+}

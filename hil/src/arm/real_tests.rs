@@ -1,0 +1,453 @@
+//! The real joint and master cores on the emulated arm, driven over the
+//! in-process link with the protocol crate's frames.
+
+use super::*;
+use navi_protocol::i2c::{JointMode, JointState};
+use navi_protocol::link::{
+    decode_frame, encode_frame, FeedEvent, FrameAccumulator, Header, HostToMaster, JointSel,
+    MasterToHost, MAX_LINK_FRAME,
+};
+use navi_protocol::PROTOCOL_VERSION;
+use std::f64::consts::TAU;
+use std::time::Duration;
+
+/// A minimal host: encodes requests, decodes everything the master sends,
+/// keeps heartbeats going.
+struct Host {
+    seq: u16,
+    acc: FrameAccumulator<MAX_LINK_FRAME>,
+    inbox: Vec<MasterToHost>,
+    telemetry: u64,
+    last_telemetry: Option<navi_protocol::link::ArmSample>,
+    bad_frames: u64,
+}
+
+impl Host {
+    fn new() -> Self {
+        Self {
+            seq: 0,
+            acc: FrameAccumulator::new(),
+            inbox: Vec::new(),
+            telemetry: 0,
+            last_telemetry: None,
+            bad_frames: 0,
+        }
+    }
+
+    fn send(&mut self, arm: &mut EmulatedArm, msg: &HostToMaster) -> u16 {
+        self.seq = self.seq.wrapping_add(1);
+        let mut buf = [0u8; MAX_LINK_FRAME];
+        let n = encode_frame(&Header::new(self.seq), msg, &mut buf).unwrap();
+        arm.host_write(&buf[..n]);
+        self.seq
+    }
+
+    fn pump(&mut self, arm: &mut EmulatedArm) {
+        let mut bytes = Vec::new();
+        arm.host_read(&mut bytes);
+        for b in bytes {
+            if let FeedEvent::Frame(f) = self.acc.push(b) {
+                match decode_frame::<MasterToHost>(f) {
+                    Ok((_, MasterToHost::Telemetry(s))) => {
+                        self.telemetry += 1;
+                        self.last_telemetry = Some(s);
+                    }
+                    Ok((_, m)) => self.inbox.push(m),
+                    Err(_) => self.bad_frames += 1,
+                }
+            }
+        }
+    }
+
+    /// Runs `ms` of emulated time, heartbeat every 50 ms.
+    fn run(&mut self, arm: &mut EmulatedArm, ms: u64) {
+        for k in 0..ms / 10 {
+            if k % 5 == 0 {
+                self.send(arm, &HostToMaster::Heartbeat);
+            }
+            arm.run_for(Duration::from_millis(10)).unwrap();
+            self.pump(arm);
+        }
+    }
+
+    /// Runs until a message matching `pred` arrives (removed from the inbox).
+    fn wait_for(
+        &mut self,
+        arm: &mut EmulatedArm,
+        timeout_ms: u64,
+        mut pred: impl FnMut(&MasterToHost) -> bool,
+    ) -> Option<MasterToHost> {
+        for _ in 0..timeout_ms / 10 {
+            if let Some(i) = self.inbox.iter().position(&mut pred) {
+                return Some(self.inbox.remove(i));
+            }
+            self.run(arm, 10);
+        }
+        None
+    }
+
+    fn handshake(&mut self, arm: &mut EmulatedArm) {
+        // The master discovers its joints in its first ~2 ms; a Hello before
+        // that is answered with the joints found so far.
+        if arm.now_ns() < 20_000_000 {
+            arm.run_for(Duration::from_millis(20)).unwrap();
+        }
+        let seq = self.send(
+            arm,
+            &HostToMaster::Hello {
+                protocol_version: PROTOCOL_VERSION,
+                host_build: 1,
+            },
+        );
+        let reply = self
+            .wait_for(arm, 500, |m| matches!(m, MasterToHost::HelloReply { reply_to, .. } if *reply_to == seq))
+            .expect("HelloReply");
+        let MasterToHost::HelloReply { joint_count, .. } = reply else {
+            unreachable!()
+        };
+        assert_eq!(usize::from(joint_count), arm.joint_count());
+    }
+
+    fn status(&mut self, arm: &mut EmulatedArm) -> Vec<navi_protocol::link::JointReport> {
+        let seq = self.send(arm, &HostToMaster::GetStatus);
+        match self.wait_for(arm, 500, |m| matches!(m, MasterToHost::Status { reply_to, .. } if *reply_to == seq)) {
+            Some(MasterToHost::Status { joints, .. }) => joints.into_iter().collect(),
+            other => panic!("no status: {other:?}"),
+        }
+    }
+}
+
+fn fast_config(joints: usize, seed: u64) -> ArmConfig {
+    ArmConfig {
+        joints,
+        seed,
+        clock: Clock::AsFastAsPossible,
+        ..ArmConfig::default()
+    }
+}
+
+fn counts_of(rad: f64) -> i64 {
+    (rad / TAU * 65_536.0).round() as i64
+}
+
+#[test]
+fn handshake_and_discovery_find_every_joint() {
+    let mut arm = EmulatedArm::new(fast_config(6, 1)).unwrap();
+    let mut host = Host::new();
+    host.handshake(&mut arm);
+    let joints = host.status(&mut arm);
+    assert_eq!(joints.len(), 6);
+    for j in &joints {
+        assert!(j.status.is_some(), "joint {} answered", j.joint);
+    }
+    // Telemetry streams at the cycle rate (1 kHz default) after Hello.
+    let before = host.telemetry;
+    host.run(&mut arm, 100);
+    let got = host.telemetry - before;
+    assert!(got >= 90, "{got} telemetry samples in 100 ms");
+    assert_eq!(host.bad_frames, 0);
+}
+
+#[test]
+fn active_mode_then_a_synchronised_move_arrives_on_target() {
+    let mut arm = EmulatedArm::new(fast_config(6, 2)).unwrap();
+    let mut host = Host::new();
+    host.handshake(&mut arm);
+    host.send(
+        &mut arm,
+        &HostToMaster::SetMode {
+            joint: JointSel::All,
+            mode: JointMode::Active,
+        },
+    );
+    // Release brake (1 s) then lock the clutch (~1 s of slider travel).
+    host.run(&mut arm, 3000);
+    for i in 0..6 {
+        let j = arm.joint(i).unwrap();
+        assert_eq!(
+            j.core.0.joint_state(),
+            JointState::Active,
+            "joint {i}: {:?} fault {:?}",
+            j.core.0.state(),
+            j.core.0.fault()
+        );
+        let s = j.physics.snapshot();
+        assert!(s.clutch_coupled && !s.brake_holding, "joint {i} {s:?}");
+    }
+    let targets: [i16; 6] = [2000, -1500, 1000, 500, -2500, 3000];
+    let mut v = heapless::Vec::new();
+    for t in targets {
+        v.push(t as u16).unwrap();
+    }
+    let start_ns = arm.now_ns();
+    host.send(
+        &mut arm,
+        &HostToMaster::Move {
+            move_id: 7,
+            duration_ms: 1500,
+            targets_counts: v,
+        },
+    );
+    let done = host.wait_for(&mut arm, 3000, |m| matches!(m, MasterToHost::MoveDone { move_id: 7 }));
+    assert!(done.is_some(), "MoveDone; inbox {:?}", host.inbox);
+    let took_ms = (arm.now_ns() - start_ns) / 1_000_000;
+    assert!((1500..1700).contains(&took_ms), "took {took_ms} ms");
+    for (i, t) in targets.iter().enumerate() {
+        let j = arm.joint(i).unwrap();
+        let got = counts_of(j.physics.angle_rad());
+        assert!((got - i64::from(*t)).abs() <= 3, "joint {i}: {got} vs {t}");
+        assert_eq!(j.physics.snapshot().missed_usteps, 0);
+    }
+}
+
+
+
+/// Handshake, then all joints ACTIVE (brake released, clutch locked).
+fn activate(host: &mut Host, arm: &mut EmulatedArm) {
+    host.handshake(arm);
+    host.send(
+        arm,
+        &HostToMaster::SetMode {
+            joint: JointSel::All,
+            mode: JointMode::Active,
+        },
+    );
+    host.run(arm, 3000);
+}
+
+fn faults_for(joints: usize, i: usize, f: crate::physics::JointFaults) -> Vec<crate::physics::JointFaults> {
+    let mut v = vec![crate::physics::JointFaults::default(); joints];
+    v[i] = f;
+    v
+}
+
+fn fault_msg(host: &Host, joint: u8) -> Option<navi_protocol::i2c::FaultCode> {
+    host.inbox.iter().find_map(|m| match m {
+        MasterToHost::Fault { joint: j, code, .. } if *j == joint => Some(*code),
+        _ => None,
+    })
+}
+
+#[test]
+fn passive_mode_lets_a_hand_move_a_joint_and_telemetry_follows() {
+    let mut arm = EmulatedArm::new(fast_config(6, 3)).unwrap();
+    let mut host = Host::new();
+    host.handshake(&mut arm);
+    host.send(
+        &mut arm,
+        &HostToMaster::SetMode {
+            joint: JointSel::All,
+            mode: JointMode::Passive,
+        },
+    );
+    // Release the brake (1 s), then the clutch (1 s).
+    host.run(&mut arm, 2500);
+    assert_eq!(arm.joint(3).unwrap().core.0.joint_state(), JointState::Passive);
+    // A person guides joint 3 to -0.4 rad.
+    arm.joint_mut(3)
+        .unwrap()
+        .physics
+        .set_hand(Some(Box::new(|_| Some(-0.4))));
+    host.run(&mut arm, 1000);
+    let s = host.last_telemetry.expect("telemetry");
+    let got = i64::from(s.angles_counts[3] as i16);
+    assert!((got - counts_of(-0.4)).abs() <= 2, "{got}");
+    // The other joints stayed put.
+    assert!(i64::from(s.angles_counts[2] as i16).abs() <= 2);
+}
+
+#[test]
+fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
+    let mut config = fast_config(6, 4);
+    config.faults.joints = faults_for(
+        6,
+        2,
+        crate::physics::JointFaults {
+            unit_plateau_ma: [Some(300), None],
+            ..Default::default()
+        },
+    );
+    let mut arm = EmulatedArm::new(config).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    host.run(&mut arm, 500);
+    let j = arm.joint(2).unwrap();
+    assert_eq!(j.core.0.fault(), navi_protocol::i2c::FaultCode::BrakeTimeout);
+    assert!(j.physics.snapshot().brake_holding, "fault locks the brake");
+    assert_eq!(
+        fault_msg(&host, 2),
+        Some(navi_protocol::i2c::FaultCode::BrakeTimeout),
+        "inbox {:?}",
+        host.inbox
+    );
+    // The healthy joints are active.
+    assert_eq!(arm.joint(1).unwrap().core.0.joint_state(), JointState::Active);
+}
+
+#[test]
+fn stalled_motor_during_a_move_faults_and_stops_the_move() {
+    let mut arm = EmulatedArm::new(fast_config(6, 5)).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    let now = arm.now_ns();
+    arm.joint_mut(1).unwrap().physics.set_faults(crate::physics::JointFaults {
+        stall_from_ns: Some(now + 300_000_000),
+        ..Default::default()
+    });
+    let mut v = heapless::Vec::new();
+    for _ in 0..6 {
+        v.push(3000u16).unwrap();
+    }
+    host.send(
+        &mut arm,
+        &HostToMaster::Move {
+            move_id: 9,
+            duration_ms: 1500,
+            targets_counts: v,
+        },
+    );
+    host.run(&mut arm, 2500);
+    let j = arm.joint(1).unwrap();
+    assert_eq!(j.core.0.fault(), navi_protocol::i2c::FaultCode::FollowingError);
+    assert!(j.physics.snapshot().brake_holding);
+    assert_eq!(
+        fault_msg(&host, 1),
+        Some(navi_protocol::i2c::FaultCode::FollowingError),
+        "inbox {:?}",
+        host.inbox
+    );
+    // No MoveDone for a move that did not complete everywhere, and the other
+    // joints were stopped short of the target.
+    assert!(!host.inbox.iter().any(|m| matches!(m, MasterToHost::MoveDone { move_id: 9 })));
+    let other = counts_of(arm.joint(0).unwrap().physics.angle_rad());
+    assert!(other < 2990, "joint 0 at {other}: not stopped");
+}
+
+#[test]
+fn silent_joint_is_reported_by_the_master() {
+    let mut arm = EmulatedArm::new(fast_config(6, 6)).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    let now = arm.bus().now_ns();
+    arm.bus_mut().faults_mut().silent.push(crate::i2c::SilentTarget {
+        address: 0x24,
+        from_ns: now,
+    });
+    host.run(&mut arm, 200);
+    assert_eq!(fault_msg(&host, 4), Some(navi_master::motion::FAULT_NOT_ANSWERING), "inbox {:?}", host.inbox);
+    assert!(arm.master().master.joint_lost(4));
+}
+
+#[test]
+fn host_that_disappears_trips_the_master_watchdog_and_brakes_lock() {
+    let mut arm = EmulatedArm::new(fast_config(6, 7)).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    // No more heartbeats: run the arm alone for 2 s.
+    arm.run_for(Duration::from_millis(2000)).unwrap();
+    for i in 0..6 {
+        let s = arm.joint(i).unwrap().physics.snapshot();
+        assert!(s.brake_holding, "joint {i} brake locked after the trip");
+    }
+    assert_eq!(arm.master().master.stats().watchdog_trips, 1);
+    host.pump(&mut arm);
+    host.inbox.clear();
+    host.handshake(&mut arm);
+    host.run(&mut arm, 50);
+    assert!(
+        host.inbox.iter().any(|m| matches!(m, MasterToHost::WatchdogTripped { .. })),
+        "inbox {:?}",
+        host.inbox
+    );
+}
+
+#[test]
+fn encoder_error_faults_the_joint() {
+    let mut arm = EmulatedArm::new(fast_config(6, 8)).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    let now = arm.now_ns();
+    arm.joint_mut(5).unwrap().physics.set_faults(crate::physics::JointFaults {
+        encoder_error_from_ns: Some(now),
+        ..Default::default()
+    });
+    host.run(&mut arm, 300);
+    assert_eq!(
+        arm.joint(5).unwrap().core.0.fault(),
+        navi_protocol::i2c::FaultCode::EncoderError
+    );
+    assert_eq!(fault_msg(&host, 5), Some(navi_protocol::i2c::FaultCode::EncoderError), "inbox {:?}", host.inbox);
+}
+
+#[test]
+fn same_seed_same_run_with_the_real_cores() {
+    let run = || {
+        let mut config = fast_config(3, 11);
+        config.faults.bus.bit_error_rate = 1e-4;
+        let mut arm = EmulatedArm::new(config).unwrap();
+        let mut host = Host::new();
+        host.handshake(&mut arm);
+        host.run(&mut arm, 200);
+        (arm.bus().log().iter().cloned().collect::<Vec<_>>(), host.telemetry, host.inbox)
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn serial_client_handshakes_over_the_pty_and_receives_telemetry() {
+    use std::io::{Read, Write};
+    let config = ArmConfig {
+        joints: 6,
+        seed: 12,
+        clock: Clock::RealTime,
+        ..ArmConfig::default()
+    };
+    let running = EmulatedArm::new(config).unwrap().spawn().unwrap();
+    let mut port = serialport::new(running.pty.path.to_string_lossy(), 115_200)
+        .timeout(Duration::from_millis(100))
+        .open()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(50)); // discovery
+    let mut buf = [0u8; MAX_LINK_FRAME];
+    let hello = HostToMaster::Hello {
+        protocol_version: PROTOCOL_VERSION,
+        host_build: 2,
+    };
+    let n = encode_frame(&Header::new(1), &hello, &mut buf).unwrap();
+    port.write_all(&buf[..n]).unwrap();
+    let mut acc = FrameAccumulator::<MAX_LINK_FRAME>::new();
+    let mut hello_reply = None;
+    let mut telemetry = 0u32;
+    let t0 = std::time::Instant::now();
+    let mut chunk = [0u8; 4096];
+    while t0.elapsed() < Duration::from_millis(600) {
+        let n = match port.read(&mut chunk) {
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => 0,
+            Err(e) => panic!("{e}"),
+        };
+        for &b in &chunk[..n] {
+            if let FeedEvent::Frame(f) = acc.push(b) {
+                match decode_frame::<MasterToHost>(f) {
+                    Ok((_, MasterToHost::HelloReply { joint_count, .. })) => {
+                        hello_reply = Some(joint_count)
+                    }
+                    Ok((_, MasterToHost::Telemetry(_))) => telemetry += 1,
+                    Ok(_) => {}
+                    Err(e) => panic!("bad frame from the device: {e}"),
+                }
+            }
+        }
+        if t0.elapsed() > Duration::from_millis(100) && t0.elapsed() < Duration::from_millis(120) {
+            // Keep the session alive.
+            let n = encode_frame(&Header::new(2), &HostToMaster::Heartbeat, &mut buf).unwrap();
+            port.write_all(&buf[..n]).unwrap();
+        }
+    }
+    assert_eq!(hello_reply, Some(6));
+    // 1 kHz telemetry for ~0.6 s of real time (allow for a loaded machine).
+    assert!(telemetry > 200, "{telemetry} samples");
+    drop(port);
+    let (_arm, r) = running.stop().unwrap();
+    r.unwrap();
+}

@@ -1,0 +1,344 @@
+//! `navi fk | ik | target | calibrate`: the kinematics of issue 6 on the
+//! command line. Angles in rad, lengths in mm; `--json` prints one object.
+
+use super::Context;
+use crate::kinematics::calibration::{calibrate, CalibrationOptions, Measurement, ResidualStats};
+use crate::kinematics::ik::{self, IkOptions};
+use crate::kinematics::targeting;
+use crate::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, Pose, ERROR_PARAMS};
+use anyhow::{bail, Context as _};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+/// Parses `N` comma-separated numbers (a leading minus sign is fine).
+fn parse_list<const N: usize>(s: &str) -> Result<[f64; N], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != N {
+        return Err(format!("expected {N} comma-separated numbers, got {}", parts.len()));
+    }
+    let mut out = [0.0; N];
+    for (o, p) in out.iter_mut().zip(parts) {
+        let v: f64 = p.parse().map_err(|_| format!("`{p}` is not a number"))?;
+        if !v.is_finite() {
+            return Err(format!("`{p}` is not a finite number"));
+        }
+        *o = v;
+    }
+    Ok(out)
+}
+
+fn parse_q(s: &str) -> Result<[f64; 6], String> {
+    parse_list::<6>(s)
+}
+fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
+    parse_list::<3>(s)
+}
+fn parse_mat3(s: &str) -> Result<[f64; 9], String> {
+    parse_list::<9>(s)
+}
+
+/// `--params FILE` shared by every kinematics command.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ParamsArg {
+    /// Error parameters `{"dk": [dk1, ..., dk36]}` (mm, rad); default all zero.
+    #[arg(long, value_name = "FILE")]
+    pub params: Option<PathBuf>,
+}
+
+impl ParamsArg {
+    fn load(&self) -> anyhow::Result<ErrorParams> {
+        match &self.params {
+            None => Ok(ErrorParams::NOMINAL),
+            Some(p) => read_params(p),
+        }
+    }
+}
+
+/// Reads a parameter file `{"dk": [36 numbers]}`.
+pub fn read_params(path: &Path) -> anyhow::Result<ErrorParams> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read parameter file {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not JSON", path.display()))?;
+    let Some(list) = v.get("dk").and_then(|d| d.as_array()) else {
+        bail!("{}: expected an object with a \"dk\" array of 36 numbers", path.display());
+    };
+    if list.len() != ERROR_PARAMS {
+        bail!("{}: \"dk\" has {} values, expected {ERROR_PARAMS}", path.display(), list.len());
+    }
+    let mut dk = [0.0; ERROR_PARAMS];
+    for (i, (o, x)) in dk.iter_mut().zip(list).enumerate() {
+        match x.as_f64() {
+            Some(f) if f.is_finite() => *o = f,
+            _ => bail!("{}: dk{} is not a finite number", path.display(), i + 1),
+        }
+    }
+    Ok(ErrorParams(dk))
+}
+
+/// Arguments of `navi fk`.
+#[derive(Debug, clap::Args)]
+pub struct FkArgs {
+    /// Joint angles q1..q6 (rad), comma-separated.
+    #[arg(long, value_parser = parse_q, allow_hyphen_values = true)]
+    pub q_rad: [f64; 6],
+    #[command(flatten)]
+    pub params: ParamsArg,
+}
+
+/// Arguments of `navi ik`.
+#[derive(Debug, clap::Args)]
+pub struct IkArgs {
+    /// Tool position x,y,z (mm) in the base frame.
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+    pub position_mm: [f64; 3],
+    /// Tool rotation r11,r12,r13,r21,...,r33 (row-major) in the base frame.
+    #[arg(long, value_parser = parse_mat3, allow_hyphen_values = true)]
+    pub rotation: [f64; 9],
+    #[command(flatten)]
+    pub params: ParamsArg,
+}
+
+/// Arguments of `navi target`.
+#[derive(Debug, clap::Args)]
+pub struct TargetArgs {
+    /// Entry point E (mm, robot frame).
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+    pub entry_mm: [f64; 3],
+    /// Target point T (mm, robot frame).
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+    pub target_mm: [f64; 3],
+    /// Current joint angles (the initial needle pose of eqs. 74-77); default home.
+    #[arg(long, value_parser = parse_q, allow_hyphen_values = true)]
+    pub from_q_rad: Option<[f64; 6]>,
+    /// Move the arm there (needs the arm link).
+    #[arg(long)]
+    pub execute: bool,
+    #[command(flatten)]
+    pub params: ParamsArg,
+}
+
+/// Arguments of `navi calibrate`.
+#[derive(Debug, clap::Args)]
+pub struct CalibrateArgs {
+    /// CSV with header q1_rad,...,q6_rad,x_mm,y_mm,z_mm[,qw,qx,qy,qz].
+    #[arg(long, value_name = "FILE.csv")]
+    pub poses: PathBuf,
+    /// Where to write the identified `{"dk": [...]}`.
+    #[arg(long, value_name = "FILE.json")]
+    pub params_out: PathBuf,
+    /// Starting parameters (default all zero); unidentifiable ones keep these values.
+    #[command(flatten)]
+    pub params: ParamsArg,
+}
+
+fn rows(r: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [
+        [r[(0, 0)], r[(0, 1)], r[(0, 2)]],
+        [r[(1, 0)], r[(1, 1)], r[(1, 2)]],
+        [r[(2, 0)], r[(2, 1)], r[(2, 2)]],
+    ]
+}
+
+pub fn fk(args: &FkArgs, ctx: &Context) -> anyhow::Result<()> {
+    let model = NaviModel::new(&args.params.load()?);
+    let tool_in_base = model.tool_in_base(&JointVector(args.q_rad))?;
+    let p = tool_in_base.translation_mm;
+    if ctx.json {
+        println!(
+            "{}",
+            json!({"position_mm": [p.x, p.y, p.z], "rotation": rows(&tool_in_base.rotation)})
+        );
+    } else {
+        println!("position_mm: {:.4} {:.4} {:.4}", p.x, p.y, p.z);
+        for r in rows(&tool_in_base.rotation) {
+            println!("rotation:    {:9.6} {:9.6} {:9.6}", r[0], r[1], r[2]);
+        }
+    }
+    Ok(())
+}
+
+/// A rotation matrix from 9 row-major numbers, refused unless orthonormal.
+fn rotation_from_rows(r: &[f64; 9]) -> anyhow::Result<Matrix3<f64>> {
+    // Tolerance for hand-typed matrices with 4 decimals.
+    const ORTHONORMAL_TOLERANCE: f64 = 1e-3;
+    let m = Matrix3::from_row_slice(r);
+    let err = (m.transpose() * m - Matrix3::identity()).abs().max();
+    if err > ORTHONORMAL_TOLERANCE || m.determinant() <= 0.0 {
+        bail!("--rotation is not a rotation matrix (|R^T R - I| = {err:.2e}, det = {:.4})", m.determinant());
+    }
+    // Snap to the nearest rotation so the solver sees an exact one.
+    Ok(nalgebra::Rotation3::from_matrix(&m).into_inner())
+}
+
+pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
+    let model = NaviModel::new(&args.params.load()?);
+    let tool_in_base = Pose::new(rotation_from_rows(&args.rotation)?, Vector3::from(args.position_mm));
+    let solutions = ik::solve(&model, &tool_in_base, &JointLimits::default(), &IkOptions::default())?;
+    if ctx.json {
+        let list: Vec<_> = solutions
+            .iter()
+            .map(|s| {
+                json!({
+                    "q_rad": s.q_rad.0,
+                    "position_error_mm": s.position_error_mm,
+                    "rotation_error_deg": s.rotation_error_rad.to_degrees(),
+                })
+            })
+            .collect();
+        println!("{}", json!({ "solutions": list }));
+    } else {
+        for (i, s) in solutions.iter().enumerate() {
+            let q: Vec<String> = s.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
+            println!(
+                "solution {}: q_rad {}  (error {:.2e} mm, {:.2e} deg)",
+                i + 1,
+                q.join(","),
+                s.position_error_mm,
+                s.rotation_error_rad.to_degrees()
+            );
+        }
+    }
+    Ok(())
+}
+
+pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
+    let model = NaviModel::new(&args.params.load()?);
+    let plan = targeting::plan(
+        &model,
+        &Vector3::from(args.entry_mm),
+        &Vector3::from(args.target_mm),
+        &JointVector(args.from_q_rad.unwrap_or([0.0; 6])),
+        &JointLimits::default(),
+        &IkOptions::default(),
+    )
+    .context("target refused")?;
+    if args.execute {
+        bail!("target --execute needs --port / the emulated arm: not available yet");
+    }
+    let p = plan.needle_in_rcs.translation_mm;
+    if ctx.json {
+        println!(
+            "{}",
+            json!({
+                "q_rad": plan.q_rad.0,
+                "depth_mm": plan.depth_mm,
+                "entry_error_mm": plan.entry_error_mm,
+                "target_error_mm": plan.target_error_mm,
+                "axis_error_deg": plan.axis_error_deg,
+                "phi_rad": plan.phi_rad,
+                "theta_rad": plan.theta_rad,
+                "roll_rad": plan.roll_rad,
+                "translation_mm": [plan.translation_mm.x, plan.translation_mm.y, plan.translation_mm.z],
+                "needle_position_mm": [p.x, p.y, p.z],
+                "needle_rotation": rows(&plan.needle_in_rcs.rotation),
+            })
+        );
+    } else {
+        let q: Vec<String> = plan.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
+        println!("q_rad:          {}", q.join(","));
+        println!("depth_mm:       {:.3}", plan.depth_mm);
+        println!("phi/theta rad:  {:.6} {:.6} (roll {:.6})", plan.phi_rad, plan.theta_rad, plan.roll_rad);
+        println!(
+            "predicted:      entry {:.2e} mm, target {:.2e} mm, axis {:.2e} deg",
+            plan.entry_error_mm, plan.target_error_mm, plan.axis_error_deg
+        );
+    }
+    Ok(())
+}
+
+/// Reads the pose CSV of `navi calibrate`.
+pub fn read_poses_csv(text: &str) -> anyhow::Result<Vec<Measurement>> {
+    const POSITION_HEADER: [&str; 9] = [
+        "q1_rad", "q2_rad", "q3_rad", "q4_rad", "q5_rad", "q6_rad", "x_mm", "y_mm", "z_mm",
+    ];
+    const ROTATION_HEADER: [&str; 4] = ["qw", "qx", "qy", "qz"];
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let Some((_, header)) = lines.next() else {
+        bail!("pose file is empty");
+    };
+    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    let with_rotation = match cols.len() {
+        9 => false,
+        13 => true,
+        n => bail!("header has {n} columns: expected 9 (q1_rad..z_mm) or 13 (plus qw,qx,qy,qz)"),
+    };
+    let expected: Vec<&str> = POSITION_HEADER
+        .iter()
+        .chain(ROTATION_HEADER.iter().take(if with_rotation { 4 } else { 0 }))
+        .copied()
+        .collect();
+    if cols != expected {
+        bail!("header `{header}`: expected `{}`", expected.join(","));
+    }
+    let mut out = Vec::new();
+    for (i, line) in lines {
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|f| f.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("line {}: {e}", i + 1))?;
+        if v.len() != cols.len() {
+            bail!("line {}: {} values, expected {}", i + 1, v.len(), cols.len());
+        }
+        if v.iter().any(|x| !x.is_finite()) {
+            bail!("line {}: non-finite value", i + 1);
+        }
+        let mut q = [0.0; 6];
+        q.copy_from_slice(&v[..6]);
+        let rotation = if with_rotation {
+            let quat = Quaternion::new(v[9], v[10], v[11], v[12]);
+            if quat.norm() < 1e-6 {
+                bail!("line {}: zero quaternion", i + 1);
+            }
+            Some(UnitQuaternion::from_quaternion(quat).to_rotation_matrix().into_inner())
+        } else {
+            None
+        };
+        out.push(Measurement {
+            q_rad: JointVector(q),
+            position_mm: Vector3::new(v[6], v[7], v[8]),
+            rotation,
+        });
+    }
+    Ok(out)
+}
+
+fn stats_json(s: &ResidualStats) -> serde_json::Value {
+    json!({"mean_mm": s.mean_mm, "std_mm": s.std_mm, "max_mm": s.max_mm})
+}
+
+pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> {
+    let initial = args.params.load()?;
+    let text = std::fs::read_to_string(&args.poses)
+        .with_context(|| format!("cannot read {}", args.poses.display()))?;
+    let measurements = read_poses_csv(&text).with_context(|| format!("{}", args.poses.display()))?;
+    let report = calibrate(&measurements, &initial, &CalibrationOptions::default())?;
+    std::fs::write(&args.params_out, format!("{}\n", json!({ "dk": report.params.0.to_vec() })))
+        .with_context(|| format!("cannot write {}", args.params_out.display()))?;
+    if ctx.json {
+        println!(
+            "{}",
+            json!({
+                "identified": report.identified,
+                "fixed": report.fixed,
+                "rank": report.rank,
+                "condition": report.condition,
+                "iterations": report.iterations,
+                "poses": measurements.len(),
+                "before": stats_json(&report.before),
+                "after": stats_json(&report.after),
+            })
+        );
+    } else {
+        println!("poses: {}, rank {}, condition {:.3e}", measurements.len(), report.rank, report.condition);
+        println!("fixed (not identifiable): {:?}", report.fixed);
+        let b = report.before;
+        let a = report.after;
+        println!("before: mean {:.4} mm, std {:.4} mm, max {:.4} mm", b.mean_mm, b.std_mm, b.max_mm);
+        println!("after:  mean {:.4} mm, std {:.4} mm, max {:.4} mm", a.mean_mm, a.std_mm, a.max_mm);
+        println!("parameters written to {}", args.params_out.display());
+    }
+    Ok(())
+}

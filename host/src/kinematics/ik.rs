@@ -1,0 +1,537 @@
+//! Inverse kinematics: closed form for the nominal geometry (every branch),
+//! Levenberg-Marquardt refinement on the calibrated model seeded by it, and the
+//! 5-DoF needle alignment that picks the free roll about the needle axis.
+
+use super::model::{KinematicsError, NaviModel, NominalGeometry};
+use super::types::{
+    rot_x, rot_y, rot_z, rotation_log, wrap_angle_rad, JointLimits, JointVector, Pose, JOINTS,
+};
+use core::f64::consts::{FRAC_PI_2, PI};
+use core::fmt;
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+
+/// Most branches the closed form can return: 2 (q1) x 2 (elbow) x 2 (wrist).
+pub const MAX_BRANCHES: usize = 8;
+
+/// How far outside the joint limits a closed-form seed may lie and still be
+/// refined (the calibrated solution differs from the nominal one by less).
+pub const SEED_LIMIT_SLACK_RAD: f64 = 0.1;
+
+/// Seeds keep the elbow at least this far from straight: next to the
+/// straight elbow the calibrated solutions of both elbow branches lie within
+/// a few hundredths of a radian of zero and a seed on zero converges to
+/// whichever is nearer, losing a branch.
+pub const ELBOW_SEED_MIN_RAD: f64 = 0.1;
+
+/// asin/acos arguments this little beyond +-1 count as reachable (rounding at
+/// a straight elbow or an extreme crank angle).
+const REACH_TOLERANCE: f64 = 1e-9;
+
+/// Tuning of the numerical refinement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkOptions {
+    pub max_iterations: usize,
+    /// Stop iterating below these residuals.
+    pub stop_position_mm: f64,
+    pub stop_rotation_rad: f64,
+    /// A refined solution is accepted as reaching the pose below these.
+    pub accept_position_mm: f64,
+    pub accept_rotation_rad: f64,
+    /// Weight of rotation residuals against position residuals: a rotation
+    /// error of 1 rad counts like this many mm (about the tool's lever arm).
+    pub rotation_weight_mm_per_rad: f64,
+}
+
+impl Default for IkOptions {
+    fn default() -> Self {
+        Self {
+            max_iterations: 60,
+            stop_position_mm: 1e-8,
+            stop_rotation_rad: 1e-11,
+            accept_position_mm: 1e-3,
+            accept_rotation_rad: 1e-6,
+            rotation_weight_mm_per_rad: 100.0,
+        }
+    }
+}
+
+/// One inverse kinematics solution with its residual on the model used.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkSolution {
+    pub q_rad: JointVector,
+    pub position_error_mm: f64,
+    pub rotation_error_rad: f64,
+    pub iterations: usize,
+}
+
+/// Why a pose has no inverse kinematics solution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub enum IkError {
+    /// No configuration reaches the pose; the residual of the best attempt.
+    Unreachable {
+        position_error_mm: f64,
+        rotation_error_deg: f64,
+    },
+    /// The pose is reachable only with joint `joint` (1-based) outside its limits.
+    OutsideJointLimits {
+        joint: usize,
+        value_rad: f64,
+        lower_rad: f64,
+        upper_rad: f64,
+    },
+    Kinematics(KinematicsError),
+}
+
+impl fmt::Display for IkError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Unreachable {
+                position_error_mm,
+                rotation_error_deg,
+            } => write!(
+                f,
+                "pose unreachable: best residual {position_error_mm:.4} mm, {rotation_error_deg:.4} deg"
+            ),
+            Self::OutsideJointLimits {
+                joint,
+                value_rad,
+                lower_rad,
+                upper_rad,
+            } => write!(
+                f,
+                "pose needs q{joint} = {value_rad:.4} rad, outside its limits [{lower_rad:.4}, {upper_rad:.4}] rad"
+            ),
+            Self::Kinematics(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for IkError {}
+
+impl From<KinematicsError> for IkError {
+    fn from(e: KinematicsError) -> Self {
+        Self::Kinematics(e)
+    }
+}
+
+/// Tool frame in frame 6 (after `Rz(q6)`), nominal: `Dz(c6) Dy(b6) Ry(5pi/4) Dz(-a6)`.
+fn tool_in_frame6(g: &NominalGeometry) -> Pose {
+    let r = rot_y(5.0 * PI / 4.0);
+    Pose::new(
+        r,
+        Vector3::new(0.0, g.b6_mm, g.c6_mm) + r * Vector3::new(0.0, 0.0, -g.a6_mm),
+    )
+}
+
+/// Candidate joint vectors of the nominal closed form, limits not applied.
+/// With `clamp`, out-of-reach acos/asin arguments are clamped so there is
+/// always a nearest-configuration seed.
+fn closed_form_candidates(
+    tool_in_base: &Pose,
+    g: &NominalGeometry,
+    clamp: bool,
+    min_elbow_rad: f64,
+    out: &mut [JointVector; MAX_BRANCHES],
+    exact: &mut [bool; MAX_BRANCHES],
+) -> usize {
+    let frame6_in_base = tool_in_base.then(&tool_in_frame6(g).inverse());
+    let w = frame6_in_base.translation_mm;
+    // Wrist-centre height depends on q1 only (the coupler translates on a circle).
+    let mut s1 = (w.z - (g.d0_mm - g.l2_mm - g.d4_mm)) / g.l1_mm;
+    if !s1.is_finite() {
+        return 0;
+    }
+    let height_exact = s1.abs() <= 1.0 + REACH_TOLERANCE;
+    if s1.abs() > 1.0 {
+        if !clamp {
+            return 0;
+        }
+        s1 = s1.clamp(-1.0, 1.0);
+    }
+    let a = s1.asin();
+    let q1s = [a, wrap_angle_rad(PI - a)];
+    let n_q1 = if (q1s[0] - q1s[1]).abs() < 1e-12 {
+        1
+    } else {
+        2
+    };
+    let mut n = 0;
+    for &q1 in &q1s[..n_q1] {
+        let axis_x = g.a0_mm + g.l1_mm * q1.cos() + g.a1_mm;
+        let (u, v) = (w.x - axis_x, w.y);
+        let mut c3 =
+            (u * u + v * v - g.a2_mm * g.a2_mm - g.a3_mm * g.a3_mm) / (2.0 * g.a2_mm * g.a3_mm);
+        let reach_exact = c3.abs() <= 1.0 + REACH_TOLERANCE;
+        if c3.abs() > 1.0 {
+            if !clamp {
+                continue;
+            }
+            c3 = c3.clamp(-1.0, 1.0);
+        }
+        for elbow in [1.0, -1.0] {
+            let q3 = elbow * c3.acos().max(min_elbow_rad);
+            let q2 = v.atan2(u) - (g.a3_mm * q3.sin()).atan2(g.a2_mm + g.a3_mm * q3.cos());
+            // Rz(q2 + q3)^T R6 = Rz(q4) Ry(pi/2 - q5) Rz(q6): ZYZ angles.
+            let m = rot_z(q2 + q3).transpose() * frame6_in_base.rotation;
+            for (a4, b, c6) in zyz_branches(&m) {
+                if n < MAX_BRANCHES {
+                    out[n] = JointVector([
+                        q1,
+                        wrap_angle_rad(q2),
+                        wrap_angle_rad(q3),
+                        wrap_angle_rad(a4),
+                        wrap_angle_rad(FRAC_PI_2 - b),
+                        wrap_angle_rad(c6),
+                    ]);
+                    exact[n] = height_exact && reach_exact;
+                    n += 1;
+                }
+            }
+        }
+    }
+    n
+}
+
+/// The two ZYZ Euler solutions `(a, b, c)` of `m = Rz(a) Ry(b) Rz(c)`.
+fn zyz_branches(m: &Matrix3<f64>) -> [(f64, f64, f64); 2] {
+    let sb = m[(0, 2)].hypot(m[(1, 2)]);
+    let b = sb.atan2(m[(2, 2)]);
+    let (a, c) = if sb > 1e-9 {
+        (m[(1, 2)].atan2(m[(0, 2)]), m[(2, 1)].atan2(-m[(2, 0)]))
+    } else if m[(2, 2)] > 0.0 {
+        // b = 0: only a + c is defined; put it all on c.
+        (0.0, m[(1, 0)].atan2(m[(0, 0)]))
+    } else {
+        // b = pi: only c - a is defined.
+        (0.0, m[(1, 0)].atan2(-m[(0, 0)]))
+    };
+    [(a, b, c), (a + PI, -b, c + PI)]
+}
+
+/// Every closed-form solution of the nominal geometry within `limits`.
+pub fn closed_form_nominal(
+    tool_in_base: &Pose,
+    g: &NominalGeometry,
+    limits: &JointLimits,
+) -> Vec<JointVector> {
+    let mut c = [JointVector::ZERO; MAX_BRANCHES];
+    let n = closed_form_candidates(tool_in_base, g, false, 0.0, &mut c, &mut [false; MAX_BRANCHES]);
+    c[..n]
+        .iter()
+        .filter(|q| limits.violation(q).is_none())
+        .copied()
+        .collect()
+}
+
+/// Weighted 6-vector residual `target - actual` (position mm; rotation vector
+/// in base, scaled by the rotation weight).
+fn residual(target: &Pose, actual: &Pose, w: f64) -> (SVector<f64, 6>, f64, f64) {
+    let dp = target.translation_mm - actual.translation_mm;
+    let dr = rotation_log(&(target.rotation * actual.rotation.transpose()));
+    let e = SVector::<f64, 6>::new(dp.x, dp.y, dp.z, w * dr.x, w * dr.y, w * dr.z);
+    (e, dp.norm(), dr.norm())
+}
+
+/// Refines `seed` onto the model by Levenberg-Marquardt. Always returns the best
+/// configuration found with its residual; the caller decides acceptance.
+pub fn refine(
+    model: &NaviModel,
+    tool_in_base: &Pose,
+    seed: &JointVector,
+    opts: &IkOptions,
+) -> Result<IkSolution, KinematicsError> {
+    let w = opts.rotation_weight_mm_per_rad;
+    let mut q = *seed;
+    let (tool, mut jac) = model.jacobian(&q)?;
+    let (mut e, mut ep, mut er) = residual(tool_in_base, &tool, w);
+    let mut cost = e.norm_squared();
+    let mut lambda = 1e-6;
+    let mut iterations = 0;
+    while iterations < opts.max_iterations {
+        if ep < opts.stop_position_mm && er < opts.stop_rotation_rad {
+            break;
+        }
+        iterations += 1;
+        let mut jw: SMatrix<f64, 6, 6> = jac;
+        for c in 0..JOINTS {
+            for r in 3..6 {
+                jw[(r, c)] *= w;
+            }
+        }
+        let jt = jw.transpose();
+        let mut a = jt * jw;
+        let scale = a.diagonal().max().max(1.0);
+        for i in 0..JOINTS {
+            a[(i, i)] += lambda * scale;
+        }
+        let g = jt * e;
+        let Some(chol) = a.cholesky() else {
+            lambda *= 10.0;
+            continue;
+        };
+        let dq = chol.solve(&g);
+        let mut qn = q;
+        for i in 0..JOINTS {
+            qn.0[i] += dq[i];
+        }
+        // A step can push q1 past the four-bar's dead point: a failed step.
+        let accepted = match model.jacobian(&qn) {
+            Ok((tn, jn)) => {
+                let (en, epn, ern) = residual(tool_in_base, &tn, w);
+                let cn = en.norm_squared();
+                if cn < cost {
+                    q = qn;
+                    jac = jn;
+                    (e, ep, er, cost) = (en, epn, ern, cn);
+                    true
+                } else {
+                    false
+                }
+            }
+            Err(_) => false,
+        };
+        if accepted {
+            lambda = (lambda * 0.1).max(1e-15);
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e6 {
+                break;
+            }
+        }
+    }
+    for v in q.0.iter_mut() {
+        *v = wrap_angle_rad(*v);
+    }
+    Ok(IkSolution {
+        q_rad: q,
+        position_error_mm: ep,
+        rotation_error_rad: er,
+        iterations,
+    })
+}
+
+fn accepted(s: &IkSolution, opts: &IkOptions) -> bool {
+    s.position_error_mm <= opts.accept_position_mm && s.rotation_error_rad <= opts.accept_rotation_rad
+}
+
+/// All inverse kinematics solutions of `tool_in_base` on `model` within
+/// `limits`: the nominal closed-form branches refined on the model, deduplicated,
+/// best joint-limit margin first.
+pub fn solve(
+    model: &NaviModel,
+    tool_in_base: &Pose,
+    limits: &JointLimits,
+    opts: &IkOptions,
+) -> Result<Vec<IkSolution>, IkError> {
+    let mut seeds = [JointVector::ZERO; MAX_BRANCHES];
+    let mut exact = [false; MAX_BRANCHES];
+    // Clamped: next to the nominal reach boundary (elbow straight) the
+    // calibrated robot may reach poses the nominal one cannot; the clamped
+    // configuration is still the right seed.
+    let g = model.geometry();
+    let n = closed_form_candidates(tool_in_base, g, true, 0.0, &mut seeds, &mut exact);
+    // One correction of each seed by the calibrated model: if the model puts
+    // CF(X) at E X, solve the closed form again for X = E^-1 T = T P^-1 T.
+    // Base tilts of 0.2 deg move the tool by millimetres, enough to send a
+    // near-straight elbow to the wrong branch without this.
+    let mut fallback = [JointVector::ZERO; MAX_BRANCHES];
+    closed_form_candidates(
+        tool_in_base,
+        g,
+        true,
+        ELBOW_SEED_MIN_RAD,
+        &mut fallback,
+        &mut [false; MAX_BRANCHES],
+    );
+    let mut corrected = [JointVector::ZERO; MAX_BRANCHES];
+    let mut corrected_exact = [false; MAX_BRANCHES];
+    for i in 0..n {
+        let exact_seed = seeds[i];
+        seeds[i] = fallback[i];
+        if let Ok(p) = model.tool_in_base(&exact_seed) {
+            let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
+            let m = closed_form_candidates(
+                &x,
+                g,
+                true,
+                ELBOW_SEED_MIN_RAD,
+                &mut corrected,
+                &mut corrected_exact,
+            );
+            // Same branch layout (same number of q1 branches): same index.
+            if m == n {
+                seeds[i] = corrected[i];
+                exact[i] = exact[i] || corrected_exact[i];
+            }
+        }
+    }
+    let mut found: Vec<IkSolution> = Vec::with_capacity(n);
+    let mut best_residual: Option<IkSolution> = None;
+    let mut limit_violation: Option<(usize, f64)> = None;
+    for (seed, &seed_exact) in seeds[..n].iter().zip(exact.iter()) {
+        // The error parameters move a solution by far less than this, so a
+        // seed this far outside the limits cannot refine into them (a
+        // clamped seed says nothing about the limits: the pose is out of reach).
+        if let Some(v) = limits.violation_beyond(seed, SEED_LIMIT_SLACK_RAD) {
+            if seed_exact {
+                limit_violation.get_or_insert(v);
+            }
+            continue;
+        }
+        let s = match refine(model, tool_in_base, seed, opts) {
+            Ok(s) => s,
+            Err(_) => continue,
+        };
+        if !accepted(&s, opts) {
+            let better = best_residual.is_none_or(|b| s.position_error_mm < b.position_error_mm);
+            if better {
+                best_residual = Some(s);
+            }
+            continue;
+        }
+        if let Some(v) = limits.violation(&s.q_rad) {
+            limit_violation.get_or_insert(v);
+            continue;
+        }
+        let duplicate = found.iter().any(|f| {
+            f.q_rad
+                .0
+                .iter()
+                .zip(s.q_rad.0.iter())
+                .all(|(a, b)| wrap_angle_rad(a - b).abs() < 1e-6)
+        });
+        if !duplicate {
+            found.push(s);
+        }
+    }
+    if found.is_empty() {
+        if let Some((joint, value_rad)) = limit_violation {
+            return Err(IkError::OutsideJointLimits {
+                joint: joint + 1,
+                value_rad,
+                lower_rad: limits.lower_rad[joint],
+                upper_rad: limits.upper_rad[joint],
+            });
+        }
+        let (position_error_mm, rotation_error_deg) = best_residual
+            .map(|b| (b.position_error_mm, b.rotation_error_rad.to_degrees()))
+            .unwrap_or((f64::INFINITY, f64::INFINITY));
+        return Err(IkError::Unreachable {
+            position_error_mm,
+            rotation_error_deg,
+        });
+    }
+    found.sort_by(|a, b| limits.margin(&b.q_rad).total_cmp(&limits.margin(&a.q_rad)));
+    Ok(found)
+}
+
+/// The solution of [`solve`] farthest from the joint limits.
+pub fn solve_best(
+    model: &NaviModel,
+    tool_in_base: &Pose,
+    limits: &JointLimits,
+    opts: &IkOptions,
+) -> Result<IkSolution, IkError> {
+    let all = solve(model, tool_in_base, limits, opts)?;
+    all.first().copied().ok_or(IkError::Unreachable {
+        position_error_mm: f64::INFINITY,
+        rotation_error_deg: f64::INFINITY,
+    })
+}
+
+/// Coarse roll grid of the needle alignment (about the needle axis).
+pub const ROLL_GRID_STEPS: usize = 36;
+
+/// A needle alignment: tool pose, roll chosen about the needle axis and its IK solution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NeedleAlignment {
+    pub tool_in_base: Pose,
+    /// Rotation about the needle (tool x) axis applied to `needle_in_base`.
+    pub roll_rad: f64,
+    pub solution: IkSolution,
+}
+
+/// 5-DoF needle alignment: tool origin at `tip_mm`, tool x axis along the x axis
+/// of `needle_in_base` (its rotation), free roll about that axis chosen to
+/// maximise the joint-limit margin (nominal closed form on a roll grid, then a
+/// local search), finally refined on the calibrated model.
+pub fn align_needle(
+    model: &NaviModel,
+    needle_rotation_in_base: &Matrix3<f64>,
+    tip_mm: &Vector3<f64>,
+    limits: &JointLimits,
+    opts: &IkOptions,
+) -> Result<NeedleAlignment, IkError> {
+    let g = model.geometry();
+    let pose_at = |roll: f64| Pose::new(needle_rotation_in_base * rot_x(roll), *tip_mm);
+    let best_margin = |roll: f64| -> f64 {
+        closed_form_nominal(&pose_at(roll), g, limits)
+            .iter()
+            .map(|q| limits.margin(q))
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    let step = 2.0 * PI / ROLL_GRID_STEPS as f64;
+    let mut best = (f64::NEG_INFINITY, 0.0);
+    for i in 0..ROLL_GRID_STEPS {
+        let roll = -PI + step * i as f64;
+        let m = best_margin(roll);
+        if m > best.0 {
+            best = (m, roll);
+        }
+    }
+    // Local refinement by successive halving of the step around the best roll.
+    let mut h = step / 2.0;
+    while h > 1e-3 {
+        for cand in [best.1 - h, best.1 + h] {
+            let m = best_margin(cand);
+            if m > best.0 {
+                best = (m, cand);
+            }
+        }
+        h /= 2.0;
+    }
+    let roll_candidates = if best.0.is_finite() {
+        vec![best.1]
+    } else {
+        // No nominal branch anywhere: let the refinement try every grid roll.
+        (0..ROLL_GRID_STEPS)
+            .map(|i| -PI + step * i as f64)
+            .collect()
+    };
+    let mut last_err = None;
+    for roll in roll_candidates {
+        let target = pose_at(roll);
+        match solve_best(model, &target, limits, opts) {
+            Ok(solution) => {
+                return Ok(NeedleAlignment {
+                    tool_in_base: target,
+                    roll_rad: wrap_angle_rad(roll),
+                    solution,
+                })
+            }
+            Err(e) => {
+                last_err = Some(match (last_err, e) {
+                    // Keep the most informative reason: a limit violation beats
+                    // a residual, a smaller residual beats a larger one.
+                    (Some(IkError::OutsideJointLimits { .. }), _) => last_err.unwrap_or(e),
+                    (
+                        Some(IkError::Unreachable {
+                            position_error_mm: a,
+                            ..
+                        }),
+                        IkError::Unreachable {
+                            position_error_mm: b,
+                            ..
+                        },
+                    ) if a < b => last_err.unwrap_or(e),
+                    _ => e,
+                })
+            }
+        }
+    }
+    Err(last_err.unwrap_or(IkError::Unreachable {
+        position_error_mm: f64::INFINITY,
+        rotation_error_deg: f64::INFINITY,
+    }))
+}

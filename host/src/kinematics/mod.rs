@@ -1,0 +1,32 @@
+//! Navi-Robot mathematics: forward kinematics with the 36 geometric error
+//! parameters, exact Jacobians, inverse kinematics, a generic DH chain (UR5),
+//! kinematic calibration with a dataset generator, and needle targeting
+//! (kinematics.md and workflows.md of the spec).
+//!
+//! Everything is a pure function over typed values: [`Pose`] values are named
+//! after their frames (`tool_in_base`), joint angles are a [`JointVector`] in
+//! rad, lengths are mm.
+//!
+//! ```
+//! use navi::kinematics::{ik, JointLimits, JointVector, NaviModel};
+//!
+//! let model = NaviModel::nominal();
+//! let q = JointVector([0.2, 0.3, -0.4, 0.1, 0.5, -0.2]);
+//! let tool_in_base = model.tool_in_base(&q).unwrap();
+//! let solutions = ik::solve(&model, &tool_in_base, &JointLimits::default(), &Default::default()).unwrap();
+//! assert!(solutions.iter().any(|s| s.q_rad.0.iter().zip(q.0).all(|(a, b)| (a - b).abs() < 1e-6)));
+//! ```
+
+pub mod calibration;
+pub mod dataset;
+pub mod dh;
+pub mod ik;
+pub mod model;
+pub mod targeting;
+pub mod types;
+
+pub use model::{four_bar, FourBar, KinematicsError, NaviModel, NominalGeometry, NAVI_GEOMETRY};
+pub use types::{
+    rotation_angle_rad, ErrorParams, JointLimits, JointVector, ParamKind, Pose, ERROR_PARAMS,
+    JOINTS, PARAM_KINDS,
+};

@@ -1,0 +1,785 @@
+//! Host end of the USB link to the chain master (CDC-ACM serial, or the
+//! emulator's pseudo-terminal): handshake, request/reply with retransmission,
+//! heartbeats, telemetry.
+//!
+//! Every request carries a sequence number; the client waits for the reply
+//! naming it and, when none comes in time or the master NAKs a damaged frame,
+//! sends the *same* frame again (same seq). The master answers a repeated seq
+//! from its reply cache, so a retransmitted request is never executed twice.
+//! Unsolicited messages (telemetry, faults, `MoveDone`, watchdog trips) that
+//! arrive while waiting are queued, never dropped.
+//!
+//! ```no_run
+//! use navi::link::{ArmClient, ClientOptions, SerialTransport};
+//! let io = SerialTransport::open("/dev/ttyACM0".as_ref())?;
+//! let mut arm = ArmClient::connect(io, ClientOptions::default())?;
+//! println!("{} joints", arm.info().joint_count);
+//! # Ok::<(), navi::link::ClientError>(())
+//! ```
+
+use std::collections::VecDeque;
+use std::fmt;
+use std::io;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use navi_protocol::i2c::{FaultCode, JointMode};
+use navi_protocol::link::{
+    decode_frame, encode_frame, ArmSample, ErrorCode, FeedEvent, FrameAccumulator, Header,
+    HostToMaster, JointReport, JointSel, LinkError, MasterToHost, NakReason, MAX_LINK_FRAME,
+};
+use navi_protocol::PROTOCOL_VERSION;
+
+/// Byte pipe to the master. `recv` returns `Ok(0)` when nothing arrived
+/// within `timeout`.
+pub trait Transport: Send {
+    /// Writes every byte.
+    fn send(&mut self, bytes: &[u8]) -> io::Result<()>;
+    /// Reads what is available, waiting at most `timeout`.
+    fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize>;
+}
+
+/// A serial port (the real master's CDC-ACM device or the emulator's pty).
+pub struct SerialTransport {
+    port: Box<dyn serialport::SerialPort>,
+}
+
+/// Baud rate set on the port; CDC-ACM and ptys ignore it, but a USB-UART
+/// adapter in between would not.
+pub const LINK_BAUD: u32 = 921_600;
+
+impl SerialTransport {
+    /// Opens `path` raw.
+    pub fn open(path: &Path) -> Result<Self, ClientError> {
+        let name = path.to_string_lossy().into_owned();
+        let port = serialport::new(name.clone(), LINK_BAUD)
+            .timeout(Duration::from_millis(10))
+            .open()
+            .map_err(|e| ClientError::Open {
+                path: name,
+                reason: e.to_string(),
+            })?;
+        Ok(Self { port })
+    }
+}
+
+impl Transport for SerialTransport {
+    fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
+        io::Write::write_all(&mut self.port, bytes)?;
+        io::Write::flush(&mut self.port)
+    }
+
+    fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+        self.port
+            .set_timeout(timeout.max(Duration::from_millis(1)))?;
+        match io::Read::read(&mut self.port, buf) {
+            Ok(n) => Ok(n),
+            Err(e)
+                if e.kind() == io::ErrorKind::TimedOut || e.kind() == io::ErrorKind::WouldBlock =>
+            {
+                Ok(0)
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// What went wrong talking to the master.
+#[derive(Debug)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// The port could not be opened.
+    Open { path: String, reason: String },
+    /// Reading or writing the port failed (device unplugged?).
+    Io(io::Error),
+    /// The link closed (end of file on the port).
+    Closed,
+    /// No reply after every retransmission.
+    Timeout {
+        request: &'static str,
+        attempts: u32,
+    },
+    /// The master speaks another protocol version.
+    Incompatible { ours: u8, theirs: u8 },
+    /// The master could not read our frame, even after retransmissions.
+    Nak {
+        request: &'static str,
+        reason: NakReason,
+    },
+    /// The master understood and refused (or a joint did).
+    Refused {
+        request: &'static str,
+        code: ErrorCode,
+        joint: Option<u8>,
+        detail: i32,
+    },
+    /// The master answered with a message that does not fit the request.
+    UnexpectedReply {
+        request: &'static str,
+        reply: String,
+    },
+    /// A joint latched a fault while we waited.
+    Fault { joint: u8, code: FaultCode },
+    /// The master's watchdog stopped the arm (no heartbeat in time).
+    WatchdogTripped { master_time_us: u64 },
+    /// Our own frame could not be encoded (message too large).
+    Encode(LinkError),
+    /// No chain master found and no `--port` given.
+    NoArm,
+}
+
+impl fmt::Display for ClientError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Open { path, reason } => write!(f, "cannot open {path}: {reason}"),
+            Self::Io(e) => write!(f, "serial link failed: {e} (cable unplugged?)"),
+            Self::Closed => write!(f, "the master closed the link"),
+            Self::Timeout { request, attempts } => write!(
+                f,
+                "no reply to {request} after {attempts} attempts: is the master powered and on this port?"
+            ),
+            Self::Incompatible { ours, theirs } => write!(
+                f,
+                "master speaks protocol version {theirs}, this host speaks {ours}: update the firmware or the host"
+            ),
+            Self::Nak { request, reason } => {
+                write!(f, "master could not read {request} ({reason:?}) even after retransmission")
+            }
+            Self::Refused { request, code, joint, detail } => {
+                write!(f, "{request} refused: {code:?}")?;
+                if let Some(j) = joint {
+                    write!(f, " on joint {}", j + 1)?;
+                }
+                write!(f, " (detail {detail})")
+            }
+            Self::UnexpectedReply { request, reply } => {
+                write!(f, "unexpected reply to {request}: {reply}")
+            }
+            Self::Fault { joint, code } => write!(f, "joint {} faulted: {code:?}", joint + 1),
+            Self::WatchdogTripped { master_time_us } => write!(
+                f,
+                "master watchdog tripped at {:.3} s (no heartbeat): arm stopped, brakes locked",
+                *master_time_us as f64 / 1e6
+            ),
+            Self::Encode(e) => write!(f, "cannot encode request: {e}"),
+            Self::NoArm => write!(
+                f,
+                "no Navi-Robot chain master found on USB; pass --port PATH (or run `navi sim`)"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for ClientError {}
+
+impl From<io::Error> for ClientError {
+    fn from(e: io::Error) -> Self {
+        Self::Io(e)
+    }
+}
+
+/// What the master said in its handshake.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MasterInfo {
+    pub protocol_version: u8,
+    pub firmware_build_id: u32,
+    pub joint_count: u8,
+    pub bus_clock_hz: u32,
+}
+
+/// Retry and timing policy of the client.
+#[derive(Clone, Copy, Debug)]
+pub struct ClientOptions {
+    /// Wait for one reply before retransmitting.
+    pub reply_timeout: Duration,
+    /// Transmissions of one request (first one included).
+    pub attempts: u32,
+    /// Heartbeat period while waiting for motion (well under the master's
+    /// 200 ms watchdog).
+    pub heartbeat_period: Duration,
+    /// Build id sent in `Hello`.
+    pub host_build: u32,
+}
+
+impl Default for ClientOptions {
+    fn default() -> Self {
+        Self {
+            reply_timeout: Duration::from_millis(250),
+            attempts: 4,
+            heartbeat_period: Duration::from_millis(50),
+            host_build: 1,
+        }
+    }
+}
+
+/// Link counters, for diagnostics and tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    /// Frames decoded.
+    pub frames: u64,
+    /// Frames that failed CRC/COBS/decoding (and overflows).
+    pub bad_frames: u64,
+    /// Requests sent again with the same seq.
+    pub retransmits: u64,
+    /// Telemetry samples received.
+    pub samples: u64,
+}
+
+/// A connected, handshaken chain master.
+pub struct ArmClient<T: Transport> {
+    io: T,
+    opts: ClientOptions,
+    next_seq: u16,
+    acc: Box<FrameAccumulator<MAX_LINK_FRAME>>,
+    events: VecDeque<MasterToHost>,
+    latest_sample: Option<ArmSample>,
+    info: MasterInfo,
+    stats: LinkStats,
+    last_heartbeat: Instant,
+}
+
+/// Upper bound on queued unsolicited messages; telemetry is not queued (only
+/// the latest sample is kept), so this only fills if faults flood.
+const MAX_QUEUED_EVENTS: usize = 1024;
+
+impl<T: Transport> ArmClient<T> {
+    /// Handshakes over `io`: sends `Hello`, checks the version in the reply.
+    pub fn connect(io: T, opts: ClientOptions) -> Result<Self, ClientError> {
+        let mut client = Self {
+            io,
+            opts,
+            next_seq: 1,
+            acc: Box::new(FrameAccumulator::new()),
+            events: VecDeque::new(),
+            latest_sample: None,
+            info: MasterInfo {
+                protocol_version: 0,
+                firmware_build_id: 0,
+                joint_count: 0,
+                bus_clock_hz: 0,
+            },
+            stats: LinkStats::default(),
+            last_heartbeat: Instant::now(),
+        };
+        // A leading delimiter flushes whatever partial frame the master holds.
+        client.io.send(&[navi_protocol::link::DELIMITER])?;
+        let hello = HostToMaster::Hello {
+            protocol_version: PROTOCOL_VERSION,
+            host_build: opts.host_build,
+        };
+        match client.exchange("Hello", &hello)? {
+            MasterToHost::HelloReply {
+                protocol_version,
+                firmware_build_id,
+                joint_count,
+                bus_clock_hz,
+                ..
+            } => {
+                if protocol_version != PROTOCOL_VERSION {
+                    return Err(ClientError::Incompatible {
+                        ours: PROTOCOL_VERSION,
+                        theirs: protocol_version,
+                    });
+                }
+                client.info = MasterInfo {
+                    protocol_version,
+                    firmware_build_id,
+                    joint_count,
+                    bus_clock_hz,
+                };
+                Ok(client)
+            }
+            other => Err(ClientError::UnexpectedReply {
+                request: "Hello",
+                reply: format!("{other:?}"),
+            }),
+        }
+    }
+
+    /// The handshake's answer.
+    pub fn info(&self) -> MasterInfo {
+        self.info
+    }
+
+    /// Link counters.
+    pub fn stats(&self) -> LinkStats {
+        self.stats
+    }
+
+    /// The newest telemetry sample seen so far.
+    pub fn latest_sample(&self) -> Option<ArmSample> {
+        self.latest_sample
+    }
+
+    /// Takes the queued unsolicited messages (faults, `MoveDone`, watchdog).
+    pub fn take_events(&mut self) -> Vec<MasterToHost> {
+        self.events.drain(..).collect()
+    }
+
+    /// Sends `msg` and returns its reply; retransmits the same frame on
+    /// silence or on a NAK of a damaged frame. `Error` replies become
+    /// [`ClientError::Refused`].
+    pub fn request(
+        &mut self,
+        name: &'static str,
+        msg: &HostToMaster,
+    ) -> Result<MasterToHost, ClientError> {
+        match self.exchange(name, msg)? {
+            MasterToHost::Error {
+                code,
+                joint,
+                detail,
+                ..
+            } => Err(ClientError::Refused {
+                request: name,
+                code,
+                joint,
+                detail,
+            }),
+            reply => Ok(reply),
+        }
+    }
+
+    /// Like [`request`](Self::request), for requests answered by `Ack`.
+    pub fn request_ack(
+        &mut self,
+        name: &'static str,
+        msg: &HostToMaster,
+    ) -> Result<(), ClientError> {
+        match self.request(name, msg)? {
+            MasterToHost::Ack { .. } => Ok(()),
+            other => Err(ClientError::UnexpectedReply {
+                request: name,
+                reply: format!("{other:?}"),
+            }),
+        }
+    }
+
+    fn exchange(
+        &mut self,
+        name: &'static str,
+        msg: &HostToMaster,
+    ) -> Result<MasterToHost, ClientError> {
+        let seq = self.next_seq;
+        self.next_seq = self.next_seq.wrapping_add(1).max(1);
+        let mut frame = [0u8; MAX_LINK_FRAME];
+        let len = encode_frame(&Header::new(seq), msg, &mut frame).map_err(ClientError::Encode)?;
+        let frame = frame
+            .get(..len)
+            .ok_or(ClientError::Encode(LinkError::BufferTooSmall {
+                capacity: len,
+            }))?;
+        let mut last_nak = None;
+        for attempt in 0..self.opts.attempts.max(1) {
+            if attempt > 0 {
+                self.stats.retransmits += 1;
+            }
+            self.io.send(frame)?;
+            let deadline = Instant::now() + self.opts.reply_timeout;
+            while let Some(reply) = self.next_message_until(deadline)? {
+                if reply.reply_to() != Some(seq) {
+                    // A late answer to an earlier, already-settled request.
+                    continue;
+                }
+                match reply {
+                    MasterToHost::Nak {
+                        reason: NakReason::Version,
+                        ..
+                    } => {
+                        return Err(ClientError::Nak {
+                            request: name,
+                            reason: NakReason::Version,
+                        });
+                    }
+                    MasterToHost::Nak { reason, .. } => {
+                        last_nak = Some(reason);
+                        break; // retransmit now
+                    }
+                    reply => return Ok(reply),
+                }
+            }
+        }
+        match last_nak {
+            Some(reason) => Err(ClientError::Nak {
+                request: name,
+                reason,
+            }),
+            None => Err(ClientError::Timeout {
+                request: name,
+                attempts: self.opts.attempts.max(1),
+            }),
+        }
+    }
+
+    /// Reads until one reply (a message with `reply_to`) arrives or
+    /// `deadline` passes; unsolicited messages are queued on the way.
+    fn next_message_until(
+        &mut self,
+        deadline: Instant,
+    ) -> Result<Option<MasterToHost>, ClientError> {
+        loop {
+            if let Some(msg) = self.read_one(deadline)? {
+                if msg.reply_to().is_some() {
+                    return Ok(Some(msg));
+                }
+                self.absorb(msg);
+            } else {
+                return Ok(None);
+            }
+        }
+    }
+
+    fn absorb(&mut self, msg: MasterToHost) {
+        match msg {
+            MasterToHost::Telemetry(sample) => {
+                self.stats.samples += 1;
+                self.latest_sample = Some(sample);
+            }
+            other => {
+                if self.events.len() >= MAX_QUEUED_EVENTS {
+                    self.events.pop_front();
+                }
+                self.events.push_back(other);
+            }
+        }
+    }
+
+    /// Reads bytes until one frame decodes or `deadline` passes.
+    fn read_one(&mut self, deadline: Instant) -> Result<Option<MasterToHost>, ClientError> {
+        let mut byte = [0u8; 1];
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            // One byte at a time keeps the accumulator simple; the link is
+            // a few hundred kB/s at most.
+            let n = self.io.recv(&mut byte, deadline - now)?;
+            if n == 0 {
+                continue;
+            }
+            match self.acc.push(byte[0]) {
+                FeedEvent::Pending => {}
+                FeedEvent::Overflow => self.stats.bad_frames += 1,
+                FeedEvent::Frame(frame) => match decode_frame::<MasterToHost>(frame) {
+                    Ok((_header, msg)) => {
+                        self.stats.frames += 1;
+                        return Ok(Some(msg));
+                    }
+                    Err(_) => self.stats.bad_frames += 1,
+                },
+            }
+        }
+    }
+
+    /// Reads everything that arrives within `wait` (telemetry, events).
+    pub fn pump(&mut self, wait: Duration) -> Result<(), ClientError> {
+        let deadline = Instant::now() + wait;
+        while let Some(msg) = self.read_one(deadline)? {
+            if msg.reply_to().is_none() {
+                self.absorb(msg);
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends a heartbeat if the last one is older than the heartbeat period.
+    pub fn keep_alive(&mut self) -> Result<(), ClientError> {
+        if self.last_heartbeat.elapsed() >= self.opts.heartbeat_period {
+            self.request_ack("Heartbeat", &HostToMaster::Heartbeat)?;
+            self.last_heartbeat = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// Every joint's status and latched sample.
+    pub fn status(&mut self) -> Result<Vec<JointReport>, ClientError> {
+        match self.request("GetStatus", &HostToMaster::GetStatus)? {
+            MasterToHost::Status { joints, .. } => Ok(joints.into_iter().collect()),
+            other => Err(ClientError::UnexpectedReply {
+                request: "GetStatus",
+                reply: format!("{other:?}"),
+            }),
+        }
+    }
+
+    /// Sets the mode of one or every joint.
+    pub fn set_mode(&mut self, joint: JointSel, mode: JointMode) -> Result<(), ClientError> {
+        self.request_ack("SetMode", &HostToMaster::SetMode { joint, mode })
+    }
+
+    /// Emergency stop: every joint stops at once and locks its brake.
+    pub fn estop(&mut self) -> Result<(), ClientError> {
+        self.request_ack("Estop", &HostToMaster::Estop)
+    }
+
+    /// Starts a synchronised move; returns once every joint has accepted it
+    /// and START went out. Use [`wait_move_done`](Self::wait_move_done).
+    pub fn start_move(
+        &mut self,
+        move_id: u8,
+        duration_ms: u16,
+        targets_counts: &[u16],
+    ) -> Result<(), ClientError> {
+        let targets =
+            heapless::Vec::from_slice(targets_counts).map_err(|_| ClientError::Refused {
+                request: "Move",
+                code: ErrorCode::BadTargetCount,
+                joint: None,
+                detail: i32::from(self.info.joint_count),
+            })?;
+        self.request_ack(
+            "Move",
+            &HostToMaster::Move {
+                move_id,
+                duration_ms,
+                targets_counts: targets,
+            },
+        )
+    }
+
+    /// Waits for `MoveDone { move_id }`, heartbeating; a joint fault or a
+    /// watchdog trip ends the wait with an error.
+    pub fn wait_move_done(&mut self, move_id: u8, timeout: Duration) -> Result<(), ClientError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            for event in self.take_events() {
+                match event {
+                    MasterToHost::MoveDone { move_id: done } if done == move_id => return Ok(()),
+                    MasterToHost::Fault { joint, code, .. } => {
+                        return Err(ClientError::Fault { joint, code })
+                    }
+                    MasterToHost::WatchdogTripped { master_time_us } => {
+                        return Err(ClientError::WatchdogTripped { master_time_us })
+                    }
+                    _ => {}
+                }
+            }
+            if Instant::now() >= deadline {
+                return Err(ClientError::Timeout {
+                    request: "MoveDone",
+                    attempts: 1,
+                });
+            }
+            self.keep_alive()?;
+            self.pump(Duration::from_millis(10))?;
+        }
+    }
+}
+
+/// Finds the chain master among the serial ports by its USB id.
+pub fn find_master() -> Option<std::path::PathBuf> {
+    use navi_protocol::usb::{MASTER_PRODUCT, MASTER_USB_PID, MASTER_USB_VID};
+    let ports = serialport::available_ports().ok()?;
+    ports.into_iter().find_map(|p| match &p.port_type {
+        serialport::SerialPortType::UsbPort(usb)
+            if (usb.vid == MASTER_USB_VID && usb.pid == MASTER_USB_PID)
+                || usb.product.as_deref() == Some(MASTER_PRODUCT) =>
+        {
+            Some(std::path::PathBuf::from(&p.port_name))
+        }
+        _ => None,
+    })
+}
+
+/// Encoder counts per joint revolution (16-bit absolute encoder).
+pub const COUNTS_PER_REV: f64 = navi_protocol::ENCODER_COUNTS_PER_REV as f64;
+
+/// Joint angle (rad, about the joint zero) -> wire counts: the angle as a
+/// signed 16-bit count, two's complement, so +-pi maps onto the whole range.
+pub fn rad_to_counts(q_rad: f64) -> u16 {
+    let counts = (q_rad / std::f64::consts::TAU * COUNTS_PER_REV).round();
+    (counts.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16) as u16
+}
+
+/// Wire counts -> joint angle, rad (inverse of [`rad_to_counts`]).
+pub fn counts_to_rad(counts: u16) -> f64 {
+    f64::from(counts as i16) * std::f64::consts::TAU / COUNTS_PER_REV
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn counts_round_trip_and_sign() {
+        assert_eq!(rad_to_counts(0.0), 0);
+        assert_eq!(rad_to_counts(std::f64::consts::FRAC_PI_2), 16384);
+        assert_eq!(
+            rad_to_counts(-std::f64::consts::FRAC_PI_2),
+            (-16384i16) as u16
+        );
+        for c in [-32768i16, -1, 0, 1, 12345, 32767] {
+            assert_eq!(rad_to_counts(counts_to_rad(c as u16)), c as u16);
+        }
+        // One count is the encoder resolution, about 0.0055 deg.
+        assert!((counts_to_rad(1).to_degrees() - 0.0055).abs() < 1e-4);
+    }
+
+    /// A scripted master: answers each request by a closure, can drop
+    /// the first N frames and inject garbage.
+    struct Scripted {
+        rx: VecDeque<u8>,
+        acc: FrameAccumulator<MAX_LINK_FRAME>,
+        drop_first: usize,
+        executed: Arc<Mutex<Vec<(u16, HostToMaster)>>>,
+        answer: fn(u16, &HostToMaster) -> Vec<MasterToHost>,
+    }
+
+    impl Transport for Scripted {
+        fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
+            for &b in bytes {
+                if let FeedEvent::Frame(f) = self.acc.push(b) {
+                    let Ok((h, msg)) = decode_frame::<HostToMaster>(f) else {
+                        continue;
+                    };
+                    if self.drop_first > 0 {
+                        self.drop_first -= 1;
+                        continue;
+                    }
+                    let mut log = self.executed.lock().expect("lock");
+                    // Reply cache: a repeated seq is answered, not re-executed.
+                    let repeated = log.last().is_some_and(|(s, _)| *s == h.seq);
+                    if !repeated {
+                        log.push((h.seq, msg.clone()));
+                    }
+                    drop(log);
+                    // Garbage first: the client must resync.
+                    self.rx.extend([0x13, 0x37, 0x00]);
+                    for reply in (self.answer)(h.seq, &msg) {
+                        let mut out = [0u8; MAX_LINK_FRAME];
+                        let n = encode_frame(&Header::new(0), &reply, &mut out).expect("encode");
+                        self.rx.extend(&out[..n]);
+                    }
+                }
+            }
+            Ok(())
+        }
+        fn recv(&mut self, buf: &mut [u8], _timeout: Duration) -> io::Result<usize> {
+            let mut n = 0;
+            while n < buf.len() {
+                match self.rx.pop_front() {
+                    Some(b) => {
+                        buf[n] = b;
+                        n += 1;
+                    }
+                    None => break,
+                }
+            }
+            Ok(n)
+        }
+    }
+
+    fn answer(seq: u16, msg: &HostToMaster) -> Vec<MasterToHost> {
+        match msg {
+            HostToMaster::Hello { .. } => vec![MasterToHost::HelloReply {
+                reply_to: seq,
+                protocol_version: PROTOCOL_VERSION,
+                firmware_build_id: 7,
+                joint_count: 6,
+                bus_clock_hz: 400_000,
+            }],
+            HostToMaster::Move { .. } => vec![
+                MasterToHost::Telemetry(ArmSample::default()),
+                MasterToHost::Ack { reply_to: seq },
+                MasterToHost::MoveDone { move_id: 9 },
+            ],
+            HostToMaster::SetMode { .. } => vec![MasterToHost::Error {
+                reply_to: seq,
+                code: ErrorCode::JointMissing,
+                joint: Some(2),
+                detail: 0,
+            }],
+            _ => vec![MasterToHost::Ack { reply_to: seq }],
+        }
+    }
+
+    fn scripted(drop_first: usize) -> (Scripted, Arc<Mutex<Vec<(u16, HostToMaster)>>>) {
+        let executed = Arc::new(Mutex::new(Vec::new()));
+        let s = Scripted {
+            rx: VecDeque::new(),
+            acc: FrameAccumulator::new(),
+            drop_first,
+            executed: executed.clone(),
+            answer,
+        };
+        (s, executed)
+    }
+
+    fn fast() -> ClientOptions {
+        ClientOptions {
+            reply_timeout: Duration::from_millis(5),
+            ..ClientOptions::default()
+        }
+    }
+
+    #[test]
+    fn handshake_then_move_waits_for_done_and_keeps_telemetry() {
+        let (io, executed) = scripted(0);
+        let mut arm = ArmClient::connect(io, fast()).expect("connect");
+        assert_eq!(arm.info().joint_count, 6);
+        arm.start_move(9, 1000, &[0; 6]).expect("move");
+        arm.wait_move_done(9, Duration::from_secs(1)).expect("done");
+        assert_eq!(arm.stats().samples, 1);
+        assert!(
+            arm.stats().bad_frames >= 1,
+            "garbage bytes counted: {:?}",
+            arm.stats()
+        );
+        let log = executed.lock().expect("lock");
+        assert_eq!(
+            log.iter()
+                .filter(|(_, m)| matches!(m, HostToMaster::Move { .. }))
+                .count(),
+            1
+        );
+    }
+
+    #[test]
+    fn lost_request_is_retransmitted_with_the_same_seq() {
+        let (io, executed) = scripted(1); // the first Hello vanishes
+        let arm = ArmClient::connect(io, fast()).expect("connect after retransmission");
+        assert_eq!(arm.stats().retransmits, 1);
+        let log = executed.lock().expect("lock");
+        assert_eq!(log.len(), 1, "executed once: {log:?}");
+    }
+
+    #[test]
+    fn refusal_names_the_joint() {
+        let (io, _) = scripted(0);
+        let mut arm = ArmClient::connect(io, fast()).expect("connect");
+        let err = arm
+            .set_mode(JointSel::All, JointMode::Active)
+            .expect_err("refused");
+        assert!(
+            matches!(
+                err,
+                ClientError::Refused {
+                    joint: Some(2),
+                    code: ErrorCode::JointMissing,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(err.to_string().contains("joint 3"), "{err}");
+    }
+
+    #[test]
+    fn silent_master_times_out_after_every_attempt() {
+        let (io, executed) = scripted(usize::MAX);
+        let err = ArmClient::connect(io, fast()).err().expect("no master");
+        assert!(
+            matches!(
+                err,
+                ClientError::Timeout {
+                    request: "Hello",
+                    attempts: 4
+                }
+            ),
+            "{err}"
+        );
+        assert!(executed.lock().expect("lock").is_empty());
+    }
+}

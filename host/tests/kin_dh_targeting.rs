@@ -1,0 +1,242 @@
+//! Generic DH chain against the UR5 closed form (second thesis, Appendix C),
+//! and needle targeting (eqs. 69-79).
+
+use nalgebra::Vector3;
+use navi::kinematics::dataset::{random_params, SplitMix64};
+use navi::kinematics::dh::UR5;
+use navi::kinematics::ik::IkOptions;
+use navi::kinematics::targeting::{phi_theta, plan, TargetError, MIN_PATH_LENGTH_MM};
+use navi::kinematics::types::rotation_log;
+use navi::kinematics::{JointLimits, JointVector, NaviModel};
+use proptest::prelude::*;
+
+/// Appendix C.2 with its typos corrected (verified term by term against the
+/// DH product; see the comments).
+fn ur5_closed_form(q: &[f64; 6]) -> ([[f64; 3]; 3], [f64; 3]) {
+    let (d1, a2, a3, d4, d5, d6) = (89.16, -425.0, -392.25, 109.15, 94.65, 82.30);
+    let (s1, c1) = q[0].sin_cos();
+    let (s2, c2) = q[1].sin_cos();
+    let (s5, c5) = q[4].sin_cos();
+    let (s6, c6) = q[5].sin_cos();
+    let (s23, c23) = (q[1] + q[2]).sin_cos();
+    let (s234, c234) = (q[1] + q[2] + q[3]).sin_cos();
+    let r = [
+        [
+            c6 * (s1 * s5 + c1 * c5 * c234) - c1 * s6 * s234,
+            -s6 * (s1 * s5 + c1 * c5 * c234) - c1 * c6 * s234,
+            c5 * s1 - c1 * c234 * s5,
+        ],
+        [
+            -c6 * (c1 * s5 - c5 * c234 * s1) - s1 * s6 * s234,
+            s6 * (c1 * s5 - c5 * c234 * s1) - c6 * s1 * s234,
+            -c1 * c5 - c234 * s1 * s5,
+        ],
+        [
+            c234 * s6 + c5 * c6 * s234,
+            c6 * c234 - c5 * s6 * s234,
+            -s5 * s234,
+        ],
+    ];
+    let p = [
+        d4 * s1 + d6 * (c5 * s1 - c1 * c234 * s5) + a2 * c1 * c2 + c1 * d5 * s234 + a3 * c1 * c23,
+        a2 * c2 * s1 - d6 * (c1 * c5 + c234 * s1 * s5) - c1 * d4 + d5 * s1 * s234 + a3 * s1 * c23,
+        // Printed: d5 (c4 c23 - s4 s23) = d5 c234, d6 s5 (c4 s23 + c23 s4) = d6 s5 s234.
+        d1 + a2 * s2 + a3 * s23 - d5 * c234 - d6 * s5 * s234,
+    ];
+    (r, p)
+}
+
+proptest! {
+    #[test]
+    fn dh_chain_matches_the_ur5_closed_form(q in proptest::array::uniform6(-3.1f64..3.1)) {
+        let t = UR5.flange_in_base(&JointVector(q));
+        let (r, p) = ur5_closed_form(&q);
+        for i in 0..3 {
+            prop_assert!((t.translation_mm[i] - p[i]).abs() < 1e-9, "p{i}: {} vs {}", t.translation_mm[i], p[i]);
+            for j in 0..3 {
+                prop_assert!((t.rotation[(i, j)] - r[i][j]).abs() < 1e-12, "r{}{}", i + 1, j + 1);
+            }
+        }
+    }
+
+    #[test]
+    fn dh_jacobian_matches_finite_differences(q in proptest::array::uniform6(-3.1f64..3.1)) {
+        let (t, jac) = UR5.jacobian(&JointVector(q));
+        for j in 0..6 {
+            let h = 1e-6;
+            let (mut a, mut b) = (q, q);
+            a[j] += h;
+            b[j] -= h;
+            let ta = UR5.flange_in_base(&JointVector(a));
+            let tb = UR5.flange_in_base(&JointVector(b));
+            let dv = (ta.translation_mm - tb.translation_mm) / (2.0 * h);
+            let dw = (rotation_log(&(ta.rotation * t.rotation.transpose()))
+                - rotation_log(&(tb.rotation * t.rotation.transpose()))) / (2.0 * h);
+            for r in 0..3 {
+                prop_assert!((jac[(r, j)] - dv[r]).abs() < 1e-4);
+                prop_assert!((jac[(r + 3, j)] - dw[r]).abs() < 1e-7);
+            }
+        }
+    }
+}
+
+#[test]
+fn ur5_appendix_c_jacobian_terms_that_are_printed_correctly() {
+    // j42 = s1, j52 = -c1, j66 = -s5 s234 (angular part) hold as printed.
+    let q = [0.3, -0.7, 0.4, 1.1, -0.5, 0.9];
+    let (_, jac) = UR5.jacobian(&JointVector(q));
+    let (s1, c1) = q[0].sin_cos();
+    let s5 = q[4].sin();
+    let s234 = (q[1] + q[2] + q[3]).sin();
+    assert!((jac[(3, 1)] - s1).abs() < 1e-12);
+    assert!((jac[(4, 1)] + c1).abs() < 1e-12);
+    assert!((jac[(5, 5)] + s5 * s234).abs() < 1e-12);
+}
+
+fn home_tip_and_axis() -> (Vector3<f64>, Vector3<f64>) {
+    let t = NaviModel::nominal()
+        .tool_in_base(&JointVector([0.1, 0.5, -0.9, 0.2, 0.3, 0.1]))
+        .unwrap();
+    (t.translation_mm, t.rotation.column(0).into_owned())
+}
+
+#[test]
+fn target_places_the_tip_at_entry_with_the_axis_along_the_path() {
+    let mut rng = SplitMix64::new(42);
+    let model = NaviModel::new(&random_params(&mut rng, 0.5, 0.2f64.to_radians()));
+    let (tip, axis) = home_tip_and_axis();
+    let entry = tip + Vector3::new(5.0, -20.0, 10.0);
+    let target = entry + (axis + Vector3::new(0.1, 0.2, -0.1)).normalize() * 80.0;
+    let p = plan(
+        &model,
+        &entry,
+        &target,
+        &JointVector::ZERO,
+        &JointLimits::default(),
+        &IkOptions::default(),
+    )
+    .unwrap();
+    assert!((p.depth_mm - 80.0).abs() < 1e-9);
+    assert!(p.entry_error_mm < 1e-3, "{}", p.entry_error_mm);
+    assert!(p.target_error_mm < 1e-3, "{}", p.target_error_mm);
+    assert!(p.axis_error_deg < 1e-4);
+    // The model at q really has the needle there.
+    let reached = model.tool_in_base(&p.q_rad).unwrap();
+    assert!((reached.translation_mm - entry).norm() < 1e-3);
+    assert!(JointLimits::default().violation(&p.q_rad).is_none());
+    // Eq. 74.
+    let init = model.tool_in_base(&JointVector::ZERO).unwrap();
+    assert!((p.translation_mm - (entry - init.translation_mm)).norm() < 1e-9);
+}
+
+#[test]
+fn free_roll_is_chosen_away_from_the_limits() {
+    let model = NaviModel::nominal();
+    let limits = JointLimits::default();
+    let (tip, axis) = home_tip_and_axis();
+    let target = tip + axis * 60.0;
+    let p = plan(
+        &model,
+        &tip,
+        &target,
+        &JointVector::ZERO,
+        &limits,
+        &IkOptions::default(),
+    )
+    .unwrap();
+    let chosen = limits.margin(&p.q_rad);
+    // No roll on a 5-degree grid does clearly better.
+    for i in 0..72 {
+        let roll = i as f64 * 5f64.to_radians();
+        let pose = navi::kinematics::Pose::new(
+            p.needle_in_rcs.rotation * navi::kinematics::types::rot_x(roll),
+            tip,
+        );
+        for q in navi::kinematics::ik::closed_form_nominal(&pose, model.geometry(), &limits) {
+            assert!(
+                limits.margin(&q) <= chosen + 0.01,
+                "roll {roll}: {} > {chosen}",
+                limits.margin(&q)
+            );
+        }
+    }
+}
+
+#[test]
+fn phi_theta_reproduce_the_direction() {
+    for d in [
+        Vector3::new(1.0, 0.0, 0.0),
+        Vector3::new(0.3, -0.5, 0.2),
+        Vector3::new(-0.2, 0.1, -0.9),
+        Vector3::new(0.0, 0.0, 1.0),
+    ] {
+        let d = d.normalize();
+        let (phi, theta) = phi_theta(&d);
+        let r = navi::kinematics::types::rot_x(phi) * navi::kinematics::types::rot_y(theta);
+        assert!((r.column(0) - d).norm() < 1e-12, "{d:?}");
+    }
+}
+
+#[test]
+fn short_far_and_bad_paths_are_refused() {
+    let model = NaviModel::nominal();
+    let limits = JointLimits::default();
+    let opts = IkOptions::default();
+    let (tip, axis) = home_tip_and_axis();
+    match plan(
+        &model,
+        &tip,
+        &(tip + axis * 3.0),
+        &JointVector::ZERO,
+        &limits,
+        &opts,
+    ) {
+        Err(TargetError::PathTooShort { length_mm, min_mm }) => {
+            assert!((length_mm - 3.0).abs() < 1e-9);
+            assert_eq!(min_mm, MIN_PATH_LENGTH_MM);
+        }
+        other => panic!("{other:?}"),
+    }
+    let far = Vector3::new(4000.0, 0.0, 0.0);
+    assert!(matches!(
+        plan(
+            &model,
+            &far,
+            &(far + Vector3::new(50.0, 0.0, 0.0)),
+            &JointVector::ZERO,
+            &limits,
+            &opts
+        ),
+        Err(TargetError::Unreachable { .. })
+    ));
+    let nan = Vector3::new(f64::NAN, 0.0, 0.0);
+    assert_eq!(
+        plan(&model, &nan, &tip, &JointVector::ZERO, &limits, &opts),
+        Err(TargetError::NonFinite)
+    );
+}
+
+#[test]
+fn target_beyond_joint_limits_is_refused() {
+    let model = NaviModel::nominal();
+    let (tip, axis) = home_tip_and_axis();
+    let mut limits = JointLimits::default();
+    // The entry needs q1 around 0.1 rad; forbid it.
+    limits.lower_rad[0] = 0.5;
+    let r = plan(
+        &model,
+        &tip,
+        &(tip + axis * 50.0),
+        &JointVector::ZERO,
+        &limits,
+        &IkOptions::default(),
+    );
+    assert!(
+        matches!(
+            r,
+            Err(TargetError::OutsideJointLimits { joint: 1, .. })
+                | Err(TargetError::Unreachable { .. })
+        ),
+        "{r:?}"
+    );
+}
