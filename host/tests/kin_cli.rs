@@ -1,5 +1,8 @@
 //! The kinematics subcommands through the built `navi` binary.
 
+// The spec prints its reference values to 4 decimals (0.7071 is 1/sqrt 2 rounded).
+#![allow(clippy::approx_constant)]
+
 use navi::kinematics::dataset::{generate, to_csv, DatasetSpec};
 use navi::kinematics::{JointLimits, JointVector, NaviModel};
 use serde_json::Value;
@@ -58,11 +61,24 @@ fn fk_uses_the_params_file() {
     let mut dk = vec![0.0; 36];
     dk[1] = 2.5; // dk2: base height +2.5 mm
     std::fs::write(&path, serde_json::json!({ "dk": dk }).to_string()).unwrap();
-    let v = json_of(&navi(&["fk", "--q-rad", "0,0,0,0,0,0", "--json", "--params", path.to_str().unwrap()]));
+    let v = json_of(&navi(&[
+        "fk",
+        "--q-rad",
+        "0,0,0,0,0,0",
+        "--json",
+        "--params",
+        path.to_str().unwrap(),
+    ]));
     assert!((f(&v["position_mm"][2]) - (70.5025 + 2.5)).abs() < 1e-3);
     // A malformed file is refused with a reason.
     std::fs::write(&path, r#"{"dk": [1, 2]}"#).unwrap();
-    let out = navi(&["fk", "--q-rad", "0,0,0,0,0,0", "--params", path.to_str().unwrap()]);
+    let out = navi(&[
+        "fk",
+        "--q-rad",
+        "0,0,0,0,0,0",
+        "--params",
+        path.to_str().unwrap(),
+    ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected 36"));
 }
@@ -71,9 +87,21 @@ fn fk_uses_the_params_file() {
 fn ik_json_lists_solutions_that_reach_the_pose() {
     let q = JointVector([0.3, 0.8, -1.1, 0.4, 1.3, -0.6]);
     let t = NaviModel::nominal().tool_in_base(&q).unwrap();
-    let pos = format!("{},{},{}", t.translation_mm.x, t.translation_mm.y, t.translation_mm.z);
-    let r: Vec<String> = (0..9).map(|i| format!("{}", t.rotation[(i / 3, i % 3)])).collect();
-    let v = json_of(&navi(&["ik", "--position-mm", &pos, "--rotation", &r.join(","), "--json"]));
+    let pos = format!(
+        "{},{},{}",
+        t.translation_mm.x, t.translation_mm.y, t.translation_mm.z
+    );
+    let r: Vec<String> = (0..9)
+        .map(|i| format!("{}", t.rotation[(i / 3, i % 3)]))
+        .collect();
+    let v = json_of(&navi(&[
+        "ik",
+        "--position-mm",
+        &pos,
+        "--rotation",
+        &r.join(","),
+        "--json",
+    ]));
     let sols = v["solutions"].as_array().unwrap();
     assert_eq!(sols.len(), 4);
     let mut found = false;
@@ -88,10 +116,22 @@ fn ik_json_lists_solutions_that_reach_the_pose() {
 
 #[test]
 fn ik_refuses_unreachable_poses_and_non_rotations() {
-    let out = navi(&["ik", "--position-mm", "5000,0,0", "--rotation", "1,0,0,0,1,0,0,0,1"]);
+    let out = navi(&[
+        "ik",
+        "--position-mm",
+        "5000,0,0",
+        "--rotation",
+        "1,0,0,0,1,0,0,0,1",
+    ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unreachable"));
-    let out = navi(&["ik", "--position-mm", "1500,0,0", "--rotation", "1,0,0,0,2,0,0,0,1"]);
+    let out = navi(&[
+        "ik",
+        "--position-mm",
+        "1500,0,0",
+        "--rotation",
+        "1,0,0,0,2,0,0,0,1",
+    ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a rotation"));
 }
@@ -99,9 +139,20 @@ fn ik_refuses_unreachable_poses_and_non_rotations() {
 #[test]
 fn target_json_and_refusals() {
     let v = json_of(&navi(&[
-        "target", "--entry-mm", "1700,-50,150", "--target-mm", "1760,-40,200", "--json",
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1760,-40,200",
+        "--json",
     ]));
-    for key in ["depth_mm", "entry_error_mm", "axis_error_deg", "phi_rad", "theta_rad"] {
+    for key in [
+        "depth_mm",
+        "entry_error_mm",
+        "axis_error_deg",
+        "phi_rad",
+        "theta_rad",
+    ] {
         assert!(v[key].is_number(), "{key} missing in {v}");
     }
     assert_eq!(v["q_rad"].as_array().unwrap().len(), 6);
@@ -112,29 +163,57 @@ fn target_json_and_refusals() {
     let q: Vec<f64> = v["q_rad"].as_array().unwrap().iter().map(f).collect();
     let mut qa = [0.0; 6];
     qa.copy_from_slice(&q);
-    let tip = NaviModel::nominal().tool_in_base(&JointVector(qa)).unwrap().translation_mm;
+    let tip = NaviModel::nominal()
+        .tool_in_base(&JointVector(qa))
+        .unwrap()
+        .translation_mm;
     assert!((tip - nalgebra::Vector3::new(1700.0, -50.0, 150.0)).norm() < 1e-3);
 
-    let short = navi(&["target", "--entry-mm", "1700,-50,150", "--target-mm", "1701,-50,150", "--json"]);
+    let short = navi(&[
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1701,-50,150",
+        "--json",
+    ]);
     assert!(!short.status.success());
     assert!(short.stdout.is_empty());
     assert!(String::from_utf8_lossy(&short.stderr).contains("shorter"));
     let far = navi(&["target", "--entry-mm=-4000,0,0", "--target-mm=-4100,0,0"]);
     assert!(!far.status.success());
     assert!(String::from_utf8_lossy(&far.stderr).contains("out of reach"));
-    let exec = navi(&["target", "--entry-mm", "1700,-50,150", "--target-mm", "1760,-40,200", "--execute"]);
+    let exec = navi(&[
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1760,-40,200",
+        "--execute",
+    ]);
     assert!(!exec.status.success());
     assert!(String::from_utf8_lossy(&exec.stderr).contains("not available yet"));
 }
 
 #[test]
 fn calibrate_csv_writes_params_and_reports() {
-    let d = generate(&DatasetSpec { seed: 5, ..Default::default() }, &JointLimits::default());
+    let d = generate(
+        &DatasetSpec {
+            seed: 5,
+            ..Default::default()
+        },
+        &JointLimits::default(),
+    );
     let csv = tmp("poses.csv");
     let out = tmp("calibrated.json");
     std::fs::write(&csv, to_csv(&d.measurements)).unwrap();
     let v = json_of(&navi(&[
-        "calibrate", "--poses", csv.to_str().unwrap(), "--params-out", out.to_str().unwrap(), "--json",
+        "calibrate",
+        "--poses",
+        csv.to_str().unwrap(),
+        "--params-out",
+        out.to_str().unwrap(),
+        "--json",
     ]));
     let identified = v["identified"].as_array().unwrap().len();
     let fixed = v["fixed"].as_array().unwrap().len();
@@ -149,21 +228,53 @@ fn calibrate_csv_writes_params_and_reports() {
     // The written parameters predict held-out poses (through fk --params).
     let m = &d.held_out[0];
     let q: Vec<String> = m.q_rad.0.iter().map(|x| format!("{x}")).collect();
-    let fk = json_of(&navi(&["fk", "--q-rad", &q.join(","), "--params", out.to_str().unwrap(), "--json"]));
+    let fk = json_of(&navi(&[
+        "fk",
+        "--q-rad",
+        &q.join(","),
+        "--params",
+        out.to_str().unwrap(),
+        "--json",
+    ]));
     let p = fk["position_mm"].as_array().unwrap();
     let truth = d.held_out_true_mm[0];
-    let err = ((f(&p[0]) - truth.x).powi(2) + (f(&p[1]) - truth.y).powi(2) + (f(&p[2]) - truth.z).powi(2)).sqrt();
+    let err = ((f(&p[0]) - truth.x).powi(2)
+        + (f(&p[1]) - truth.y).powi(2)
+        + (f(&p[2]) - truth.z).powi(2))
+    .sqrt();
     assert!(err < 0.3, "held-out error {err} mm");
 
     // Position-only CSV (9 columns) works too; a bad header is refused.
-    let d2 = generate(&DatasetSpec { seed: 6, with_rotation: false, ..Default::default() }, &JointLimits::default());
+    let d2 = generate(
+        &DatasetSpec {
+            seed: 6,
+            with_rotation: false,
+            ..Default::default()
+        },
+        &JointLimits::default(),
+    );
     std::fs::write(&csv, to_csv(&d2.measurements)).unwrap();
     let v = json_of(&navi(&[
-        "calibrate", "--poses", csv.to_str().unwrap(), "--params-out", out.to_str().unwrap(), "--json",
+        "calibrate",
+        "--poses",
+        csv.to_str().unwrap(),
+        "--params-out",
+        out.to_str().unwrap(),
+        "--json",
     ]));
-    assert!(v["fixed"].as_array().unwrap().iter().any(|x| x.as_u64() == Some(36)));
+    assert!(v["fixed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|x| x.as_u64() == Some(36)));
     std::fs::write(&csv, "a,b,c\n1,2,3\n").unwrap();
-    let bad = navi(&["calibrate", "--poses", csv.to_str().unwrap(), "--params-out", out.to_str().unwrap()]);
+    let bad = navi(&[
+        "calibrate",
+        "--poses",
+        csv.to_str().unwrap(),
+        "--params-out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("header"));
 }

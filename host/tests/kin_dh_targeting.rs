@@ -53,8 +53,8 @@ proptest! {
         let (r, p) = ur5_closed_form(&q);
         for i in 0..3 {
             prop_assert!((t.translation_mm[i] - p[i]).abs() < 1e-9, "p{i}: {} vs {}", t.translation_mm[i], p[i]);
-            for j in 0..3 {
-                prop_assert!((t.rotation[(i, j)] - r[i][j]).abs() < 1e-12, "r{}{}", i + 1, j + 1);
+            for (j, rij) in r[i].iter().enumerate() {
+                prop_assert!((t.rotation[(i, j)] - rij).abs() < 1e-12, "r{}{}", i + 1, j + 1);
             }
         }
     }

@@ -101,14 +101,12 @@ fn pose_beyond_joint_limits_is_refused_with_the_joint() {
 fn calibrated_ik_converges_below_one_micrometre_on_999_permille() {
     let limits = JointLimits::default();
     let opts = IkOptions::default();
-    let mut rng = SplitMix64::new(0x5eed_1c);
-    let trials = 3000;
+    let mut rng = SplitMix64::new(0x005e_ed1c);
+    let trials = 10_000;
     let mut failures = 0;
     let mut checked = 0;
-    for i in 0..trials {
-        if i % 100 == 0 {
-            // A new calibrated robot every 100 poses.
-        }
+    for _ in 0..trials {
+        // A new calibrated robot for every pose.
         let params = random_params(&mut rng, 0.5, 0.2f64.to_radians());
         let model = NaviModel::new(&params);
         let q = random_q(&mut rng, &limits);
@@ -142,7 +140,8 @@ fn calibrated_ik_converges_below_one_micrometre_on_999_permille() {
         }
     }
     let rate = 1.0 - failures as f64 / checked as f64;
-    assert!(checked > 2900);
+    eprintln!("converged on {checked} - {failures} of {checked} reachable random poses");
+    assert!(checked > 9900);
     assert!(
         rate >= 0.999,
         "converged on {:.4} of {checked} poses ({failures} failures)",
@@ -180,4 +179,28 @@ fn nominal_params_and_default_are_the_same_model() {
         NaviModel::new(&ErrorParams::default()),
         NaviModel::nominal()
     );
+}
+
+#[test]
+fn singular_configurations_still_converge_on_calibrated_models() {
+    let limits = JointLimits::default();
+    let opts = IkOptions::default();
+    let half_pi = std::f64::consts::FRAC_PI_2;
+    let configurations = [
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],        // straight elbow
+        [0.2, 0.5, -0.7, 0.3, half_pi, 0.4],   // wrist singular (b = 0)
+        [-0.3, 0.5, 0.0, 1.0, -half_pi, -0.4], // straight elbow and wrist singular
+        [0.9, -1.0, 0.01, 0.0, 1.2, 3.0],      // crank near its limit
+    ];
+    let mut rng = SplitMix64::new(17);
+    for q in configurations {
+        for _ in 0..20 {
+            let model = NaviModel::new(&random_params(&mut rng, 0.5, 0.2f64.to_radians()));
+            let q = JointVector(q);
+            let tool_in_base = model.tool_in_base(&q).unwrap();
+            let s = ik::solve(&model, &tool_in_base, &limits, &opts)
+                .unwrap_or_else(|e| panic!("q {q:?}: {e}"));
+            assert!(s.iter().all(|s| s.position_error_mm < 1e-3));
+        }
+    }
 }

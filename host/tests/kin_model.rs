@@ -1,6 +1,9 @@
 //! Forward kinematics, four-bar and Jacobians of the Navi-Robot model against
 //! the spec's reference values and finite-difference oracles.
 
+// The spec prints its reference values to 4 decimals (0.7071 is 1/sqrt 2 rounded).
+#![allow(clippy::approx_constant)]
+
 use nalgebra::Vector3;
 use navi::kinematics::types::rotation_log;
 use navi::kinematics::{
@@ -210,5 +213,37 @@ fn tool_roll_params_do_not_move_the_tip() {
             assert!(jac[(r, k)].abs() < 1e-12);
         }
         assert!((jac.fixed_view::<3, 1>(3, k).norm() - 1.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn rotation_log_is_exact_for_tiny_and_half_turn_angles() {
+    use navi::kinematics::types::{rot_x, rot_y, rot_z};
+    for angle in [
+        1e-10,
+        1e-6,
+        0.3,
+        2.0,
+        std::f64::consts::PI - 1e-9,
+        std::f64::consts::PI,
+    ] {
+        for (r, axis) in [
+            (rot_x(angle), Vector3::x()),
+            (rot_y(angle), Vector3::y()),
+            (rot_z(angle) * rot_x(0.0), Vector3::z()),
+        ] {
+            let v = rotation_log(&r);
+            let back = v.norm();
+            assert!(
+                (back - angle).abs() < 1e-9 * angle.max(1.0),
+                "angle {angle}: {back}"
+            );
+            if angle < std::f64::consts::PI - 1e-6 {
+                assert!((v - axis * angle).norm() < 1e-9 * angle.max(1e-3));
+            } else {
+                // At a half turn +axis and -axis are the same rotation.
+                assert!((v.normalize().dot(&axis).abs() - 1.0).abs() < 1e-6);
+            }
+        }
     }
 }

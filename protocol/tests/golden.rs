@@ -218,3 +218,66 @@ fn version_error_message_is_clear() {
         "{text}"
     );
 }
+
+/// Every byte string quoted in `docs/PROTOCOL.md` (3 or more hex bytes in
+/// backticks) is a golden vector or part of one, so the spec cannot drift.
+#[test]
+fn doc_examples_are_golden_bytes() {
+    let doc = include_str!("../docs/PROTOCOL.md");
+    let to_hex = |b: &[u8]| {
+        b.iter()
+            .map(|x| format!("{x:02X}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let mut known: Vec<String> = Vec::new();
+    known.extend(GENERAL_CALLS.iter().map(|v| to_hex(v.bytes)));
+    known.extend(JOINT_COMMANDS.iter().map(|v| to_hex(v.bytes)));
+    known.extend(LATCHED_REPLIES.iter().map(|v| to_hex(v.bytes)));
+    known.extend(STATUS_REPLIES.iter().map(|v| to_hex(v.bytes)));
+    known.extend(IDENTIFY_REPLIES.iter().map(|v| to_hex(v.bytes)));
+    known.extend(COMMAND_REPLIES.iter().map(|v| to_hex(v.bytes)));
+    known.extend(HOST_TO_MASTER.iter().map(|v| to_hex(v.bytes)));
+    known.extend(MASTER_TO_HOST.iter().map(|v| to_hex(v.bytes)));
+    let mut checked = 0;
+    for quoted in doc.split('`').skip(1).step_by(2) {
+        let words: Vec<&str> = quoted.split(' ').collect();
+        let is_hex = words.len() >= 3
+            && words.iter().all(|w| {
+                w.len() == 2
+                    && w.chars()
+                        .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_lowercase())
+            });
+        if is_hex {
+            assert!(
+                known.iter().any(|k| k.contains(quoted)),
+                "doc quotes `{quoted}`, which no golden vector contains"
+            );
+            checked += 1;
+        }
+    }
+    assert!(
+        checked >= 15,
+        "only {checked} byte strings found in the doc"
+    );
+}
+
+/// The timing table in `docs/PROTOCOL.md` shows what the model computes.
+#[test]
+fn doc_timing_table_matches_the_model() {
+    use navi_protocol::timing::{full_state_cycle_ns, wire_min_cycle_ns, BusTiming};
+    let doc = include_str!("../docs/PROTOCOL.md");
+    let us = |ns: u64| {
+        let s = format!("{:.2}", ns as f64 / 1000.0);
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    };
+    for t in [BusTiming::STANDARD, BusTiming::FAST, BusTiming::FAST_PLUS] {
+        let cycle = us(full_state_cycle_ns(6, &t));
+        let min = us(wire_min_cycle_ns(6, &t));
+        let row = doc
+            .lines()
+            .find(|l| l.contains(&format!("{cycle} µs")) && l.contains(&format!("{min} µs")))
+            .unwrap_or_else(|| panic!("no timing row with cycle {cycle} µs and minimum {min} µs"));
+        assert!(row.starts_with('|'), "{row}");
+    }
+}

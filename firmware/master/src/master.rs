@@ -646,7 +646,8 @@ impl Master {
                 Step::Command { cmd, .. } => budget::command_us(&cmd, self.cfg.bus_hz),
                 Step::General(_) => budget::general_call_us(self.cfg.bus_hz),
             };
-            if now_us + cost <= self.next_cycle_at_us + self.max_late_us {
+            let latest_end = self.next_cycle_at_us.saturating_add(self.max_late_us);
+            if now_us.saturating_add(cost) <= latest_end {
                 self.run_step(i2c, owner, step, now_us);
                 return now_us;
             }
@@ -725,17 +726,22 @@ impl Master {
     }
 
     fn run_cycle<I: I2c>(&mut self, i2c: &mut I, now_us: u64) {
-        let delay = now_us - self.next_cycle_at_us;
+        let delay = now_us.saturating_sub(self.next_cycle_at_us);
         if delay > 0 {
             self.stats.late_cycles = self.stats.late_cycles.saturating_add(1);
             self.stats.max_latch_delay_us = self.stats.max_latch_delay_us.max(delay);
         }
-        // Keep the grid; skip slots we are already past (a slow caller).
-        self.next_cycle_at_us += self.period_us;
-        while self.next_cycle_at_us <= now_us {
-            self.next_cycle_at_us += self.period_us;
-            self.stats.missed_cycles = self.stats.missed_cycles.saturating_add(1);
-        }
+        // Keep the grid; skip the slots we are already past (a slow caller)
+        // instead of bursting cycles to catch up.
+        let period = self.period_us.max(1);
+        let missed = delay / period;
+        self.stats.missed_cycles = self
+            .stats
+            .missed_cycles
+            .saturating_add(u32::try_from(missed).unwrap_or(u32::MAX));
+        self.next_cycle_at_us = self
+            .next_cycle_at_us
+            .saturating_add(missed.saturating_add(1).saturating_mul(period));
         let seq8 = self.sample_seq as u8;
         let retries = self.cfg.retries;
         // A failed LATCH is not fatal: the reads below then return samples

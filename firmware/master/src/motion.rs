@@ -289,7 +289,7 @@ impl Motion {
             ) => match r {
                 Ok(()) => MotionState::Verifying {
                     plan,
-                    starts: starts + 1,
+                    starts: starts.saturating_add(1),
                     sampled: false,
                     confirmed: 0,
                     next: 0,

@@ -241,3 +241,18 @@ fn master_state_fits_the_ram_budget() {
     eprintln!("size_of::<Master>() = {size} bytes");
     assert!(size <= 6 * 1024, "Master is {size} bytes");
 }
+
+#[test]
+fn a_slow_caller_skips_slots_instead_of_bursting() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let cycles = rig.master.stats().cycles;
+    // The board loop stalls for 10.5 ms.
+    let now = rig.now_us() + 10_500;
+    rig.bus.advance_to_us(now);
+    // A cycle takes 783 us of bus time, so this runs exactly one poll
+    // that cycles: one cycle at once, not ten back to back.
+    rig.run_for(300);
+    assert_eq!(rig.master.stats().cycles - cycles, 1);
+    assert!(rig.master.stats().missed_cycles >= 9);
+}

@@ -394,13 +394,6 @@ impl<J: JointCore, M: MasterCore<EmulatedBus<JointNode<J>>>> ArmEngine<J, M> {
                 node.core.poll(t);
             }
         }
-        if now >= self.next_master_poll_ns && self.bus.now_ns() <= now {
-            self.bus.advance_to(now);
-            let wake = self.master.poll(&mut self.bus, now);
-            // Like a main loop: at the latest after `master_poll_ns`, at the
-            // earliest the next step (bus busy time is waited out above).
-            self.next_master_poll_ns = wake.clamp(now + p.step_ns, now + p.master_poll_ns);
-        }
         // The link is serviced once the master's bus work is over in emulated
         // time: a sample queued by a poll reaches the host no earlier than the
         // end of the cycle's last read (the master's poll itself takes no
@@ -418,6 +411,15 @@ impl<J: JointCore, M: MasterCore<EmulatedBus<JointNode<J>>>> ArmEngine<J, M> {
                 }
             }
             self.pace();
+        }
+        // After the link so a master that keeps the bus 100 % busy still
+        // gets its USB serviced between polls.
+        if now >= self.next_master_poll_ns && self.bus.now_ns() <= now {
+            self.bus.advance_to(now);
+            let wake = self.master.poll(&mut self.bus, now);
+            // Like a main loop: at the latest after `master_poll_ns`, at the
+            // earliest the next step (bus busy time is waited out above).
+            self.next_master_poll_ns = wake.clamp(now + p.step_ns, now + p.master_poll_ns);
         }
         Ok(())
     }

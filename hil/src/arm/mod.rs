@@ -4,13 +4,15 @@
 //! with the real firmware cores (feature `cores`, on by default).
 
 mod engine;
+mod spec;
 #[cfg(feature = "cores")]
 mod real;
 
 pub use engine::{
-    ArmConfig, ArmEngine, ArmError, ArmFaults, ArmOutcome, Clock, JointCore, JointNode, MasterCore, Periods,
-    PtyHandle, RunningArm,
+    ArmConfig, ArmEngine, ArmError, ArmFaults, ArmOutcome, Clock, JointCore, JointNode, MasterCore,
+    Periods, PtyHandle, RunningArm,
 };
+pub use spec::{FaultSpecError, FAULT_SPEC_HELP};
 #[cfg(feature = "cores")]
 pub use real::{
     joint_encoder_frame, Bridge, EmuJointController, EmulatedArm, RealJoint, RealMaster, Sense,

@@ -161,6 +161,12 @@ impl ArmEngine<RealJoint, RealMaster> {
     /// the joint firmware drives), the protocol crate's 400 kHz timing.
     pub fn new(config: ArmConfig) -> Result<Self, ArmError> {
         let mut config = config;
+        // The joint core's step generator assumes its ISR runs at STEP_TICK_HZ.
+        if config.periods.step_ns != u64::from(navi_joint::controller::STEP_TICK_US) * 1000 {
+            return Err(ArmError::Periods(
+                "step_ns must equal the joint firmware's step-tick period (10 us)",
+            ));
+        }
         let n = config.joints;
         let mut params = config.joint_params.clone();
         params.resize(n.max(params.len()), JointParams::DEFAULT);

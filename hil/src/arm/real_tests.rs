@@ -100,7 +100,11 @@ impl Host {
             },
         );
         let reply = self
-            .wait_for(arm, 500, |m| matches!(m, MasterToHost::HelloReply { reply_to, .. } if *reply_to == seq))
+            .wait_for(
+                arm,
+                500,
+                |m| matches!(m, MasterToHost::HelloReply { reply_to, .. } if *reply_to == seq),
+            )
             .expect("HelloReply");
         let MasterToHost::HelloReply { joint_count, .. } = reply else {
             unreachable!()
@@ -110,7 +114,11 @@ impl Host {
 
     fn status(&mut self, arm: &mut EmulatedArm) -> Vec<navi_protocol::link::JointReport> {
         let seq = self.send(arm, &HostToMaster::GetStatus);
-        match self.wait_for(arm, 500, |m| matches!(m, MasterToHost::Status { reply_to, .. } if *reply_to == seq)) {
+        match self.wait_for(
+            arm,
+            500,
+            |m| matches!(m, MasterToHost::Status { reply_to, .. } if *reply_to == seq),
+        ) {
             Some(MasterToHost::Status { joints, .. }) => joints.into_iter().collect(),
             other => panic!("no status: {other:?}"),
         }
@@ -188,7 +196,9 @@ fn active_mode_then_a_synchronised_move_arrives_on_target() {
             targets_counts: v,
         },
     );
-    let done = host.wait_for(&mut arm, 3000, |m| matches!(m, MasterToHost::MoveDone { move_id: 7 }));
+    let done = host.wait_for(&mut arm, 3000, |m| {
+        matches!(m, MasterToHost::MoveDone { move_id: 7 })
+    });
     assert!(done.is_some(), "MoveDone; inbox {:?}", host.inbox);
     let took_ms = (arm.now_ns() - start_ns) / 1_000_000;
     assert!((1500..1700).contains(&took_ms), "took {took_ms} ms");
@@ -199,8 +209,6 @@ fn active_mode_then_a_synchronised_move_arrives_on_target() {
         assert_eq!(j.physics.snapshot().missed_usteps, 0);
     }
 }
-
-
 
 /// Handshake, then all joints ACTIVE (brake released, clutch locked).
 fn activate(host: &mut Host, arm: &mut EmulatedArm) {
@@ -215,7 +223,11 @@ fn activate(host: &mut Host, arm: &mut EmulatedArm) {
     host.run(arm, 3000);
 }
 
-fn faults_for(joints: usize, i: usize, f: crate::physics::JointFaults) -> Vec<crate::physics::JointFaults> {
+fn faults_for(
+    joints: usize,
+    i: usize,
+    f: crate::physics::JointFaults,
+) -> Vec<crate::physics::JointFaults> {
     let mut v = vec![crate::physics::JointFaults::default(); joints];
     v[i] = f;
     v
@@ -242,7 +254,10 @@ fn passive_mode_lets_a_hand_move_a_joint_and_telemetry_follows() {
     );
     // Release the brake (1 s), then the clutch (1 s).
     host.run(&mut arm, 2500);
-    assert_eq!(arm.joint(3).unwrap().core.0.joint_state(), JointState::Passive);
+    assert_eq!(
+        arm.joint(3).unwrap().core.0.joint_state(),
+        JointState::Passive
+    );
     // A person guides joint 3 to -0.4 rad.
     arm.joint_mut(3)
         .unwrap()
@@ -272,7 +287,10 @@ fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
     activate(&mut host, &mut arm);
     host.run(&mut arm, 500);
     let j = arm.joint(2).unwrap();
-    assert_eq!(j.core.0.fault(), navi_protocol::i2c::FaultCode::BrakeTimeout);
+    assert_eq!(
+        j.core.0.fault(),
+        navi_protocol::i2c::FaultCode::BrakeTimeout
+    );
     assert!(j.physics.snapshot().brake_holding, "fault locks the brake");
     assert_eq!(
         fault_msg(&host, 2),
@@ -281,7 +299,10 @@ fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
         host.inbox
     );
     // The healthy joints are active.
-    assert_eq!(arm.joint(1).unwrap().core.0.joint_state(), JointState::Active);
+    assert_eq!(
+        arm.joint(1).unwrap().core.0.joint_state(),
+        JointState::Active
+    );
 }
 
 #[test]
@@ -290,10 +311,13 @@ fn stalled_motor_during_a_move_faults_and_stops_the_move() {
     let mut host = Host::new();
     activate(&mut host, &mut arm);
     let now = arm.now_ns();
-    arm.joint_mut(1).unwrap().physics.set_faults(crate::physics::JointFaults {
-        stall_from_ns: Some(now + 300_000_000),
-        ..Default::default()
-    });
+    arm.joint_mut(1)
+        .unwrap()
+        .physics
+        .set_faults(crate::physics::JointFaults {
+            stall_from_ns: Some(now + 300_000_000),
+            ..Default::default()
+        });
     let mut v = heapless::Vec::new();
     for _ in 0..6 {
         v.push(3000u16).unwrap();
@@ -308,7 +332,10 @@ fn stalled_motor_during_a_move_faults_and_stops_the_move() {
     );
     host.run(&mut arm, 2500);
     let j = arm.joint(1).unwrap();
-    assert_eq!(j.core.0.fault(), navi_protocol::i2c::FaultCode::FollowingError);
+    assert_eq!(
+        j.core.0.fault(),
+        navi_protocol::i2c::FaultCode::FollowingError
+    );
     assert!(j.physics.snapshot().brake_holding);
     assert_eq!(
         fault_msg(&host, 1),
@@ -318,7 +345,10 @@ fn stalled_motor_during_a_move_faults_and_stops_the_move() {
     );
     // No MoveDone for a move that did not complete everywhere, and the other
     // joints were stopped short of the target.
-    assert!(!host.inbox.iter().any(|m| matches!(m, MasterToHost::MoveDone { move_id: 9 })));
+    assert!(!host
+        .inbox
+        .iter()
+        .any(|m| matches!(m, MasterToHost::MoveDone { move_id: 9 })));
     let other = counts_of(arm.joint(0).unwrap().physics.angle_rad());
     assert!(other < 2990, "joint 0 at {other}: not stopped");
 }
@@ -329,12 +359,20 @@ fn silent_joint_is_reported_by_the_master() {
     let mut host = Host::new();
     activate(&mut host, &mut arm);
     let now = arm.bus().now_ns();
-    arm.bus_mut().faults_mut().silent.push(crate::i2c::SilentTarget {
-        address: 0x24,
-        from_ns: now,
-    });
+    arm.bus_mut()
+        .faults_mut()
+        .silent
+        .push(crate::i2c::SilentTarget {
+            address: 0x24,
+            from_ns: now,
+        });
     host.run(&mut arm, 200);
-    assert_eq!(fault_msg(&host, 4), Some(navi_master::motion::FAULT_NOT_ANSWERING), "inbox {:?}", host.inbox);
+    assert_eq!(
+        fault_msg(&host, 4),
+        Some(navi_master::motion::FAULT_NOT_ANSWERING),
+        "inbox {:?}",
+        host.inbox
+    );
     assert!(arm.master().master.joint_lost(4));
 }
 
@@ -355,7 +393,9 @@ fn host_that_disappears_trips_the_master_watchdog_and_brakes_lock() {
     host.handshake(&mut arm);
     host.run(&mut arm, 50);
     assert!(
-        host.inbox.iter().any(|m| matches!(m, MasterToHost::WatchdogTripped { .. })),
+        host.inbox
+            .iter()
+            .any(|m| matches!(m, MasterToHost::WatchdogTripped { .. })),
         "inbox {:?}",
         host.inbox
     );
@@ -367,16 +407,24 @@ fn encoder_error_faults_the_joint() {
     let mut host = Host::new();
     activate(&mut host, &mut arm);
     let now = arm.now_ns();
-    arm.joint_mut(5).unwrap().physics.set_faults(crate::physics::JointFaults {
-        encoder_error_from_ns: Some(now),
-        ..Default::default()
-    });
+    arm.joint_mut(5)
+        .unwrap()
+        .physics
+        .set_faults(crate::physics::JointFaults {
+            encoder_error_from_ns: Some(now),
+            ..Default::default()
+        });
     host.run(&mut arm, 300);
     assert_eq!(
         arm.joint(5).unwrap().core.0.fault(),
         navi_protocol::i2c::FaultCode::EncoderError
     );
-    assert_eq!(fault_msg(&host, 5), Some(navi_protocol::i2c::FaultCode::EncoderError), "inbox {:?}", host.inbox);
+    assert_eq!(
+        fault_msg(&host, 5),
+        Some(navi_protocol::i2c::FaultCode::EncoderError),
+        "inbox {:?}",
+        host.inbox
+    );
 }
 
 #[test]
@@ -388,7 +436,11 @@ fn same_seed_same_run_with_the_real_cores() {
         let mut host = Host::new();
         host.handshake(&mut arm);
         host.run(&mut arm, 200);
-        (arm.bus().log().iter().cloned().collect::<Vec<_>>(), host.telemetry, host.inbox)
+        (
+            arm.bus().log().iter().cloned().collect::<Vec<_>>(),
+            host.telemetry,
+            host.inbox,
+        )
     };
     assert_eq!(run(), run());
 }
@@ -450,4 +502,35 @@ fn serial_client_handshakes_over_the_pty_and_receives_telemetry() {
     drop(port);
     let (_arm, r) = running.stop().unwrap();
     r.unwrap();
+}
+
+#[test]
+fn step_period_other_than_the_firmware_tick_is_refused() {
+    let mut config = fast_config(6, 0);
+    config.periods.step_ns = 20_000;
+    assert!(matches!(EmulatedArm::new(config), Err(ArmError::Periods(_))));
+}
+
+#[test]
+fn garbage_on_the_link_never_moves_a_joint_and_the_session_survives() {
+    let mut arm = EmulatedArm::new(fast_config(6, 13)).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    let mut rng = crate::rng::Rng64::new(99);
+    for _ in 0..50 {
+        let mut junk: Vec<u8> = (0..rng.range_i64(1, 64)).map(|_| rng.next_u64() as u8).collect();
+        // A host ends what it sends with a delimiter; the garbage before it
+        // is one bad frame (otherwise it would swallow the next heartbeat
+        // and, correctly, trip the watchdog).
+        junk.push(0);
+        arm.host_write(&junk);
+        host.run(&mut arm, 10);
+    }
+    let joints = host.status(&mut arm);
+    assert_eq!(joints.len(), 6);
+    for i in 0..6 {
+        let p = arm.joint(i).unwrap().physics.snapshot();
+        assert_eq!(p.driver_usteps, 0, "joint {i} never stepped");
+    }
+    assert!(host.inbox.iter().any(|m| matches!(m, MasterToHost::Nak { .. })), "garbage NAKed");
 }

@@ -117,7 +117,9 @@ pub fn joint_views(reports: &[JointReport]) -> Vec<JointView> {
             joint: r.joint + 1,
             angle_rad: r.latched.map(|l| counts_to_rad(l.angle_counts)),
             angle_counts: r.latched.map(|l| l.angle_counts),
-            mode: r.status.map(|s| mode_of(s.state, s.brake, s.clutch).to_string()),
+            mode: r
+                .status
+                .map(|s| mode_of(s.state, s.brake, s.clutch).to_string()),
             state: r.status.map(|s| format!("{:?}", s.state)),
             brake: r.status.map(|s| format!("{:?}", s.brake)),
             clutch: r.status.map(|s| format!("{:?}", s.clutch)),
@@ -154,7 +156,11 @@ fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
             show(&j.mode),
             show(&j.brake),
             show(&j.clutch),
-            if j.answering { show(&j.fault) } else { "not answering".into() },
+            if j.answering {
+                show(&j.fault)
+            } else {
+                "not answering".into()
+            },
         );
     }
     Ok(())
@@ -179,7 +185,11 @@ pub fn status(ctx: &Context) -> anyhow::Result<()> {
 /// Next move id after every joint's last one (ids 1..=255; 0 means none),
 /// so a new host process never reuses the id a joint would treat as a retry.
 pub fn next_move_id(reports: &[JointReport]) -> u8 {
-    let last = reports.iter().filter_map(|r| r.status.map(|s| s.move_id)).max().unwrap_or(0);
+    let last = reports
+        .iter()
+        .filter_map(|r| r.status.map(|s| s.move_id))
+        .max()
+        .unwrap_or(0);
     match last.wrapping_add(1) {
         0 => 1,
         id => id,
@@ -193,9 +203,18 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
     let mut arm = open(ctx)?;
     let joints = usize::from(arm.info().joint_count);
     if args.q_rad.0.len() != joints {
-        anyhow::bail!("--q-rad has {} values; the arm has {} joints", args.q_rad.0.len(), joints);
+        anyhow::bail!(
+            "--q-rad has {} values; the arm has {} joints",
+            args.q_rad.0.len(),
+            joints
+        );
     }
-    if let Some(q) = args.q_rad.0.iter().find(|q| !q.is_finite() || q.abs() > std::f64::consts::PI) {
+    if let Some(q) = args
+        .q_rad
+        .0
+        .iter()
+        .find(|q| !q.is_finite() || q.abs() > std::f64::consts::PI)
+    {
         anyhow::bail!("joint angle {q} rad is outside [-pi, pi]");
     }
     let reports = arm.status()?;

@@ -15,7 +15,10 @@ use std::path::{Path, PathBuf};
 fn parse_list<const N: usize>(s: &str) -> Result<[f64; N], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     if parts.len() != N {
-        return Err(format!("expected {N} comma-separated numbers, got {}", parts.len()));
+        return Err(format!(
+            "expected {N} comma-separated numbers, got {}",
+            parts.len()
+        ));
     }
     let mut out = [0.0; N];
     for (o, p) in out.iter_mut().zip(parts) {
@@ -59,13 +62,20 @@ impl ParamsArg {
 pub fn read_params(path: &Path) -> anyhow::Result<ErrorParams> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read parameter file {}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not JSON", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
     let Some(list) = v.get("dk").and_then(|d| d.as_array()) else {
-        bail!("{}: expected an object with a \"dk\" array of 36 numbers", path.display());
+        bail!(
+            "{}: expected an object with a \"dk\" array of 36 numbers",
+            path.display()
+        );
     };
     if list.len() != ERROR_PARAMS {
-        bail!("{}: \"dk\" has {} values, expected {ERROR_PARAMS}", path.display(), list.len());
+        bail!(
+            "{}: \"dk\" has {} values, expected {ERROR_PARAMS}",
+            path.display(),
+            list.len()
+        );
     }
     let mut dk = [0.0; ERROR_PARAMS];
     for (i, (o, x)) in dk.iter_mut().zip(list).enumerate() {
@@ -166,7 +176,10 @@ fn rotation_from_rows(r: &[f64; 9]) -> anyhow::Result<Matrix3<f64>> {
     let m = Matrix3::from_row_slice(r);
     let err = (m.transpose() * m - Matrix3::identity()).abs().max();
     if err > ORTHONORMAL_TOLERANCE || m.determinant() <= 0.0 {
-        bail!("--rotation is not a rotation matrix (|R^T R - I| = {err:.2e}, det = {:.4})", m.determinant());
+        bail!(
+            "--rotation is not a rotation matrix (|R^T R - I| = {err:.2e}, det = {:.4})",
+            m.determinant()
+        );
     }
     // Snap to the nearest rotation so the solver sees an exact one.
     Ok(nalgebra::Rotation3::from_matrix(&m).into_inner())
@@ -174,8 +187,16 @@ fn rotation_from_rows(r: &[f64; 9]) -> anyhow::Result<Matrix3<f64>> {
 
 pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
-    let tool_in_base = Pose::new(rotation_from_rows(&args.rotation)?, Vector3::from(args.position_mm));
-    let solutions = ik::solve(&model, &tool_in_base, &JointLimits::default(), &IkOptions::default())?;
+    let tool_in_base = Pose::new(
+        rotation_from_rows(&args.rotation)?,
+        Vector3::from(args.position_mm),
+    );
+    let solutions = ik::solve(
+        &model,
+        &tool_in_base,
+        &JointLimits::default(),
+        &IkOptions::default(),
+    )?;
     if ctx.json {
         let list: Vec<_> = solutions
             .iter()
@@ -239,7 +260,10 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
         let q: Vec<String> = plan.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
         println!("q_rad:          {}", q.join(","));
         println!("depth_mm:       {:.3}", plan.depth_mm);
-        println!("phi/theta rad:  {:.6} {:.6} (roll {:.6})", plan.phi_rad, plan.theta_rad, plan.roll_rad);
+        println!(
+            "phi/theta rad:  {:.6} {:.6} (roll {:.6})",
+            plan.phi_rad, plan.theta_rad, plan.roll_rad
+        );
         println!(
             "predicted:      entry {:.2e} mm, target {:.2e} mm, axis {:.2e} deg",
             plan.entry_error_mm, plan.target_error_mm, plan.axis_error_deg
@@ -254,7 +278,10 @@ pub fn read_poses_csv(text: &str) -> anyhow::Result<Vec<Measurement>> {
         "q1_rad", "q2_rad", "q3_rad", "q4_rad", "q5_rad", "q6_rad", "x_mm", "y_mm", "z_mm",
     ];
     const ROTATION_HEADER: [&str; 4] = ["qw", "qx", "qy", "qz"];
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
     let Some((_, header)) = lines.next() else {
         bail!("pose file is empty");
     };
@@ -266,7 +293,11 @@ pub fn read_poses_csv(text: &str) -> anyhow::Result<Vec<Measurement>> {
     };
     let expected: Vec<&str> = POSITION_HEADER
         .iter()
-        .chain(ROTATION_HEADER.iter().take(if with_rotation { 4 } else { 0 }))
+        .chain(
+            ROTATION_HEADER
+                .iter()
+                .take(if with_rotation { 4 } else { 0 }),
+        )
         .copied()
         .collect();
     if cols != expected {
@@ -280,7 +311,12 @@ pub fn read_poses_csv(text: &str) -> anyhow::Result<Vec<Measurement>> {
             .collect::<Result<_, _>>()
             .map_err(|e| anyhow::anyhow!("line {}: {e}", i + 1))?;
         if v.len() != cols.len() {
-            bail!("line {}: {} values, expected {}", i + 1, v.len(), cols.len());
+            bail!(
+                "line {}: {} values, expected {}",
+                i + 1,
+                v.len(),
+                cols.len()
+            );
         }
         if v.iter().any(|x| !x.is_finite()) {
             bail!("line {}: non-finite value", i + 1);
@@ -292,7 +328,11 @@ pub fn read_poses_csv(text: &str) -> anyhow::Result<Vec<Measurement>> {
             if quat.norm() < 1e-6 {
                 bail!("line {}: zero quaternion", i + 1);
             }
-            Some(UnitQuaternion::from_quaternion(quat).to_rotation_matrix().into_inner())
+            Some(
+                UnitQuaternion::from_quaternion(quat)
+                    .to_rotation_matrix()
+                    .into_inner(),
+            )
         } else {
             None
         };
@@ -313,10 +353,14 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
     let initial = args.params.load()?;
     let text = std::fs::read_to_string(&args.poses)
         .with_context(|| format!("cannot read {}", args.poses.display()))?;
-    let measurements = read_poses_csv(&text).with_context(|| format!("{}", args.poses.display()))?;
+    let measurements =
+        read_poses_csv(&text).with_context(|| format!("{}", args.poses.display()))?;
     let report = calibrate(&measurements, &initial, &CalibrationOptions::default())?;
-    std::fs::write(&args.params_out, format!("{}\n", json!({ "dk": report.params.0.to_vec() })))
-        .with_context(|| format!("cannot write {}", args.params_out.display()))?;
+    std::fs::write(
+        &args.params_out,
+        format!("{}\n", json!({ "dk": report.params.0.to_vec() })),
+    )
+    .with_context(|| format!("cannot write {}", args.params_out.display()))?;
     if ctx.json {
         println!(
             "{}",
@@ -332,12 +376,23 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
             })
         );
     } else {
-        println!("poses: {}, rank {}, condition {:.3e}", measurements.len(), report.rank, report.condition);
+        println!(
+            "poses: {}, rank {}, condition {:.3e}",
+            measurements.len(),
+            report.rank,
+            report.condition
+        );
         println!("fixed (not identifiable): {:?}", report.fixed);
         let b = report.before;
         let a = report.after;
-        println!("before: mean {:.4} mm, std {:.4} mm, max {:.4} mm", b.mean_mm, b.std_mm, b.max_mm);
-        println!("after:  mean {:.4} mm, std {:.4} mm, max {:.4} mm", a.mean_mm, a.std_mm, a.max_mm);
+        println!(
+            "before: mean {:.4} mm, std {:.4} mm, max {:.4} mm",
+            b.mean_mm, b.std_mm, b.max_mm
+        );
+        println!(
+            "after:  mean {:.4} mm, std {:.4} mm, max {:.4} mm",
+            a.mean_mm, a.std_mm, a.max_mm
+        );
         println!("parameters written to {}", args.params_out.display());
     }
     Ok(())

@@ -45,7 +45,7 @@ pub struct IkOptions {
 impl Default for IkOptions {
     fn default() -> Self {
         Self {
-            max_iterations: 60,
+            max_iterations: 200,
             stop_position_mm: 1e-8,
             stop_rotation_rad: 1e-11,
             accept_position_mm: 1e-3,
@@ -216,7 +216,14 @@ pub fn closed_form_nominal(
     limits: &JointLimits,
 ) -> Vec<JointVector> {
     let mut c = [JointVector::ZERO; MAX_BRANCHES];
-    let n = closed_form_candidates(tool_in_base, g, false, 0.0, &mut c, &mut [false; MAX_BRANCHES]);
+    let n = closed_form_candidates(
+        tool_in_base,
+        g,
+        false,
+        0.0,
+        &mut c,
+        &mut [false; MAX_BRANCHES],
+    );
     c[..n]
         .iter()
         .filter(|q| limits.violation(q).is_none())
@@ -312,7 +319,8 @@ pub fn refine(
 }
 
 fn accepted(s: &IkSolution, opts: &IkOptions) -> bool {
-    s.position_error_mm <= opts.accept_position_mm && s.rotation_error_rad <= opts.accept_rotation_rad
+    s.position_error_mm <= opts.accept_position_mm
+        && s.rotation_error_rad <= opts.accept_rotation_rad
 }
 
 /// All inverse kinematics solutions of `tool_in_base` on `model` within

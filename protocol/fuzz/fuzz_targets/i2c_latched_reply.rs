@@ -5,7 +5,9 @@ use libfuzzer_sys::fuzz_target;
 use navi_protocol::i2c::LatchedReply;
 
 fuzz_target!(|data: &[u8]| {
-    let Some((&addr, reply)) = data.split_first() else { return };
+    let Some((&addr, reply)) = data.split_first() else {
+        return;
+    };
     if let Ok(r) = LatchedReply::decode(addr, reply) {
         assert_eq!(r.encode(addr).as_slice(), reply);
     }

@@ -3,10 +3,14 @@
 //! frame, and every yielded frame goes through both decoders.
 #![no_main]
 use libfuzzer_sys::fuzz_target;
-use navi_protocol::link::{decode_frame, FeedEvent, FrameAccumulator, HostToMaster, MasterToHost, MAX_LINK_FRAME};
+use navi_protocol::link::{
+    decode_frame, FeedEvent, FrameAccumulator, HostToMaster, MasterToHost, MAX_LINK_FRAME,
+};
 
 fuzz_target!(|data: &[u8]| {
-    let Some((&chunk, stream)) = data.split_first() else { return };
+    let Some((&chunk, stream)) = data.split_first() else {
+        return;
+    };
     let chunk = usize::from(chunk).max(1);
     let mut acc = FrameAccumulator::<MAX_LINK_FRAME>::new();
     for piece in stream.chunks(chunk) {

@@ -53,6 +53,12 @@ const POLL_PERIOD: Duration = Duration::from_millis(1);
 /// the pins back to inputs the PCB's pull resistors keep the stepper driver
 /// off and the H-bridges idle, and the brake holds by itself.
 const WATCHDOG_TIMEOUT_US: u32 = 100_000;
+/// The status LED toggles every this many polls (1 Hz blink: alive).
+const HEARTBEAT_POLLS: u32 = 500;
+/// The longest `poll` of the last this many polls is logged (debug level):
+/// `poll` holds the lock the 10 us step tick needs, so a poll longer than
+/// one tick period delays steps (see README, "Not supported").
+const POLL_STATS_POLLS: u32 = 1_000;
 
 /// The core, shared by the step tick, the I2C interrupts and `poll`. One
 /// critical-section mutex serialises them, as the core asks.
@@ -165,20 +171,42 @@ async fn main(_spawner: Spawner) {
     let mut watchdog = IndependentWatchdog::new(p.IWDG, WATCHDOG_TIMEOUT_US);
     watchdog.unleash();
 
+    let mut led = Output::new(p.PC13, Level::High, Speed::Low);
+    let mut polls: u32 = 0;
+    let mut max_poll_cycles: u32 = 0;
+    // SAFETY: only the cycle counter is touched; nothing else owns DCB/DWT.
+    let mut core_peripherals = unsafe { cortex_m::Peripherals::steal() };
+    core_peripherals.DCB.enable_trace();
+    core_peripherals.DWT.enable_cycle_counter();
     let mut ticker = Ticker::every(POLL_PERIOD);
     loop {
         let now = now();
+        let started = cortex_m::peripheral::DWT::cycle_count();
         let params = critical_section::with(|cs| {
             JOINT.borrow_ref_mut(cs).as_mut().map(|joint| {
                 joint.poll(now);
                 lock_params(joint.config())
             })
         });
+        let poll_cycles = cortex_m::peripheral::DWT::cycle_count().wrapping_sub(started);
+        max_poll_cycles = max_poll_cycles.max(poll_cycles);
         // A brake calibration changes the threshold the panic path uses.
         if let Some(params) = params {
             safe_state::set_params(&params);
         }
         watchdog.pet();
+        polls = polls.wrapping_add(1);
+        if polls % HEARTBEAT_POLLS == 0 {
+            led.toggle();
+        }
+        if polls % POLL_STATS_POLLS == 0 {
+            defmt::debug!(
+                "longest poll: {=u32} cycles ({=u32} us)",
+                max_poll_cycles,
+                max_poll_cycles / (board_common::SYSCLK_HZ / 1_000_000)
+            );
+            max_poll_cycles = 0;
+        }
         ticker.next().await;
         // The peripherals' owners live as long as the program.
         let _ = (&i2c_target, &step_timer);

@@ -20,7 +20,7 @@
 //! | Brake H-bridge IN2 (release)  | PB9  | GPIO out                               |
 //! | Clutch motor current          | PA1  | ADC1_IN1 (shunt amplifier output)      |
 //! | Brake motor current           | PA2  | ADC1_IN2 (shunt amplifier output)      |
-//! | Status LED (active low)       | PC13 | GPIO out                               |
+//! | Status LED (active low)       | PC13 | GPIO out, 1 Hz blink while polling     |
 //! | SWD (probe-rs)                | PA13, PA14 | reserved                         |
 //!
 //! Timers: TIM5 is embassy-time's driver (1 MHz ticks, the `now` every core

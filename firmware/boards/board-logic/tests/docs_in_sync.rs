@@ -1,0 +1,46 @@
+//! The README repeats two tables whose source of truth is code: the joint
+//! pin map (`joint-board/src/pins.rs`) and the master's USB identity
+//! (`master-board/src/usb_id.rs`). These tests fail when they drift.
+
+const README: &str = include_str!("../../README.md");
+const PINS_RS: &str = include_str!("../../joint-board/src/pins.rs");
+const USB_ID_RS: &str = include_str!("../../master-board/src/usb_id.rs");
+
+#[test]
+fn readme_pin_map_matches_pins_rs() {
+    let rows: Vec<&str> = PINS_RS
+        .lines()
+        .filter_map(|l| l.strip_prefix("//! "))
+        .filter(|l| l.starts_with('|'))
+        .collect();
+    assert!(rows.len() > 10, "pin table not found in pins.rs");
+    for row in rows {
+        assert!(
+            README.lines().any(|l| l == row),
+            "README.md lacks the pins.rs row:\n{row}"
+        );
+    }
+}
+
+#[test]
+fn readme_usb_identity_matches_usb_id_rs() {
+    let mut checked = 0;
+    for line in USB_ID_RS
+        .lines()
+        .filter(|l| l.starts_with("pub const USB_"))
+    {
+        let Some((_, value)) = line.split_once(" = ") else {
+            continue;
+        };
+        let value = value.trim_end_matches(';').trim_matches('"');
+        assert!(
+            README.contains(&format!("`{value}`")),
+            "README.md lacks `{value}` from usb_id.rs"
+        );
+        checked += 1;
+    }
+    assert_eq!(
+        checked, 5,
+        "expected VID, PID, manufacturer, product, serial"
+    );
+}
