@@ -66,6 +66,7 @@ fn bench(c: &mut Criterion) {
 /// The whole arm with the real cores: 6 joints idle-streaming full-state
 /// cycles at 1 kHz (master + joint cores + physics), 10 ms emulated per
 /// iteration, as fast as possible, no pty.
+#[cfg(feature = "cores")]
 fn bench_arm(c: &mut Criterion) {
     use navi_hil::arm::{ArmConfig, Clock, EmulatedArm};
     use std::time::Duration;
@@ -88,6 +89,9 @@ fn bench_arm(c: &mut Criterion) {
     });
     g.finish();
 }
+
+#[cfg(not(feature = "cores"))]
+fn bench_arm(_: &mut Criterion) {}
 
 criterion_group!(benches, bench, bench_arm);
 criterion_main!(benches);

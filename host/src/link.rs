@@ -21,9 +21,10 @@ use std::collections::VecDeque;
 use std::fmt;
 use std::io;
 use std::path::Path;
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use navi_protocol::i2c::{FaultCode, JointMode};
+use navi_protocol::i2c::{FaultCode, JointMode, JointState};
 use navi_protocol::link::{
     decode_frame, encode_frame, ArmSample, ErrorCode, FeedEvent, FrameAccumulator, Header,
     HostToMaster, JointReport, JointSel, LinkError, MasterToHost, NakReason, MAX_LINK_FRAME,
@@ -32,11 +33,26 @@ use navi_protocol::PROTOCOL_VERSION;
 
 /// Byte pipe to the master. `recv` returns `Ok(0)` when nothing arrived
 /// within `timeout`.
+///
+/// The transport is also the client's clock ([`now`](Self::now)): a serial
+/// port uses wall time, an in-process emulator its emulated time, so every
+/// timeout and heartbeat period of [`ArmClient`] holds in the arm's time and
+/// emulator tests stay deterministic.
 pub trait Transport: Send {
     /// Writes every byte.
     fn send(&mut self, bytes: &[u8]) -> io::Result<()>;
     /// Reads what is available, waiting at most `timeout`.
     fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize>;
+    /// Monotonic time of this link; wall time unless the transport has its own.
+    fn now(&self) -> Duration {
+        wall_clock()
+    }
+}
+
+/// Wall time since the first call (the default [`Transport::now`]).
+pub fn wall_clock() -> Duration {
+    static START: OnceLock<Instant> = OnceLock::new();
+    START.get_or_init(Instant::now).elapsed()
 }
 
 /// A serial port (the real master's CDC-ACM device or the emulator's pty).
@@ -126,6 +142,17 @@ pub enum ClientError {
     Encode(LinkError),
     /// No chain master found and no `--port` given.
     NoArm,
+    /// A joint did not reach the requested mode in time.
+    ModeTimeout {
+        /// Requested mode.
+        mode: JointMode,
+        /// First joint not there (index from 0).
+        joint: u8,
+        /// Its last reported state (`None`: it did not answer).
+        state: Option<JointState>,
+        /// How long we waited, ms.
+        waited_ms: u64,
+    },
 }
 
 impl fmt::Display for ClientError {
@@ -166,6 +193,23 @@ impl fmt::Display for ClientError {
                 f,
                 "no Navi-Robot chain master found on USB; pass --port PATH (or run `navi sim`)"
             ),
+            Self::ModeTimeout {
+                mode,
+                joint,
+                state,
+                waited_ms,
+            } => match state {
+                Some(s) => write!(
+                    f,
+                    "joint {} still {s:?} after {waited_ms} ms, expected {mode:?}: check its brake and clutch",
+                    joint + 1
+                ),
+                None => write!(
+                    f,
+                    "joint {} not answering after {waited_ms} ms while changing to {mode:?}: check its bus cable",
+                    joint + 1
+                ),
+            },
         }
     }
 }
@@ -204,7 +248,12 @@ pub struct ClientOptions {
 impl Default for ClientOptions {
     fn default() -> Self {
         Self {
-            reply_timeout: Duration::from_millis(250),
+            // Half the master's heartbeat watchdog: while we wait for a
+            // lost reply nothing else is sent, and the retransmission must
+            // come before the watchdog trips (it counts as a heartbeat).
+            reply_timeout: Duration::from_millis(
+                navi_protocol::link::DEFAULT_HEARTBEAT_TIMEOUT_MS as u64 / 2,
+            ),
             attempts: 4,
             heartbeat_period: Duration::from_millis(50),
             host_build: 1,
@@ -235,7 +284,7 @@ pub struct ArmClient<T: Transport> {
     latest_sample: Option<ArmSample>,
     info: MasterInfo,
     stats: LinkStats,
-    last_heartbeat: Instant,
+    last_heartbeat: Duration,
 }
 
 /// Upper bound on queued unsolicited messages; telemetry is not queued (only
@@ -259,8 +308,9 @@ impl<T: Transport> ArmClient<T> {
                 bus_clock_hz: 0,
             },
             stats: LinkStats::default(),
-            last_heartbeat: Instant::now(),
+            last_heartbeat: Duration::ZERO,
         };
+        client.last_heartbeat = client.io.now();
         // A leading delimiter flushes whatever partial frame the master holds.
         client.io.send(&[navi_protocol::link::DELIMITER])?;
         let hello = HostToMaster::Hello {
@@ -304,6 +354,26 @@ impl<T: Transport> ArmClient<T> {
     /// Link counters.
     pub fn stats(&self) -> LinkStats {
         self.stats
+    }
+
+    /// The transport (e.g. to reach an in-process emulator in tests).
+    pub fn transport(&self) -> &T {
+        &self.io
+    }
+
+    /// The transport, mutably.
+    pub fn transport_mut(&mut self) -> &mut T {
+        &mut self.io
+    }
+
+    /// Ends the session and hands the transport back.
+    pub fn into_transport(self) -> T {
+        self.io
+    }
+
+    /// The client's clock (the transport's: wall or emulated time).
+    pub fn now(&self) -> Duration {
+        self.io.now()
     }
 
     /// The newest telemetry sample seen so far.
@@ -375,7 +445,7 @@ impl<T: Transport> ArmClient<T> {
                 self.stats.retransmits += 1;
             }
             self.io.send(frame)?;
-            let deadline = Instant::now() + self.opts.reply_timeout;
+            let deadline = self.io.now() + self.opts.reply_timeout;
             while let Some(reply) = self.next_message_until(deadline)? {
                 if reply.reply_to() != Some(seq) {
                     // A late answer to an earlier, already-settled request.
@@ -415,7 +485,7 @@ impl<T: Transport> ArmClient<T> {
     /// `deadline` passes; unsolicited messages are queued on the way.
     fn next_message_until(
         &mut self,
-        deadline: Instant,
+        deadline: Duration,
     ) -> Result<Option<MasterToHost>, ClientError> {
         loop {
             if let Some(msg) = self.read_one(deadline)? {
@@ -445,10 +515,10 @@ impl<T: Transport> ArmClient<T> {
     }
 
     /// Reads bytes until one frame decodes or `deadline` passes.
-    fn read_one(&mut self, deadline: Instant) -> Result<Option<MasterToHost>, ClientError> {
+    fn read_one(&mut self, deadline: Duration) -> Result<Option<MasterToHost>, ClientError> {
         let mut byte = [0u8; 1];
         loop {
-            let now = Instant::now();
+            let now = self.io.now();
             if now >= deadline {
                 return Ok(None);
             }
@@ -474,7 +544,7 @@ impl<T: Transport> ArmClient<T> {
 
     /// Reads everything that arrives within `wait` (telemetry, events).
     pub fn pump(&mut self, wait: Duration) -> Result<(), ClientError> {
-        let deadline = Instant::now() + wait;
+        let deadline = self.io.now() + wait;
         while let Some(msg) = self.read_one(deadline)? {
             if msg.reply_to().is_none() {
                 self.absorb(msg);
@@ -485,9 +555,9 @@ impl<T: Transport> ArmClient<T> {
 
     /// Sends a heartbeat if the last one is older than the heartbeat period.
     pub fn keep_alive(&mut self) -> Result<(), ClientError> {
-        if self.last_heartbeat.elapsed() >= self.opts.heartbeat_period {
+        if self.io.now().saturating_sub(self.last_heartbeat) >= self.opts.heartbeat_period {
             self.request_ack("Heartbeat", &HostToMaster::Heartbeat)?;
-            self.last_heartbeat = Instant::now();
+            self.last_heartbeat = self.io.now();
         }
         Ok(())
     }
@@ -541,7 +611,7 @@ impl<T: Transport> ArmClient<T> {
     /// Waits for `MoveDone { move_id }`, heartbeating; a joint fault or a
     /// watchdog trip ends the wait with an error.
     pub fn wait_move_done(&mut self, move_id: u8, timeout: Duration) -> Result<(), ClientError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = self.io.now() + timeout;
         loop {
             for event in self.take_events() {
                 match event {
@@ -555,7 +625,7 @@ impl<T: Transport> ArmClient<T> {
                     _ => {}
                 }
             }
-            if Instant::now() >= deadline {
+            if self.io.now() >= deadline {
                 return Err(ClientError::Timeout {
                     request: "MoveDone",
                     attempts: 1,
@@ -563,6 +633,76 @@ impl<T: Transport> ArmClient<T> {
             }
             self.keep_alive()?;
             self.pump(Duration::from_millis(10))?;
+        }
+    }
+}
+
+impl<T: Transport> ArmClient<T> {
+    /// Removes the first queued `Fault` or `WatchdogTripped` and returns it
+    /// as an error; other events stay queued.
+    pub fn check_events(&mut self) -> Result<(), ClientError> {
+        let pos = self.events.iter().position(|m| {
+            matches!(
+                m,
+                MasterToHost::Fault { .. } | MasterToHost::WatchdogTripped { .. }
+            )
+        });
+        match pos.and_then(|i| self.events.remove(i)) {
+            Some(MasterToHost::Fault { joint, code, .. }) => Err(ClientError::Fault { joint, code }),
+            Some(MasterToHost::WatchdogTripped { master_time_us }) => {
+                Err(ClientError::WatchdogTripped { master_time_us })
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Sets every joint to `mode` and waits, heartbeating, until each one
+    /// reports the mode's steady state (a mode change moves the brake and
+    /// clutch: about 1 s each). Returns the last status; a joint fault, a
+    /// watchdog trip or `timeout` ends the wait with an error naming the
+    /// joint.
+    pub fn set_mode_and_wait(
+        &mut self,
+        mode: JointMode,
+        timeout: Duration,
+    ) -> Result<Vec<JointReport>, ClientError> {
+        let start = self.io.now();
+        self.set_mode(JointSel::All, mode)?;
+        let want = match mode {
+            JointMode::Locked => JointState::Locked,
+            JointMode::Active => JointState::Active,
+            JointMode::Passive => JointState::Passive,
+        };
+        loop {
+            self.check_events()?;
+            let reports = self.status()?;
+            for r in &reports {
+                if let Some(s) = r.status {
+                    if s.state == JointState::Faulted {
+                        return Err(ClientError::Fault {
+                            joint: r.joint,
+                            code: s.fault,
+                        });
+                    }
+                }
+            }
+            let lagging = reports
+                .iter()
+                .find(|r| r.status.map(|s| s.state) != Some(want));
+            let Some(lagging) = lagging else {
+                return Ok(reports);
+            };
+            let waited = self.io.now().saturating_sub(start);
+            if waited >= timeout {
+                return Err(ClientError::ModeTimeout {
+                    mode,
+                    joint: lagging.joint,
+                    state: lagging.status.map(|s| s.state),
+                    waited_ms: waited.as_millis() as u64,
+                });
+            }
+            self.keep_alive()?;
+            self.pump(Duration::from_millis(50))?;
         }
     }
 }

@@ -183,16 +183,22 @@ fn target_json_and_refusals() {
     let far = navi(&["target", "--entry-mm=-4000,0,0", "--target-mm=-4100,0,0"]);
     assert!(!far.status.success());
     assert!(String::from_utf8_lossy(&far.stderr).contains("out of reach"));
+    // --execute needs the arm: without one it fails with the link's reason
+    // and prints no plan.
     let exec = navi(&[
+        "--port",
+        "/nonexistent/navi-master",
         "target",
         "--entry-mm",
         "1700,-50,150",
         "--target-mm",
         "1760,-40,200",
         "--execute",
+        "--json",
     ]);
     assert!(!exec.status.success());
-    assert!(String::from_utf8_lossy(&exec.stderr).contains("not available yet"));
+    assert!(exec.stdout.is_empty());
+    assert!(String::from_utf8_lossy(&exec.stderr).contains("/nonexistent/navi-master"));
 }
 
 #[test]
@@ -277,4 +283,115 @@ fn calibrate_csv_writes_params_and_reports() {
     ]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("header"));
+}
+
+#[test]
+fn calib_dataset_then_calibrate_round_trip() {
+    let poses = tmp("gen-poses.csv");
+    let held = tmp("gen-held.csv");
+    let truth = tmp("gen-truth.json");
+    let out = tmp("gen-calibrated.json");
+    let v = json_of(&navi(&[
+        "calib-dataset",
+        "--seed",
+        "9",
+        "--poses",
+        "60",
+        "--out",
+        poses.to_str().unwrap(),
+        "--held-out",
+        held.to_str().unwrap(),
+        "--truth-out",
+        truth.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(v["poses"].as_u64(), Some(60));
+    let text = std::fs::read_to_string(&poses).unwrap();
+    assert_eq!(text.lines().count(), 61);
+    assert!(
+        text.starts_with("q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,x_mm,y_mm,z_mm,qw,qx,qy,qz")
+    );
+    let truth_json: Value =
+        serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
+    let dk = truth_json["dk"].as_array().unwrap();
+    assert_eq!(dk.len(), 36);
+    assert!(dk.iter().any(|v| f(v) != 0.0));
+    let v = json_of(&navi(&[
+        "calibrate",
+        "--poses",
+        poses.to_str().unwrap(),
+        "--params-out",
+        out.to_str().unwrap(),
+        "--json",
+    ]));
+    assert!(f(&v["after"]["mean_mm"]) < f(&v["before"]["mean_mm"]));
+}
+
+/// The emulated arm (`navi sim`), killed when dropped.
+struct Sim {
+    child: std::process::Child,
+    port: String,
+}
+
+impl Sim {
+    fn start() -> Sim {
+        use std::io::BufRead;
+        let mut child = Command::new(env!("CARGO_BIN_EXE_navi"))
+            .args(["sim", "--seed", "3"])
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("start navi sim");
+        let stdout = child.stdout.take().expect("sim stdout");
+        let mut line = String::new();
+        std::io::BufReader::new(stdout)
+            .read_line(&mut line)
+            .expect("read the sim's port line");
+        let port = line
+            .strip_prefix("port ")
+            .map(|p| p.trim().to_string())
+            .unwrap_or_else(|| panic!("sim printed {line:?}, expected `port <path>`"));
+        Sim { child, port }
+    }
+}
+
+impl Drop for Sim {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[test]
+fn target_execute_moves_the_emulated_arm_and_reports_the_encoders() {
+    let sim = Sim::start();
+    let entry = nalgebra::Vector3::new(1700.0, -50.0, 150.0);
+    let v = json_of(&navi(&[
+        "--port",
+        &sim.port,
+        "--json",
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1760,-40,200",
+        "--execute",
+    ]));
+    let reached = &v["reached"];
+    assert!(reached.is_object(), "{v}");
+    let q_planned: Vec<f64> = v["q_rad"].as_array().unwrap().iter().map(f).collect();
+    let q_reached: Vec<f64> = reached["q_rad"].as_array().unwrap().iter().map(f).collect();
+    // Within a few encoder counts / motor steps of the plan.
+    for (a, b) in q_planned.iter().zip(&q_reached) {
+        assert!(
+            (a - b).abs() < 2e-3,
+            "planned {q_planned:?} reached {q_reached:?}"
+        );
+    }
+    let p = reached["position_mm"].as_array().unwrap();
+    let tip = nalgebra::Vector3::new(f(&p[0]), f(&p[1]), f(&p[2]));
+    assert!((tip - entry).norm() < 1.0, "reached {tip:?}");
+    assert!((f(&reached["entry_error_mm"]) - (tip - entry).norm()).abs() < 1e-9);
+    assert!(f(&reached["axis_error_deg"]) < 0.5);
 }

@@ -10,8 +10,8 @@ use navi::kinematics::types::rotation_log;
 use navi::kinematics::{JointLimits, JointVector, NaviModel};
 use proptest::prelude::*;
 
-/// Appendix C.2 with its typos corrected (verified term by term against the
-/// DH product; see the comments).
+/// Appendix C.2 as printed, with `a3 c2 c3 - a3 s2 s3` written `a3 c23`
+/// (verified term by term against the DH product: the pose terms are right).
 fn ur5_closed_form(q: &[f64; 6]) -> ([[f64; 3]; 3], [f64; 3]) {
     let (d1, a2, a3, d4, d5, d6) = (89.16, -425.0, -392.25, 109.15, 94.65, 82.30);
     let (s1, c1) = q[0].sin_cos();
@@ -80,17 +80,127 @@ proptest! {
     }
 }
 
-#[test]
-fn ur5_appendix_c_jacobian_terms_that_are_printed_correctly() {
-    // j42 = s1, j52 = -c1, j66 = -s5 s234 (angular part) hold as printed.
-    let q = [0.3, -0.7, 0.4, 1.1, -0.5, 0.9];
-    let (_, jac) = UR5.jacobian(&JointVector(q));
+/// Appendix C.3 term by term. The printed j22 has an unbalanced parenthesis
+/// (read here with the d6 term inside `-s1(...)`) and j54 is printed twice;
+/// otherwise every term agrees with the DH chain's geometric Jacobian.
+fn check_ur5_appendix_c_jacobian(q: [f64; 6]) -> Result<(), TestCaseError> {
+    let (_, j) = UR5.jacobian(&JointVector(q));
+    let (d4, d5, d6, a2, a3) = (109.15, 94.65, 82.30, -425.0, -392.25);
     let (s1, c1) = q[0].sin_cos();
-    let s5 = q[4].sin();
-    let s234 = (q[1] + q[2] + q[3]).sin();
-    assert!((jac[(3, 1)] - s1).abs() < 1e-12);
-    assert!((jac[(4, 1)] + c1).abs() < 1e-12);
-    assert!((jac[(5, 5)] + s5 * s234).abs() < 1e-12);
+    let (s2, c2) = q[1].sin_cos();
+    let (s3, c3) = q[2].sin_cos();
+    let (s4, c4) = q[3].sin_cos();
+    let (s5, c5) = q[4].sin_cos();
+    let (s23, c23) = (q[1] + q[2]).sin_cos();
+    let (s234, c234) = (q[1] + q[2] + q[3]).sin_cos();
+    let s2345 = (q[1] + q[2] + q[3] + q[4]).sin();
+    let printed = [
+        (
+            "j11",
+            0,
+            0,
+            d6 * (c1 * c5 + c234 * s1 * s5) + d4 * c1
+                - a2 * c2 * s1
+                - d5 * s234 * s1
+                - a3 * c2 * c3 * s1
+                + a3 * s1 * s2 * s3,
+        ),
+        (
+            "j12",
+            0,
+            1,
+            -c1 * (d5 * (s23 * s4 - c23 * c4) + a3 * s23 + a2 * s2
+                - d6 * s5 * (c23 * s4 + s23 * c4)),
+        ),
+        ("j13", 0, 2, c1 * (d5 * c234 - a3 * s23 + d6 * s234 * s5)),
+        ("j14", 0, 3, c1 * (d5 * c234 + d6 * s234 * s5)),
+        (
+            "j15",
+            0,
+            4,
+            d6 * c1 * c2 * c5 * s3 * s4 - d6 * s1 * s5
+                + d6 * c1 * c3 * c5 * s2 * s4
+                + d6 * c1 * c4 * c5 * s2 * s3
+                - d6 * c1 * c2 * c3 * c4 * c5,
+        ),
+        (
+            "j21",
+            1,
+            0,
+            d4 * s1 + d6 * (c5 * s1 - c1 * c234 * s5) + a2 * c1 * c2 + c1 * d5 * s234
+                - a3 * c1 * s2 * s3
+                + a3 * c1 * c2 * c3,
+        ),
+        (
+            "j22",
+            1,
+            1,
+            -s1 * (a2 * s2 + a3 * s23
+                - d5 * (c4 * c23 - s4 * s23)
+                - d6 * s5 * (c4 * s23 + c23 * s4)),
+        ),
+        ("j23", 1, 2, s1 * (c234 * d5 - a3 * s23 + d6 * s5 * s234)),
+        ("j24", 1, 3, s1 * (c234 * d5 + d6 * s5 * s234)),
+        (
+            "j25",
+            1,
+            4,
+            c1 * d6 * s5 - c2 * c3 * c4 * c5 * d6 * s1
+                + c2 * c5 * d6 * s1 * s3 * s4
+                + c3 * c5 * d6 * s1 * s2 * s4
+                + c4 * c5 * d6 * s1 * s2 * s3,
+        ),
+        (
+            "j32",
+            2,
+            1,
+            a2 * c2 + a3 * c23 + d5 * s234 + d6 / 2.0 * (c5 * s234 - c234 * s5 - s2345),
+        ),
+        (
+            "j33",
+            2,
+            2,
+            a3 * c23 + d5 * s234 + d6 / 2.0 * (c5 * s234 - c234 * s5 - s2345),
+        ),
+        (
+            "j34",
+            2,
+            3,
+            d5 * s234 + d6 / 2.0 * (c5 * s234 - c234 * s5 - s2345),
+        ),
+        ("j42", 3, 1, s1),
+        ("j43", 3, 2, s1),
+        ("j44", 3, 3, s1),
+        ("j45", 3, 4, c1 * s234),
+        ("j46", 3, 5, c5 * s1 - c1 * c234 * s5),
+        ("j52", 4, 1, -c1),
+        ("j53", 4, 2, -c1),
+        ("j54", 4, 3, -c1),
+        ("j55", 4, 4, s1 * s234),
+        ("j56", 4, 5, -c1 * c5 - c234 * s1 * s5),
+        ("j65", 5, 4, -c234),
+        ("j66", 5, 5, -s5 * s234),
+    ];
+    for (name, r, c, v) in printed {
+        prop_assert!(
+            (j[(r, c)] - v).abs() < 1e-6,
+            "{name}: printed {v} vs DH {}",
+            j[(r, c)]
+        );
+    }
+    // Column 1: rotation about the base z axis.
+    prop_assert!(j[(2, 0)].abs() < 1e-12 && j[(3, 0)].abs() < 1e-12 && j[(4, 0)].abs() < 1e-12);
+    prop_assert!((j[(5, 0)] - 1.0).abs() < 1e-12);
+    // Column 6 has no linear part (the flange origin is on the q6 axis).
+    prop_assert!(j.fixed_view::<3, 1>(0, 5).norm() < 1e-9);
+    Ok(())
+}
+
+proptest! {
+    #[test]
+    fn ur5_appendix_c_jacobian_matches(q in proptest::array::uniform6(-3.1f64..3.1)) {
+        check_ur5_appendix_c_jacobian(q)?;
+    }
 }
 
 fn home_tip_and_axis() -> (Vector3<f64>, Vector3<f64>) {

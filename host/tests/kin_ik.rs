@@ -194,7 +194,7 @@ fn singular_configurations_still_converge_on_calibrated_models() {
     ];
     let mut rng = SplitMix64::new(17);
     for q in configurations {
-        for _ in 0..20 {
+        for _ in 0..200 {
             let model = NaviModel::new(&random_params(&mut rng, 0.5, 0.2f64.to_radians()));
             let q = JointVector(q);
             let tool_in_base = model.tool_in_base(&q).unwrap();

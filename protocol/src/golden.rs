@@ -16,8 +16,8 @@ use crate::i2c::{
     LatchedStatus, RejectReason, StatusReply,
 };
 use crate::link::{
-    ArmSample, ErrorCode, Header, HostToMaster, JointReport, JointSel, LinkError, MasterToHost,
-    NakReason,
+    abort_cause, ArmSample, ErrorCode, Header, HostToMaster, JointPresence, JointReport, JointSel,
+    LinkError, MasterToHost, NakReason, ProbeFault,
 };
 
 /// A positive vector: `bytes` is the encoding of `value` for address `addr`.
@@ -715,6 +715,15 @@ pub const HOST_TO_MASTER: &[LinkVector<HostToMaster>] = &[
             0x0B, 0x01, 0xAC, 0x02, 0x09, 0x01, 0x03, 0x6E, 0x93, 0x83, 0xEA, 0x00,
         ],
     },
+    LinkVector {
+        name: "get_discovery",
+        header: Header {
+            version: 1,
+            seq: 10,
+        },
+        value: HostToMaster::GetDiscovery,
+        bytes: &[0x08, 0x01, 0x0A, 0x0D, 0x12, 0x27, 0xDD, 0x7A, 0x00],
+    },
 ];
 
 /// Master -> host frames.
@@ -852,6 +861,84 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
         },
         bytes: &[
             0x0B, 0x01, 0x08, 0x08, 0xC0, 0x9A, 0x0C, 0xD3, 0xA9, 0xED, 0x9C, 0x00,
+        ],
+    },
+    LinkVector {
+        name: "discovery",
+        header: Header { version: 1, seq: 9 },
+        value: MasterToHost::Discovery {
+            reply_to: 10,
+            joints: heapless::Vec::from_array([
+                JointPresence::Found(IdentifyReply {
+                    protocol_version: 1,
+                    firmware_version: [0, 1],
+                    joint_index: 0,
+                }),
+                JointPresence::Missing {
+                    fault: ProbeFault::NoAcknowledge,
+                },
+                JointPresence::VersionMismatch { theirs: 2, ours: 1 },
+                JointPresence::Duplicate { index: 4, other: 4 },
+                JointPresence::Duplicate { index: 4, other: 3 },
+                JointPresence::WrongIndex { reported: 7 },
+            ]),
+        },
+        bytes: &[
+            0x06, 0x01, 0x09, 0x0A, 0x0A, 0x06, 0x02, 0x01, 0x02, 0x01, 0x02, 0x01, 0x10, 0x02,
+            0x02, 0x01, 0x03, 0x04, 0x04, 0x03, 0x04, 0x03, 0x04, 0x07, 0x78, 0xF9, 0xB3, 0x35,
+            0x00,
+        ],
+    },
+    LinkVector {
+        name: "discovery_bad_reply_not_probed",
+        header: Header {
+            version: 1,
+            seq: 10,
+        },
+        value: MasterToHost::Discovery {
+            reply_to: 11,
+            joints: heapless::Vec::from_array([
+                JointPresence::Missing {
+                    fault: ProbeFault::BadReply { frame_error: 4 },
+                },
+                JointPresence::NotProbed,
+            ]),
+        },
+        bytes: &[
+            0x0E, 0x01, 0x0A, 0x0A, 0x0B, 0x02, 0x01, 0x02, 0x04, 0x05, 0x48, 0x62, 0xFB, 0x7B,
+            0x00,
+        ],
+    },
+    LinkVector {
+        name: "error_aborted",
+        header: Header {
+            version: 1,
+            seq: 11,
+        },
+        value: MasterToHost::Error {
+            reply_to: 12,
+            code: ErrorCode::Aborted,
+            joint: None,
+            detail: abort_cause::ESTOP,
+        },
+        bytes: &[
+            0x06, 0x01, 0x0B, 0x03, 0x0C, 0x09, 0x06, 0x02, 0xC2, 0xBB, 0x75, 0xBD, 0x00,
+        ],
+    },
+    LinkVector {
+        name: "fault_move_timeout",
+        header: Header {
+            version: 1,
+            seq: 12,
+        },
+        value: MasterToHost::Fault {
+            joint: 2,
+            code: FaultCode::MoveTimeout,
+            master_time_us: 3_500_000,
+        },
+        bytes: &[
+            0x0E, 0x01, 0x0C, 0x07, 0x02, 0x81, 0xE0, 0xCF, 0xD5, 0x01, 0x8C, 0x82, 0xF0, 0x65,
+            0x00,
         ],
     },
 ];

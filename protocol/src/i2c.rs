@@ -275,6 +275,26 @@ open_code_enum! {
         ConfigInvalid = 11,
         /// Internal firmware error (panic handler, impossible state).
         Internal = 12,
+        /// Master-side (never latched by a joint, only sent on the link): the
+        /// joint stopped answering on the bus after every retry.
+        JointNotAnswering = 0x80,
+        /// Master-side: a move outlasted twice its duration plus 1 s; the
+        /// master sent STOP.
+        MoveTimeout = 0x81,
+        /// Master-side: the joint never left `Prepared` after every START
+        /// retry; the master sent STOP.
+        StartLost = 0x82,
+    }
+}
+
+impl FaultCode {
+    /// First code of the master-side range `0x80..=0xFF`: faults the master
+    /// reports about a joint on the link; a joint never latches them.
+    pub const MASTER_SIDE_FIRST: u8 = 0x80;
+
+    /// Whether the code is in the master-side range (known or not).
+    pub const fn is_master_side(self) -> bool {
+        self.code() >= Self::MASTER_SIDE_FIRST
     }
 }
 
@@ -1214,6 +1234,19 @@ mod tests {
             assert_eq!(FaultCode::from_code(f.code()), *f);
         }
         assert_eq!(FaultCode::from_code(200), FaultCode::Unknown(200));
+        // The master-side names decode from their codes; joint codes stay below.
+        assert_eq!(FaultCode::from_code(0x80), FaultCode::JointNotAnswering);
+        assert_eq!(FaultCode::from_code(0x81), FaultCode::MoveTimeout);
+        assert_eq!(FaultCode::from_code(0x82), FaultCode::StartLost);
+        assert!(FaultCode::from_code(0x83).is_master_side());
+        assert!(!FaultCode::from_code(0x83).is_known());
+        for f in FaultCode::KNOWN {
+            let master_side = matches!(
+                f,
+                FaultCode::JointNotAnswering | FaultCode::MoveTimeout | FaultCode::StartLost
+            );
+            assert_eq!(f.is_master_side(), master_side, "{f:?}");
+        }
         assert_eq!(
             JointMode::try_from(9),
             Err(FrameError::BadValue {

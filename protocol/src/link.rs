@@ -239,6 +239,9 @@ pub enum HostToMaster {
         /// Samples per second.
         rate_hz: u16,
     },
+    /// 13: the master's start-up discovery result; answered by
+    /// `Discovery` (no bus traffic: the master answers from memory).
+    GetDiscovery,
 }
 
 /// Frame-level refusal (the request was not understood at all).
@@ -277,10 +280,90 @@ pub enum ErrorCode {
     BadTargetCount,
     /// A fault is latched; clear it first. `detail` = [`FaultCode`] code.
     Faulted,
-    /// A move is running.
+    /// A move is running (`detail` 0), or the master's job queue is full
+    /// (`detail` = its length).
     Busy,
     /// The request is not supported by this master build.
     Unsupported,
+    /// A `Move` not yet acknowledged was cancelled before every joint
+    /// started; `detail` says by what ([`abort_cause`]). No joint runs it.
+    Aborted,
+}
+
+/// `detail` of [`ErrorCode::Aborted`]: what cancelled the move.
+pub mod abort_cause {
+    /// The host sent `Stop`.
+    pub const STOP: i32 = 0;
+    /// The host sent `Estop`.
+    pub const ESTOP: i32 = 1;
+    /// The master's heartbeat watchdog tripped.
+    pub const WATCHDOG: i32 = 2;
+}
+
+/// Why discovery found no joint at a configured address (the last bus
+/// attempt's fault).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum ProbeFault {
+    /// 0: the address was not acknowledged (unplugged, unpowered, other address).
+    NoAcknowledge,
+    /// 1: another I2C error (arbitration loss, bus error, overrun).
+    BusError,
+    /// 2: the IDENTIFY reply did not decode; the number is its
+    /// [`crate::i2c::FrameError::code`] (noise, wiring, another device).
+    BadReply {
+        /// `FrameError::code` of the reply.
+        frame_error: u8,
+    },
+    /// 3: the reply answered another command (the joint lost the write).
+    WrongReply {
+        /// Opcode echoed by the reply.
+        got: u8,
+    },
+}
+
+/// What the master's start-up discovery found at one configured joint
+/// position (answer to [`HostToMaster::GetDiscovery`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum JointPresence {
+    /// 0: answered IDENTIFY with our version and its position as index.
+    Found(IdentifyReply),
+    /// 1: did not answer IDENTIFY after every retry.
+    Missing {
+        /// The last attempt's fault.
+        fault: ProbeFault,
+    },
+    /// 2: speaks another protocol version; the master does not drive it.
+    VersionMismatch {
+        /// The joint's version.
+        theirs: u8,
+        /// The master's version.
+        ours: u8,
+    },
+    /// 3: reports the same joint index as another position.
+    Duplicate {
+        /// The index both report.
+        index: u8,
+        /// The other position reporting it.
+        other: u8,
+    },
+    /// 4: reports a joint index other than its configured position.
+    WrongIndex {
+        /// The index the joint reports.
+        reported: u8,
+    },
+    /// 5: discovery has not run yet (the master's first poll is still to come).
+    NotProbed,
+}
+
+impl JointPresence {
+    /// Whether the master drives this joint (only `Found` joints).
+    pub const fn usable(&self) -> bool {
+        matches!(self, Self::Found(_))
+    }
 }
 
 /// One joint in a [`MasterToHost::Status`].
@@ -387,6 +470,13 @@ pub enum MasterToHost {
         /// The joint's IDENTIFY reply.
         identity: IdentifyReply,
     },
+    /// 10: answer to `GetDiscovery`.
+    Discovery {
+        /// `seq` of the request.
+        reply_to: u16,
+        /// One entry per configured joint position, in joint order.
+        joints: heapless::Vec<JointPresence, MAX_JOINTS>,
+    },
 }
 
 impl MasterToHost {
@@ -398,7 +488,8 @@ impl MasterToHost {
             | Self::Nak { reply_to, .. }
             | Self::Error { reply_to, .. }
             | Self::Status { reply_to, .. }
-            | Self::Identity { reply_to, .. } => Some(*reply_to),
+            | Self::Identity { reply_to, .. }
+            | Self::Discovery { reply_to, .. } => Some(*reply_to),
             Self::Telemetry(_)
             | Self::MoveDone { .. }
             | Self::Fault { .. }
@@ -653,6 +744,56 @@ mod tests {
     fn reply_to_names_the_request() {
         assert_eq!(MasterToHost::Ack { reply_to: 9 }.reply_to(), Some(9));
         assert_eq!(MasterToHost::MoveDone { move_id: 1 }.reply_to(), None);
+        let discovery = MasterToHost::Discovery {
+            reply_to: 11,
+            joints: heapless::Vec::new(),
+        };
+        assert_eq!(discovery.reply_to(), Some(11));
+    }
+
+    #[test]
+    fn only_found_joints_are_usable() {
+        let found = JointPresence::Found(IdentifyReply {
+            protocol_version: PROTOCOL_VERSION,
+            firmware_version: [0, 1],
+            joint_index: 0,
+        });
+        assert!(found.usable());
+        for p in [
+            JointPresence::Missing {
+                fault: ProbeFault::NoAcknowledge,
+            },
+            JointPresence::VersionMismatch { theirs: 2, ours: 1 },
+            JointPresence::Duplicate { index: 1, other: 2 },
+            JointPresence::WrongIndex { reported: 3 },
+            JointPresence::NotProbed,
+        ] {
+            assert!(!p.usable(), "{p:?}");
+        }
+    }
+
+    #[test]
+    fn new_variants_are_appended_after_the_old_ones() {
+        // Postcard encodes the variant index: appending keeps every older
+        // message's bytes (the golden vectors check the rest).
+        let mut buf = [0u8; 8];
+        let idx = |b: &[u8]| b.first().copied();
+        assert_eq!(
+            idx(postcard::to_slice(&HostToMaster::GetDiscovery, &mut buf).unwrap_or(&mut [])),
+            Some(13)
+        );
+        let d = MasterToHost::Discovery {
+            reply_to: 0,
+            joints: heapless::Vec::new(),
+        };
+        assert_eq!(
+            idx(postcard::to_slice(&d, &mut buf).unwrap_or(&mut [])),
+            Some(10)
+        );
+        assert_eq!(
+            idx(postcard::to_slice(&ErrorCode::Aborted, &mut buf).unwrap_or(&mut [])),
+            Some(9)
+        );
     }
 
     #[test]

@@ -65,12 +65,24 @@ fn worst_case_messages_fit_the_buffers() {
         duration_ms: u16::MAX,
         targets_counts: heapless::Vec::from_array([u16::MAX; MAX_JOINTS]),
     };
+    // Discovery: every entry at its longest (a Found with large numbers).
+    let discovery = MasterToHost::Discovery {
+        reply_to: u16::MAX,
+        joints: heapless::Vec::from_array(
+            [JointPresence::Found(navi_protocol::i2c::IdentifyReply {
+                protocol_version: 255,
+                firmware_version: [255, 255],
+                joint_index: 255,
+            }); MAX_JOINTS],
+        ),
+    };
     let sizes = [
         wire(&h, &status).len(),
         wire(&h, &telemetry).len(),
         wire(&h, &error).len(),
         wire(&h, &hello).len(),
         wire(&h, &mv).len(),
+        wire(&h, &discovery).len(),
     ];
     // The 6-joint Status is the largest message; keep at least 25 % headroom.
     let largest = sizes.iter().copied().max().unwrap_or(0);
@@ -79,8 +91,10 @@ fn worst_case_messages_fit_the_buffers() {
         largest * 4 <= MAX_LINK_FRAME * 3,
         "largest frame {largest} of {MAX_LINK_FRAME}"
     );
-    // Telemetry fits in two 64-byte USB full-speed packets.
+    // Telemetry fits in one 64-byte USB full-speed packet.
     assert!(sizes[1] <= 64, "telemetry frame {} bytes", sizes[1]);
+    // A 6-joint Discovery also fits in one packet.
+    assert!(sizes[5] <= 64, "discovery frame {} bytes", sizes[5]);
 }
 
 #[test]

@@ -148,6 +148,7 @@ fn host_to_master() -> impl Strategy<Value = HostToMaster> {
         (any::<u8>(), sel(BrakeUnit::ALL))
             .prop_map(|(joint, unit)| HostToMaster::CalibrateBrake { joint, unit }),
         any::<u16>().prop_map(|rate_hz| HostToMaster::SetTelemetry { rate_hz }),
+        Just(HostToMaster::GetDiscovery),
     ]
 }
 
@@ -172,6 +173,7 @@ fn error_code() -> impl Strategy<Value = ErrorCode> {
             ErrorCode::Faulted,
             ErrorCode::Busy,
             ErrorCode::Unsupported,
+            ErrorCode::Aborted,
         ]),
         any::<u8>().prop_map(|c| ErrorCode::JointRejected(RejectReason::from_code(c))),
     ]
@@ -188,6 +190,28 @@ fn joint_report() -> impl Strategy<Value = JointReport> {
             status,
             latched,
         })
+}
+
+fn probe_fault() -> impl Strategy<Value = ProbeFault> {
+    prop_oneof![
+        Just(ProbeFault::NoAcknowledge),
+        Just(ProbeFault::BusError),
+        any::<u8>().prop_map(|frame_error| ProbeFault::BadReply { frame_error }),
+        any::<u8>().prop_map(|got| ProbeFault::WrongReply { got }),
+    ]
+}
+
+fn joint_presence() -> impl Strategy<Value = JointPresence> {
+    prop_oneof![
+        identify().prop_map(JointPresence::Found),
+        probe_fault().prop_map(|fault| JointPresence::Missing { fault }),
+        (any::<u8>(), any::<u8>())
+            .prop_map(|(theirs, ours)| JointPresence::VersionMismatch { theirs, ours }),
+        (any::<u8>(), any::<u8>())
+            .prop_map(|(index, other)| JointPresence::Duplicate { index, other }),
+        any::<u8>().prop_map(|reported| JointPresence::WrongIndex { reported }),
+        Just(JointPresence::NotProbed),
+    ]
 }
 
 fn arm_sample() -> impl Strategy<Value = ArmSample> {
@@ -274,6 +298,14 @@ fn master_to_host() -> impl Strategy<Value = MasterToHost> {
                 identity,
             }
         }),
+        (
+            any::<u16>(),
+            proptest::collection::vec(joint_presence(), 0..=MAX_JOINTS)
+        )
+            .prop_map(|(reply_to, j)| MasterToHost::Discovery {
+                reply_to,
+                joints: j.into_iter().collect(),
+            }),
     ]
 }
 

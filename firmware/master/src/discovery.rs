@@ -6,7 +6,7 @@ use core::fmt;
 
 use embedded_hal::i2c::I2c;
 use navi_protocol::i2c::{IdentifyReply, JointCommand, JointReply};
-use navi_protocol::{MAX_JOINTS, PROTOCOL_VERSION};
+use navi_protocol::{link, MAX_JOINTS, PROTOCOL_VERSION};
 
 use crate::bus::{self, BusFault, BusStats};
 
@@ -48,6 +48,30 @@ impl JointPresence {
     /// Whether the master may drive this joint.
     pub fn usable(&self) -> bool {
         matches!(self, Self::Found(_))
+    }
+
+    /// The link form (answer to `GetDiscovery`): the same verdicts, the bus
+    /// fault reduced to a [`link::ProbeFault`].
+    pub fn to_link(&self) -> link::JointPresence {
+        match *self {
+            Self::NotProbed => link::JointPresence::NotProbed,
+            Self::Found(id) => link::JointPresence::Found(id),
+            Self::Missing { fault } => link::JointPresence::Missing {
+                fault: match fault {
+                    BusFault::Nak => link::ProbeFault::NoAcknowledge,
+                    BusFault::Hal(_) => link::ProbeFault::BusError,
+                    BusFault::Frame(e) => link::ProbeFault::BadReply {
+                        frame_error: e.code(),
+                    },
+                    BusFault::WrongReply { got, .. } => link::ProbeFault::WrongReply { got },
+                },
+            },
+            Self::VersionMismatch { theirs, ours } => {
+                link::JointPresence::VersionMismatch { theirs, ours }
+            }
+            Self::Duplicate { index, other } => link::JointPresence::Duplicate { index, other },
+            Self::WrongIndex { reported } => link::JointPresence::WrongIndex { reported },
+        }
     }
 }
 

@@ -40,9 +40,18 @@
 //!   ignore a repeat), at most `retries` times. `Ack` once all started,
 //!   `MoveDone` when no joint reports moving. A rejection answers `Error
 //!   { JointRejected(reason), joint, detail }` and START is never sent.
+//!   `Stop`, `Estop` or a watchdog trip before the `Ack` answers the `Move`
+//!   with `Error { Aborted, detail: abort_cause::{STOP, ESTOP, WATCHDOG} }`.
+//!   A move still running after twice its duration + 1 s
+//!   ([`motion::MovePlan::timeout_us`]) is stopped (STOP) and reported as
+//!   `Fault { code: MoveTimeout }` for the first joint still moving; no
+//!   `MoveDone` follows. A joint that stays `Prepared` after every START
+//!   retry gives `Fault { code: StartLost }` and STOP.
 //! - A joint that fails every retry is marked lost (latched until a
 //!   successful `ClearFault`), reported once as `Fault` with
-//!   [`motion::FAULT_NOT_ANSWERING`], and STOP is sent to every joint.
+//!   `FaultCode::JointNotAnswering`, and STOP is sent to every joint.
+//! - `GetDiscovery` is answered at once from the start-up discovery
+//!   ([`Discovery`]), one `link::JointPresence` per configured position.
 //! - Telemetry: after `Hello`, one `Telemetry` per cycle (change with
 //!   `SetTelemetry`; the master sends every `ceil(cycle_hz / rate_hz)`-th).
 //!

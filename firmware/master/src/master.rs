@@ -7,9 +7,9 @@ use navi_protocol::i2c::{
     StatusReply,
 };
 use navi_protocol::link::{
-    check_compatible, decode_body, decode_frame_raw, encode_frame, ArmSample, ErrorCode, FeedEvent,
-    FrameAccumulator, Header, HostToMaster, JointReport, JointSel, LinkError, MasterToHost,
-    NakReason, MAX_LINK_FRAME,
+    abort_cause, check_compatible, decode_body, decode_frame_raw, encode_frame, ArmSample,
+    ErrorCode, FeedEvent, FrameAccumulator, Header, HostToMaster, JointReport, JointSel, LinkError,
+    MasterToHost, NakReason, MAX_LINK_FRAME,
 };
 use navi_protocol::{MAX_JOINTS, PROTOCOL_VERSION};
 
@@ -17,10 +17,7 @@ use crate::budget;
 use crate::bus::{self, BusStats};
 use crate::config::{ConfigError, MasterConfig};
 use crate::discovery::{self, Discovery};
-use crate::motion::{
-    Motion, MotionEvent, MotionOutput, MotionState, MovePlan, Step, StepOutcome,
-    FAULT_NOT_ANSWERING,
-};
+use crate::motion::{Motion, MotionEvent, MotionOutput, MotionState, MovePlan, Step, StepOutcome};
 
 /// Replies and events waiting for [`Master::poll_tx`].
 pub const TX_QUEUE_LEN: usize = 8;
@@ -430,13 +427,16 @@ impl Master {
                 return self.reply(MasterToHost::Ack { reply_to: seq });
             }
             HostToMaster::Stop | HostToMaster::Estop => {
-                if matches!(msg, HostToMaster::Estop) {
+                let cause = if matches!(msg, HostToMaster::Estop) {
                     self.urgent_estop = true;
+                    abort_cause::ESTOP
                 } else {
                     self.urgent_stop = true;
-                }
-                // The pending Move (if any) learns it was stopped: Busy.
-                self.abort_motion(ErrorCode::Busy, None, 0, now_us);
+                    abort_cause::STOP
+                };
+                // A Move not acknowledged yet learns that it was cancelled
+                // and by what (an acknowledged one just stops).
+                self.abort_motion(ErrorCode::Aborted, None, cause, now_us);
                 if self.urgent_acks.push(seq).is_err() {
                     // Four stops queued already: answer at once, the
                     // general call is pending anyway.
@@ -469,6 +469,18 @@ impl Master {
             }
             HostToMaster::CalibrateBrake { joint, unit } => {
                 joint_job(joint, JointCommand::CalibrateBrake { unit })
+            }
+            // Answered from memory: discovery ran at boot, no bus work.
+            HostToMaster::GetDiscovery => {
+                let mut joints = Vec::new();
+                for presence in self.discovery.configured() {
+                    // `configured()` holds at most MAX_JOINTS entries.
+                    let _ = joints.push(presence.to_link());
+                }
+                return self.reply(MasterToHost::Discovery {
+                    reply_to: seq,
+                    joints,
+                });
             }
             _ => return self.error(seq, ErrorCode::Unsupported, None, 0),
         };
@@ -599,7 +611,7 @@ impl Master {
         *flag = true;
         self.event(MasterToHost::Fault {
             joint,
-            code: FAULT_NOT_ANSWERING,
+            code: FaultCode::JointNotAnswering,
             master_time_us: now_us,
         });
         let attempts = i32::from(self.cfg.retries) + 1;
@@ -710,11 +722,12 @@ impl Master {
         let _ = bus::general_call(i2c, GeneralCall::Estop, retries, &mut self.stats.bus);
         self.stats.watchdog_trips = self.stats.watchdog_trips.saturating_add(1);
         let abort = MotionEvent::Abort {
-            code: ErrorCode::Busy,
+            code: ErrorCode::Aborted,
             joint: None,
-            detail: 0,
+            detail: abort_cause::WATCHDOG,
         };
-        let _ = self.motion.on_event(abort, now_us);
+        // STOP and ESTOP went out above; only the Move's answer is used.
+        let out = self.motion.on_event(abort, now_us);
         self.urgent_stop = false;
         self.jobs.clear();
         self.tx.clear();
@@ -723,6 +736,11 @@ impl Master {
         self.session = Session::AwaitingHello;
         self.telemetry_every = 0;
         self.tripped_at_us = Some(now_us);
+        // A host that is merely slow still learns its Move was cancelled
+        // (a reply, so it goes out without a session, like a Nak).
+        if let Some((seq, code, joint, detail)) = out.error {
+            self.error(seq, code, joint, detail);
+        }
     }
 
     fn run_cycle<I: I2c>(&mut self, i2c: &mut I, now_us: u64) {

@@ -15,14 +15,13 @@ use navi_protocol::MAX_JOINTS;
 
 use crate::bus::BusFailure;
 
-/// Master-side fault code (an `Unknown` code of the open [`FaultCode`]
-/// table): a joint stopped answering on the bus.
-pub const FAULT_NOT_ANSWERING: FaultCode = FaultCode::from_code(0x80);
-/// Master-side fault code: a move outlasted twice its duration plus 1 s.
-pub const FAULT_MOVE_TIMEOUT: FaultCode = FaultCode::from_code(0x81);
-/// Master-side fault code: a joint never left `Prepared` after every START
-/// retry.
-pub const FAULT_START_LOST: FaultCode = FaultCode::from_code(0x82);
+/// Master-side fault: a joint stopped answering on the bus (kept as an
+/// alias of the protocol's name for existing users).
+pub const FAULT_NOT_ANSWERING: FaultCode = FaultCode::JointNotAnswering;
+/// Master-side fault: a move outlasted [`MovePlan::timeout_us`].
+pub const FAULT_MOVE_TIMEOUT: FaultCode = FaultCode::MoveTimeout;
+/// Master-side fault: a joint never left `Prepared` after every START retry.
+pub const FAULT_START_LOST: FaultCode = FaultCode::StartLost;
 
 /// One unit of bus work between two cycles.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -63,9 +62,12 @@ pub struct MovePlan {
 }
 
 impl MovePlan {
-    /// Longest the master waits for the joints to finish, us.
-    fn timeout_us(&self) -> u64 {
-        u64::from(self.duration_ms) * 2_000 + 1_000_000
+    /// Longest the master waits for the joints to finish once every joint
+    /// started, us: twice the duration (a joint may stretch a ramp it could
+    /// not fit) plus 1 s of settling. After it the master sends STOP and
+    /// reports [`FaultCode::MoveTimeout`] for the first joint still moving.
+    pub const fn timeout_us(&self) -> u64 {
+        self.duration_ms as u64 * 2_000 + 1_000_000
     }
 }
 
@@ -409,7 +411,7 @@ impl Motion {
                     MotionState::Idle
                 } else if now_us >= deadline_us {
                     let j = statuses.iter().position(|s| s.moving()).unwrap_or(0) as u8;
-                    out.fault = Some((j, FAULT_MOVE_TIMEOUT));
+                    out.fault = Some((j, FaultCode::MoveTimeout));
                     out.stop = true;
                     MotionState::Idle
                 } else {
@@ -483,7 +485,7 @@ impl Motion {
                     Some(joint),
                     i32::from(starts),
                 ));
-                out.fault = Some((joint, FAULT_START_LOST));
+                out.fault = Some((joint, FaultCode::StartLost));
                 out.stop = true;
                 MotionState::Idle
             }

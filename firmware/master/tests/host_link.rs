@@ -310,3 +310,40 @@ fn estop_is_obeyed_even_before_the_handshake() {
         .iter()
         .all(|j| j.estops == 1 && j.brake_locked));
 }
+
+#[test]
+fn stop_is_obeyed_even_before_the_handshake() {
+    let mut rig = booted();
+    let seq = rig.send(HostToMaster::Stop);
+    rig.run_for(2_000);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Stop), 1);
+    assert!(rig.bus.joints.iter().all(|j| j.stops == 1));
+    assert_eq!(rig.master.session(), Session::AwaitingHello);
+}
+
+#[test]
+fn stop_with_another_header_version_is_naked_not_obeyed() {
+    let mut rig = booted();
+    let bytes = Host::frame(
+        Header {
+            version: PROTOCOL_VERSION + 1,
+            seq: 5,
+        },
+        &HostToMaster::Stop,
+    );
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&bytes, now);
+    rig.run_for(2_000);
+    assert_eq!(
+        rig.host.replies_to(5),
+        vec![MasterToHost::Nak {
+            reply_to: 5,
+            reason: NakReason::Version
+        }]
+    );
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Stop), 0);
+}

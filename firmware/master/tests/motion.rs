@@ -5,10 +5,11 @@
 mod common;
 
 use common::{Inject, LogEntry, Rig};
-use navi_master::motion::FAULT_NOT_ANSWERING;
 use navi_master::MotionState;
-use navi_protocol::i2c::{opcode, GeneralCall, JointState, RejectReason, JOINT_BASE_ADDR};
-use navi_protocol::link::{ErrorCode, HostToMaster, MasterToHost};
+use navi_protocol::i2c::{
+    opcode, FaultCode, GeneralCall, JointState, RejectReason, JOINT_BASE_ADDR,
+};
+use navi_protocol::link::{abort_cause, ErrorCode, HostToMaster, MasterToHost};
 
 fn move_msg(move_id: u8, duration_ms: u16) -> HostToMaster {
     HostToMaster::Move {
@@ -208,7 +209,7 @@ fn joint_that_stops_answering_is_reported_and_others_stopped() {
         .host
         .replies()
         .into_iter()
-        .filter(|m| matches!(m, MasterToHost::Fault { joint: 2, code, .. } if *code == FAULT_NOT_ANSWERING))
+        .filter(|m| matches!(m, MasterToHost::Fault { joint: 2, code, .. } if *code == FaultCode::JointNotAnswering))
         .collect();
     assert_eq!(faults.len(), 1, "reported once, not every cycle");
     assert!(
@@ -309,6 +310,172 @@ fn host_stop_aborts_a_move() {
         .host
         .replies()
         .contains(&MasterToHost::MoveDone { move_id: 20 }));
+}
+
+/// Runs the rig in small steps until `pred` holds (bounded).
+fn run_until_state(rig: &mut Rig, pred: impl Fn(&MotionState) -> bool) {
+    for _ in 0..2_000 {
+        if pred(rig.master.motion_state()) {
+            return;
+        }
+        rig.run_for(100);
+    }
+    panic!("state never reached: {:?}", rig.master.motion_state());
+}
+
+#[test]
+fn stop_during_prepare_answers_the_move_aborted_and_nothing_starts() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let mv = rig.send(move_msg(24, 200));
+    // Two joints prepared, four to go: the Move is not acknowledged yet.
+    run_until_state(
+        &mut rig,
+        |s| matches!(s, MotionState::Preparing { next, .. } if *next >= 2),
+    );
+    let stop = rig.send(HostToMaster::Stop);
+    rig.run_for(5_000);
+    assert_eq!(
+        rig.host.replies_to(mv),
+        vec![MasterToHost::Error {
+            reply_to: mv,
+            code: ErrorCode::Aborted,
+            joint: None,
+            detail: abort_cause::STOP,
+        }]
+    );
+    assert_eq!(
+        rig.host.replies_to(stop),
+        vec![MasterToHost::Ack { reply_to: stop }]
+    );
+    assert_eq!(starts(&rig, 24), 0, "START never sent");
+    assert!(rig.bus.joints.iter().all(|j| j.started.is_empty()));
+    // The joints that were prepared dropped the move on STOP.
+    assert!(rig
+        .bus
+        .joints
+        .iter()
+        .all(|j| j.prepared.is_none() && j.state != JointState::Prepared));
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+    // A new move runs normally afterwards.
+    let again = rig.send(move_msg(25, 10));
+    rig.run_for(40_000);
+    assert_eq!(
+        rig.host.replies_to(again),
+        vec![MasterToHost::Ack { reply_to: again }]
+    );
+}
+
+#[test]
+fn estop_right_after_a_move_answers_it_aborted_by_estop() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    // Both requests arrive before the master touches the bus again.
+    let mv = rig.send(move_msg(26, 200));
+    let estop = rig.send(HostToMaster::Estop);
+    rig.run_for(5_000);
+    assert_eq!(
+        rig.host.replies_to(mv),
+        vec![MasterToHost::Error {
+            reply_to: mv,
+            code: ErrorCode::Aborted,
+            joint: None,
+            detail: abort_cause::ESTOP,
+        }]
+    );
+    assert_eq!(
+        rig.host.replies_to(estop),
+        vec![MasterToHost::Ack { reply_to: estop }]
+    );
+    assert!(rig.bus.joints.iter().all(|j| j.prepares_received == 0));
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Estop), 1);
+}
+
+#[test]
+fn stop_after_the_ack_does_not_answer_the_move_again() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let mv = rig.send(move_msg(27, 500));
+    run_until_state(&mut rig, |s| matches!(s, MotionState::Moving { .. }));
+    rig.send(HostToMaster::Stop);
+    rig.run_for(5_000);
+    assert_eq!(
+        rig.host.replies_to(mv),
+        vec![MasterToHost::Ack { reply_to: mv }],
+        "one answer per request"
+    );
+}
+
+#[test]
+fn move_outlasting_twice_its_duration_plus_1_s_is_stopped_and_reported() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let duration_ms = 100u16;
+    let sent_at = rig.now_us();
+    let mv = rig.send(move_msg(28, duration_ms));
+    run_until_state(&mut rig, |s| matches!(s, MotionState::Moving { .. }));
+    let acked_at = rig.now_us();
+    assert_eq!(
+        rig.host.replies_to(mv),
+        vec![MasterToHost::Ack { reply_to: mv }]
+    );
+    // Joint 2 never finishes (stalled, still reports moving); the others do.
+    rig.bus.joint(2).moving_until_ns = None;
+    let timeout_us = u64::from(duration_ms) * 2_000 + 1_000_000;
+    let stops_before = rig.bus.count_general(|g| *g == GeneralCall::Stop);
+    let timed_out = |rig: &Rig| {
+        rig.host
+            .replies()
+            .into_iter()
+            .filter_map(|m| match m {
+                MasterToHost::Fault {
+                    joint,
+                    code: FaultCode::MoveTimeout,
+                    master_time_us,
+                } => Some((joint, master_time_us)),
+                _ => None,
+            })
+            .collect::<Vec<_>>()
+    };
+
+    // Just before the deadline: still waiting, nothing stopped.
+    rig.run_with_heartbeat(sent_at + timeout_us - 10_000 - rig.now_us(), 50_000);
+    assert!(timed_out(&rig).is_empty(), "not before the deadline");
+    assert!(matches!(
+        rig.master.motion_state(),
+        MotionState::Moving { .. }
+    ));
+    assert_eq!(
+        rig.bus.count_general(|g| *g == GeneralCall::Stop),
+        stops_before
+    );
+
+    // Past it: STOP, one MoveTimeout fault for the stalled joint, no MoveDone.
+    rig.run_with_heartbeat(acked_at + timeout_us + 10_000 - rig.now_us(), 50_000);
+    let faults = timed_out(&rig);
+    assert_eq!(faults.len(), 1, "{faults:?}");
+    let (joint, at_us) = faults[0];
+    assert_eq!(joint, 2);
+    assert!(
+        at_us >= sent_at + timeout_us && at_us <= acked_at + timeout_us + 2_000,
+        "fault at {at_us} us, move sent at {sent_at}, acked by {acked_at}"
+    );
+    assert_eq!(
+        rig.bus.count_general(|g| *g == GeneralCall::Stop),
+        stops_before + 1
+    );
+    assert_eq!(rig.bus.joints[2].state, JointState::Active, "stopped");
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+    assert!(!rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 28 }));
+    // The wire carries the named code (0x81).
+    assert_eq!(FaultCode::MoveTimeout.code(), 0x81);
+    assert_eq!(
+        navi_master::motion::FAULT_MOVE_TIMEOUT,
+        FaultCode::MoveTimeout
+    );
 }
 
 mod property {

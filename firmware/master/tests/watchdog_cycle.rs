@@ -6,7 +6,7 @@ use common::Rig;
 use navi_master::budget;
 use navi_master::{MasterConfig, Session};
 use navi_protocol::i2c::{GeneralCall, JointMode, JointState};
-use navi_protocol::link::{HostToMaster, JointSel, MasterToHost};
+use navi_protocol::link::{abort_cause, ErrorCode, HostToMaster, JointSel, MasterToHost};
 
 fn active_rig() -> Rig {
     let mut rig = Rig::new(6);
@@ -77,6 +77,40 @@ fn watchdog_trips_after_200_ms_without_host_while_active() {
         "{after:?}"
     );
     assert_eq!(rig.master.stats().watchdog_trips, 1);
+}
+
+#[test]
+fn watchdog_trip_answers_a_pending_move_aborted() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let mv = rig.send(HostToMaster::Move {
+        move_id: 40,
+        duration_ms: 100,
+        targets_counts: heapless::Vec::from_slice(&[0; 6]).expect("fits"),
+    });
+    // The master is not polled for 250 ms (a stalled main loop, no host
+    // frames): the first poll finds the watchdog expired with the Move
+    // still being prepared.
+    let late = rig.now_us() + 250_000;
+    rig.bus.advance_to_us(late);
+    rig.run_for(2_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+    assert_eq!(
+        rig.host.replies_to(mv),
+        vec![MasterToHost::Error {
+            reply_to: mv,
+            code: ErrorCode::Aborted,
+            joint: None,
+            detail: abort_cause::WATCHDOG,
+        }]
+    );
+    assert!(rig.bus.joints.iter().all(|j| j.prepares_received == 0));
+    assert_eq!(
+        rig.bus
+            .count_general(|g| *g == GeneralCall::Start { move_id: 40 }),
+        0
+    );
+    assert_eq!(rig.master.session(), Session::AwaitingHello);
 }
 
 #[test]

@@ -135,6 +135,8 @@ pub enum ArmError {
     Pty(PtyError),
     /// A core refused its configuration.
     Core(String),
+    /// A host-side link frame could not be encoded.
+    Link(navi_protocol::link::LinkError),
 }
 
 impl fmt::Display for ArmError {
@@ -146,6 +148,7 @@ impl fmt::Display for ArmError {
             Self::Periods(why) => write!(f, "bad loop periods: {why}"),
             Self::Pty(e) => write!(f, "{e}"),
             Self::Core(why) => write!(f, "core configuration refused: {why}"),
+            Self::Link(e) => write!(f, "link frame: {e}"),
         }
     }
 }

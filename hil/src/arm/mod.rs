@@ -4,20 +4,22 @@
 //! with the real firmware cores (feature `cores`, on by default).
 
 mod engine;
-mod spec;
+mod link_host;
 #[cfg(feature = "cores")]
 mod real;
+mod spec;
 
 pub use engine::{
     ArmConfig, ArmEngine, ArmError, ArmFaults, ArmOutcome, Clock, JointCore, JointNode, MasterCore,
     Periods, PtyHandle, RunningArm,
 };
-pub use spec::{FaultSpecError, FAULT_SPEC_HELP};
+pub use link_host::{LinkHost, HEARTBEAT_PERIOD_MS, HOST_STEP_MS};
 #[cfg(feature = "cores")]
 pub use real::{
     joint_encoder_frame, Bridge, EmuJointController, EmulatedArm, RealJoint, RealMaster, Sense,
     EMULATOR_BUILD_ID, JOINT_POLARITY,
 };
+pub use spec::{FaultSpecError, FAULT_SPEC_HELP};
 
 #[cfg(all(test, feature = "cores"))]
 mod real_tests;

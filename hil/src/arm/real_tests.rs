@@ -2,6 +2,7 @@
 //! in-process link with the protocol crate's frames.
 
 use super::*;
+use crate::physics::HandAction;
 use navi_protocol::i2c::{JointMode, JointState};
 use navi_protocol::link::{
     decode_frame, encode_frame, FeedEvent, FrameAccumulator, Header, HostToMaster, JointSel,
@@ -11,117 +12,51 @@ use navi_protocol::PROTOCOL_VERSION;
 use std::f64::consts::TAU;
 use std::time::Duration;
 
-/// A minimal host: encodes requests, decodes everything the master sends,
-/// keeps heartbeats going.
-struct Host {
-    seq: u16,
-    acc: FrameAccumulator<MAX_LINK_FRAME>,
-    inbox: Vec<MasterToHost>,
-    telemetry: u64,
-    last_telemetry: Option<navi_protocol::link::ArmSample>,
-    bad_frames: u64,
+/// The public [`LinkHost`] with the tests' unwrapping shorthands.
+struct Host(LinkHost);
+
+impl std::ops::Deref for Host {
+    type Target = LinkHost;
+    fn deref(&self) -> &LinkHost {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Host {
+    fn deref_mut(&mut self) -> &mut LinkHost {
+        &mut self.0
+    }
 }
 
 impl Host {
     fn new() -> Self {
-        Self {
-            seq: 0,
-            acc: FrameAccumulator::new(),
-            inbox: Vec::new(),
-            telemetry: 0,
-            last_telemetry: None,
-            bad_frames: 0,
-        }
+        Self(LinkHost::new())
     }
 
     fn send(&mut self, arm: &mut EmulatedArm, msg: &HostToMaster) -> u16 {
-        self.seq = self.seq.wrapping_add(1);
-        let mut buf = [0u8; MAX_LINK_FRAME];
-        let n = encode_frame(&Header::new(self.seq), msg, &mut buf).unwrap();
-        arm.host_write(&buf[..n]);
-        self.seq
+        self.0.send(arm, msg).unwrap()
     }
 
-    fn pump(&mut self, arm: &mut EmulatedArm) {
-        let mut bytes = Vec::new();
-        arm.host_read(&mut bytes);
-        for b in bytes {
-            if let FeedEvent::Frame(f) = self.acc.push(b) {
-                match decode_frame::<MasterToHost>(f) {
-                    Ok((_, MasterToHost::Telemetry(s))) => {
-                        self.telemetry += 1;
-                        self.last_telemetry = Some(s);
-                    }
-                    Ok((_, m)) => self.inbox.push(m),
-                    Err(_) => self.bad_frames += 1,
-                }
-            }
-        }
-    }
-
-    /// Runs `ms` of emulated time, heartbeat every 50 ms.
     fn run(&mut self, arm: &mut EmulatedArm, ms: u64) {
-        for k in 0..ms / 10 {
-            if k % 5 == 0 {
-                self.send(arm, &HostToMaster::Heartbeat);
-            }
-            arm.run_for(Duration::from_millis(10)).unwrap();
-            self.pump(arm);
-        }
+        self.0.run_ms(arm, ms).unwrap()
     }
 
-    /// Runs until a message matching `pred` arrives (removed from the inbox).
     fn wait_for(
         &mut self,
         arm: &mut EmulatedArm,
         timeout_ms: u64,
-        mut pred: impl FnMut(&MasterToHost) -> bool,
+        pred: impl FnMut(&MasterToHost) -> bool,
     ) -> Option<MasterToHost> {
-        for _ in 0..timeout_ms / 10 {
-            if let Some(i) = self.inbox.iter().position(&mut pred) {
-                return Some(self.inbox.remove(i));
-            }
-            self.run(arm, 10);
-        }
-        None
+        self.0.wait_for(arm, timeout_ms, pred).unwrap()
     }
 
     fn handshake(&mut self, arm: &mut EmulatedArm) {
-        // The master discovers its joints in its first ~2 ms; a Hello before
-        // that is answered with the joints found so far.
-        if arm.now_ns() < 20_000_000 {
-            arm.run_for(Duration::from_millis(20)).unwrap();
-        }
-        let seq = self.send(
-            arm,
-            &HostToMaster::Hello {
-                protocol_version: PROTOCOL_VERSION,
-                host_build: 1,
-            },
-        );
-        let reply = self
-            .wait_for(
-                arm,
-                500,
-                |m| matches!(m, MasterToHost::HelloReply { reply_to, .. } if *reply_to == seq),
-            )
-            .expect("HelloReply");
-        let MasterToHost::HelloReply { joint_count, .. } = reply else {
-            unreachable!()
-        };
-        assert_eq!(usize::from(joint_count), arm.joint_count());
+        let n = self.0.handshake(arm).unwrap().expect("HelloReply");
+        assert_eq!(usize::from(n), arm.joint_count());
     }
 
     fn status(&mut self, arm: &mut EmulatedArm) -> Vec<navi_protocol::link::JointReport> {
-        let seq = self.send(arm, &HostToMaster::GetStatus);
-        match self.wait_for(
-            arm,
-            500,
-            |m| matches!(m, MasterToHost::Status { reply_to, .. } if *reply_to == seq),
-        ) {
-            Some(MasterToHost::Status { joints, .. }) => joints.into_iter().collect(),
-            other => panic!("no status: {other:?}"),
-        }
+        self.0.status(arm).unwrap().expect("Status")
     }
 }
 
@@ -262,7 +197,7 @@ fn passive_mode_lets_a_hand_move_a_joint_and_telemetry_follows() {
     arm.joint_mut(3)
         .unwrap()
         .physics
-        .set_hand(Some(Box::new(|_| Some(-0.4))));
+        .set_hand(Some(Box::new(|_| Some(HandAction::Angle(-0.4)))));
     host.run(&mut arm, 1000);
     let s = host.last_telemetry.expect("telemetry");
     let got = i64::from(s.angles_counts[3] as i16);
@@ -439,7 +374,7 @@ fn same_seed_same_run_with_the_real_cores() {
         (
             arm.bus().log().iter().cloned().collect::<Vec<_>>(),
             host.telemetry,
-            host.inbox,
+            host.inbox.clone(),
         )
     };
     assert_eq!(run(), run());
@@ -497,8 +432,10 @@ fn serial_client_handshakes_over_the_pty_and_receives_telemetry() {
         }
     }
     assert_eq!(hello_reply, Some(6));
-    // 1 kHz telemetry for ~0.6 s of real time (allow for a loaded machine).
-    assert!(telemetry > 200, "{telemetry} samples");
+    // 1 kHz telemetry for ~0.6 s of real time; a loaded CI machine may run
+    // the debug build slower than real time, so only a floor is checked (the
+    // rate itself is measured by `examples/telemetry.rs`).
+    assert!(telemetry > 100, "{telemetry} samples");
     drop(port);
     let (_arm, r) = running.stop().unwrap();
     r.unwrap();
@@ -508,7 +445,10 @@ fn serial_client_handshakes_over_the_pty_and_receives_telemetry() {
 fn step_period_other_than_the_firmware_tick_is_refused() {
     let mut config = fast_config(6, 0);
     config.periods.step_ns = 20_000;
-    assert!(matches!(EmulatedArm::new(config), Err(ArmError::Periods(_))));
+    assert!(matches!(
+        EmulatedArm::new(config),
+        Err(ArmError::Periods(_))
+    ));
 }
 
 #[test]
@@ -518,7 +458,9 @@ fn garbage_on_the_link_never_moves_a_joint_and_the_session_survives() {
     activate(&mut host, &mut arm);
     let mut rng = crate::rng::Rng64::new(99);
     for _ in 0..50 {
-        let mut junk: Vec<u8> = (0..rng.range_i64(1, 64)).map(|_| rng.next_u64() as u8).collect();
+        let mut junk: Vec<u8> = (0..rng.range_i64(1, 64))
+            .map(|_| rng.next_u64() as u8)
+            .collect();
         // A host ends what it sends with a delimiter; the garbage before it
         // is one bad frame (otherwise it would swallow the next heartbeat
         // and, correctly, trip the watchdog).
@@ -532,5 +474,52 @@ fn garbage_on_the_link_never_moves_a_joint_and_the_session_survives() {
         let p = arm.joint(i).unwrap().physics.snapshot();
         assert_eq!(p.driver_usteps, 0, "joint {i} never stepped");
     }
-    assert!(host.inbox.iter().any(|m| matches!(m, MasterToHost::Nak { .. })), "garbage NAKed");
+    assert!(
+        host.inbox
+            .iter()
+            .any(|m| matches!(m, MasterToHost::Nak { .. })),
+        "garbage NAKed"
+    );
+}
+
+#[test]
+fn move_arrives_despite_bus_bit_errors_and_naks() {
+    let mut config = fast_config(6, 14);
+    config.apply_fault_spec("bus-bit-error=2e-5").unwrap();
+    config.apply_fault_spec("bus-nak=1e-3").unwrap();
+    let mut arm = EmulatedArm::new(config).unwrap();
+    let mut host = Host::new();
+    activate(&mut host, &mut arm);
+    let mut v = heapless::Vec::new();
+    for i in 0..6u16 {
+        v.push(1000 + 200 * i).unwrap();
+    }
+    host.send(
+        &mut arm,
+        &HostToMaster::Move {
+            move_id: 3,
+            duration_ms: 1000,
+            targets_counts: v,
+        },
+    );
+    let done = host.wait_for(&mut arm, 3000, |m| {
+        matches!(m, MasterToHost::MoveDone { move_id: 3 })
+    });
+    let stats = arm.bus().stats();
+    assert!(
+        stats.injected_naks + stats.injected_bit_flips > 0,
+        "{stats:?}"
+    );
+    assert!(
+        done.is_some(),
+        "MoveDone; inbox {:?} stats {stats:?}",
+        host.inbox
+    );
+    for i in 0..6 {
+        let got = counts_of(arm.joint(i).unwrap().physics.angle_rad());
+        assert!(
+            (got - (1000 + 200 * i as i64)).abs() <= 3,
+            "joint {i}: {got}"
+        );
+    }
 }

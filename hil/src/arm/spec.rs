@@ -51,13 +51,22 @@ impl fmt::Display for FaultSpecError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::UnknownFault(name) => {
-                write!(f, "unknown fault `{name}`; known faults:\n{FAULT_SPEC_HELP}")
+                write!(
+                    f,
+                    "unknown fault `{name}`; known faults:\n{FAULT_SPEC_HELP}"
+                )
             }
             Self::BadValue { fault, value } => {
-                write!(f, "bad value `{value}` for fault `{fault}`; syntax:\n{FAULT_SPEC_HELP}")
+                write!(
+                    f,
+                    "bad value `{value}` for fault `{fault}`; syntax:\n{FAULT_SPEC_HELP}"
+                )
             }
             Self::BadJoint { joint, joints } => {
-                write!(f, "joint {joint} does not exist: the arm has joints 0..{joints}")
+                write!(
+                    f,
+                    "joint {joint} does not exist: the arm has joints 0..{joints}"
+                )
             }
         }
     }
@@ -109,7 +118,9 @@ impl ArmConfig {
             Ok(j)
         };
         match name {
-            "bus-bit-error" => self.faults.bus.bit_error_rate = parse_rate(value).ok_or_else(bad)?,
+            "bus-bit-error" => {
+                self.faults.bus.bit_error_rate = parse_rate(value).ok_or_else(bad)?
+            }
             "bus-nak" => self.faults.bus.nak_rate = parse_rate(value).ok_or_else(bad)?,
             "silent" => {
                 let j = joint()?;
@@ -204,7 +215,8 @@ mod tests {
             "link-drop=0.002",
             "link-disappear=10s",
         ] {
-            c.apply_fault_spec(spec).unwrap_or_else(|e| panic!("{spec}: {e}"));
+            c.apply_fault_spec(spec)
+                .unwrap_or_else(|e| panic!("{spec}: {e}"));
         }
         let f = &c.faults;
         assert_eq!(f.bus.bit_error_rate, 1e-4);
@@ -253,6 +265,13 @@ mod tests {
         assert!(c.apply_fault_spec("overload=1:NaN").is_err());
         let msg = c.apply_fault_spec("nope").unwrap_err().to_string();
         assert!(msg.contains("bus-bit-error=RATE"), "{msg}");
-        assert_eq!(c, ArmConfig { joints: 3, ..ArmConfig::default() }, "nothing applied");
+        assert_eq!(
+            c,
+            ArmConfig {
+                joints: 3,
+                ..ArmConfig::default()
+            },
+            "nothing applied"
+        );
     }
 }

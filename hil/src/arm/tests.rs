@@ -3,7 +3,9 @@
 
 use super::*;
 use crate::i2c::{EmulatedBus, I2cTarget, Um10204Timing};
-use crate::physics::{default_encoder_frame, BrakeStart, EmuEncoder, JointIo, JointParams};
+use crate::physics::{
+    default_encoder_frame, BrakeStart, EmuEncoder, HandAction, JointIo, JointParams,
+};
 use crate::pty::LinkEndpoint;
 use embedded_hal::i2c::I2c;
 use embedded_hal::spi::SpiDevice;
@@ -170,7 +172,7 @@ fn master_reads_what_the_physics_shows() {
     a.joint_mut(1)
         .unwrap()
         .physics
-        .set_hand(Some(Box::new(|_| Some(0.25))));
+        .set_hand(Some(Box::new(|_| Some(HandAction::Angle(0.25)))));
     a.run_for(Duration::from_millis(400)).unwrap();
     let expect = (0.25 / std::f64::consts::TAU * 65_536.0).round() as i64;
     let last = &a.master().last;

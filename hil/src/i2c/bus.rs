@@ -755,3 +755,90 @@ mod tests {
         assert!(saw_corrupt);
     }
 }
+
+#[cfg(test)]
+mod props {
+    use super::*;
+    use crate::i2c::SilentTarget;
+    use embedded_hal::i2c::I2c;
+    use proptest::prelude::*;
+
+    /// ACKs every byte except 0xEE; answers reads with a counter.
+    struct Echo {
+        addr: u8,
+        n: u8,
+    }
+
+    impl I2cTarget for Echo {
+        fn address(&self) -> u8 {
+            self.addr
+        }
+        fn address_matched(&mut self, _: bool, _: bool) {}
+        fn byte_written(&mut self, b: u8) -> bool {
+            b != 0xEE
+        }
+        fn byte_requested(&mut self) -> u8 {
+            self.n = self.n.wrapping_add(1);
+            self.n
+        }
+        fn stop(&mut self, _: u64) {}
+    }
+
+    #[derive(Debug, Clone)]
+    enum Op {
+        W(Vec<u8>),
+        R(usize),
+    }
+
+    fn op() -> impl Strategy<Value = Op> {
+        prop_oneof![
+            proptest::collection::vec(any::<u8>(), 0..6).prop_map(Op::W),
+            (0usize..6).prop_map(Op::R),
+        ]
+    }
+
+    proptest! {
+        #[test]
+        fn any_transaction_is_timed_by_its_logged_shape(
+            txs in proptest::collection::vec((0u8..0x30, proptest::collection::vec(op(), 0..4)), 1..20),
+            bit_error_rate in 0.0f64..0.05,
+            nak_rate in 0.0f64..0.2,
+            seed in any::<u64>(),
+        ) {
+            let mut bus = EmulatedBus::new(vec![Echo { addr: 0x20, n: 0 }, Echo { addr: 0x21, n: 0 }]);
+            bus.set_faults(BusFaults {
+                bit_error_rate,
+                nak_rate,
+                silent: vec![SilentTarget { address: 0x21, from_ns: 300_000 }],
+            }, seed);
+            let mut last_end = 0;
+            for (addr, ops) in txs {
+                let mut bufs: Vec<Vec<u8>> = ops.iter().map(|o| match o {
+                    Op::W(v) => v.clone(),
+                    Op::R(n) => vec![0; *n],
+                }).collect();
+                let mut operations: Vec<Operation<'_>> = ops.iter().zip(bufs.iter_mut()).map(|(o, b)| match o {
+                    Op::W(_) => Operation::Write(b.as_slice()),
+                    Op::R(_) => Operation::Read(b.as_mut_slice()),
+                }).collect();
+                let before = bus.log().len();
+                let r = bus.transaction(addr, &mut operations);
+                if operations.is_empty() {
+                    prop_assert!(r.is_ok());
+                    continue;
+                }
+                prop_assert_eq!(bus.log().len(), before + 1);
+                let e = bus.log().back().unwrap();
+                prop_assert_eq!(e.outcome, r);
+                prop_assert!(e.start_ns >= last_end);
+                let shape: Vec<Segment> = e.segments.iter().map(|s| Segment {
+                    read: s.read,
+                    data_bytes: s.bytes.len(),
+                }).collect();
+                let wire = Um10204Timing::FAST.transaction_ns(&TxShape { segments: &shape });
+                prop_assert_eq!(e.end_ns - e.start_ns, wire + e.stretch_ns);
+                last_end = e.end_ns;
+            }
+        }
+    }
+}

@@ -140,6 +140,9 @@ pub struct JointParams {
     pub hand_force_nm: f64,
     /// Fastest a hand moves the joint.
     pub hand_speed_rad_s: f64,
+    /// A free joint pushed by a [`HandAction::Torque`] turns at torque /
+    /// this (the arm's friction and the person's own damping).
+    pub hand_damping_nm_s_per_rad: f64,
 }
 
 impl JointParams {
@@ -166,6 +169,7 @@ impl JointParams {
         },
         hand_force_nm: 5.0,
         hand_speed_rad_s: 1.0,
+        hand_damping_nm_s_per_rad: 10.0,
     };
 }
 
@@ -188,9 +192,22 @@ pub struct JointFaults {
     pub encoder_error_from_ns: Option<u64>,
 }
 
-/// A scripted hand: given emulated time (ns), the joint angle it guides the
-/// joint towards (None = not touching).
-pub type Hand = Box<dyn FnMut(u64) -> Option<f64> + Send>;
+/// What a scripted hand does at one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HandAction {
+    /// Guides the joint towards this angle (rad), at most
+    /// `hand_speed_rad_s`, pushing with at most `hand_force_nm`: a locked
+    /// brake or clutch stops it.
+    Angle(f64),
+    /// Pushes with this torque (N*m, positive = towards positive angles).
+    /// It adds to the load, so it can overcome a brake's holding torque or
+    /// back-drive the stepper (missed steps), and turns a free joint.
+    Torque(f64),
+}
+
+/// A scripted hand: given emulated time (ns), what it does (None = not
+/// touching).
+pub type Hand = Box<dyn FnMut(u64) -> Option<HandAction> + Send>;
 
 /// What the physics exposes to tests and telemetry.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -417,7 +434,14 @@ impl JointPhysics {
             self.signals
                 .set_current_ma(i, unit.current_ma().round() as u32);
         }
-        let load = self.load_nm();
+        let now = self.now_ns;
+        let hand = self.hand.as_mut().and_then(|h| h(now));
+        // Load convention: a positive load drags the joint negative.
+        let hand_nm = match hand {
+            Some(HandAction::Torque(nm)) if nm.is_finite() => nm,
+            _ => 0.0,
+        };
+        let load = self.load_nm() - hand_nm;
         self.update_coupling(load);
 
         // Microsteps the driver commanded since the last step.
@@ -462,14 +486,22 @@ impl JointPhysics {
         } else {
             // Stepper spins freely; the joint follows the hand if it can.
             self.rotor_usteps += delta;
-            let now = self.now_ns;
-            if let Some(target) = self.hand.as_mut().and_then(|h| h(now)) {
-                let blocked = self.units[BRAKE].holding_nm() >= self.params.hand_force_nm
-                    || self.units[CLUTCH].holding_nm() >= self.params.hand_force_nm;
-                if !blocked {
-                    let max_step = self.params.hand_speed_rad_s * dt_s;
-                    self.angle_rad += (target - self.angle_rad).clamp(-max_step, max_step);
+            match hand {
+                Some(HandAction::Angle(target)) if target.is_finite() => {
+                    let blocked = self.units[BRAKE].holding_nm() >= self.params.hand_force_nm
+                        || self.units[CLUTCH].holding_nm() >= self.params.hand_force_nm;
+                    if !blocked {
+                        let max_step = self.params.hand_speed_rad_s * dt_s;
+                        self.angle_rad += (target - self.angle_rad).clamp(-max_step, max_step);
+                    }
                 }
+                Some(HandAction::Torque(_)) => {
+                    // Brake or clutch slipping, or both released: the push
+                    // turns the joint against the damping.
+                    let d = self.params.hand_damping_nm_s_per_rad.max(1e-6);
+                    self.angle_rad += hand_nm / d * dt_s;
+                }
+                _ => {}
             }
         }
         self.publish_encoder();

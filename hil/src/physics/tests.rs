@@ -163,7 +163,9 @@ fn passive_hand_moves_the_joint_and_the_encoder_follows() {
     };
     let (mut p, mut io) = joint(params);
     // The hand guides the joint to 0.3 rad after 100 ms.
-    p.set_hand(Some(Box::new(|t_ns| (t_ns > 100_000_000).then_some(0.3))));
+    p.set_hand(Some(Box::new(|t_ns| {
+        (t_ns > 100_000_000).then_some(HandAction::Angle(0.3))
+    })));
     run_ms(&mut p, 100);
     assert_eq!(p.angle_rad(), 0.0);
     run_ms(&mut p, 400); // 1 rad/s hand speed: 0.3 rad in 300 ms
@@ -176,7 +178,7 @@ fn passive_hand_moves_the_joint_and_the_encoder_follows() {
 #[test]
 fn locked_brake_stops_the_hand() {
     let (mut p, _io) = joint(JointParams::DEFAULT); // brake locked at start
-    p.set_hand(Some(Box::new(|_| Some(0.5))));
+    p.set_hand(Some(Box::new(|_| Some(HandAction::Angle(0.5)))));
     run_ms(&mut p, 200);
     assert_eq!(p.angle_rad(), 0.0);
 }
@@ -237,4 +239,44 @@ fn same_seed_same_run() {
     };
     assert_eq!(run(1), run(1));
     assert_ne!(run(1).0, run(2).0, "noise differs between seeds");
+}
+
+#[test]
+fn locked_brake_holds_a_push_up_to_its_holding_torque_then_slips() {
+    let params = JointParams {
+        load: LoadParams::default(),
+        ..JointParams::DEFAULT
+    };
+    let (mut p, _io) = joint(params);
+    assert!(p.snapshot().brake_holding);
+    // 15 N*m: held (thesis: about 19-20 N*m).
+    p.set_hand(Some(Box::new(|_| Some(HandAction::Torque(15.0)))));
+    run_ms(&mut p, 100);
+    assert_eq!(p.angle_rad(), 0.0);
+    // 25 N*m: the drum slips and the joint turns.
+    p.set_hand(Some(Box::new(|_| Some(HandAction::Torque(25.0)))));
+    run_ms(&mut p, 100);
+    assert!(p.angle_rad() > 0.1, "{}", p.angle_rad());
+}
+
+#[test]
+fn pushing_a_free_joint_turns_it_against_the_damping() {
+    let params = JointParams {
+        units_start: [BrakeStart::Released, BrakeStart::Released],
+        ..JointParams::DEFAULT
+    };
+    let (mut p, _io) = joint(params);
+    p.set_hand(Some(Box::new(|_| Some(HandAction::Torque(-5.0)))));
+    run_ms(&mut p, 200);
+    // -5 N*m / 10 N*m*s/rad = -0.5 rad/s for 0.2 s.
+    assert!((p.angle_rad() + 0.1).abs() < 1e-6, "{}", p.angle_rad());
+}
+
+#[test]
+fn pushing_an_active_joint_harder_than_the_stepper_loses_steps() {
+    let (mut p, mut io) = joint(active_params());
+    p.set_hand(Some(Box::new(|_| Some(HandAction::Torque(-16.0)))));
+    pulse(&mut p, &mut io, 200, true);
+    assert_eq!(p.snapshot().missed_usteps, 200);
+    assert!(p.angle_rad() < 0.0, "the push back-drives the joint");
 }

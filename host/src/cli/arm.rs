@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use navi_protocol::i2c::{BrakeState, JointMode, JointState};
-use navi_protocol::link::{JointReport, JointSel};
+use navi_protocol::link::{JointReport, MasterToHost};
 use serde::Serialize;
 
 use super::Context;
@@ -130,15 +130,39 @@ pub fn joint_views(reports: &[JointReport]) -> Vec<JointView> {
         .collect()
 }
 
-#[derive(Serialize)]
-struct StatusOut {
-    joint_count: u8,
-    firmware_build_id: u32,
-    bus_clock_hz: u32,
-    joints: Vec<JointView>,
+/// What `navi status` (and the other arm commands) print.
+#[derive(Debug, Serialize)]
+pub struct StatusOut {
+    pub joint_count: u8,
+    pub firmware_build_id: u32,
+    pub bus_clock_hz: u32,
+    pub joints: Vec<JointView>,
+    /// Unsolicited reports seen during this session (a watchdog trip of an
+    /// earlier session, joint faults), so a reconnecting host is told.
+    pub events: Vec<String>,
 }
 
-fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
+/// One unsolicited message as text, `None` for the routine ones.
+pub fn event_text(msg: &MasterToHost) -> Option<String> {
+    match msg {
+        MasterToHost::WatchdogTripped { master_time_us } => Some(format!(
+            "watchdog tripped at {:.3} s (no heartbeat): arm stopped, brakes locked",
+            *master_time_us as f64 / 1e6
+        )),
+        MasterToHost::Fault {
+            joint,
+            code,
+            master_time_us,
+        } => Some(format!(
+            "joint {} fault {code:?} at {:.3} s",
+            joint + 1,
+            *master_time_us as f64 / 1e6
+        )),
+        _ => None,
+    }
+}
+
+pub fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
     if ctx.json {
         println!("{}", serde_json::to_string(out)?);
         return Ok(());
@@ -147,6 +171,9 @@ fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
         "master build {:#x}, {} joints, I2C {} Hz",
         out.firmware_build_id, out.joint_count, out.bus_clock_hz
     );
+    for e in &out.events {
+        println!("note: {e}");
+    }
     for j in &out.joints {
         let show = |v: &Option<String>| v.clone().unwrap_or_else(|| "-".into());
         println!(
@@ -166,13 +193,18 @@ fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn status_out<T: crate::link::Transport>(arm: &mut ArmClient<T>) -> anyhow::Result<StatusOut> {
+pub fn status_out<T: crate::link::Transport>(
+    arm: &mut ArmClient<T>,
+) -> anyhow::Result<StatusOut> {
     let info = arm.info();
+    let joints = joint_views(&arm.status()?);
+    let events = arm.take_events().iter().filter_map(event_text).collect();
     Ok(StatusOut {
         joint_count: info.joint_count,
         firmware_build_id: info.firmware_build_id,
         bus_clock_hz: info.bus_clock_hz,
-        joints: joint_views(&arm.status()?),
+        joints,
+        events,
     })
 }
 
@@ -219,14 +251,20 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
     }
     let reports = arm.status()?;
     let move_id = next_move_id(&reports);
-    arm.set_mode(JointSel::All, JointMode::Active)?;
-    let targets: Vec<u16> = args.q_rad.0.iter().map(|&q| rad_to_counts(q)).collect();
-    let duration_ms = (args.time_s * 1000.0).round() as u16;
-    arm.start_move(move_id, duration_ms, &targets)?;
-    let waited = arm.wait_move_done(move_id, Duration::from_secs_f64(args.time_s + 5.0));
+    // A joint takes a move only once ACTIVE (brake released, clutch locked).
+    let moved = arm
+        .set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)
+        .map_err(anyhow::Error::from)
+        .and_then(|_| {
+            let targets: Vec<u16> = args.q_rad.0.iter().map(|&q| rad_to_counts(q)).collect();
+            let duration_ms = (args.time_s * 1000.0).round() as u16;
+            arm.start_move(move_id, duration_ms, &targets)?;
+            arm.wait_move_done(move_id, Duration::from_secs_f64(args.time_s + 5.0))?;
+            Ok(())
+        });
     // Whatever happened, leave the arm in the requested (default: locked) mode.
-    let settle = arm.set_mode(JointSel::All, args.then.into());
-    waited?;
+    let settle = arm.set_mode_and_wait(args.then.into(), MODE_TIMEOUT);
+    moved?;
     settle?;
     let out = status_out(&mut arm)?;
     if !ctx.json {
@@ -235,9 +273,13 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
     print_joints(ctx, &out)
 }
 
+/// Longest wait for a mode change (brake and clutch take about 1 s each;
+/// slack for an emulator on a loaded machine).
+pub const MODE_TIMEOUT: Duration = Duration::from_secs(10);
+
 pub fn mode(args: &ModeArgs, ctx: &Context) -> anyhow::Result<()> {
     let mut arm = open(ctx)?;
-    arm.set_mode(JointSel::All, args.mode.into())?;
+    arm.set_mode_and_wait(args.mode.into(), MODE_TIMEOUT)?;
     let hold = Duration::from_secs_f64(args.hold_s.max(0.0));
     let until = std::time::Instant::now() + hold;
     while std::time::Instant::now() < until {

@@ -122,7 +122,8 @@ pub struct TargetArgs {
     /// Current joint angles (the initial needle pose of eqs. 74-77); default home.
     #[arg(long, value_parser = parse_q, allow_hyphen_values = true)]
     pub from_q_rad: Option<[f64; 6]>,
-    /// Move the arm there (needs the arm link).
+    /// Move the arm there (synchronised move on --port or the auto-detected
+    /// master), lock it and report the pose reached according to the encoders.
     #[arg(long)]
     pub execute: bool,
     #[command(flatten)]
@@ -235,14 +236,27 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
         &IkOptions::default(),
     )
     .context("target refused")?;
-    if args.execute {
-        bail!("target --execute needs --port / the emulated arm: not available yet");
-    }
+    let reached = if args.execute {
+        Some(execute(&model, &plan, ctx)?)
+    } else {
+        None
+    };
     let p = plan.needle_in_rcs.translation_mm;
     if ctx.json {
+        let reached = reached.as_ref().map(|r| {
+            json!({
+                "q_rad": r.q_rad.0,
+                "position_mm": [r.tool_in_base.translation_mm.x, r.tool_in_base.translation_mm.y, r.tool_in_base.translation_mm.z],
+                "rotation": rows(&r.tool_in_base.rotation),
+                "entry_error_mm": r.entry_error_mm,
+                "axis_error_deg": r.axis_error_deg,
+                "move_time_s": r.move_time_s,
+            })
+        });
         println!(
             "{}",
             json!({
+                "reached": reached,
                 "q_rad": plan.q_rad.0,
                 "depth_mm": plan.depth_mm,
                 "entry_error_mm": plan.entry_error_mm,
@@ -268,8 +282,124 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
             "predicted:      entry {:.2e} mm, target {:.2e} mm, axis {:.2e} deg",
             plan.entry_error_mm, plan.target_error_mm, plan.axis_error_deg
         );
+        if let Some(r) = &reached {
+            let q: Vec<String> = r.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
+            println!("reached q_rad:  {} in {:.2} s", q.join(","), r.move_time_s);
+            println!(
+                "reached:        entry error {:.3} mm, axis error {:.3} deg (encoders + model)",
+                r.entry_error_mm, r.axis_error_deg
+            );
+        }
     }
     Ok(())
+}
+
+/// Joint speed of the slowest-arriving joint in `target --execute`: slow,
+/// because a person stands next to the needle guide.
+pub const EXECUTE_SPEED_RAD_S: f64 = 0.2;
+/// Shortest synchronised move of `target --execute`.
+pub const EXECUTE_MIN_TIME_S: f64 = 1.0;
+/// Longest move the protocol's millisecond field can carry.
+const MAX_MOVE_TIME_S: f64 = 65.535;
+
+/// What the encoders say after `target --execute`.
+struct Reached {
+    q_rad: JointVector,
+    tool_in_base: Pose,
+    entry_error_mm: f64,
+    axis_error_deg: f64,
+    move_time_s: f64,
+}
+
+fn encoder_angles(reports: &[navi_protocol::link::JointReport]) -> anyhow::Result<JointVector> {
+    let mut q = [0.0; 6];
+    if reports.len() != q.len() {
+        bail!(
+            "the arm reports {} joints, the model has {}",
+            reports.len(),
+            q.len()
+        );
+    }
+    for (v, r) in q.iter_mut().zip(reports) {
+        let Some(l) = r.latched else {
+            bail!("joint q{} did not report its encoder", r.joint + 1);
+        };
+        *v = crate::link::counts_to_rad(l.angle_counts);
+    }
+    Ok(JointVector(q))
+}
+
+/// Opens the arm (`--port` or auto-detected) and runs [`execute_on`].
+fn execute(
+    model: &NaviModel,
+    plan: &targeting::NeedlePlan,
+    ctx: &Context,
+) -> anyhow::Result<Reached> {
+    let mut arm = super::arm::open(ctx)?;
+    execute_on(&mut arm, model, plan)
+}
+
+/// Moves the arm to the plan through one synchronised move, locks it and
+/// reads back the encoders. Generic over the transport so an emulated arm
+/// can drive it in tests.
+fn execute_on<T: crate::link::Transport>(
+    arm: &mut crate::link::ArmClient<T>,
+    model: &NaviModel,
+    plan: &targeting::NeedlePlan,
+) -> anyhow::Result<Reached> {
+    use navi_protocol::i2c::JointMode;
+    let reports = arm.status()?;
+    let from = encoder_angles(&reports)?;
+    let travel_rad = from
+        .0
+        .iter()
+        .zip(plan.q_rad.0.iter())
+        .map(|(a, b)| crate::kinematics::types::wrap_angle_rad(b - a).abs())
+        .fold(0.0, f64::max);
+    let move_time_s = (travel_rad / EXECUTE_SPEED_RAD_S).max(EXECUTE_MIN_TIME_S);
+    if move_time_s > MAX_MOVE_TIME_S {
+        bail!("move of {travel_rad:.3} rad would take {move_time_s:.1} s, more than one move allows ({MAX_MOVE_TIME_S} s)");
+    }
+    let move_id = super::arm::next_move_id(&reports);
+    let targets: Vec<u16> = plan
+        .q_rad
+        .0
+        .iter()
+        .map(|&q| crate::link::rad_to_counts(q))
+        .collect();
+    // A joint takes a move only once ACTIVE (brake released, clutch locked).
+    let moved = arm
+        .set_mode_and_wait(JointMode::Active, super::arm::MODE_TIMEOUT)
+        .map_err(anyhow::Error::from)
+        .and_then(|_| {
+            arm.start_move(move_id, (move_time_s * 1000.0).round() as u16, &targets)?;
+            arm.wait_move_done(
+                move_id,
+                std::time::Duration::from_secs_f64(move_time_s + 5.0),
+            )?;
+            Ok(())
+        });
+    // Whatever happened, lock the arm: the needle guide must not drift.
+    let locked = arm.set_mode_and_wait(JointMode::Locked, super::arm::MODE_TIMEOUT);
+    moved?;
+    locked?;
+    let q_rad = encoder_angles(&arm.status()?)?;
+    let tool_in_base = model.tool_in_base(&q_rad)?;
+    let entry = plan.needle_in_rcs.translation_mm;
+    let axis = plan.needle_in_rcs.rotation.column(0).into_owned();
+    Ok(Reached {
+        q_rad,
+        tool_in_base,
+        entry_error_mm: (tool_in_base.translation_mm - entry).norm(),
+        axis_error_deg: tool_in_base
+            .rotation
+            .column(0)
+            .dot(&axis)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees(),
+        move_time_s,
+    })
 }
 
 /// Reads the pose CSV of `navi calibrate`.
@@ -394,6 +524,77 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
             a.mean_mm, a.std_mm, a.max_mm
         );
         println!("parameters written to {}", args.params_out.display());
+    }
+    Ok(())
+}
+
+/// Arguments of `navi calib-dataset`.
+#[derive(Debug, clap::Args)]
+pub struct DatasetArgs {
+    /// Seed of the generator (same seed, same dataset).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Calibration poses (as many held-out poses are generated).
+    #[arg(long, default_value_t = 180)]
+    pub poses: usize,
+    /// Calibration poses CSV (the input of `navi calibrate`).
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: PathBuf,
+    /// Held-out poses CSV with noise-free positions (to check a calibration).
+    #[arg(long, value_name = "FILE.csv")]
+    pub held_out: Option<PathBuf>,
+    /// The true error parameters `{"dk": [...]}`.
+    #[arg(long, value_name = "FILE.json")]
+    pub truth_out: Option<PathBuf>,
+    /// Positions only (no qw,qx,qy,qz columns).
+    #[arg(long)]
+    pub position_only: bool,
+}
+
+pub fn dataset(args: &DatasetArgs, ctx: &Context) -> anyhow::Result<()> {
+    use crate::kinematics::dataset::{generate, to_csv, DatasetSpec};
+    let spec = DatasetSpec {
+        seed: args.seed,
+        poses: args.poses,
+        with_rotation: !args.position_only,
+        ..Default::default()
+    };
+    let d = generate(&spec, &JointLimits::default());
+    std::fs::write(&args.out, to_csv(&d.measurements))
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    if let Some(path) = &args.held_out {
+        // Held-out rows carry the true (noise-free) positions.
+        let truth: Vec<Measurement> = d
+            .held_out
+            .iter()
+            .zip(&d.held_out_true_mm)
+            .map(|(m, t)| Measurement {
+                position_mm: *t,
+                ..*m
+            })
+            .collect();
+        std::fs::write(path, to_csv(&truth))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = &args.truth_out {
+        std::fs::write(
+            path,
+            format!("{}\n", json!({ "dk": d.true_params.0.to_vec() })),
+        )
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if ctx.json {
+        println!(
+            "{}",
+            json!({"poses": d.measurements.len(), "held_out": d.held_out.len(), "seed": args.seed})
+        );
+    } else {
+        println!(
+            "{} calibration poses written to {} ({} held out)",
+            d.measurements.len(),
+            args.out.display(),
+            d.held_out.len()
+        );
     }
     Ok(())
 }

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 mod arm;
 mod bus;
 mod kin;
+mod sim;
 
 /// Command-line interface of the Navi-Robot host.
 #[derive(Debug, Parser)]
@@ -42,6 +43,13 @@ pub enum Command {
     /// Emergency stop: every joint stops at once and locks its brake.
     Estop,
 
+    // Emulator (issue 5): the arm without hardware.
+    /// Serve the emulated arm on a pseudo-terminal; prints `port <path>` first.
+    Sim(sim::SimArgs),
+    /// End-to-end job: handshake, active mode, a synchronised move, read-back
+    /// with the tool pose, lock (on --port, a detected master, or the emulator).
+    Demo(sim::DemoArgs),
+
     // Kinematics (issue 6): pure computations, no arm needed.
     /// Forward kinematics: tool pose for --q-rad.
     Fk(kin::FkArgs),
@@ -51,6 +59,8 @@ pub enum Command {
     Target(kin::TargetArgs),
     /// Kinematic calibration: identify the error parameters from measured poses.
     Calibrate(kin::CalibrateArgs),
+    /// Generate a synthetic calibration dataset (360-hole board, seeded noise).
+    CalibDataset(kin::DatasetArgs),
 }
 
 /// Options shared by every command.
@@ -72,9 +82,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Move(args) => arm::run_move(&args, &ctx),
         Command::Mode(args) => arm::mode(&args, &ctx),
         Command::Estop => arm::estop(&ctx),
+        Command::Sim(args) => sim::run_sim(&args, &ctx),
+        Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),
         Command::Ik(args) => kin::ik(&args, &ctx),
         Command::Target(args) => kin::target(&args, &ctx),
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
+        Command::CalibDataset(args) => kin::dataset(&args, &ctx),
     }
 }

@@ -45,7 +45,7 @@ pub struct IkOptions {
 impl Default for IkOptions {
     fn default() -> Self {
         Self {
-            max_iterations: 200,
+            max_iterations: 60,
             stop_position_mm: 1e-8,
             stop_rotation_rad: 1e-11,
             accept_position_mm: 1e-3,
@@ -323,6 +323,67 @@ fn accepted(s: &IkSolution, opts: &IkOptions) -> bool {
         && s.rotation_error_rad <= opts.accept_rotation_rad
 }
 
+/// Seeds within this |cos q5| of the wrist singularity get the retry along
+/// the q4/q6 valley when nothing else converged.
+const WRIST_SINGULAR_COS: f64 = 0.05;
+/// Seeds spread around the q4/q6 valley in that retry.
+const WRIST_RETRY_SEEDS: usize = 12;
+
+/// Refined solutions and the reasons seeds failed, while trying seeds.
+struct Collector {
+    found: Vec<IkSolution>,
+    best_residual: Option<IkSolution>,
+    limit_violation: Option<(usize, f64)>,
+}
+
+impl Collector {
+    fn try_seed(
+        &mut self,
+        model: &NaviModel,
+        tool_in_base: &Pose,
+        seed: &JointVector,
+        seed_exact: bool,
+        limits: &JointLimits,
+        opts: &IkOptions,
+    ) {
+        // The error parameters move a solution by far less than this, so a
+        // seed this far outside the limits cannot refine into them (a
+        // clamped seed says nothing about the limits: the pose is out of reach).
+        if let Some(v) = limits.violation_beyond(seed, SEED_LIMIT_SLACK_RAD) {
+            if seed_exact {
+                self.limit_violation.get_or_insert(v);
+            }
+            return;
+        }
+        let Ok(s) = refine(model, tool_in_base, seed, opts) else {
+            return;
+        };
+        if !accepted(&s, opts) {
+            if self
+                .best_residual
+                .is_none_or(|b| s.position_error_mm < b.position_error_mm)
+            {
+                self.best_residual = Some(s);
+            }
+            return;
+        }
+        if let Some(v) = limits.violation(&s.q_rad) {
+            self.limit_violation.get_or_insert(v);
+            return;
+        }
+        let duplicate = self.found.iter().any(|f| {
+            f.q_rad
+                .0
+                .iter()
+                .zip(s.q_rad.0.iter())
+                .all(|(a, b)| wrap_angle_rad(a - b).abs() < 1e-6)
+        });
+        if !duplicate {
+            self.found.push(s);
+        }
+    }
+}
+
 /// All inverse kinematics solutions of `tool_in_base` on `model` within
 /// `limits`: the nominal closed-form branches refined on the model, deduplicated,
 /// best joint-limit margin first.
@@ -374,45 +435,37 @@ pub fn solve(
             }
         }
     }
-    let mut found: Vec<IkSolution> = Vec::with_capacity(n);
-    let mut best_residual: Option<IkSolution> = None;
-    let mut limit_violation: Option<(usize, f64)> = None;
+    let mut acc = Collector {
+        found: Vec::with_capacity(n),
+        best_residual: None,
+        limit_violation: None,
+    };
     for (seed, &seed_exact) in seeds[..n].iter().zip(exact.iter()) {
-        // The error parameters move a solution by far less than this, so a
-        // seed this far outside the limits cannot refine into them (a
-        // clamped seed says nothing about the limits: the pose is out of reach).
-        if let Some(v) = limits.violation_beyond(seed, SEED_LIMIT_SLACK_RAD) {
-            if seed_exact {
-                limit_violation.get_or_insert(v);
+        acc.try_seed(model, tool_in_base, seed, seed_exact, limits, opts);
+    }
+    if acc.found.is_empty() {
+        // Next to the wrist singularity (q5 = +-pi/2) only q6 -+ q4 is fixed
+        // by the nominal closed form; the calibrated solution can lie far
+        // along that nearly flat valley. Only on failure: retry along it.
+        for (seed, &seed_exact) in seeds[..n].iter().zip(exact.iter()) {
+            if seed.0[4].cos().abs() > WRIST_SINGULAR_COS {
+                continue;
             }
-            continue;
-        }
-        let s = match refine(model, tool_in_base, seed, opts) {
-            Ok(s) => s,
-            Err(_) => continue,
-        };
-        if !accepted(&s, opts) {
-            let better = best_residual.is_none_or(|b| s.position_error_mm < b.position_error_mm);
-            if better {
-                best_residual = Some(s);
+            let sign = if seed.0[4].sin() > 0.0 { -1.0 } else { 1.0 };
+            for k in 1..WRIST_RETRY_SEEDS {
+                let t = 2.0 * PI * k as f64 / WRIST_RETRY_SEEDS as f64;
+                let mut q = *seed;
+                q.0[3] = wrap_angle_rad(q.0[3] + t);
+                q.0[5] = wrap_angle_rad(q.0[5] + sign * t);
+                acc.try_seed(model, tool_in_base, &q, seed_exact, limits, opts);
             }
-            continue;
-        }
-        if let Some(v) = limits.violation(&s.q_rad) {
-            limit_violation.get_or_insert(v);
-            continue;
-        }
-        let duplicate = found.iter().any(|f| {
-            f.q_rad
-                .0
-                .iter()
-                .zip(s.q_rad.0.iter())
-                .all(|(a, b)| wrap_angle_rad(a - b).abs() < 1e-6)
-        });
-        if !duplicate {
-            found.push(s);
         }
     }
+    let Collector {
+        mut found,
+        best_residual,
+        limit_violation,
+    } = acc;
     if found.is_empty() {
         if let Some((joint, value_rad)) = limit_violation {
             return Err(IkError::OutsideJointLimits {

@@ -7,6 +7,16 @@
 //! after their frames (`tool_in_base`), joint angles are a [`JointVector`] in
 //! rad, lengths are mm.
 //!
+//! - [`model`]: [`NaviModel`] (FK with dk1..dk36, the four-bar, the exact
+//!   geometric Jacobian and the 6x36 identification Jacobian; rows are
+//!   `[linear mm; angular rad]` in the base frame);
+//! - [`ik`]: nominal closed form (every branch), Levenberg-Marquardt refinement
+//!   on the calibrated model, 5-DoF needle alignment;
+//! - [`dh`]: generic standard-DH chain, [`dh::UR5`];
+//! - [`calibration`] and [`dataset`]: identification with rank detection, and
+//!   the seeded thesis-like data generator;
+//! - [`targeting`]: eqs. 69-79, entry/target to needle pose and joints.
+//!
 //! ```
 //! use navi::kinematics::{ik, JointLimits, JointVector, NaviModel};
 //!

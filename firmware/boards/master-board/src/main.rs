@@ -15,9 +15,11 @@
 #![no_std]
 #![no_main]
 
+mod panic;
 mod usb_id;
 
 use defmt::{info, warn};
+use defmt_rtt as _;
 use embassy_executor::Spawner;
 use embassy_futures::join::join4;
 use embassy_futures::select::{select, Either};
@@ -33,7 +35,6 @@ use embassy_usb::driver::EndpointError;
 use embassy_usb::Builder;
 use navi_master::{Master, MasterConfig};
 use navi_protocol::link::MAX_LINK_FRAME;
-use {defmt_rtt as _, panic_probe as _};
 
 /// Joint bus clock. 400 kHz is the thesis' bus; `--features i2c-1mhz` is a
 /// bench option outside the F411 datasheet (its I2C block stops at 400 kHz).
@@ -171,7 +172,15 @@ async fn host_tx<'d>(mut tx: Sender<'d, UsbDriver<'d>>) -> ! {
         HOST_TX.clear();
         loop {
             let n = HOST_TX.read(&mut buf).await;
-            if let Err(EndpointError::Disabled) = tx.write_packet(buf.get(..n).unwrap_or(&[])).await
+            if tx.write_packet(buf.get(..n).unwrap_or(&[])).await.is_err() {
+                break;
+            }
+            // A full packet with nothing behind it: end the transfer with a
+            // zero-length packet, or the host's read (larger than one
+            // packet) waits for more and the frame's tail sits unread.
+            if n == usize::from(USB_PACKET_BYTES)
+                && HOST_TX.is_empty()
+                && tx.write_packet(&[]).await.is_err()
             {
                 break;
             }
