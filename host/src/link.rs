@@ -648,7 +648,9 @@ impl<T: Transport> ArmClient<T> {
             )
         });
         match pos.and_then(|i| self.events.remove(i)) {
-            Some(MasterToHost::Fault { joint, code, .. }) => Err(ClientError::Fault { joint, code }),
+            Some(MasterToHost::Fault { joint, code, .. }) => {
+                Err(ClientError::Fault { joint, code })
+            }
             Some(MasterToHost::WatchdogTripped { master_time_us }) => {
                 Err(ClientError::WatchdogTripped { master_time_us })
             }

@@ -223,6 +223,15 @@ pub const JOINT_COMMANDS: &[Vector<JointCommand>] = &[
         bytes: &[0x25, 0x07, 0x30, 0x00, 0x63],
     },
     Vector {
+        name: "configure_encoder_direction",
+        addr: JOINT1,
+        value: JointCommand::Configure {
+            item: ConfigItem::EncoderDirection,
+            value: 1,
+        },
+        bytes: &[0x25, 0x0F, 0x01, 0x00, 0xDE],
+    },
+    Vector {
         name: "calibrate_brake",
         addr: JOINT1,
         value: JointCommand::CalibrateBrake {
@@ -939,6 +948,23 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
         bytes: &[
             0x0E, 0x01, 0x0C, 0x07, 0x02, 0x81, 0xE0, 0xCF, 0xD5, 0x01, 0x8C, 0x82, 0xF0, 0x65,
             0x00,
+        ],
+    },
+    LinkVector {
+        name: "error_stale",
+        header: Header {
+            version: 1,
+            seq: 13,
+        },
+        // A late retransmission of request 5 after request 7 ran.
+        value: MasterToHost::Error {
+            reply_to: 5,
+            code: ErrorCode::Stale,
+            joint: None,
+            detail: 7,
+        },
+        bytes: &[
+            0x06, 0x01, 0x0D, 0x03, 0x05, 0x0A, 0x06, 0x0E, 0x27, 0xE5, 0xD4, 0x1D, 0x00,
         ],
     },
 ];

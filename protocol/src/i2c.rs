@@ -352,7 +352,8 @@ code_enum! {
         WatchdogMs = 0x08,
         /// Encoder count of the joint's zero angle.
         ZeroOffsetCounts = 0x09,
-        /// 0 = motor direction as wired, 1 = reversed.
+        /// 0 = motor direction as wired, 1 = reversed (the DIR pin; see
+        /// [`ConfigItem::EncoderDirection`] for the encoder's sense).
         Direction = 0x0A,
         /// Allowed residual after a move, counts.
         PositionToleranceCounts = 0x0B,
@@ -362,6 +363,11 @@ code_enum! {
         GearRatio = 0x0D,
         /// Microsteps per motor revolution (full steps x microstepping).
         MicrostepsPerRev = 0x0E,
+        /// 0 = encoder counts as wired, 1 = reversed: the sense of the
+        /// joint angle (wire angles are raw counts after the zero offset
+        /// and this direction). Set [`ConfigItem::Direction`] to match, or
+        /// a move runs away and faults with FollowingError.
+        EncoderDirection = 0x0F,
     }
 }
 

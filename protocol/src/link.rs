@@ -12,8 +12,9 @@
 //! Retransmission (Klipper-like): the host retries a request with the *same*
 //! `seq` when no reply arrives within its timeout; the master remembers the
 //! `seq` of the last request it executed and, for a repeat, resends its cached
-//! reply instead of executing twice. A `Hello` always executes (it resets
-//! the cache).
+//! reply instead of executing twice; a request *older* than that ([`seq_age`],
+//! serial-number arithmetic) is never executed and gets [`ErrorCode::Stale`].
+//! A `Hello` always executes (it resets the cache and the window).
 //!
 //! Handshake: the host sends [`HostToMaster::Hello`]; the master answers
 //! [`MasterToHost::HelloReply`]; each side calls [`check_compatible`] with the
@@ -288,6 +289,55 @@ pub enum ErrorCode {
     /// A `Move` not yet acknowledged was cancelled before every joint
     /// started; `detail` says by what ([`abort_cause`]). No joint runs it.
     Aborted,
+    /// The request's `seq` is older than the last request the master
+    /// executed ([`seq_age`] says [`SeqAge::Stale`]): a late retransmission
+    /// or a duplicate delivered out of order. It was not executed. `detail`
+    /// = the `seq` of the last executed request.
+    Stale,
+}
+
+/// Requests whose `seq` is up to this far ahead of the last executed one
+/// (modulo 2^16, RFC 1982 serial-number arithmetic) are new; everything
+/// else except the same `seq` is stale. Half the sequence space, so "newer"
+/// and "older" never overlap; the one ambiguous distance (exactly 2^15)
+/// counts as stale, since refusing is the safe side.
+pub const SEQ_WINDOW: u16 = 0x8000;
+
+/// Where a request's `seq` lies relative to the last request the master
+/// executed (PROTOCOL.md §3.6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum SeqAge {
+    /// The same `seq`: a retransmission, answered from the reply cache.
+    Repeat,
+    /// 1..[`SEQ_WINDOW`] ahead: a new request, executed.
+    New,
+    /// Behind (or exactly half the space away): never executed, answered
+    /// with [`ErrorCode::Stale`].
+    Stale,
+}
+
+/// Classifies `seq` against `last_executed` with wrapping serial-number
+/// arithmetic: `seq_age(65535, 1)` is [`SeqAge::New`] (the host wraps and
+/// skips 0), `seq_age(7, 5)` is [`SeqAge::Stale`].
+///
+/// ```
+/// use navi_protocol::link::{seq_age, SeqAge};
+/// assert_eq!(seq_age(7, 7), SeqAge::Repeat);
+/// assert_eq!(seq_age(7, 8), SeqAge::New);
+/// assert_eq!(seq_age(7, 5), SeqAge::Stale);
+/// assert_eq!(seq_age(0xFFFF, 1), SeqAge::New);
+/// assert_eq!(seq_age(1, 0xFFFF), SeqAge::Stale);
+/// ```
+pub const fn seq_age(last_executed: u16, seq: u16) -> SeqAge {
+    let ahead = seq.wrapping_sub(last_executed);
+    if ahead == 0 {
+        SeqAge::Repeat
+    } else if ahead < SEQ_WINDOW {
+        SeqAge::New
+    } else {
+        SeqAge::Stale
+    }
 }
 
 /// `detail` of [`ErrorCode::Aborted`]: what cancelled the move.
@@ -793,6 +843,10 @@ mod tests {
         assert_eq!(
             idx(postcard::to_slice(&ErrorCode::Aborted, &mut buf).unwrap_or(&mut [])),
             Some(9)
+        );
+        assert_eq!(
+            idx(postcard::to_slice(&ErrorCode::Stale, &mut buf).unwrap_or(&mut [])),
+            Some(10)
         );
     }
 

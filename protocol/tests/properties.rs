@@ -174,6 +174,7 @@ fn error_code() -> impl Strategy<Value = ErrorCode> {
             ErrorCode::Busy,
             ErrorCode::Unsupported,
             ErrorCode::Aborted,
+            ErrorCode::Stale,
         ]),
         any::<u8>().prop_map(|c| ErrorCode::JointRejected(RejectReason::from_code(c))),
     ]
@@ -537,4 +538,37 @@ proptest! {
             prop_assert_eq!(e, LinkError::Decode);
         }
     }
+}
+
+proptest! {
+    /// Serial-number arithmetic: a seq up to half the space ahead of the
+    /// last executed one is new, and then the last one is stale seen from
+    /// it (never both new, so an old request can never pass as a new one).
+    #[test]
+    fn seq_age_is_serial_number_arithmetic(last in any::<u16>(), ahead in any::<u16>()) {
+        let seq = last.wrapping_add(ahead);
+        let age = seq_age(last, seq);
+        let want = match ahead {
+            0 => SeqAge::Repeat,
+            1..=0x7FFF => SeqAge::New,
+            _ => SeqAge::Stale,
+        };
+        prop_assert_eq!(age, want);
+        if age == SeqAge::New {
+            prop_assert_eq!(seq_age(seq, last), SeqAge::Stale);
+        }
+        prop_assert!(!(age == SeqAge::New && seq_age(seq, last) == SeqAge::New));
+    }
+}
+
+/// The host wraps from 65535 to 1 (it never sends seq 0): still new.
+#[test]
+fn seq_age_across_the_host_wrap() {
+    assert_eq!(seq_age(0xFFFF, 1), SeqAge::New);
+    assert_eq!(seq_age(0xFFFE, 0xFFFF), SeqAge::New);
+    assert_eq!(seq_age(1, 0xFFFF), SeqAge::Stale);
+    // Exactly half the space away is ambiguous in RFC 1982: refused.
+    assert_eq!(seq_age(0, SEQ_WINDOW), SeqAge::Stale);
+    assert_eq!(seq_age(SEQ_WINDOW, 0), SeqAge::Stale);
+    assert_eq!(seq_age(0, SEQ_WINDOW - 1), SeqAge::New);
 }

@@ -27,7 +27,10 @@ fn arm() -> EmulatedArm {
 
 fn joint(arm: &mut EmulatedArm, addr: u8) -> &mut RealJoint {
     let i = usize::from(addr - navi_protocol::i2c::JOINT_BASE_ADDR);
-    &mut arm.joint_mut(i).expect("joint at the vector's address").core
+    &mut arm
+        .joint_mut(i)
+        .expect("joint at the vector's address")
+        .core
 }
 
 /// One write transaction, as the bus delivers it.
@@ -48,7 +51,10 @@ fn read(j: &mut RealJoint, len: usize, now_ns: u64) -> Vec<u8> {
 }
 
 fn frame_counters(c: Counters) -> u32 {
-    u32::from(c.bad_pec) + u32::from(c.bad_length) + u32::from(c.unknown_command) + u32::from(c.bad_value)
+    u32::from(c.bad_pec)
+        + u32::from(c.bad_length)
+        + u32::from(c.unknown_command)
+        + u32::from(c.bad_value)
 }
 
 const REPLY_LEN: [(navi_protocol::i2c::ReplyKind, usize); 4] = [
@@ -110,6 +116,7 @@ fn every_golden_joint_command_is_accepted_as_a_frame_and_answered() {
 #[test]
 fn negative_joint_vectors_are_refused_and_never_acted_on() {
     use golden::I2cDecoder;
+    let mut checked = 0;
     for v in golden::I2C_NEGATIVE {
         let general_call = match v.decoder {
             I2cDecoder::GeneralCall => true,
@@ -144,6 +151,7 @@ fn negative_joint_vectors_are_refused_and_never_acted_on() {
             assert!(counted, "{}: not counted {after:?}", v.name);
         }
         assert_eq!(j.0.joint_state(), state, "{}: acted on", v.name);
+        checked += 1;
         if !general_call && v.error != FrameError::Empty {
             let reply = read(j, navi_protocol::i2c::CommandReply::LEN, now + 1_000_000);
             let c = navi_protocol::i2c::CommandReply::decode(addr, &reply)
@@ -161,6 +169,10 @@ fn negative_joint_vectors_are_refused_and_never_acted_on() {
             );
         }
     }
+    assert!(
+        checked >= 10,
+        "only {checked} negative vectors reached a joint"
+    );
 }
 
 #[test]
@@ -207,14 +219,29 @@ fn the_master_decodes_every_golden_host_frame() {
         let reply = replies
             .iter()
             .find(|m| m.reply_to() == Some(v.header.seq))
-            .unwrap_or_else(|| panic!("{}: no reply naming seq {}: {replies:?}", v.name, v.header.seq));
+            .unwrap_or_else(|| {
+                panic!(
+                    "{}: no reply naming seq {}: {replies:?}",
+                    v.name, v.header.seq
+                )
+            });
         assert!(
             !matches!(reply, MasterToHost::Nak { .. }),
             "{}: {reply:?}",
             v.name
         );
         if v.name == "hello" {
-            assert!(matches!(reply, MasterToHost::HelloReply { protocol_version: 1, joint_count: 6, .. }), "{reply:?}");
+            assert!(
+                matches!(
+                    reply,
+                    MasterToHost::HelloReply {
+                        protocol_version: 1,
+                        joint_count: 6,
+                        ..
+                    }
+                ),
+                "{reply:?}"
+            );
         }
     }
 }

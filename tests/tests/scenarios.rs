@@ -91,7 +91,8 @@ fn synchronised_six_joint_move_arrives_on_time_and_on_target() {
     // 10 us trace resolution = the physics step.
     arm.transport_mut().chunk = Duration::from_micros(10);
     let t_ms = 2000u16;
-    arm.start_move(5, t_ms, &targets(&Q_RAD)).expect("move accepted");
+    arm.start_move(5, t_ms, &targets(&Q_RAD))
+        .expect("move accepted");
     arm.wait_move_done(5, Duration::from_secs(7))
         .expect("MoveDone");
     let (start_begin, start) = start_ns(&arm, 5).expect("START on the bus");
@@ -141,7 +142,10 @@ fn synchronised_six_joint_move_arrives_on_time_and_on_target() {
         let want = counts_of(q);
         assert!((g - want).abs() <= 3, "joint {i}: reported {g} vs {want}");
         let truth = physics_counts(&arm, i);
-        assert!((truth - want).abs() <= 3, "joint {i}: true {truth} vs {want}");
+        assert!(
+            (truth - want).abs() <= 3,
+            "joint {i}: true {truth} vs {want}"
+        );
         let snap = link(&arm).arm.joint(i).expect("joint").physics.snapshot();
         assert_eq!(snap.missed_usteps, 0, "joint {i}");
     }
@@ -169,7 +173,10 @@ fn passive_mode_lets_a_scripted_hand_move_a_joint_and_telemetry_follows() {
     let seen = i32::from(sample.angles_counts[3] as i16);
     assert!((seen - counts_of(-0.4)).abs() <= 2, "telemetry {seen}");
     let reported = reported_counts(&mut arm);
-    assert!((reported[3] - counts_of(-0.4)).abs() <= 2, "status {reported:?}");
+    assert!(
+        (reported[3] - counts_of(-0.4)).abs() <= 2,
+        "status {reported:?}"
+    );
     for i in [0, 1, 2, 4, 5] {
         assert!(reported[i].abs() <= 2, "joint {i} stayed put: {reported:?}");
     }
@@ -186,7 +193,8 @@ fn bus_bit_errors_and_naks_are_retried_and_the_move_arrives_once() {
     config.apply_fault_spec("bus-nak=0.005").expect("spec");
     let mut arm = active_arm(config);
     arm.transport_mut().clear_traces();
-    arm.start_move(3, 2000, &targets(&Q_RAD)).expect("move accepted");
+    arm.start_move(3, 2000, &targets(&Q_RAD))
+        .expect("move accepted");
     arm.wait_move_done(3, Duration::from_secs(7))
         .expect("MoveDone");
     let got = reported_counts(&mut arm);
@@ -199,7 +207,10 @@ fn bus_bit_errors_and_naks_are_retried_and_the_move_arrives_once() {
         );
     }
     let bus = link(&arm).arm.bus().stats();
-    assert!(bus.injected_bit_flips > 0 && bus.injected_naks > 0, "{bus:?}");
+    assert!(
+        bus.injected_bit_flips > 0 && bus.injected_naks > 0,
+        "{bus:?}"
+    );
     // Corrupted frames were refused by PEC, not acted on: no joint faulted.
     for i in 0..6 {
         let j = &link(&arm).arm.joint(i).expect("joint").core.0;
@@ -210,7 +221,8 @@ fn bus_bit_errors_and_naks_are_retried_and_the_move_arrives_once() {
 #[test]
 fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
     let mut arm = active_arm(fast_config(6, 24));
-    arm.start_move(4, 2000, &targets(&Q_RAD)).expect("move accepted");
+    arm.start_move(4, 2000, &targets(&Q_RAD))
+        .expect("move accepted");
     hold(&mut arm, Duration::from_millis(500)).expect("moving");
     let now = link(&arm).arm.bus().now_ns();
     arm.transport_mut()
@@ -236,7 +248,10 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
         let s = link(&arm).arm.joint(i).expect("joint").core.0.joint_state();
         assert!(!matches!(s, JointState::Moving), "joint {i} {s:?}");
         let at = physics_counts(&arm, i);
-        assert!((at - counts_of(Q_RAD[i])).abs() > 100, "joint {i} stopped at {at}");
+        assert!(
+            (at - counts_of(Q_RAD[i])).abs() > 100,
+            "joint {i} stopped at {at}"
+        );
     }
     // ... and the silent joint, hearing nothing, trips its own bus watchdog
     // and locks its brake.
@@ -292,7 +307,8 @@ fn a_stalled_motor_faults_with_following_error_and_stops_the_move() {
             stall_from_ns: Some(now + 300_000_000),
             ..JointFaults::default()
         });
-    arm.start_move(6, 2000, &targets(&Q_RAD)).expect("move accepted");
+    arm.start_move(6, 2000, &targets(&Q_RAD))
+        .expect("move accepted");
     let err = arm
         .wait_move_done(6, Duration::from_secs(5))
         .expect_err("stalled");
@@ -310,7 +326,10 @@ fn a_stalled_motor_faults_with_following_error_and_stops_the_move() {
     assert!(brake_holding(&arm, 1), "the faulted joint locks its brake");
     for i in [0, 2, 3, 4, 5] {
         let at = physics_counts(&arm, i);
-        assert!((at - counts_of(Q_RAD[i])).abs() > 100, "joint {i} stopped at {at}");
+        assert!(
+            (at - counts_of(Q_RAD[i])).abs() > 100,
+            "joint {i} stopped at {at}"
+        );
     }
     // A new move is refused while the fault is latched, naming the joint.
     let err = arm
@@ -436,7 +455,8 @@ fn encoder_glitches_end_on_target_or_in_a_named_fault() {
 #[test]
 fn a_failing_encoder_faults_the_joint_and_the_host_is_told() {
     let mut arm = active_arm(fast_config(6, 28));
-    arm.start_move(9, 2000, &targets(&Q_RAD)).expect("move accepted");
+    arm.start_move(9, 2000, &targets(&Q_RAD))
+        .expect("move accepted");
     hold(&mut arm, Duration::from_millis(400)).expect("moving");
     let now = link(&arm).arm.now_ns();
     arm.transport_mut()
@@ -481,16 +501,24 @@ fn link_garbage_and_dropped_bytes_are_retransmitted_never_executed_twice() {
     for (k, scale) in [1.0, -0.5, 0.25].iter().enumerate() {
         let q: Vec<f64> = Q_RAD.iter().map(|v| v * scale).collect();
         let id = 20 + k as u8;
-        arm.start_move(id, 2000, &targets(&q)).expect("move accepted");
+        arm.start_move(id, 2000, &targets(&q))
+            .expect("move accepted");
         arm.wait_move_done(id, Duration::from_secs(6))
             .expect("MoveDone");
         for (i, &v) in q.iter().enumerate() {
             let at = physics_counts(&arm, i);
-            assert!((at - counts_of(v)).abs() <= 3, "move {id} joint {i} at {at}");
+            assert!(
+                (at - counts_of(v)).abs() <= 3,
+                "move {id} joint {i} at {at}"
+            );
         }
     }
     for (i, t) in link(&arm).traces().iter().enumerate() {
-        assert_eq!(t.entered(JointState::Moving), 3, "joint {i}: one run per move");
+        assert_eq!(
+            t.entered(JointState::Moving),
+            3,
+            "joint {i}: one run per move"
+        );
     }
     let stats = arm.stats();
     let emu = link(&arm).stats();
@@ -507,7 +535,8 @@ fn link_garbage_and_dropped_bytes_are_retransmitted_never_executed_twice() {
 #[test]
 fn a_host_that_disappears_trips_the_watchdog_and_is_told_on_reconnect() {
     let mut arm = active_arm(fast_config(6, 30));
-    arm.start_move(11, 3000, &targets(&Q_RAD)).expect("move accepted");
+    arm.start_move(11, 3000, &targets(&Q_RAD))
+        .expect("move accepted");
     hold(&mut arm, Duration::from_millis(500)).expect("moving");
     // Cable pulled: the host is gone, the arm runs alone.
     let mut link = arm.into_transport();
@@ -520,7 +549,10 @@ fn a_host_that_disappears_trips_the_watchdog_and_is_told_on_reconnect() {
         assert!(node.physics.snapshot().brake_holding, "joint {i} locked");
         assert_ne!(node.core.0.joint_state(), JointState::Moving);
         let at = counts_of(node.physics.angle_rad());
-        assert!((at - counts_of(Q_RAD[i])).abs() > 100, "joint {i} stopped short at {at}");
+        assert!(
+            (at - counts_of(Q_RAD[i])).abs() > 100,
+            "joint {i} stopped short at {at}"
+        );
     }
     // Plugged back: a new session learns what happened.
     link.set_unplugged(false);

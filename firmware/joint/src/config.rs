@@ -24,6 +24,18 @@ pub enum Direction {
     Inverted,
 }
 
+impl Direction {
+    /// The CONFIGURE value (`Direction`, `EncoderDirection`): 0 = as wired,
+    /// 1 = reversed.
+    pub const fn from_code(value: u16) -> Result<Self, ConfigError> {
+        match value {
+            0 => Ok(Direction::Normal),
+            1 => Ok(Direction::Inverted),
+            _ => Err(ConfigError::DirectionCode(value)),
+        }
+    }
+}
+
 /// Full steps per motor revolution (*assumed*, hardware.md).
 pub const FULL_STEPS_PER_REV: u16 = 200;
 /// Driver microstepping (*assumed*, hardware.md).
@@ -38,7 +50,8 @@ pub struct MotorConfig {
     /// Reducer ratio (motor revolutions per joint revolution).
     pub reducer_ratio: u16,
     /// DIR pin level that moves the joint in the positive direction:
-    /// `Normal` = high.
+    /// `Normal` = high (CONFIGURE `Direction`). Must agree with
+    /// [`EncoderConfig::direction`], which defines the positive sense.
     pub direction: Direction,
 }
 
@@ -82,7 +95,9 @@ impl MotorConfig {
 pub struct EncoderConfig {
     /// Raw reading at joint angle zero.
     pub zero_offset_counts: u16,
-    /// Whether raw counts grow with the joint angle.
+    /// Whether raw counts grow with the joint angle (CONFIGURE
+    /// `EncoderDirection`): this defines the joint's positive sense, so wire
+    /// angles are `raw - zero_offset_counts`, negated when `Inverted`.
     pub direction: Direction,
     /// Largest plausible change between two consecutive samples; a bigger
     /// jump is a sensor or wiring fault, not motion.
@@ -303,17 +318,12 @@ impl JointConfig {
             }
             ConfigItem::WatchdogMs => next.watchdog_ms = value,
             ConfigItem::ZeroOffsetCounts => next.encoder.zero_offset_counts = value,
-            ConfigItem::Direction => {
-                next.motor.direction = match value {
-                    0 => Direction::Normal,
-                    1 => Direction::Inverted,
-                    _ => return Err(ConfigError::DirectionCode(value)),
-                }
-            }
+            ConfigItem::Direction => next.motor.direction = Direction::from_code(value)?,
             ConfigItem::PositionToleranceCounts => next.limits.position_tolerance_counts = value,
             ConfigItem::FollowingErrorCounts => next.limits.following_error_counts = value,
             ConfigItem::GearRatio => next.motor.reducer_ratio = value,
             ConfigItem::MicrostepsPerRev => next.motor.usteps_per_motor_rev = value,
+            ConfigItem::EncoderDirection => next.encoder.direction = Direction::from_code(value)?,
         }
         next.validate()?;
         *self = next;
@@ -444,9 +454,53 @@ mod tests {
             c.set(ConfigItem::Direction, 2),
             Err(ConfigError::DirectionCode(2))
         );
+        assert_eq!(
+            c.set(ConfigItem::EncoderDirection, 2),
+            Err(ConfigError::DirectionCode(2))
+        );
         assert!(c.set(ConfigItem::BrakeThresholdMa, 2000).is_err());
         assert_eq!(c, before);
         assert_eq!(c.set(ConfigItem::MinCounts, (-100i16) as u16), Ok(()));
         assert_eq!(c.limits.min_angle_counts, -100);
+    }
+
+    #[test]
+    fn motor_and_encoder_directions_are_set_separately() {
+        let mut c = JointConfig::DEFAULT;
+        assert_eq!(c.set(ConfigItem::EncoderDirection, 1), Ok(()));
+        assert_eq!(c.encoder.direction, Direction::Inverted);
+        assert_eq!(c.motor.direction, Direction::Normal);
+        assert_eq!(c.set(ConfigItem::Direction, 1), Ok(()));
+        assert_eq!(c.motor.direction, Direction::Inverted);
+        assert_eq!(c.set(ConfigItem::EncoderDirection, 0), Ok(()));
+        assert_eq!(c.encoder.direction, Direction::Normal);
+        assert_eq!(c.motor.direction, Direction::Inverted);
+    }
+
+    /// Every CONFIGURE item the protocol defines is handled (a new item
+    /// without a `set` arm does not compile; this checks none is refused).
+    #[test]
+    fn every_config_item_accepts_its_current_value() {
+        for item in ConfigItem::ALL {
+            let mut c = JointConfig::DEFAULT;
+            let value = match item {
+                ConfigItem::MinCounts => c.limits.min_angle_counts as u16,
+                ConfigItem::MaxCounts => c.limits.max_angle_counts as u16,
+                ConfigItem::MaxSpeedCountsPerS => c.limits.max_speed_counts_per_s,
+                ConfigItem::MaxAccelCountsPerS2 => c.limits.max_accel_counts_per_s2,
+                ConfigItem::ClutchThresholdMa => c.brakes[0].threshold_ma,
+                ConfigItem::BrakeThresholdMa => c.brakes[1].threshold_ma,
+                ConfigItem::Address => u16::from(c.i2c_address),
+                ConfigItem::WatchdogMs => c.watchdog_ms,
+                ConfigItem::ZeroOffsetCounts => c.encoder.zero_offset_counts,
+                ConfigItem::Direction | ConfigItem::EncoderDirection => 0,
+                ConfigItem::PositionToleranceCounts => c.limits.position_tolerance_counts,
+                ConfigItem::FollowingErrorCounts => c.limits.following_error_counts,
+                ConfigItem::GearRatio => c.motor.reducer_ratio,
+                ConfigItem::MicrostepsPerRev => c.motor.usteps_per_motor_rev,
+            };
+            assert_eq!(c.set(*item, value), Ok(()), "{item:?}");
+            assert_eq!(c, JointConfig::DEFAULT, "{item:?}");
+        }
     }
 }

@@ -24,7 +24,7 @@ use crate::brake::{
     Drive, HBridge,
 };
 use crate::config::{ConfigError, ConfigItem, Direction, JointConfig, STEP_TICK_HZ};
-use crate::encoder::{Encoder, EncoderError};
+use crate::encoder::{raw_to_joint_counts, Encoder, EncoderError};
 use crate::i2c::{I2cTarget, WriteFrame};
 use crate::ramp::{self, MotionLimits, PlanError, Profile, StepGen, StepOutput};
 use crate::time::Ticks;
@@ -890,6 +890,17 @@ where
             }
             Ok(()) => {
                 self.cfg = next;
+                if matches!(
+                    item,
+                    ConfigItem::ZeroOffsetCounts | ConfigItem::EncoderDirection
+                ) {
+                    // The angle follows the new zero/sense at once, so a
+                    // PREPARE_MOVE before the next poll plans from the right
+                    // start (the latched sample follows at the next LATCH).
+                    if let Some(raw) = self.encoder.last_raw() {
+                        self.angle_counts = Some(raw_to_joint_counts(raw, &self.cfg.encoder));
+                    }
+                }
                 CommandResult::Accepted
             }
             Err(ConfigError::Address(_)) => rejected(RejectReason::BadValue, 2),

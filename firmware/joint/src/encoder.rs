@@ -156,6 +156,11 @@ impl<SPI: SpiDevice> Encoder<SPI> {
         Ok(raw_to_joint_counts(raw, cfg))
     }
 
+    /// The last raw reading that passed every check (the jump reference).
+    pub fn last_raw(&self) -> Option<u16> {
+        self.last_raw
+    }
+
     /// Forgets the jump reference (after CLEAR_FAULT: the next sample is
     /// trusted as a new start).
     pub fn reset_reference(&mut self) {

@@ -634,3 +634,104 @@ fn joints_started_together_arrive_together() {
         assert!((rig.plant.borrow().angle_counts(&rig.cfg) - t).abs() <= 1);
     }
 }
+
+fn configure(rig: &mut Rig, item: ConfigItem, value: u16) -> CommandResult {
+    result(rig.command(JointCommand::Configure { item, value }))
+}
+
+fn latched_angle(rig: &mut Rig, sample_seq: u8) -> i16 {
+    rig.general(GeneralCall::Latch { sample_seq });
+    let l = rig.read_latched();
+    assert!(
+        l.status.encoder_ok() && l.status.matches_seq(sample_seq),
+        "{l:?}"
+    );
+    l.angle_counts as i16
+}
+
+/// A joint whose encoder counts against the wanted positive sense: the
+/// plant's encoder (and motor) count up with DIR high, the joint is
+/// configured reversed. Wire angles are then the negated raw counts, and
+/// with the motor reversed to match, a move arrives at its (joint) target.
+#[test]
+fn reversed_encoder_reports_negated_joint_counts_and_a_move_still_arrives() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    // The shaft stands at +1000 counts as wired.
+    let usteps = rig.cfg.motor.counts_to_usteps(1000);
+    rig.plant.borrow_mut().usteps = usteps;
+    rig.run_ms(5);
+    assert_eq!(rig.ctrl.angle_counts(), Some(1000));
+    assert_eq!(latched_angle(&mut rig, 1), 1000);
+
+    assert_eq!(
+        configure(&mut rig, ConfigItem::EncoderDirection, 1),
+        CommandResult::Accepted
+    );
+    // At once (a PREPARE_MOVE before the next poll plans from here) and on
+    // the wire from the next LATCH.
+    assert_eq!(rig.ctrl.angle_counts(), Some(-1000));
+    assert_eq!(latched_angle(&mut rig, 2), -1000);
+    rig.run_ms(5);
+    assert_eq!(rig.ctrl.angle_counts(), Some(-1000));
+    assert_eq!(
+        configure(&mut rig, ConfigItem::Direction, 1),
+        CommandResult::Accepted
+    );
+    assert_eq!(
+        configure(&mut rig, ConfigItem::EncoderDirection, 2),
+        CommandResult::Rejected {
+            reason: RejectReason::BadValue,
+            detail: 2
+        }
+    );
+
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("reaches Active");
+    // +500 joint counts = 1500 counts against the raw sense.
+    assert_eq!(prepare(&mut rig, 500, 1500, 1), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    assert_eq!(rig.ctrl.joint_state(), JointState::Moving);
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("move ends without a fault");
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    let joint = rig.ctrl.angle_counts().expect("encoder ok");
+    assert!((joint - 500).abs() <= 1, "joint angle {joint}");
+    assert!((latched_angle(&mut rig, 3) - 500).abs() <= 1);
+    // Physically the shaft turned down (DIR low) to -500 as wired.
+    let wired = rig.plant.borrow().angle_counts(&rig.cfg);
+    assert!((wired + 500).abs() <= 1, "wired angle {wired}");
+    assert!(!rig.plant.borrow().dir_high);
+    // The step position is signed in the joint's sense too.
+    let steps = i64::from(rig.ctrl.status().step_position);
+    let want = rig.cfg.motor.counts_to_usteps(500);
+    assert!(
+        (steps - want).abs() <= 3,
+        "step position {steps}, want {want}"
+    );
+    assert_eq!(rig.plant.borrow().violations, 0);
+}
+
+/// Reversing only the encoder leaves the motor turning the wrong way: the
+/// following-error check catches the inconsistent configuration.
+#[test]
+fn reversed_encoder_with_the_motor_as_wired_faults_on_the_first_move() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(2);
+    assert_eq!(
+        configure(&mut rig, ConfigItem::EncoderDirection, 1),
+        CommandResult::Accepted
+    );
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("reaches Active");
+    assert_eq!(prepare(&mut rig, 500, 1000, 1), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .expect("faults");
+    assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+}

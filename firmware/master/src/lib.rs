@@ -25,9 +25,13 @@
 //!   so the host reads our version and refuses with both numbers) and the
 //!   session stays closed. Unsolicited messages (telemetry, `Fault`,
 //!   `MoveDone`) are only sent within a session.
-//! - Retransmission: a request with the seq of the last answered request
-//!   gets the cached reply and is not executed again; a request still
-//!   running is ignored (its reply will come).
+//! - Retransmission (PROTOCOL.md §3.6): a request with the seq of the last
+//!   executed request gets the cached reply and is not executed again; a
+//!   request still running is ignored (its reply will come); a request
+//!   whose seq is older (`navi_protocol::link::seq_age`, serial-number
+//!   arithmetic) is never executed and gets `Error { code: Stale, detail:
+//!   last seq }`. A `Hello` resets the window. `Stop`/`Estop` stand outside
+//!   it: always obeyed, never cached, the window unchanged.
 //! - Watchdog: any valid host frame of our version counts as a heartbeat.
 //!   Armed from the first `Hello`; trips when no frame came for
 //!   `watchdog_ms` while the arm is active (a move under way, a brake

@@ -7,9 +7,9 @@ use navi_protocol::i2c::{
     StatusReply,
 };
 use navi_protocol::link::{
-    abort_cause, check_compatible, decode_body, decode_frame_raw, encode_frame, ArmSample,
+    abort_cause, check_compatible, decode_body, decode_frame_raw, encode_frame, seq_age, ArmSample,
     ErrorCode, FeedEvent, FrameAccumulator, Header, HostToMaster, JointReport, JointSel, LinkError,
-    MasterToHost, NakReason, MAX_LINK_FRAME,
+    MasterToHost, NakReason, SeqAge, MAX_LINK_FRAME,
 };
 use navi_protocol::{MAX_JOINTS, PROTOCOL_VERSION};
 
@@ -65,6 +65,9 @@ pub struct MasterStats {
     pub naks: u32,
     /// Requests answered from the retransmission cache.
     pub cached_replies: u32,
+    /// Requests refused as older than the last executed one
+    /// (`ErrorCode::Stale`, never executed).
+    pub stale_requests: u32,
     /// Telemetry samples dropped because the queue was full.
     pub telemetry_dropped: u32,
     /// Replies or events dropped because the queue was full.
@@ -128,6 +131,9 @@ pub struct Master {
     session: Session,
     acc: FrameAccumulator<MAX_LINK_FRAME>,
     last_rx_us: u64,
+    // Retransmission window (PROTOCOL.md §3.6): the seq of the last request
+    // executed (`None` before the first Hello) and the reply to it.
+    last_seq: Option<u16>,
     cache: Option<MasterToHost>,
     tx: Deque<MasterToHost, TX_QUEUE_LEN>,
     telemetry: Deque<ArmSample, TELEMETRY_QUEUE_LEN>,
@@ -168,6 +174,7 @@ impl Master {
             session: Session::AwaitingHello,
             acc: FrameAccumulator::new(),
             last_rx_us: 0,
+            last_seq: None,
             cache: None,
             tx: Deque::new(),
             telemetry: Deque::new(),
@@ -292,9 +299,13 @@ impl Master {
         }
     }
 
-    /// Queues a reply and remembers it for a retransmitted request.
+    /// Queues a reply; the reply to the last executed request is also
+    /// remembered for its retransmission. A late reply to an older request
+    /// is not cached: that request is stale now and will never be answered
+    /// from the cache anyway, and caching it would evict the newest reply.
     fn reply(&mut self, msg: MasterToHost) {
-        if msg.reply_to().is_some() && !matches!(msg, MasterToHost::Nak { .. }) {
+        let to_last = msg.reply_to().is_some() && msg.reply_to() == self.last_seq;
+        if to_last && !matches!(msg, MasterToHost::Nak { .. }) {
             self.cache = Some(msg.clone());
         }
         self.push_tx(msg);
@@ -345,24 +356,55 @@ impl Master {
         }
         // Any valid frame of our version feeds the watchdog.
         self.last_rx_us = now_us;
-        // Safety first: STOP and ESTOP are obeyed even without a session.
-        let stop = matches!(msg, HostToMaster::Stop | HostToMaster::Estop);
-        if self.session != Session::Connected && !stop {
-            return self.error(header.seq, ErrorCode::NotHandshaken, None, 0);
+        let seq = header.seq;
+        // Safety first: STOP and ESTOP are obeyed even without a session and
+        // whatever their seq (outside the window: repeating one only stops
+        // again, and a seq that collides with a running request, e.g. from
+        // a separate emergency tool, must not swallow it).
+        if matches!(msg, HostToMaster::Stop | HostToMaster::Estop) {
+            return self.on_request(seq, msg, now_us);
         }
-        // Retransmission: the same seq as the last answered request gets
-        // the cached reply; a request still running gets nothing new.
-        if let Some(cached) = &self.cache {
-            if cached.reply_to() == Some(header.seq) {
-                let again = cached.clone();
-                self.stats.cached_replies = self.stats.cached_replies.saturating_add(1);
-                return self.push_tx(again);
-            }
+        if self.session != Session::Connected {
+            // Not executed, so neither cached nor moving the window.
+            return self.push_tx(MasterToHost::Error {
+                reply_to: seq,
+                code: ErrorCode::NotHandshaken,
+                joint: None,
+                detail: 0,
+            });
         }
-        if self.in_progress(header.seq) {
+        // A request still running gets nothing new: its reply follows.
+        if self.in_progress(seq) {
             return;
         }
-        self.on_request(header.seq, msg, now_us);
+        // Connected implies a Hello set the window; a missing one counts as
+        // "everything is new".
+        let last = self.last_seq.unwrap_or(seq.wrapping_sub(1));
+        match seq_age(last, seq) {
+            SeqAge::New => {
+                self.last_seq = Some(seq);
+                self.cache = None;
+                self.on_request(seq, msg, now_us);
+            }
+            // A retransmission of the last request: its cached reply.
+            SeqAge::Repeat if self.cache.as_ref().and_then(|c| c.reply_to()) == Some(seq) => {
+                if let Some(again) = self.cache.clone() {
+                    self.stats.cached_replies = self.stats.cached_replies.saturating_add(1);
+                    self.push_tx(again);
+                }
+            }
+            // Older than the last executed request (or, defensively, a
+            // repeat whose reply is gone): never executed again.
+            SeqAge::Repeat | SeqAge::Stale => {
+                self.stats.stale_requests = self.stats.stale_requests.saturating_add(1);
+                self.push_tx(MasterToHost::Error {
+                    reply_to: seq,
+                    code: ErrorCode::Stale,
+                    joint: None,
+                    detail: i32::from(last),
+                });
+            }
+        }
     }
 
     fn in_progress(&self, seq: u16) -> bool {
@@ -377,6 +419,9 @@ impl Master {
     fn on_hello(&mut self, header: Header, host_version: u8, now_us: u64) {
         let compatible =
             check_compatible(header.version).is_ok() && check_compatible(host_version).is_ok();
+        // A Hello always runs and resets the window: a new host process
+        // starts again at seq 1.
+        self.last_seq = Some(header.seq);
         self.cache = None;
         self.reply(MasterToHost::HelloReply {
             reply_to: header.seq,
@@ -437,10 +482,12 @@ impl Master {
                 // A Move not acknowledged yet learns that it was cancelled
                 // and by what (an acknowledged one just stops).
                 self.abort_motion(ErrorCode::Aborted, None, cause, now_us);
-                if self.urgent_acks.push(seq).is_err() {
+                // A repeat whose Ack is still queued gets one Ack.
+                if !self.urgent_acks.contains(&seq) && self.urgent_acks.push(seq).is_err() {
                     // Four stops queued already: answer at once, the
-                    // general call is pending anyway.
-                    self.reply(MasterToHost::Ack { reply_to: seq });
+                    // general call is pending anyway. Not cached: a stop
+                    // stands outside the retransmission window.
+                    self.push_tx(MasterToHost::Ack { reply_to: seq });
                 }
                 return;
             }
@@ -684,7 +731,9 @@ impl Master {
         }
         let acks = core::mem::take(&mut self.urgent_acks);
         for seq in acks {
-            self.reply(MasterToHost::Ack { reply_to: seq });
+            // Not cached (outside the window): the cache keeps the reply of
+            // the last request, e.g. the `Aborted` of the Move just stopped.
+            self.push_tx(MasterToHost::Ack { reply_to: seq });
         }
         true
     }

@@ -64,7 +64,9 @@ pub fn run() -> Result<(), String> {
 /// firmware/boards, found from this crate's own location so the task works
 /// from any directory.
 fn boards_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../boards")
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../boards");
+    // Canonical only for readable messages; the joined path works as well.
+    dir.canonicalize().unwrap_or(dir)
 }
 
 fn build_images(boards_dir: &Path, target_dir: &Path) -> Result<(), String> {

@@ -193,9 +193,7 @@ pub fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn status_out<T: crate::link::Transport>(
-    arm: &mut ArmClient<T>,
-) -> anyhow::Result<StatusOut> {
+pub fn status_out<T: crate::link::Transport>(arm: &mut ArmClient<T>) -> anyhow::Result<StatusOut> {
     let info = arm.info();
     let joints = joint_views(&arm.status()?);
     let events = arm.take_events().iter().filter_map(event_text).collect();

@@ -18,8 +18,7 @@ use super::arm::{joint_views, next_move_id, parse_list, NumberList, MODE_TIMEOUT
 use super::Context;
 use crate::kinematics::{JointVector, NaviModel, JOINTS};
 use crate::link::{
-    counts_to_rad, rad_to_counts, ArmClient, ClientError, ClientOptions, SerialTransport,
-    Transport,
+    counts_to_rad, rad_to_counts, ArmClient, ClientError, ClientOptions, SerialTransport, Transport,
 };
 
 /// Fault specs accepted by `navi sim --fault` (joints numbered from 1, as
@@ -80,10 +79,9 @@ pub fn hil_fault_spec(spec: &str, joints: usize) -> Result<String, String> {
     }
     let split = value.find([':', '@']).unwrap_or(value.len());
     let (joint_txt, rest) = value.split_at(split);
-    let joint: usize = joint_txt
-        .trim()
-        .parse()
-        .map_err(|_| format!("fault `{spec}`: `{joint_txt}` is not a joint number (1..={joints})"))?;
+    let joint: usize = joint_txt.trim().parse().map_err(|_| {
+        format!("fault `{spec}`: `{joint_txt}` is not a joint number (1..={joints})")
+    })?;
     if joint == 0 || joint > joints {
         return Err(format!(
             "fault `{spec}`: joint {joint} does not exist; joints are numbered 1..={joints}"
@@ -209,7 +207,11 @@ pub fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
         "navi sim: {} joints, seed {}, {} clock{}; stop with Ctrl-C, SIGTERM or end of stdin",
         args.joints,
         args.seed,
-        if args.fast { "as-fast-as-possible" } else { "real-time" },
+        if args.fast {
+            "as-fast-as-possible"
+        } else {
+            "real-time"
+        },
         if args.faults.is_empty() {
             String::new()
         } else {
@@ -624,8 +626,14 @@ mod tests {
         assert_eq!(t("stall-joint=2@1.5s").as_deref(), Ok("stall=1@1.5s"));
         assert_eq!(t("brake-weak=4").as_deref(), Ok("weak-brake=3"));
         assert_eq!(t("overload=6:17@1").as_deref(), Ok("overload=5:17@1"));
-        assert_eq!(t("encoder-glitch=1").as_deref(), Ok("encoder-glitch=0:0.01"));
-        assert_eq!(t("encoder-glitch=1:0.5").as_deref(), Ok("encoder-glitch=0:0.5"));
+        assert_eq!(
+            t("encoder-glitch=1").as_deref(),
+            Ok("encoder-glitch=0:0.01")
+        );
+        assert_eq!(
+            t("encoder-glitch=1:0.5").as_deref(),
+            Ok("encoder-glitch=0:0.5")
+        );
         assert_eq!(t("link-vanish-s=5").as_deref(), Ok("link-disappear=5"));
         assert_eq!(t("link-drop=0.001").as_deref(), Ok("link-drop=0.001"));
         assert!(t("stall=0").unwrap_err().contains("numbered 1..=6"));
