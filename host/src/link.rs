@@ -709,6 +709,39 @@ impl<T: Transport> ArmClient<T> {
     }
 }
 
+impl<T: Transport> ArmClient<T> {
+    /// The safe way out after a failure: ESTOP (every joint stops at once
+    /// and locks its brake, whatever its state: a mode change would be
+    /// refused by a joint that is stopping or by a master with a faulted
+    /// joint), then waits, heartbeating, until every answering joint reports
+    /// its brake locked. Returns the last status.
+    pub fn estop_and_wait(&mut self, timeout: Duration) -> Result<Vec<JointReport>, ClientError> {
+        let start = self.io.now();
+        self.estop()?;
+        loop {
+            let reports = self.status()?;
+            let unlocked = reports.iter().find(|r| {
+                r.status
+                    .is_some_and(|s| s.brake != navi_protocol::i2c::BrakeState::Locked)
+            });
+            let Some(unlocked) = unlocked else {
+                return Ok(reports);
+            };
+            let waited = self.io.now().saturating_sub(start);
+            if waited >= timeout {
+                return Err(ClientError::ModeTimeout {
+                    mode: JointMode::Locked,
+                    joint: unlocked.joint,
+                    state: unlocked.status.map(|s| s.state),
+                    waited_ms: waited.as_millis() as u64,
+                });
+            }
+            self.keep_alive()?;
+            self.pump(Duration::from_millis(50))?;
+        }
+    }
+}
+
 /// Finds the chain master among the serial ports by its USB id.
 pub fn find_master() -> Option<std::path::PathBuf> {
     use navi_protocol::usb::{MASTER_PRODUCT, MASTER_USB_PID, MASTER_USB_VID};
@@ -765,7 +798,7 @@ mod tests {
         rx: VecDeque<u8>,
         acc: FrameAccumulator<MAX_LINK_FRAME>,
         drop_first: usize,
-        executed: Arc<Mutex<Vec<(u16, HostToMaster)>>>,
+        executed: Executed,
         answer: fn(u16, &HostToMaster) -> Vec<MasterToHost>,
     }
 
@@ -837,7 +870,10 @@ mod tests {
         }
     }
 
-    fn scripted(drop_first: usize) -> (Scripted, Arc<Mutex<Vec<(u16, HostToMaster)>>>) {
+    /// Requests the scripted master executed, with their seq.
+    type Executed = Arc<Mutex<Vec<(u16, HostToMaster)>>>;
+
+    fn scripted(drop_first: usize) -> (Scripted, Executed) {
         let executed = Arc::new(Mutex::new(Vec::new()));
         let s = Scripted {
             rx: VecDeque::new(),

@@ -229,3 +229,29 @@ fn demo_runs_end_to_end_on_the_emulator() {
         assert!(progress.contains(step), "no `{step}` line:\n{progress}");
     }
 }
+
+#[test]
+fn a_stalled_joint_fails_the_move_naming_the_joint_and_status_shows_it() {
+    let sim = sim(&["--seed", "6", "--fault", "stall-joint=2"]);
+    let out = navi(
+        &sim.port,
+        &[
+            "move",
+            "--q-rad",
+            "0.1,0.1,0.1,0.1,0.1,0.1",
+            "--time-s",
+            "1",
+        ],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("joint 2 faulted: FollowingError"), "{err}");
+    let status = json(&navi(&sim.port, &["status", "--json"]));
+    let j2 = &status["joints"][1];
+    assert_eq!(j2["fault"], "FollowingError", "{status}");
+    assert_eq!(j2["mode"], "faulted", "{status}");
+    // The failed move ended with ESTOP: every brake locked.
+    for j in status["joints"].as_array().expect("joints") {
+        assert_eq!(j["brake"], "Locked", "{j}");
+    }
+}

@@ -191,7 +191,8 @@ fn golden_latch_is_answered_with_its_sample_sequence() {
     let reply = read(j, LatchedReply::LEN, now + 100_000);
     let latched = LatchedReply::decode(golden::JOINT1, &reply).expect("latched reply");
     assert!(latched.status.matches_seq(sample_seq), "{latched:?}");
-    assert_eq!(j.0.joint_state(), JointState::Locked);
+    // A LATCH changes nothing: at t = 0 the power-up lock cycle still runs.
+    assert_eq!(j.0.joint_state(), JointState::Transition);
 }
 
 /// Runs the master until it answered, collecting every frame it sent.

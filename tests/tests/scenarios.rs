@@ -11,8 +11,8 @@ use navi::link::{rad_to_counts, ArmClient, ClientError};
 use navi_hil::arm::ArmConfig;
 use navi_hil::i2c::SilentTarget;
 use navi_hil::physics::{HandAction, JointFaults};
-use navi_protocol::i2c::{opcode, FaultCode, JointMode, JointState, RejectReason};
-use navi_protocol::link::{ErrorCode, JointSel, MasterToHost};
+use navi_protocol::i2c::{opcode, FaultCode, JointMode, JointState};
+use navi_protocol::link::{ErrorCode, MasterToHost};
 use navi_tests::{connect, counts_of, fast_config, EmuLink};
 
 const MODE_TIMEOUT: Duration = Duration::from_secs(10);
@@ -259,6 +259,7 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
     let silent = &link(&arm).arm.joint(2).expect("joint").core.0;
     assert_eq!(silent.joint_state(), JointState::Faulted);
     assert!(brake_holding(&arm, 2));
+    assert!(!silent.stepper_enabled(), "brake locked: stepper off");
     // A mode change for every joint is refused, naming the lost one ...
     let err = arm
         .set_mode_and_wait(JointMode::Locked, Duration::from_secs(3))
@@ -274,23 +275,14 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
         ),
         "{err}"
     );
-    // ... (the joints before it already took it) so the host locks the
-    // others one by one.
-    for i in [0u8, 1, 3, 4, 5] {
-        match arm.set_mode(JointSel::One(i), JointMode::Locked) {
-            Ok(()) => {}
-            // Already locking (detail: the Transition state).
-            Err(ClientError::Refused {
-                code: ErrorCode::JointRejected(RejectReason::Busy),
-                detail,
-                ..
-            }) if detail == i32::from(JointState::Transition.code()) => {}
-            Err(e) => panic!("joint {i}: {e}"),
-        }
-    }
+    // ... and, since the joints before it already took it, the master
+    // ends the split arm itself: STOP then ESTOP, every brake locked.
     hold(&mut arm, Duration::from_millis(1500)).expect("alive");
     for i in [0, 1, 3, 4, 5] {
+        let j = &link(&arm).arm.joint(i).expect("joint").core.0;
         assert!(brake_holding(&arm, i), "joint {i} locked");
+        assert_eq!(j.fault(), FaultCode::Estop, "joint {i} ESTOPed");
+        assert!(!j.stepper_enabled(), "joint {i} stepper off");
     }
 }
 
@@ -324,6 +316,8 @@ fn a_stalled_motor_faults_with_following_error_and_stops_the_move() {
     );
     hold(&mut arm, Duration::from_millis(1500)).expect("alive");
     assert!(brake_holding(&arm, 1), "the faulted joint locks its brake");
+    let j = &link(&arm).arm.joint(1).expect("joint").core.0;
+    assert!(!j.stepper_enabled(), "brake locked: stepper off");
     for i in [0, 2, 3, 4, 5] {
         let at = physics_counts(&arm, i);
         assert!(
@@ -336,6 +330,12 @@ fn a_stalled_motor_faults_with_following_error_and_stops_the_move() {
         .start_move(7, 2000, &targets(&[0.0; 6]))
         .expect_err("refused");
     assert!(matches!(err, ClientError::Refused { .. }), "{err}");
+    // The host's way out: ESTOP, then every brake reports locked.
+    let reports = arm.estop_and_wait(MODE_TIMEOUT).expect("every brake locks");
+    assert_eq!(reports.len(), 6);
+    for i in 0..6 {
+        assert!(brake_holding(&arm, i), "joint {i} locked");
+    }
 }
 
 #[test]
@@ -362,6 +362,19 @@ fn a_brake_that_never_reaches_its_threshold_faults_with_brake_timeout() {
     let j = &link(&arm).arm.joint(4).expect("joint").core.0;
     assert_eq!(j.joint_state(), JointState::Faulted);
     assert!(!j.motion_permitted(), "no motion while faulted");
+    // The brake cannot hold: the coupled stepper keeps its holding torque
+    // (a surgical arm must not fall), but never steps.
+    assert!(j.stepper_enabled(), "keeps holding without a brake");
+    let usteps = link(&arm)
+        .arm
+        .joint(4)
+        .expect("joint")
+        .physics
+        .snapshot()
+        .driver_usteps;
+    hold(&mut arm, Duration::from_millis(1000)).expect("alive");
+    let snap = link(&arm).arm.joint(4).expect("joint").physics.snapshot();
+    assert_eq!(snap.driver_usteps, usteps, "not a step while faulted");
     println!(
         "weak brake: holding {} (plateau current below the clamping threshold)",
         brake_holding(&arm, 4)
@@ -393,11 +406,13 @@ fn a_clutch_that_never_reaches_its_threshold_faults_and_keeps_the_brake_locked()
     assert!(brake_holding(&arm, 2), "the fault locks the brake again");
     let j = &link(&arm).arm.joint(2).expect("joint").core.0;
     assert!(!j.motion_permitted(), "no motion while faulted");
+    assert!(!j.stepper_enabled(), "brake locked: stepper off");
 }
 
 /// A glitch far off is refused by the jump check (three in a row fault the
-/// joint); one within the jump limit looks like a real deviation and trips
-/// the following-error check. Either way: on target, or a named fault with
+/// joint); one within the jump limit looks like a real deviation, and only
+/// faults (following error) if it persists for
+/// `JointConfig::FOLLOWING_ERROR_SAMPLES` polls. Either way: on target, or a named fault with
 /// the brake locked and the arm stopped; never a wrong arrival.
 fn glitch_outcome(seed: u64, rate: &str) -> Result<(), (u8, FaultCode)> {
     let mut config = fast_config(6, seed);
@@ -421,6 +436,8 @@ fn glitch_outcome(seed: u64, rate: &str) -> Result<(), (u8, FaultCode)> {
             assert_eq!(joint, 0, "the glitching joint is named");
             hold(&mut arm, Duration::from_millis(1500)).expect("alive");
             assert!(brake_holding(&arm, 0));
+            let j = &link(&arm).arm.joint(0).expect("joint").core.0;
+            assert!(!j.stepper_enabled(), "brake locked: stepper off");
             for i in 0..6 {
                 let s = link(&arm).arm.joint(i).expect("joint").core.0.joint_state();
                 assert_ne!(s, JointState::Moving, "joint {i} stopped");
@@ -436,8 +453,14 @@ fn encoder_glitches_end_on_target_or_in_a_named_fault() {
     // Rare glitches: seed 27 happens to see only far-off ones.
     let rare = glitch_outcome(27, "0.0002");
     println!("rate 2e-4: {rare:?}");
-    // Frequent glitches: one lands within the jump limit and trips the
-    // following-error check, or three in a row fault the encoder.
+    // 1 %: isolated glitches, near or far, are ridden out (a following
+    // error must persist for JointConfig::FOLLOWING_ERROR_SAMPLES polls).
+    for seed in [27, 32, 33] {
+        let one_percent = glitch_outcome(seed, "0.01");
+        assert_eq!(one_percent, Ok(()), "seed {seed}: rate 0.01");
+    }
+    // Frequent glitches: three in a row fault the encoder (or, rarer,
+    // persist as a following error).
     let frequent = glitch_outcome(27, "0.05");
     println!("rate 0.05: {frequent:?}");
     assert!(
@@ -483,6 +506,8 @@ fn a_failing_encoder_faults_the_joint_and_the_host_is_told() {
     );
     hold(&mut arm, Duration::from_millis(1500)).expect("alive");
     assert!(brake_holding(&arm, 5));
+    let j = &link(&arm).arm.joint(5).expect("joint").core.0;
+    assert!(!j.stepper_enabled(), "brake locked: stepper off");
     for i in 0..5 {
         let s = link(&arm).arm.joint(i).expect("joint").core.0.joint_state();
         assert_ne!(s, JointState::Moving, "joint {i} stopped");
@@ -544,13 +569,14 @@ fn a_host_that_disappears_trips_the_watchdog_and_is_told_on_reconnect() {
     link.run_for(Duration::from_millis(1500)).expect("runs");
     let m = link.arm.master().master.stats();
     assert_eq!(m.watchdog_trips, 1, "{m:?}");
-    for i in 0..6 {
+    for (i, &q) in Q_RAD.iter().enumerate() {
         let node = link.arm.joint(i).expect("joint");
         assert!(node.physics.snapshot().brake_holding, "joint {i} locked");
+        assert!(!node.core.0.stepper_enabled(), "joint {i} stepper off");
         assert_ne!(node.core.0.joint_state(), JointState::Moving);
         let at = counts_of(node.physics.angle_rad());
         assert!(
-            (at - counts_of(Q_RAD[i])).abs() > 100,
+            (at - counts_of(q)).abs() > 100,
             "joint {i} stopped short at {at}"
         );
     }
@@ -565,4 +591,29 @@ fn a_host_that_disappears_trips_the_watchdog_and_is_told_on_reconnect() {
             .any(|e| matches!(e, MasterToHost::WatchdogTripped { .. })),
         "{events:?}"
     );
+}
+
+#[test]
+fn an_idle_session_after_power_up_never_trips_the_watchdog() {
+    // Power-up: every joint runs its lock cycle, so no brake stays Unknown
+    // (which the master treats as released).
+    let mut arm = connect(EmuLink::new(fast_config(6, 34)).expect("arm")).expect("handshake");
+    hold(&mut arm, Duration::from_millis(2000)).expect("session alive");
+    for r in arm.status().expect("status") {
+        let s = r.status.expect("answering");
+        assert_eq!(s.brake, navi_protocol::i2c::BrakeState::Locked, "{r:?}");
+        assert_eq!(s.clutch, navi_protocol::i2c::BrakeState::Locked, "{r:?}");
+    }
+    // No heartbeats at all, everything locked: nothing to guard.
+    let mut link = arm.into_transport();
+    link.set_unplugged(true);
+    link.run_for(Duration::from_millis(2000)).expect("runs");
+    let m = link.arm.master().master.stats();
+    assert_eq!(m.watchdog_trips, 0, "{m:?}");
+    for i in 0..6 {
+        let node = link.arm.joint(i).expect("joint");
+        assert!(node.physics.snapshot().brake_holding, "joint {i} locked");
+        assert_eq!(node.core.0.fault(), FaultCode::None, "joint {i}");
+        assert!(!node.core.0.stepper_enabled(), "joint {i} stepper off");
+    }
 }

@@ -179,6 +179,13 @@ pub use navi_protocol::i2c::ConfigItem;
 use navi_protocol::i2c::JOINT_BASE_ADDR as DEFAULT_I2C_BASE_ADDR;
 
 impl JointConfig {
+    /// Consecutive polls (~1 ms each) the following error (or the angle
+    /// beyond the limits) must persist before the joint faults. One
+    /// implausible encoder sample within the jump limit is a glitch, not a
+    /// stall; a real stall keeps the error and faults 3 polls (~3 ms)
+    /// after it crosses `following_error_counts`.
+    pub const FOLLOWING_ERROR_SAMPLES: u8 = 3;
+
     /// The project's defaults: the single source of truth.
     pub const DEFAULT: JointConfig = JointConfig {
         i2c_address: DEFAULT_I2C_BASE_ADDR,

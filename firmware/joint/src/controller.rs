@@ -138,11 +138,42 @@ enum SeqStep {
 pub struct Sequence {
     steps: [Option<SeqStep>; 3],
     next: u8,
+    /// The power-up lock cycle: any command that starts a sequence of its
+    /// own may take over (its brake commands re-drive both units).
+    boot: bool,
 }
 
 impl Sequence {
     fn new(steps: [Option<SeqStep>; 3]) -> Self {
-        Sequence { steps, next: 0 }
+        Sequence {
+            steps,
+            next: 0,
+            boot: false,
+        }
+    }
+
+    /// The power-up cycle: lock the brake (self-locking: if it is already
+    /// locked the current reaches the threshold right after blanking), then
+    /// the clutch, stepper off. Both states are then known (`Locked`), so
+    /// nobody has to treat `Unknown` as released. The clutch is locked, not
+    /// released: locking ends on a measured current threshold (a weak unit
+    /// faults here), a release is only timed and proves nothing, and a
+    /// coupled clutch makes the next ACTIVE quick.
+    fn boot() -> Self {
+        Sequence {
+            steps: [
+                Some(SeqStep::Brake(BrakeUnit::Brake, BrakeCommand::Lock)),
+                Some(SeqStep::Brake(BrakeUnit::Clutch, BrakeCommand::Lock)),
+                Some(SeqStep::Enable(false)),
+            ],
+            next: 0,
+            boot: true,
+        }
+    }
+
+    /// Whether this is the power-up lock cycle.
+    pub fn is_boot(&self) -> bool {
+        self.boot
     }
 }
 
@@ -176,7 +207,8 @@ pub enum State {
         then: AfterStop,
     },
     /// Fault latched: no motion until CLEAR_FAULT; the brake is (being)
-    /// locked.
+    /// locked, the stepper off once it holds (kept holding if the brake
+    /// failed with the clutch locked).
     Faulted {
         /// Which fault.
         code: FaultCode,
@@ -234,6 +266,10 @@ pub struct JointController<SPI, STEP, DIR, EN, HB, ADC> {
     enabled: bool,
     angle_counts: Option<i16>,
     encoder_errors: u8,
+    /// Consecutive polls with the following error (or limit) exceeded.
+    deviation_samples: u8,
+    /// Consecutive polls with the end-of-move residual out of tolerance.
+    settle_samples: u8,
     latched: LatchedReply,
     pending_reply: Option<JointReply>,
     pending_address: Option<u8>,
@@ -259,10 +295,13 @@ where
     HB: HBridge,
     ADC: CurrentSense,
 {
-    /// Takes the hardware, switches every output off and starts in `Idle`
-    /// with both units `Unknown`. `now` starts the watchdog. An invalid
-    /// `cfg` is replaced by the defaults for the same joint index and a
-    /// `ConfigInvalid` fault is latched.
+    /// Takes the hardware, switches every output off and starts the
+    /// power-up lock cycle (brake, then clutch, by current threshold: both
+    /// units leave `Unknown` within the blanking time if already locked, a
+    /// few hundred ms otherwise; a command that starts its own brake
+    /// sequence takes over). `now` starts the watchdog. An invalid `cfg`
+    /// is replaced by the defaults for the same joint index and a
+    /// `ConfigInvalid` fault is latched (which locks the brake too).
     pub fn new(
         cfg: JointConfig,
         hw: JointHardware<SPI, STEP, DIR, EN, HB, ADC>,
@@ -287,6 +326,8 @@ where
             enabled: false,
             angle_counts: None,
             encoder_errors: 0,
+            deviation_samples: 0,
+            settle_samples: 0,
             latched: LatchedReply {
                 angle_counts: 0,
                 status: LatchedStatus::new(0),
@@ -308,7 +349,10 @@ where
         for b in &mut c.bridges {
             c.pin_error |= b.coast().is_err();
         }
-        if !cfg_ok {
+        if cfg_ok {
+            c.set_state(State::Transition(Sequence::boot()));
+            c.advance_sequence(now);
+        } else {
             c.enter_fault(FaultCode::ConfigInvalid, now);
         }
         c
@@ -522,14 +566,7 @@ where
             State::Moving(run) => self.supervise_run(run, None, now),
             State::Stopping { run, then } => self.supervise_run(run, Some(then), now),
             // Make sure the brake ends locked, then stop holding.
-            State::Faulted { .. } => {
-                let brake = &self.units[1];
-                let clutch = &self.units[0];
-                let brake_failed = matches!(brake.state(), BrakeState::Fault(_));
-                if brake.is_locked() || (brake_failed && !clutch.is_locked()) {
-                    self.set_enable(false);
-                }
-            }
+            State::Faulted { .. } => self.release_fault_hold(),
             // Nothing time-driven.
             State::Idle | State::Prepared(_) => {}
         }
@@ -547,19 +584,29 @@ where
             run.start_counts as i32 - moved
         };
         let err = (angle as i32 - commanded).unsigned_abs();
-        if err > self.cfg.limits.following_error_counts as u32 {
-            self.enter_fault(FaultCode::FollowingError, now);
-            return;
-        }
         let lim = &self.cfg.limits;
         let slack = lim.correction_max_counts as i32;
-        if (angle as i32) < lim.min_angle_counts as i32 - slack
+        let deviation = if err > lim.following_error_counts as u32 {
+            Some(FaultCode::FollowingError)
+        } else if (angle as i32) < lim.min_angle_counts as i32 - slack
             || (angle as i32) > lim.max_angle_counts as i32 + slack
         {
-            self.enter_fault(FaultCode::LimitExceeded, now);
+            Some(FaultCode::LimitExceeded)
+        } else {
+            None
+        };
+        if let Some(code) = deviation {
+            // One sample off is an encoder glitch (within the jump limit);
+            // an error that persists is a stall or a runaway.
+            self.deviation_samples = self.deviation_samples.saturating_add(1);
+            if self.deviation_samples >= JointConfig::FOLLOWING_ERROR_SAMPLES {
+                self.enter_fault(code, now);
+            }
             return;
         }
+        self.deviation_samples = 0;
         if self.gen.is_running() {
+            self.settle_samples = 0;
             return;
         }
         match stopping {
@@ -570,6 +617,12 @@ where
                 let abs = residual.unsigned_abs();
                 if abs <= lim.position_tolerance_counts as u32 {
                     self.finish_motion();
+                } else if self.settle_samples.saturating_add(1)
+                    < JointConfig::FOLLOWING_ERROR_SAMPLES
+                {
+                    // Confirm the residual on the next samples before
+                    // correcting or faulting: the last one may be a glitch.
+                    self.settle_samples += 1;
                 } else if !run.correcting && abs <= lim.correction_max_counts as u32 {
                     let usteps = self.cfg.motor.counts_to_usteps(abs as i32) as u32;
                     match ramp::plan_fastest(usteps, &self.motion_limits()) {
@@ -591,6 +644,7 @@ where
 
     fn finish_motion(&mut self) {
         self.motion_permitted = false;
+        self.settle_samples = 0;
         self.set_state(State::Idle);
     }
 
@@ -661,8 +715,8 @@ where
     }
 
     /// Latches `code` (the first fault wins): no steps from now on, brake
-    /// locking. The stepper keeps holding until the brake is locked, unless
-    /// it is decoupled anyway.
+    /// locking, stepper ENABLE off as soon as the brake holds (see
+    /// [`Self::release_fault_hold`]).
     fn enter_fault(&mut self, code: FaultCode, now: Ticks) {
         if let State::Faulted { .. } = self.state {
             return;
@@ -672,6 +726,27 @@ where
         let _ = self.units[1].command(BrakeCommand::Lock, now);
         self.apply_drive(1);
         self.set_state(State::Faulted { code, at: now });
+        self.release_fault_hold();
+    }
+
+    /// While faulted (every poll): the stepper's holding torque is only
+    /// kept while it is the one thing holding the joint against gravity.
+    /// - Brake `Locked`: it holds; ENABLE off.
+    /// - Brake locking: keep holding with the stepper (if it is on) so the
+    ///   joint does not drop while the shoes close.
+    /// - Brake failed (can't lock, e.g. its current never reaches the
+    ///   threshold): if the clutch is locked, the stepper's holding torque
+    ///   is all that keeps a surgical arm from falling onto the patient,
+    ///   so ENABLE stays on; it never steps (`motion_permitted` stays
+    ///   false, the generator is aborted, only CLEAR_FAULT leaves). With
+    ///   the clutch not locked the stepper holds nothing: ENABLE off.
+    fn release_fault_hold(&mut self) {
+        let brake = &self.units[1];
+        let brake_failed = matches!(brake.state(), BrakeState::Fault(_));
+        if brake.is_locked() || (brake_failed && !self.units[0].is_locked()) {
+            self.set_enable(false);
+        }
+        self.motion_permitted = false;
     }
 
     fn advance_sequence(&mut self, now: Ticks) {
@@ -725,6 +800,8 @@ where
         self.pin_error |= r.is_err();
         self.step_base_usteps = self.cfg.motor.counts_to_usteps(start_counts as i32) as i32;
         self.step_positive = positive;
+        self.deviation_samples = 0;
+        self.settle_samples = 0;
         self.gen.start(profile);
         self.motion_permitted = self.coupled_and_free() && self.enabled;
     }
@@ -734,6 +811,8 @@ where
     /// Gate for commands that need a quiet joint. Cancels a prepared move.
     fn require_quiet(&mut self) -> Result<(), CommandResult> {
         match self.state {
+            // The power-up lock cycle gives way to a real request.
+            State::Transition(seq) if seq.boot => Ok(()),
             State::Faulted { code, .. } => Err(rejected(RejectReason::Faulted, code.code())),
             State::Transition(_) | State::Moving(_) | State::Stopping { .. } => {
                 Err(rejected(RejectReason::Busy, self.joint_state().code()))
@@ -829,6 +908,10 @@ where
             // Retry of the prepared or of the started move: nothing new.
             State::Prepared(p) if p.move_id == move_id => return CommandResult::Duplicate,
             _ if move_id == self.started_move_id => return CommandResult::Duplicate,
+            // Still locking at power-up: not ACTIVE.
+            State::Transition(seq) if seq.boot => {
+                return rejected(RejectReason::WrongMode, self.joint_state().code())
+            }
             State::Transition(_) | State::Moving(_) | State::Stopping { .. } => {
                 return rejected(RejectReason::Busy, self.joint_state().code())
             }
@@ -879,6 +962,7 @@ where
     fn configure(&mut self, item: ConfigItem, value: u16) -> CommandResult {
         match self.state {
             State::Faulted { .. } | State::Idle => {}
+            State::Transition(seq) if seq.boot => {}
             _ => return rejected(RejectReason::Busy, self.joint_state().code()),
         }
         let mut next = self.cfg;

@@ -586,6 +586,7 @@ proptest! {
         let mut rig = Rig::new(JointConfig::DEFAULT);
         rig.ctrl.poll(rig.now());
         let before = rig.ctrl.state();
+        let brake_before = rig.ctrl.brake_state(BrakeUnit::Brake);
         for (gc, mut bytes) in frames {
             let addr = if gc { 0 } else { rig.addr };
             let n = bytes.len();
@@ -598,7 +599,9 @@ proptest! {
         }
         prop_assert_eq!(rig.ctrl.state(), before);
         prop_assert_eq!(rig.plant.borrow().step_edges, 0);
-        prop_assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Unknown);
+        // Time stands still: the power-up lock cycle neither advanced nor
+        // was disturbed.
+        prop_assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), brake_before);
     }
 }
 
@@ -734,4 +737,175 @@ fn reversed_encoder_with_the_motor_as_wired_faults_on_the_first_move() {
     rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Faulted)
         .expect("faults");
     assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+}
+
+#[test]
+fn a_single_encoder_glitch_within_the_jump_limit_does_not_fault_a_move() {
+    let mut rig = active_rig();
+    assert_eq!(prepare(&mut rig, 3000, 2000, 1), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(300);
+    // One read 1500 counts off (under max_jump_counts, far over the
+    // following-error limit), then two more isolated ones.
+    for _ in 0..3 {
+        rig.plant.borrow_mut().glitch_counts = vec![1500];
+        rig.run_ms(100);
+        assert_eq!(rig.ctrl.joint_state(), JointState::Moving);
+    }
+    // Two glitches in a row: still short of the persistence count.
+    rig.plant.borrow_mut().glitch_counts =
+        vec![1500; usize::from(JointConfig::FOLLOWING_ERROR_SAMPLES - 1)];
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("the move completes");
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    assert!((rig.plant.borrow().angle_counts(&rig.cfg) - 3000).abs() <= 1);
+}
+
+#[test]
+fn a_glitch_on_the_last_sample_neither_corrects_nor_faults() {
+    let mut rig = active_rig();
+    assert_eq!(prepare(&mut rig, 1000, 1000, 1), CommandResult::Accepted);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    // Up to the last step, then a glitch on the first settled sample.
+    rig.run_until(2000, |r| {
+        !r.ctrl.motion_permitted()
+            || r.step_ticks.len() as i64 >= r.cfg.motor.counts_to_usteps(1000)
+    })
+    .expect("steps done");
+    rig.plant.borrow_mut().glitch_counts = vec![150];
+    rig.run_until(1000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("ends");
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    assert!((rig.plant.borrow().angle_counts(&rig.cfg) - 1000).abs() <= 1);
+}
+
+#[test]
+fn a_persistent_following_error_still_faults_within_the_persistence_count() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 2000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(300);
+    // A stall that shows at once: every read 500 counts behind from now.
+    rig.plant.borrow_mut().glitch_counts = vec![-500; 50];
+    let took = rig
+        .run_until(100, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .expect("faults");
+    assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+    assert!(
+        took <= u64::from(JointConfig::FOLLOWING_ERROR_SAMPLES),
+        "faulted after {took} ms"
+    );
+    let edges = rig.plant.borrow().step_edges;
+    rig.run_ms(100);
+    assert_eq!(
+        rig.plant.borrow().step_edges,
+        edges,
+        "no step after the fault"
+    );
+}
+
+#[test]
+fn power_up_locks_brake_then_clutch_and_leaves_the_stepper_off() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Transition);
+    rig.keepalive_ms = None; // no master at all
+    let took = rig
+        .run_until(2000, |r| r.ctrl.joint_state() == JointState::Locked)
+        .expect("boot cycle ends");
+    // Both from released: ~200 ms of travel each.
+    assert!((300..600).contains(&took), "took {took} ms");
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Locked);
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Clutch), BrakeState::Locked);
+    assert!(rig.plant.borrow().units[1].locked());
+    assert!(!rig.ctrl.stepper_enabled());
+    // Locked, no master: the watchdog has nothing to guard.
+    rig.run_ms(3000);
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Locked);
+}
+
+#[test]
+fn power_up_with_units_already_locked_is_quick() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    for u in &mut rig.plant.borrow_mut().units {
+        u.travel_ms = common::TRAVEL_MS;
+    }
+    let took = rig
+        .run_until(500, |r| r.ctrl.joint_state() == JointState::Locked)
+        .expect("boot cycle ends");
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Locked);
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Clutch), BrakeState::Locked);
+    let blank = u64::from(rig.cfg.brake_timing.blanking_ms);
+    // One blanking time per unit, plus a poll each.
+    assert!(took <= 2 * blank + 4, "took {took} ms");
+}
+
+#[test]
+fn power_up_cycle_gives_way_to_a_mode_request() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_ms(50);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Transition);
+    assert_eq!(
+        result(rig.command(JointCommand::SetMode {
+            mode: JointMode::Passive
+        })),
+        CommandResult::Accepted
+    );
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Passive)
+        .expect("passive");
+    assert!(!rig.ctrl.stepper_enabled());
+}
+
+#[test]
+fn a_power_up_brake_that_cannot_lock_faults() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.plant.borrow_mut().units[1].current_override = Some(300);
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .expect("faults");
+    assert_eq!(rig.ctrl.fault(), FaultCode::BrakeTimeout);
+}
+
+#[test]
+fn a_fault_disables_the_stepper_once_the_brake_is_locked() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 2000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(300);
+    rig.plant.borrow_mut().skip_steps = 1000;
+    rig.run_until(1000, |r| r.ctrl.joint_state() == JointState::Faulted)
+        .unwrap();
+    // Holding (against gravity) while the brake closes ...
+    assert!(rig.ctrl.stepper_enabled());
+    assert!(!rig.ctrl.motion_permitted());
+    rig.run_until(1000, |r| {
+        r.ctrl.brake_state(BrakeUnit::Brake) == BrakeState::Locked
+    })
+    .expect("brake locks");
+    // ... off once it holds (the same poll).
+    assert!(!rig.ctrl.stepper_enabled());
+    assert!(!rig.plant.borrow().enabled);
+}
+
+#[test]
+fn a_fault_with_a_failed_brake_keeps_holding_but_never_steps() {
+    let mut rig = active_rig();
+    prepare(&mut rig, 3000, 2000, 1);
+    rig.general(GeneralCall::Start { move_id: 1 });
+    rig.run_ms(300);
+    // The brake cannot lock: its current plateaus under the threshold.
+    rig.plant.borrow_mut().units[1].current_override = Some(300);
+    rig.general(GeneralCall::Estop);
+    rig.run_until(3000, |r| {
+        matches!(r.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Fault(_))
+    })
+    .expect("brake faults");
+    let edges = rig.plant.borrow().step_edges;
+    rig.run_ms(2000);
+    // The clutch is coupled: the stepper's holding torque is all that keeps
+    // the joint from falling, so it stays on; no step is ever made.
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Clutch), BrakeState::Locked);
+    assert!(rig.ctrl.stepper_enabled());
+    assert!(!rig.ctrl.motion_permitted());
+    assert_eq!(rig.plant.borrow().step_edges, edges);
+    assert_eq!(rig.ctrl.fault(), FaultCode::Estop);
 }

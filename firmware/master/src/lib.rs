@@ -54,6 +54,11 @@
 //! - A joint that fails every retry is marked lost (latched until a
 //!   successful `ClearFault`), reported once as `Fault` with
 //!   `FaultCode::JointNotAnswering`, and STOP is sent to every joint.
+//! - `SetMode { joint: All }` that fails on any joint (lost, not
+//!   answering, rejected) would leave a split arm (the joints before it in
+//!   the new mode, e.g. brakes released): STOP then ESTOP go to every joint
+//!   (brakes locked, faults latched) and the host gets the `Error` naming
+//!   the joint and the reason. A single-joint `SetMode` failure does not.
 //! - `GetDiscovery` is answered at once from the start-up discovery
 //!   ([`Discovery`]), one `link::JointPresence` per configured position.
 //! - Telemetry: after `Hello`, one `Telemetry` per cycle (change with

@@ -1067,7 +1067,25 @@ impl Master {
             (_, Ok(_)) => (0, Some((ErrorCode::BusError, 0))),
         };
         if let Some((code, detail)) = failure {
-            let _ = self.jobs.pop_front();
+            let job = self.jobs.pop_front();
+            if job.is_some_and(|j| {
+                matches!(
+                    j.kind,
+                    JobKind::Joints {
+                        cmd: JointCommand::SetMode { .. },
+                        sel: JointSel::All,
+                    }
+                )
+            }) {
+                // The joints before this one already took the new mode, the
+                // rest did not: a split arm (some released, some not) is
+                // never left standing. STOP then ESTOP every joint (brakes
+                // locked, faults latched); the host learns which joint and
+                // why from the error below and clears the faults.
+                self.urgent_stop = true;
+                self.urgent_estop = true;
+                self.abort_motion(ErrorCode::Aborted, Some(joint), abort_cause::ESTOP, now_us);
+            }
             return self.error(seq, code, Some(joint), detail);
         }
         let Some(job) = self.jobs.front_mut() else {

@@ -622,3 +622,69 @@ fn lost_joint_is_cleared_by_clear_fault_once_it_answers_again() {
     );
     assert!(!rig.master.joint_lost(0));
 }
+
+#[test]
+fn set_mode_all_with_a_lost_joint_stops_and_estops_the_whole_arm() {
+    use navi_protocol::i2c::JointMode;
+    use navi_protocol::link::JointSel;
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.joint(3).dead = true;
+    let seq = rig.send(HostToMaster::SetMode {
+        joint: JointSel::All,
+        mode: JointMode::Active,
+    });
+    rig.run_for(20_000);
+    // Joints 0..2 took ACTIVE before joint 3 failed to answer ...
+    for i in 0..3 {
+        assert_eq!(rig.bus.joints[i].prepares_received, 0);
+        assert!(rig.bus.joints[i].stops >= 1, "joint {i} got STOP");
+    }
+    // ... so the whole arm is stopped and ESTOPed (brakes locked), ...
+    let calls = rig.bus.general_calls();
+    let stop_at = calls.iter().position(|g| *g == GeneralCall::Stop);
+    let estop_at = calls.iter().position(|g| *g == GeneralCall::Estop);
+    assert!(
+        matches!((stop_at, estop_at), (Some(s), Some(e)) if s < e),
+        "STOP then ESTOP: {calls:?}"
+    );
+    for (i, j) in rig.bus.joints.iter().enumerate() {
+        if i != 3 {
+            assert_eq!(j.estops, 1, "joint {i} ESTOPed");
+            assert!(j.brake_locked, "joint {i} brake locked");
+            assert_ne!(j.state, JointState::Active, "joint {i} not left active");
+        }
+    }
+    // ... and the host is told which joint and why.
+    let replies = rig.host.replies_to(seq);
+    assert!(
+        matches!(
+            replies.as_slice(),
+            [MasterToHost::Error {
+                code: ErrorCode::BusError | ErrorCode::JointMissing,
+                joint: Some(3),
+                ..
+            }]
+        ),
+        "{replies:?}"
+    );
+}
+
+#[test]
+fn set_mode_for_one_lost_joint_does_not_estop_the_arm() {
+    use navi_protocol::i2c::JointMode;
+    use navi_protocol::link::JointSel;
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.joint(3).dead = true;
+    let seq = rig.send(HostToMaster::SetMode {
+        joint: JointSel::One(3),
+        mode: JointMode::Locked,
+    });
+    rig.run_for(20_000);
+    assert!(matches!(
+        rig.host.replies_to(seq).as_slice(),
+        [MasterToHost::Error { joint: Some(3), .. }]
+    ));
+    assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Estop), 0);
+}

@@ -206,6 +206,16 @@ fn passive_mode_lets_a_hand_move_a_joint_and_telemetry_follows() {
     assert!(i64::from(s.angles_counts[2] as i16).abs() <= 2);
 }
 
+/// Physics unit index of the clutch and of the brake (`unit_plateau_ma`).
+const CLUTCH: usize = 0;
+const BRAKE: usize = 1;
+
+fn plateau(unit: usize) -> [Option<u16>; 2] {
+    let mut p = [None, None];
+    p[unit] = Some(300);
+    p
+}
+
 #[test]
 fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
     let mut config = fast_config(6, 4);
@@ -213,7 +223,60 @@ fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
         6,
         2,
         crate::physics::JointFaults {
-            unit_plateau_ma: [Some(300), None],
+            unit_plateau_ma: plateau(BRAKE),
+            ..Default::default()
+        },
+    );
+    let mut arm = EmulatedArm::new(config).unwrap();
+    let mut host = Host::new();
+    // Releasing needs no threshold: joint 2 goes ACTIVE like the others
+    // (its power-up lock cycle gave way to the mode request) ...
+    activate(&mut host, &mut arm);
+    assert_eq!(
+        arm.joint(2).unwrap().core.0.joint_state(),
+        JointState::Active
+    );
+    // ... but cannot lock again.
+    host.send(
+        &mut arm,
+        &HostToMaster::SetMode {
+            joint: JointSel::All,
+            mode: JointMode::Locked,
+        },
+    );
+    host.run(&mut arm, 2500);
+    let j = arm.joint(2).unwrap();
+    assert_eq!(
+        j.core.0.fault(),
+        navi_protocol::i2c::FaultCode::BrakeTimeout
+    );
+    // Without a brake, the coupled stepper's holding torque keeps the
+    // joint up; it never steps.
+    assert!(j.core.0.stepper_enabled(), "keeps holding");
+    assert!(!j.core.0.motion_permitted());
+    assert_eq!(
+        fault_msg(&host, 2),
+        Some(navi_protocol::i2c::FaultCode::BrakeTimeout),
+        "inbox {:?}",
+        host.inbox
+    );
+    // The healthy joints locked.
+    for i in [0, 1, 3, 4, 5] {
+        assert!(
+            arm.joint(i).unwrap().physics.snapshot().brake_holding,
+            "joint {i}"
+        );
+    }
+}
+
+#[test]
+fn clutch_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
+    let mut config = fast_config(6, 4);
+    config.faults.joints = faults_for(
+        6,
+        2,
+        crate::physics::JointFaults {
+            unit_plateau_ma: plateau(CLUTCH),
             ..Default::default()
         },
     );
@@ -227,6 +290,7 @@ fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
         navi_protocol::i2c::FaultCode::BrakeTimeout
     );
     assert!(j.physics.snapshot().brake_holding, "fault locks the brake");
+    assert!(!j.core.0.stepper_enabled(), "brake locked: stepper off");
     assert_eq!(
         fault_msg(&host, 2),
         Some(navi_protocol::i2c::FaultCode::BrakeTimeout),
@@ -238,6 +302,51 @@ fn brake_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
         arm.joint(1).unwrap().core.0.joint_state(),
         JointState::Active
     );
+}
+
+#[test]
+fn idle_session_after_power_up_never_trips_the_watchdog() {
+    let mut arm = EmulatedArm::new(fast_config(6, 8)).unwrap();
+    let mut host = Host::new();
+    host.handshake(&mut arm);
+    // With heartbeats: nothing to trip.
+    host.run(&mut arm, 3000);
+    assert_eq!(arm.master().master.stats().watchdog_trips, 0);
+    // The power-up cycle left both units of every joint known and locked.
+    for r in host.status(&mut arm) {
+        let s = r.status.expect("answering");
+        assert_eq!(s.brake, navi_protocol::i2c::BrakeState::Locked, "{r:?}");
+        assert_eq!(s.clutch, navi_protocol::i2c::BrakeState::Locked, "{r:?}");
+    }
+    // Without heartbeats, everything locked: still nothing to trip.
+    arm.run_for(Duration::from_millis(3000)).unwrap();
+    assert_eq!(arm.master().master.stats().watchdog_trips, 0);
+    for i in 0..6 {
+        let j = arm.joint(i).unwrap();
+        assert!(j.physics.snapshot().brake_holding, "joint {i}");
+        assert_eq!(j.core.0.joint_state(), JointState::Locked, "joint {i}");
+        assert!(!j.core.0.stepper_enabled(), "joint {i}");
+    }
+}
+
+#[test]
+fn idle_session_opened_at_power_up_without_heartbeats_never_trips() {
+    let mut arm = EmulatedArm::new(fast_config(6, 9)).unwrap();
+    // The emulated brakes start locked: driven against the locked drum
+    // their current reaches the threshold right after the blanking time.
+    arm.run_for(Duration::from_millis(40)).unwrap();
+    for i in 0..6 {
+        let j = &arm.joint(i).unwrap().core.0;
+        assert_eq!(
+            j.brake_state(navi_protocol::i2c::BrakeUnit::Brake),
+            navi_joint::brake::BrakeState::Locked,
+            "joint {i}"
+        );
+    }
+    let mut host = Host::new();
+    host.handshake(&mut arm);
+    arm.run_for(Duration::from_millis(2000)).unwrap();
+    assert_eq!(arm.master().master.stats().watchdog_trips, 0);
 }
 
 #[test]

@@ -260,8 +260,12 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
             arm.wait_move_done(move_id, Duration::from_secs_f64(args.time_s + 5.0))?;
             Ok(())
         });
-    // Whatever happened, leave the arm in the requested (default: locked) mode.
-    let settle = arm.set_mode_and_wait(args.then.into(), MODE_TIMEOUT);
+    // Done: leave the arm in the requested (default: locked) mode. Failed
+    // (a fault, a lost joint, a timeout): ESTOP and wait for every brake.
+    let settle = match &moved {
+        Ok(()) => arm.set_mode_and_wait(args.then.into(), MODE_TIMEOUT),
+        Err(_) => arm.estop_and_wait(MODE_TIMEOUT),
+    };
     moved?;
     settle?;
     let out = status_out(&mut arm)?;

@@ -437,7 +437,10 @@ fn demo_job<T: Transport>(
     progress.say("active mode: releasing brakes, locking clutches");
     let t = Instant::now();
     if let Err(e) = arm.set_mode_and_wait(JointMode::Active, MODE_TIMEOUT) {
-        let _ = arm.set_mode_and_wait(JointMode::Locked, MODE_TIMEOUT);
+        progress.say(&format!(
+            "active mode failed ({e}); emergency stop, locking brakes"
+        ));
+        let _ = arm.estop_and_wait(MODE_TIMEOUT);
         return Err(e.into());
     }
     progress.say(&format!(
@@ -457,8 +460,10 @@ fn demo_job<T: Transport>(
     let moved = run_move_with_progress(&mut arm, move_id, duration_ms, &targets, progress);
     let move_wall_s = t_move.elapsed().as_secs_f64();
     if let Err(e) = moved {
-        progress.say(&format!("move failed ({e}); locking brakes"));
-        let _ = arm.set_mode_and_wait(JointMode::Locked, MODE_TIMEOUT);
+        progress.say(&format!(
+            "move failed ({e}); emergency stop, locking brakes"
+        ));
+        let _ = arm.estop_and_wait(MODE_TIMEOUT);
         return Err(e.into());
     }
     progress.say(&format!("move {move_id}: done after {move_wall_s:.2} s"));

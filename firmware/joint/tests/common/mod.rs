@@ -73,6 +73,9 @@ pub struct Plant {
     pub violations: u32,
     pub step_edges: u64,
     pub encoder_error: bool,
+    /// Offset added to the next encoder reads only (a glitch), counts; one
+    /// read each, consumed front first.
+    pub glitch_counts: Vec<i16>,
 }
 
 impl Plant {
@@ -103,8 +106,14 @@ impl SpiErrorType for Spi {
 }
 impl SpiDevice for Spi {
     fn transaction(&mut self, ops: &mut [Operation<'_, u8>]) -> Result<(), Infallible> {
-        let p = self.0.borrow();
-        let raw = joint_counts_to_raw(p.angle_counts(&self.1), &self.1.encoder);
+        let mut p = self.0.borrow_mut();
+        let glitch = if p.glitch_counts.is_empty() {
+            0
+        } else {
+            p.glitch_counts.remove(0)
+        };
+        let counts = p.angle_counts(&self.1).wrapping_add(glitch);
+        let raw = joint_counts_to_raw(counts, &self.1.encoder);
         let frame = encode_frame(raw, p.encoder_error);
         for op in ops {
             if let Operation::TransferInPlace(buf) = op {
