@@ -136,15 +136,37 @@ pub fn sim_config(args: &SimArgs) -> anyhow::Result<ArmConfig> {
     Ok(config)
 }
 
-/// Runs the arm until the master has discovered its joints (its first ~2 ms
-/// of bus work), so a client that connects at once is told every joint.
+/// Powers the arm up before a client may connect: runs emulated time until
+/// the master has discovered its joints (its first ~2 ms of bus work) and
+/// every joint has finished its power-up lock cycle (brake, then clutch:
+/// 60 ms from locked units, up to ~600 ms from released ones), so the first
+/// `status` sees a settled, locked arm. Bounded by [`POWER_UP_LIMIT`]; a
+/// joint still in transition then (a faulty brake) is served as it is.
 pub fn settle_discovery(arm: &mut EmulatedArm) -> anyhow::Result<()> {
     arm.run_for(DISCOVERY_TIME)
-        .context("emulator loop during discovery")
+        .context("emulator loop during discovery")?;
+    let mut waited = DISCOVERY_TIME;
+    while waited < POWER_UP_LIMIT && joints_in_transition(arm) {
+        arm.run_for(POWER_UP_STEP)
+            .context("emulator loop during power-up")?;
+        waited += POWER_UP_STEP;
+    }
+    Ok(())
+}
+
+fn joints_in_transition(arm: &EmulatedArm) -> bool {
+    (0..arm.joint_count()).any(|i| {
+        arm.joint(i)
+            .is_some_and(|j| j.core.0.joint_state() == navi_protocol::i2c::JointState::Transition)
+    })
 }
 
 /// Emulated time before the pty is offered (discovery takes about 2 ms).
 pub const DISCOVERY_TIME: Duration = Duration::from_millis(20);
+/// Longest emulated power-up before the pty is offered anyway.
+pub const POWER_UP_LIMIT: Duration = Duration::from_secs(3);
+/// Granularity of the power-up wait.
+const POWER_UP_STEP: Duration = Duration::from_millis(10);
 
 /// Why `navi sim` stopped serving.
 #[derive(Debug)]
