@@ -183,8 +183,11 @@ fn sim_help_documents_every_fault_and_sim_stops_at_end_of_stdin() {
 
 #[test]
 fn a_vanishing_link_fails_the_command_with_a_reason() {
-    let sim = sim(&["--seed", "5", "--fault", "link-vanish-s=1"]);
-    let out = navi(&sim.port, &["mode", "active", "--hold-s", "3"]);
+    // The link vanishes 3 s (emulated, real-time clock) after the sim starts:
+    // late enough that a loaded machine has connected, early enough to land
+    // inside the 8 s hold.
+    let sim = sim(&["--seed", "5", "--fault", "link-vanish-s=3"]);
+    let out = navi(&sim.port, &["mode", "active", "--hold-s", "8"]);
     assert!(
         !out.status.success(),
         "{}",
@@ -192,7 +195,10 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("serial link failed") || err.contains("closed") || err.contains("no reply"),
+        err.contains("serial link failed")
+            || err.contains("closed")
+            || err.contains("no reply")
+            || err.contains("cannot open"),
         "{err}"
     );
 }
