@@ -355,7 +355,6 @@ impl BrakeSm {
         timing: &BrakeTimingConfig,
     ) -> Option<BrakeEvent> {
         let blank_us = timing.blanking_ms as u64 * 1000;
-        let zero_us = timing.zero_current_ms as u64 * 1000;
         match self.state {
             BrakeState::Locking {
                 since,
@@ -364,24 +363,13 @@ impl BrakeSm {
                 cal,
             } => {
                 let elapsed = now.us_since(since);
-                if elapsed < blank_us {
-                    // Inrush: ignore the reading entirely.
-                    return None;
-                }
-                let Some(ma) = current_ma else {
-                    return self.fault(BrakeFault::Sense);
-                };
-                if ma >= unit.over_current_ma {
-                    return self.fault(BrakeFault::OverCurrent { ma });
-                }
-                let last_nonzero = if ma > timing.zero_current_ma {
-                    now
-                } else {
-                    last_nonzero.max(since.plus_us(blank_us))
-                };
-                if now.us_since(last_nonzero) >= zero_us {
-                    return self.fault(BrakeFault::ZeroCurrent);
-                }
+                let CoilReading { ma, last_nonzero } =
+                    match sense_coil(now, since, last_nonzero, current_ma, unit, timing) {
+                        Ok(Some(r)) => r,
+                        // Inrush: ignore the reading entirely.
+                        Ok(None) => return None,
+                        Err(f) => return self.fault(f),
+                    };
                 let peak_ma = old_peak.max(ma);
                 match cal {
                     None => {
@@ -451,23 +439,13 @@ impl BrakeSm {
                     self.set_state(BrakeState::Released);
                     return Some(BrakeEvent::Released);
                 }
-                if elapsed < blank_us {
-                    return None;
-                }
-                let Some(ma) = current_ma else {
-                    return self.fault(BrakeFault::Sense);
-                };
-                if ma >= unit.over_current_ma {
-                    return self.fault(BrakeFault::OverCurrent { ma });
-                }
-                let last_nonzero = if ma > timing.zero_current_ma {
-                    now
-                } else {
-                    last_nonzero.max(since.plus_us(blank_us))
-                };
-                if now.us_since(last_nonzero) >= zero_us {
-                    return self.fault(BrakeFault::ZeroCurrent);
-                }
+                let CoilReading { last_nonzero, .. } =
+                    match sense_coil(now, since, last_nonzero, current_ma, unit, timing) {
+                        Ok(Some(r)) => r,
+                        // Inrush: ignore the reading entirely.
+                        Ok(None) => return None,
+                        Err(f) => return self.fault(f),
+                    };
                 self.state = BrakeState::Releasing {
                     since,
                     last_nonzero,
@@ -486,6 +464,43 @@ impl BrakeSm {
         self.set_state(BrakeState::Fault(f));
         Some(BrakeEvent::Fault(f))
     }
+}
+
+/// One current reading of a driven unit, past its inrush blanking.
+struct CoilReading {
+    ma: u16,
+    /// Last time the current was above zero (for the zero-current fault).
+    last_nonzero: Ticks,
+}
+
+/// The current checks both driven states (locking, releasing) share:
+/// `Ok(None)` during inrush blanking after `since`; then a missing reading,
+/// an over-current or a current at zero for too long is a fault.
+fn sense_coil(
+    now: Ticks,
+    since: Ticks,
+    last_nonzero: Ticks,
+    current_ma: Option<u16>,
+    unit: &BrakeConfig,
+    timing: &BrakeTimingConfig,
+) -> Result<Option<CoilReading>, BrakeFault> {
+    let blank_us = timing.blanking_ms as u64 * 1000;
+    if now.us_since(since) < blank_us {
+        return Ok(None);
+    }
+    let ma = current_ma.ok_or(BrakeFault::Sense)?;
+    if ma >= unit.over_current_ma {
+        return Err(BrakeFault::OverCurrent { ma });
+    }
+    let last_nonzero = if ma > timing.zero_current_ma {
+        now
+    } else {
+        last_nonzero.max(since.plus_us(blank_us))
+    };
+    if now.us_since(last_nonzero) >= timing.zero_current_ms as u64 * 1000 {
+        return Err(BrakeFault::ZeroCurrent);
+    }
+    Ok(Some(CoilReading { ma, last_nonzero }))
 }
 
 #[cfg(test)]

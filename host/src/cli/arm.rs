@@ -74,7 +74,12 @@ pub fn open(ctx: &Context) -> anyhow::Result<ArmClient<SerialTransport>> {
         Some(p) => p.clone(),
         None => crate::link::find_master().ok_or(crate::link::ClientError::NoArm)?,
     };
-    let io = SerialTransport::open(&path)?;
+    connect(&path)
+}
+
+/// Opens the serial port at `path` and does the handshake with the master.
+pub fn connect(path: &std::path::Path) -> anyhow::Result<ArmClient<SerialTransport>> {
+    let io = SerialTransport::open(path)?;
     ArmClient::connect(io, ClientOptions::default())
         .with_context(|| format!("handshake with the chain master on {}", path.display()))
 }
@@ -226,27 +231,37 @@ pub fn next_move_id(reports: &[JointReport]) -> u8 {
     }
 }
 
-pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
-    if !(args.time_s.is_finite() && args.time_s > 0.0 && args.time_s <= 65.535) {
-        anyhow::bail!("--time-s must be in (0, 65.535] s, got {}", args.time_s);
+/// `--time-s` as the move duration the protocol carries (u16 ms), or why not.
+pub fn move_duration_ms(time_s: f64) -> anyhow::Result<u16> {
+    if !(time_s.is_finite() && time_s > 0.0 && time_s <= 65.535) {
+        anyhow::bail!("--time-s must be in (0, 65.535] s, got {time_s}");
     }
-    let mut arm = open(ctx)?;
-    let joints = usize::from(arm.info().joint_count);
-    if args.q_rad.0.len() != joints {
+    Ok((time_s * 1000.0).round() as u16)
+}
+
+/// `--q-rad` as one target per joint of an arm with `joints` joints, in
+/// encoder counts, or why not.
+pub fn joint_targets_counts(q_rad: &[f64], joints: usize) -> anyhow::Result<Vec<u16>> {
+    if q_rad.len() != joints {
         anyhow::bail!(
             "--q-rad has {} values; the arm has {} joints",
-            args.q_rad.0.len(),
+            q_rad.len(),
             joints
         );
     }
-    if let Some(q) = args
-        .q_rad
-        .0
+    if let Some(q) = q_rad
         .iter()
         .find(|q| !q.is_finite() || q.abs() > std::f64::consts::PI)
     {
         anyhow::bail!("joint angle {q} rad is outside [-pi, pi]");
     }
+    Ok(q_rad.iter().map(|&q| rad_to_counts(q)).collect())
+}
+
+pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
+    let duration_ms = move_duration_ms(args.time_s)?;
+    let mut arm = open(ctx)?;
+    let targets = joint_targets_counts(&args.q_rad.0, usize::from(arm.info().joint_count))?;
     let reports = arm.status()?;
     let move_id = next_move_id(&reports);
     // A joint takes a move only once ACTIVE (brake released, clutch locked).
@@ -254,8 +269,6 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
         .set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)
         .map_err(anyhow::Error::from)
         .and_then(|_| {
-            let targets: Vec<u16> = args.q_rad.0.iter().map(|&q| rad_to_counts(q)).collect();
-            let duration_ms = (args.time_s * 1000.0).round() as u16;
             arm.start_move(move_id, duration_ms, &targets)?;
             arm.wait_move_done(move_id, Duration::from_secs_f64(args.time_s + 5.0))?;
             Ok(())

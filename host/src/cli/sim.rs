@@ -14,12 +14,13 @@ use navi_protocol::i2c::JointMode;
 use navi_protocol::link::MasterToHost;
 use serde::Serialize;
 
-use super::arm::{joint_views, next_move_id, parse_list, NumberList, MODE_TIMEOUT};
+use super::arm::{
+    connect, joint_targets_counts, joint_views, move_duration_ms, next_move_id, parse_list,
+    NumberList, MODE_TIMEOUT,
+};
 use super::Context;
 use crate::kinematics::{JointVector, NaviModel, JOINTS};
-use crate::link::{
-    counts_to_rad, rad_to_counts, ArmClient, ClientError, ClientOptions, SerialTransport, Transport,
-};
+use crate::link::{counts_to_rad, ArmClient, ClientError, Transport};
 
 /// Fault specs accepted by `navi sim --fault` (joints numbered from 1, as
 /// everywhere on the command line). Kept in step with
@@ -356,31 +357,29 @@ pub fn run_demo(args: &DemoArgs, ctx: &Context) -> anyhow::Result<()> {
         json: ctx.json,
         t0: Instant::now(),
     };
-    if !(args.time_s.is_finite() && args.time_s > 0.0 && args.time_s <= 65.535) {
-        anyhow::bail!("--time-s must be in (0, 65.535] s, got {}", args.time_s);
-    }
-    let found = if args.emulated || ctx.port.is_some() {
+    let duration_ms = move_duration_ms(args.time_s)?;
+    // A real master: --port, else a detected one, unless --emulated.
+    let attached = if args.emulated {
         None
     } else {
-        crate::link::find_master()
+        ctx.port.clone().or_else(|| {
+            let p = crate::link::find_master()?;
+            progress.say(&format!("arm: chain master found on {}", p.display()));
+            Some(p)
+        })
     };
     // Kept alive for the whole job; dropping it stops the emulator thread.
     let mut emulator = None;
-    let (path, emulated): (PathBuf, bool) = match (&ctx.port, found) {
-        (Some(p), _) if !args.emulated => (p.clone(), false),
-        (_, Some(p)) => {
-            progress.say(&format!("arm: chain master found on {}", p.display()));
-            (p, false)
-        }
-        _ => {
-            let arm = EmulatedArm::new(ArmConfig {
+    let path: PathBuf = match attached {
+        Some(p) => p,
+        None => {
+            let mut arm = EmulatedArm::new(ArmConfig {
                 joints: args.q_rad.0.len().clamp(1, navi_protocol::MAX_JOINTS),
                 seed: args.seed,
                 clock: Clock::RealTime,
                 ..ArmConfig::default()
             })
             .context("building the emulated arm")?;
-            let mut arm = arm;
             settle_discovery(&mut arm)?;
             let running = arm.spawn().context("starting the emulated arm")?;
             let p = running.pty.path.clone();
@@ -390,13 +389,12 @@ pub fn run_demo(args: &DemoArgs, ctx: &Context) -> anyhow::Result<()> {
                 p.display()
             ));
             emulator = Some(running);
-            (p, true)
+            p
         }
     };
-    let io = SerialTransport::open(&path)?;
-    let arm = ArmClient::connect(io, ClientOptions::default())
-        .with_context(|| format!("handshake with the chain master on {}", path.display()))?;
-    let result = demo_job(arm, args, &progress, &path, emulated);
+    let arm = connect(&path)?;
+    let emulated = emulator.is_some();
+    let result = demo_job(arm, args, duration_ms, &progress, &path, emulated);
     if let Some(running) = emulator {
         if let Some((_arm, loop_result)) = running.stop() {
             loop_result.context("emulator loop")?;
@@ -413,6 +411,7 @@ pub fn run_demo(args: &DemoArgs, ctx: &Context) -> anyhow::Result<()> {
 fn demo_job<T: Transport>(
     mut arm: ArmClient<T>,
     args: &DemoArgs,
+    duration_ms: u16,
     progress: &Progress,
     path: &std::path::Path,
     emulated: bool,
@@ -422,22 +421,7 @@ fn demo_job<T: Transport>(
         "handshake: protocol v{}, master build {:#010x}, {} joints, I2C {} Hz",
         info.protocol_version, info.firmware_build_id, info.joint_count, info.bus_clock_hz
     ));
-    let joints = usize::from(info.joint_count);
-    if args.q_rad.0.len() != joints {
-        anyhow::bail!(
-            "--q-rad has {} values; the arm has {} joints",
-            args.q_rad.0.len(),
-            joints
-        );
-    }
-    if let Some(q) = args
-        .q_rad
-        .0
-        .iter()
-        .find(|q| !q.is_finite() || q.abs() > std::f64::consts::PI)
-    {
-        anyhow::bail!("joint angle {q} rad is outside [-pi, pi]");
-    }
+    let targets = joint_targets_counts(&args.q_rad.0, usize::from(info.joint_count))?;
     let reports = arm.status()?;
     for v in joint_views(&reports) {
         progress.say(&format!(
@@ -471,8 +455,6 @@ fn demo_job<T: Transport>(
     ));
 
     let move_id = next_move_id(&arm.status()?);
-    let targets: Vec<u16> = args.q_rad.0.iter().map(|&q| rad_to_counts(q)).collect();
-    let duration_ms = (args.time_s * 1000.0).round() as u16;
     progress.say(&format!(
         "move {move_id}: every joint to {} in {:.2} s",
         fmt_q(&args.q_rad.0),

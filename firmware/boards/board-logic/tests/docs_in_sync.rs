@@ -1,10 +1,13 @@
 //! The README repeats two tables whose source of truth is code: the joint
 //! pin map (`joint-board/src/pins.rs`) and the master's USB identity
-//! (`master-board/src/usb_id.rs`). These tests fail when they drift.
+//! (`protocol/src/usb.rs`, the definition the host's auto-detect shares, plus
+//! the serial string in `master-board/src/usb_id.rs`). These tests fail when
+//! they drift.
 
 const README: &str = include_str!("../../README.md");
 const PINS_RS: &str = include_str!("../../joint-board/src/pins.rs");
 const USB_ID_RS: &str = include_str!("../../master-board/src/usb_id.rs");
+const PROTOCOL_USB_RS: &str = include_str!("../../../../protocol/src/usb.rs");
 
 #[test]
 fn readme_pin_map_matches_pins_rs() {
@@ -25,9 +28,16 @@ fn readme_pin_map_matches_pins_rs() {
 #[test]
 fn readme_usb_identity_matches_usb_id_rs() {
     let mut checked = 0;
-    for line in USB_ID_RS
+    let literal = |l: &&str| !l.contains("usb::");
+    for line in PROTOCOL_USB_RS
         .lines()
-        .filter(|l| l.starts_with("pub const USB_"))
+        .filter(|l| l.starts_with("pub const MASTER_"))
+        .chain(
+            USB_ID_RS
+                .lines()
+                .filter(|l| l.starts_with("pub const USB_"))
+                .filter(literal),
+        )
     {
         let Some((_, value)) = line.split_once(" = ") else {
             continue;
@@ -35,7 +45,7 @@ fn readme_usb_identity_matches_usb_id_rs() {
         let value = value.trim_end_matches(';').trim_matches('"');
         assert!(
             README.contains(&format!("`{value}`")),
-            "README.md lacks `{value}` from usb_id.rs"
+            "README.md lacks `{value}` from usb.rs / usb_id.rs"
         );
         checked += 1;
     }
