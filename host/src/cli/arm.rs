@@ -231,10 +231,17 @@ pub fn next_move_id(reports: &[JointReport]) -> u8 {
     }
 }
 
+/// Longest move the protocol's millisecond field (u16) can carry, s.
+pub const MAX_MOVE_TIME_S: f64 = u16::MAX as f64 / 1000.0;
+
+/// Wait for `MoveDone` beyond the move's own duration (mode changes of the
+/// joints, a loaded emulator).
+pub const MOVE_DONE_SLACK: Duration = Duration::from_secs(5);
+
 /// `--time-s` as the move duration the protocol carries (u16 ms), or why not.
 pub fn move_duration_ms(time_s: f64) -> anyhow::Result<u16> {
-    if !(time_s.is_finite() && time_s > 0.0 && time_s <= 65.535) {
-        anyhow::bail!("--time-s must be in (0, 65.535] s, got {time_s}");
+    if !(time_s.is_finite() && time_s > 0.0 && time_s <= MAX_MOVE_TIME_S) {
+        anyhow::bail!("--time-s must be in (0, {MAX_MOVE_TIME_S}] s, got {time_s}");
     }
     Ok((time_s * 1000.0).round() as u16)
 }
@@ -264,15 +271,7 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
     let targets = joint_targets_counts(&args.q_rad.0, usize::from(arm.info().joint_count))?;
     let reports = arm.status()?;
     let move_id = next_move_id(&reports);
-    // A joint takes a move only once ACTIVE (brake released, clutch locked).
-    let moved = arm
-        .set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)
-        .map_err(anyhow::Error::from)
-        .and_then(|_| {
-            arm.start_move(move_id, duration_ms, &targets)?;
-            arm.wait_move_done(move_id, Duration::from_secs_f64(args.time_s + 5.0))?;
-            Ok(())
-        });
+    let moved = active_move(&mut arm, move_id, duration_ms, &targets);
     // Done: leave the arm in the requested (default: locked) mode. Failed
     // (a fault, a lost joint, a timeout): ESTOP and wait for every brake.
     let settle = match &moved {
@@ -286,6 +285,22 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
         println!("move {move_id} done in {:.3} s", args.time_s);
     }
     print_joints(ctx, &out)
+}
+
+/// Puts every joint in ACTIVE mode (a joint takes a move only then: brake
+/// released, clutch locked), starts move `move_id` and waits for its
+/// `MoveDone`. Leaves the mode as it is: the caller locks or ESTOPs.
+pub fn active_move<T: crate::link::Transport>(
+    arm: &mut ArmClient<T>,
+    move_id: u8,
+    duration_ms: u16,
+    targets: &[u16],
+) -> anyhow::Result<()> {
+    arm.set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)?;
+    arm.start_move(move_id, duration_ms, targets)?;
+    let timeout = Duration::from_millis(u64::from(duration_ms)) + MOVE_DONE_SLACK;
+    arm.wait_move_done(move_id, timeout)?;
+    Ok(())
 }
 
 /// Longest wait for a mode change (brake and clutch take about 1 s each;

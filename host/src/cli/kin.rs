@@ -1,6 +1,7 @@
 //! `navi fk | ik | target | calibrate`: the kinematics of issue 6 on the
 //! command line. Angles in rad, lengths in mm; `--json` prints one object.
 
+use super::arm::MAX_MOVE_TIME_S;
 use super::Context;
 use crate::kinematics::calibration::{calibrate, CalibrationOptions, Measurement, ResidualStats};
 use crate::kinematics::ik::{self, IkOptions};
@@ -152,6 +153,12 @@ fn rows(r: &Matrix3<f64>) -> [[f64; 3]; 3] {
     ]
 }
 
+/// Joint angles as printed (and accepted back by `--q-rad`): `q1,...,q6`, 6 decimals.
+fn q_text(q: &JointVector) -> String {
+    let parts: Vec<String> = q.0.iter().map(|v| format!("{v:.6}")).collect();
+    parts.join(",")
+}
+
 pub fn fk(args: &FkArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
     let tool_in_base = model.tool_in_base(&JointVector(args.q_rad))?;
@@ -212,11 +219,10 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
         println!("{}", json!({ "solutions": list }));
     } else {
         for (i, s) in solutions.iter().enumerate() {
-            let q: Vec<String> = s.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
             println!(
                 "solution {}: q_rad {}  (error {:.2e} mm, {:.2e} deg)",
                 i + 1,
-                q.join(","),
+                q_text(&s.q_rad),
                 s.position_error_mm,
                 s.rotation_error_rad.to_degrees()
             );
@@ -271,8 +277,7 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
             })
         );
     } else {
-        let q: Vec<String> = plan.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
-        println!("q_rad:          {}", q.join(","));
+        println!("q_rad:          {}", q_text(&plan.q_rad));
         println!("depth_mm:       {:.3}", plan.depth_mm);
         println!(
             "phi/theta rad:  {:.6} {:.6} (roll {:.6})",
@@ -283,8 +288,11 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
             plan.entry_error_mm, plan.target_error_mm, plan.axis_error_deg
         );
         if let Some(r) = &reached {
-            let q: Vec<String> = r.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
-            println!("reached q_rad:  {} in {:.2} s", q.join(","), r.move_time_s);
+            println!(
+                "reached q_rad:  {} in {:.2} s",
+                q_text(&r.q_rad),
+                r.move_time_s
+            );
             println!(
                 "reached:        entry error {:.3} mm, axis error {:.3} deg (encoders + model)",
                 r.entry_error_mm, r.axis_error_deg
@@ -299,8 +307,6 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
 pub const EXECUTE_SPEED_RAD_S: f64 = 0.2;
 /// Shortest synchronised move of `target --execute`.
 pub const EXECUTE_MIN_TIME_S: f64 = 1.0;
-/// Longest move the protocol's millisecond field can carry.
-const MAX_MOVE_TIME_S: f64 = 65.535;
 
 /// What the encoders say after `target --execute`.
 struct Reached {
@@ -367,18 +373,8 @@ fn execute_on<T: crate::link::Transport>(
         .iter()
         .map(|&q| crate::link::rad_to_counts(q))
         .collect();
-    // A joint takes a move only once ACTIVE (brake released, clutch locked).
-    let moved = arm
-        .set_mode_and_wait(JointMode::Active, super::arm::MODE_TIMEOUT)
-        .map_err(anyhow::Error::from)
-        .and_then(|_| {
-            arm.start_move(move_id, (move_time_s * 1000.0).round() as u16, &targets)?;
-            arm.wait_move_done(
-                move_id,
-                std::time::Duration::from_secs_f64(move_time_s + 5.0),
-            )?;
-            Ok(())
-        });
+    let duration_ms = (move_time_s * 1000.0).round() as u16;
+    let moved = super::arm::active_move(arm, move_id, duration_ms, &targets);
     // Whatever happened, lock the arm: the needle guide must not drift.
     let locked = arm.set_mode_and_wait(JointMode::Locked, super::arm::MODE_TIMEOUT);
     moved?;

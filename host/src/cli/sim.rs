@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use super::arm::{
     connect, joint_targets_counts, joint_views, move_duration_ms, next_move_id, parse_list,
-    NumberList, MODE_TIMEOUT,
+    NumberList, MODE_TIMEOUT, MOVE_DONE_SLACK,
 };
 use super::Context;
 use crate::kinematics::{JointVector, NaviModel, JOINTS};
@@ -546,7 +546,7 @@ fn run_move_with_progress<T: Transport>(
 ) -> Result<(), ClientError> {
     arm.start_move(move_id, duration_ms, targets)?;
     let start = arm.now();
-    let timeout = Duration::from_millis(u64::from(duration_ms)) + Duration::from_secs(5);
+    let timeout = Duration::from_millis(u64::from(duration_ms)) + MOVE_DONE_SLACK;
     let mut next_print = start + Duration::from_millis(500);
     loop {
         arm.check_events()?;
