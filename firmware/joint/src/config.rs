@@ -11,8 +11,9 @@
 /// and the board's timer set-up both derive from it.
 pub const STEP_TICK_HZ: u32 = 100_000;
 
-/// Encoder counts per joint revolution (16-bit absolute encoder).
-pub const COUNTS_PER_REV: u32 = 65_536;
+/// Encoder counts per joint revolution (16-bit absolute encoder); the wire's
+/// angle unit, so it is the protocol crate's constant.
+pub const COUNTS_PER_REV: u32 = navi_protocol::ENCODER_COUNTS_PER_REV;
 
 /// Sense of a signal relative to the positive joint direction.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -31,8 +31,9 @@ use crate::rng::Rng64;
 /// every STEP pulse falls in its own step).
 pub const DEFAULT_STEP_NS: u64 = 10_000;
 
-/// Encoder counts per joint revolution (16-bit absolute encoder).
-pub const ENCODER_COUNTS_PER_REV: u32 = 65_536;
+/// Encoder counts per joint revolution (16-bit absolute encoder): the
+/// protocol's angle unit, the same one the joint firmware uses.
+pub const ENCODER_COUNTS_PER_REV: u32 = navi_protocol::ENCODER_COUNTS_PER_REV;
 
 /// Stepper, driver and reducer (hardware.md assumed defaults).
 #[derive(Debug, Clone, Copy, PartialEq)]
