@@ -619,7 +619,7 @@ impl<T: Transport> ArmClient<T> {
                     MasterToHost::Fault { joint, code, .. } => {
                         return Err(ClientError::Fault { joint, code })
                     }
-                    MasterToHost::WatchdogTripped { master_time_us } => {
+                    MasterToHost::WatchdogTripped { master_time_us, .. } => {
                         return Err(ClientError::WatchdogTripped { master_time_us })
                     }
                     _ => {}
@@ -651,7 +651,7 @@ impl<T: Transport> ArmClient<T> {
             Some(MasterToHost::Fault { joint, code, .. }) => {
                 Err(ClientError::Fault { joint, code })
             }
-            Some(MasterToHost::WatchdogTripped { master_time_us }) => {
+            Some(MasterToHost::WatchdogTripped { master_time_us, .. }) => {
                 Err(ClientError::WatchdogTripped { master_time_us })
             }
             _ => Ok(()),

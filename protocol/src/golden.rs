@@ -11,9 +11,9 @@
 //! `bytes[..bytes.len() - 1]`.
 
 use crate::i2c::{
-    opcode, BrakeAction, BrakeState, BrakeUnit, CommandReply, CommandResult, ConfigItem, FaultCode,
-    FrameError, GeneralCall, IdentifyReply, JointCommand, JointMode, JointState, LatchedReply,
-    LatchedStatus, RejectReason, StatusReply,
+    opcode, BrakeAction, BrakeState, BrakeUnit, CommandReply, CommandResult, ConfigItem,
+    ConfigReply, FaultCode, FrameError, GeneralCall, IdentifyReply, JointCommand, JointMode,
+    JointState, LatchedReply, LatchedStatus, RejectReason, ResetCause, StatusReply,
 };
 use crate::link::{
     abort_cause, ArmSample, ErrorCode, Header, HostToMaster, JointPresence, JointReport, JointSel,
@@ -251,6 +251,20 @@ pub const JOINT_COMMANDS: &[Vector<JointCommand>] = &[
         value: JointCommand::ClearFault,
         bytes: &[0x28, 0x00, 0x00, 0xA5],
     },
+    Vector {
+        name: "read_config_hold_tolerance",
+        addr: JOINT1,
+        value: JointCommand::ReadConfig {
+            item: ConfigItem::HoldToleranceCounts,
+        },
+        bytes: &[0x29, 0x10, 0x00, 0x99],
+    },
+    Vector {
+        name: "save_config",
+        addr: JOINT1,
+        value: JointCommand::SaveConfig,
+        bytes: &[0x2A, 0x00, 0x00, 0x73],
+    },
 ];
 
 /// Latched-sample replies.
@@ -314,15 +328,41 @@ pub const STATUS_REPLIES: &[Vector<StatusReply>] = &[
 ];
 
 /// Identify replies.
-pub const IDENTIFY_REPLIES: &[Vector<IdentifyReply>] = &[Vector {
-    name: "identify_j1",
-    addr: JOINT1,
-    value: IdentifyReply {
-        protocol_version: 1,
-        firmware_version: [0, 1],
-        joint_index: 1,
+pub const IDENTIFY_REPLIES: &[Vector<IdentifyReply>] = &[
+    Vector {
+        name: "identify_j1",
+        addr: JOINT1,
+        value: IdentifyReply {
+            protocol_version: 1,
+            firmware_version: [0, 1],
+            joint_index: 1,
+            reset_cause: ResetCause::PowerOn,
+        },
+        bytes: &[0x01, 0x00, 0x01, 0x01, 0x00, 0x11],
     },
-    bytes: &[0x01, 0x00, 0x01, 0x01, 0x6A],
+    Vector {
+        name: "identify_j1_after_watchdog_reset",
+        addr: JOINT1,
+        value: IdentifyReply {
+            protocol_version: 1,
+            firmware_version: [0, 1],
+            joint_index: 1,
+            reset_cause: ResetCause::Watchdog,
+        },
+        bytes: &[0x01, 0x00, 0x01, 0x01, 0x02, 0x1F],
+    },
+];
+
+/// READ_CONFIG replies.
+pub const CONFIG_REPLIES: &[Vector<ConfigReply>] = &[Vector {
+    name: "config_min_counts_j1",
+    addr: JOINT1,
+    value: ConfigReply {
+        item: ConfigItem::MinCounts,
+        // -10923 counts (-60 deg) as the u16 bit pattern.
+        value: 0xD555,
+    },
+    bytes: &[0x29, 0x01, 0x55, 0xD5, 0x05],
 }];
 
 /// Command replies.
@@ -626,8 +666,8 @@ pub const I2C_NEGATIVE: &[I2cNegative] = &[
         name: "identify_too_long",
         decoder: I2cDecoder::Identify,
         addr: 0x21,
-        bytes: &[0x01, 0x00, 0x01, 0x01, 0x00, 0x11],
-        error: FrameError::TooLong { len: 6, max: 5 },
+        bytes: &[0x01, 0x00, 0x01, 0x01, 0x00, 0x00, 0x77],
+        error: FrameError::TooLong { len: 7, max: 6 },
     },
     I2cNegative {
         name: "reply_bad_result",
@@ -732,6 +772,44 @@ pub const HOST_TO_MASTER: &[LinkVector<HostToMaster>] = &[
         },
         value: HostToMaster::GetDiscovery,
         bytes: &[0x08, 0x01, 0x0A, 0x0D, 0x12, 0x27, 0xDD, 0x7A, 0x00],
+    },
+    LinkVector {
+        name: "read_config",
+        header: Header {
+            version: 1,
+            seq: 20,
+        },
+        value: HostToMaster::ReadConfig {
+            joint: 3,
+            item: ConfigItem::HoldToleranceCounts,
+        },
+        bytes: &[
+            0x0A, 0x01, 0x14, 0x0E, 0x03, 0x10, 0xC8, 0x70, 0x3D, 0x18, 0x00,
+        ],
+    },
+    LinkVector {
+        name: "save_config_all",
+        header: Header {
+            version: 1,
+            seq: 21,
+        },
+        value: HostToMaster::SaveConfig {
+            joint: JointSel::All,
+        },
+        bytes: &[0x04, 0x01, 0x15, 0x0F, 0x05, 0x2D, 0xC5, 0x8D, 0x04, 0x00],
+    },
+    LinkVector {
+        name: "save_config_one",
+        header: Header {
+            version: 1,
+            seq: 22,
+        },
+        value: HostToMaster::SaveConfig {
+            joint: JointSel::One(2),
+        },
+        bytes: &[
+            0x0A, 0x01, 0x16, 0x0F, 0x01, 0x02, 0xBE, 0xC1, 0x79, 0x72, 0x00,
+        ],
     },
 ];
 
@@ -867,9 +945,10 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
         header: Header { version: 1, seq: 8 },
         value: MasterToHost::WatchdogTripped {
             master_time_us: 200_000,
+            silent_ms: 203,
         },
         bytes: &[
-            0x0B, 0x01, 0x08, 0x08, 0xC0, 0x9A, 0x0C, 0xD3, 0xA9, 0xED, 0x9C, 0x00,
+            0x0D, 0x01, 0x08, 0x08, 0xC0, 0x9A, 0x0C, 0xCB, 0x01, 0x91, 0x3D, 0xCF, 0x1B, 0x00,
         ],
     },
     LinkVector {
@@ -882,6 +961,7 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
                     protocol_version: 1,
                     firmware_version: [0, 1],
                     joint_index: 0,
+                    reset_cause: ResetCause::PowerOn,
                 }),
                 JointPresence::Missing {
                     fault: ProbeFault::NoAcknowledge,
@@ -893,9 +973,9 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
             ]),
         },
         bytes: &[
-            0x06, 0x01, 0x09, 0x0A, 0x0A, 0x06, 0x02, 0x01, 0x02, 0x01, 0x02, 0x01, 0x10, 0x02,
-            0x02, 0x01, 0x03, 0x04, 0x04, 0x03, 0x04, 0x03, 0x04, 0x07, 0x78, 0xF9, 0xB3, 0x35,
-            0x00,
+            0x06, 0x01, 0x09, 0x0A, 0x0A, 0x06, 0x02, 0x01, 0x02, 0x01, 0x01, 0x02, 0x01, 0x10,
+            0x02, 0x02, 0x01, 0x03, 0x04, 0x04, 0x03, 0x04, 0x03, 0x04, 0x07, 0x7E, 0x9D, 0xBB,
+            0x6D, 0x00,
         ],
     },
     LinkVector {
@@ -965,6 +1045,36 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
         },
         bytes: &[
             0x06, 0x01, 0x0D, 0x03, 0x05, 0x0A, 0x06, 0x0E, 0x27, 0xE5, 0xD4, 0x1D, 0x00,
+        ],
+    },
+    LinkVector {
+        name: "config",
+        header: Header {
+            version: 1,
+            seq: 20,
+        },
+        value: MasterToHost::Config {
+            reply_to: 20,
+            joint: 3,
+            item: ConfigItem::HoldToleranceCounts,
+            value: 91,
+        },
+        bytes: &[
+            0x0C, 0x01, 0x14, 0x0B, 0x14, 0x03, 0x10, 0x5B, 0xEA, 0x41, 0xCA, 0xBF, 0x00,
+        ],
+    },
+    LinkVector {
+        name: "estop_input_pressed",
+        header: Header {
+            version: 1,
+            seq: 23,
+        },
+        value: MasterToHost::EstopInput {
+            pressed: true,
+            master_time_us: 1_500_000,
+        },
+        bytes: &[
+            0x0C, 0x01, 0x17, 0x0C, 0x01, 0xE0, 0xC6, 0x5B, 0x99, 0x44, 0x7F, 0x90, 0x00,
         ],
     },
 ];

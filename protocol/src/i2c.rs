@@ -1,12 +1,12 @@
 //! I2C frames between the chain master and the joint controllers.
 //!
-//! Two kinds of writes and four kinds of replies, all fixed-length and all
+//! Two kinds of writes and five kinds of replies, all fixed-length and all
 //! ending in an SMBus PEC (see [`crate::pec`] for what it covers):
 //! - [`GeneralCall`] (address `0x00`, every joint at once): `[opcode, arg, PEC]`;
 //! - [`JointCommand`] (one joint): `[command, payload.., PEC]`, 4 bytes
 //!   except PREPARE_MOVE (7) and CONFIGURE (5), whose payloads do not fit;
-//! - replies: [`LatchedReply`] (4), [`CommandReply`] (4), [`IdentifyReply`]
-//!   (5), [`StatusReply`] (11).
+//! - replies: [`LatchedReply`] (4), [`CommandReply`] (4), [`ConfigReply`]
+//!   (5), [`IdentifyReply`] (6), [`StatusReply`] (11).
 //!
 //! Read rule: a read returns the reply to the last write command since the
 //! previous read; with no write since then, the latched sample. The
@@ -76,6 +76,10 @@ pub mod opcode {
     pub const IDENTIFY: u8 = 0x27;
     /// Clear a latched fault.
     pub const CLEAR_FAULT: u8 = 0x28;
+    /// Select one configuration item's current value as the next reply.
+    pub const READ_CONFIG: u8 = 0x29;
+    /// Write the running configuration to the joint's flash store.
+    pub const SAVE_CONFIG: u8 = 0x2A;
 }
 
 /// Whether I2C reserves `opcode` as the second byte after the general-call
@@ -275,6 +279,31 @@ open_code_enum! {
         ConfigInvalid = 11,
         /// Internal firmware error (panic handler, impossible state).
         Internal = 12,
+        /// The joint drifted from the position it holds (stepper holding,
+        /// no move running) by more than the hold tolerance for longer than
+        /// the hold time: sag under load, a slipping clutch, missed steps.
+        HoldError = 13,
+        /// The encoder moved against the commanded step direction: motor
+        /// or encoder polarity reversed (wiring or `Direction` setting).
+        WrongDirection = 14,
+        /// The encoder line is stuck: all-zero or all-one frames (dead
+        /// MISO, unpowered encoder), or status bits that cannot be.
+        EncoderStuck = 15,
+        /// The clutch (unit 1) did not reach its current threshold in time.
+        ClutchTimeout = 16,
+        /// Clutch current above the safe limit.
+        ClutchOverCurrent = 17,
+        /// Clutch current reads zero while driven (open circuit).
+        ClutchZeroCurrent = 18,
+        /// The step interrupt ran late beyond its bound: a move would no
+        /// longer arrive on time, so it is stopped rather than stretched.
+        StepLate = 19,
+        /// Brake (unit 2) current sense implausible: a threshold reading
+        /// before the shoes could have travelled, or a reading stuck
+        /// mid-scale.
+        BrakeSenseFault = 20,
+        /// Clutch current sense implausible (as [`FaultCode::BrakeSenseFault`]).
+        ClutchSenseFault = 21,
         /// Master-side (never latched by a joint, only sent on the link): the
         /// joint stopped answering on the bus after every retry.
         JointNotAnswering = 0x80,
@@ -284,6 +313,9 @@ open_code_enum! {
         /// Master-side: the joint never left `Prepared` after every START
         /// retry; the master sent STOP.
         StartLost = 0x82,
+        /// Master-side: the hardware E-stop input on the master board
+        /// opened; the master sent ESTOP without the host.
+        EstopButton = 0x83,
     }
 }
 
@@ -366,8 +398,14 @@ code_enum! {
         /// 0 = encoder counts as wired, 1 = reversed: the sense of the
         /// joint angle (wire angles are raw counts after the zero offset
         /// and this direction). Set [`ConfigItem::Direction`] to match, or
-        /// a move runs away and faults with FollowingError.
+        /// a move runs away and faults with WrongDirection.
         EncoderDirection = 0x0F,
+        /// Largest drift from the held position while the stepper holds
+        /// (no move running), counts.
+        HoldToleranceCounts = 0x10,
+        /// How long the hold drift may persist before the joint faults
+        /// with [`FaultCode::HoldError`], ms.
+        HoldTimeMs = 0x11,
     }
 }
 
@@ -461,6 +499,8 @@ pub enum ReplyKind {
     Identify,
     /// [`CommandReply`].
     Command,
+    /// [`ConfigReply`].
+    Config,
 }
 
 impl ReplyKind {
@@ -471,6 +511,7 @@ impl ReplyKind {
             Self::Status => StatusReply::LEN,
             Self::Identify => IdentifyReply::LEN,
             Self::Command => CommandReply::LEN,
+            Self::Config => ConfigReply::LEN,
         }
     }
 }
@@ -523,6 +564,16 @@ pub enum JointCommand {
     Identify,
     /// `[0x28, 0, 0, PEC]`.
     ClearFault,
+    /// `[0x29, item, 0, PEC]`; the reply is a [`ConfigReply`] with the
+    /// item's running value.
+    ReadConfig {
+        /// Which item.
+        item: ConfigItem,
+    },
+    /// `[0x2A, 0, 0, PEC]`: persist the running configuration to flash.
+    /// Refused (WrongMode) unless the joint is Locked with the stepper off:
+    /// a flash erase stalls the CPU for up to seconds.
+    SaveConfig,
 }
 
 impl JointCommand {
@@ -545,6 +596,8 @@ impl JointCommand {
             Self::CalibrateBrake { .. } => opcode::CALIBRATE_BRAKE,
             Self::Identify => opcode::IDENTIFY,
             Self::ClearFault => opcode::CLEAR_FAULT,
+            Self::ReadConfig { .. } => opcode::READ_CONFIG,
+            Self::SaveConfig => opcode::SAVE_CONFIG,
         }
     }
 
@@ -560,7 +613,9 @@ impl JointCommand {
             | opcode::READ_STATUS
             | opcode::CALIBRATE_BRAKE
             | opcode::IDENTIFY
-            | opcode::CLEAR_FAULT => Some(Self::SHORT_LEN),
+            | opcode::CLEAR_FAULT
+            | opcode::READ_CONFIG
+            | opcode::SAVE_CONFIG => Some(Self::SHORT_LEN),
             _ => None,
         }
     }
@@ -580,6 +635,7 @@ impl JointCommand {
             Self::ReadLatched => ReplyKind::Latched,
             Self::ReadStatus => ReplyKind::Status,
             Self::Identify => ReplyKind::Identify,
+            Self::ReadConfig { .. } => ReplyKind::Config,
             _ => ReplyKind::Command,
         }
     }
@@ -611,9 +667,12 @@ impl JointCommand {
             }
             Self::SetMode { mode } => finish_write(addr, &[op, mode.code(), 0]),
             Self::CalibrateBrake { unit } => finish_write(addr, &[op, unit.code(), 0]),
-            Self::ReadLatched | Self::ReadStatus | Self::Identify | Self::ClearFault => {
-                finish_write(addr, &[op, 0, 0])
-            }
+            Self::ReadConfig { item } => finish_write(addr, &[op, item.code(), 0]),
+            Self::ReadLatched
+            | Self::ReadStatus
+            | Self::Identify
+            | Self::ClearFault
+            | Self::SaveConfig => finish_write(addr, &[op, 0, 0]),
         }
     }
 
@@ -666,6 +725,11 @@ impl JointCommand {
                 zero("reserved", *pad)?;
                 Ok(Self::CalibrateBrake { unit })
             }
+            [opcode::READ_CONFIG, item, pad] => {
+                let item = ConfigItem::try_from(*item)?;
+                zero("reserved", *pad)?;
+                Ok(Self::ReadConfig { item })
+            }
             [op, a, b] => {
                 zero("reserved", *a)?;
                 zero("reserved", *b)?;
@@ -674,6 +738,7 @@ impl JointCommand {
                     opcode::READ_STATUS => Ok(Self::ReadStatus),
                     opcode::IDENTIFY => Ok(Self::Identify),
                     opcode::CLEAR_FAULT => Ok(Self::ClearFault),
+                    opcode::SAVE_CONFIG => Ok(Self::SaveConfig),
                     other => Err(FrameError::UnknownCommand(other)),
                 }
             }
@@ -888,7 +953,40 @@ impl StatusReply {
     }
 }
 
-/// Reply to IDENTIFY. `[protocol_version, fw major, fw minor, joint_index, PEC]`.
+open_code_enum! {
+    /// Why the joint (or master) last came out of reset, read from the
+    /// MCU's reset flags at boot (STM32F4 `RCC_CSR`). A joint that reset
+    /// while the arm was in use comes back Locked with no fault latched;
+    /// this is how the host tells it apart from one that was never moved.
+    pub enum ResetCause {
+        /// Power-on or power-down reset (POR/PDR): a normal power-up.
+        PowerOn = 0,
+        /// The NRST pin (reset button, debugger).
+        Pin = 1,
+        /// The independent or window watchdog fired: the firmware hung.
+        Watchdog = 2,
+        /// Supply voltage dropped below the brown-out level.
+        BrownOut = 3,
+        /// The firmware asked for it (after a panic, or a commanded reset).
+        Software = 4,
+        /// Low-power management reset.
+        LowPower = 5,
+        /// No flag was set (an emulated joint, or flags cleared).
+        NotReported = 6,
+    }
+}
+
+impl ResetCause {
+    /// Whether this reset happened without anyone asking for it (watchdog,
+    /// brown-out, software reset after a panic): the host should tell the
+    /// user, since the joint lost whatever it was doing.
+    pub const fn is_unexpected(self) -> bool {
+        matches!(self, Self::Watchdog | Self::BrownOut | Self::Software)
+    }
+}
+
+/// Reply to IDENTIFY.
+/// `[protocol_version, fw major, fw minor, joint_index, reset_cause, PEC]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct IdentifyReply {
@@ -898,29 +996,81 @@ pub struct IdentifyReply {
     pub firmware_version: [u8; 2],
     /// Joint index (0 = base) from the joint's configuration.
     pub joint_index: u8,
+    /// Why the joint last came out of reset.
+    pub reset_cause: ResetCause,
 }
 
 impl IdentifyReply {
     /// Reply length, PEC included.
-    pub const LEN: usize = 5;
+    pub const LEN: usize = 6;
 
     /// Encodes the reply sent by the joint at `addr`.
     pub fn encode(&self, addr: u8) -> Frame {
         let [major, minor] = self.firmware_version;
         finish_read(
             addr,
-            &[self.protocol_version, major, minor, self.joint_index],
+            &[
+                self.protocol_version,
+                major,
+                minor,
+                self.joint_index,
+                self.reset_cause.code(),
+            ],
         )
     }
 
     /// Decodes a reply read from the joint at `addr`.
     pub fn decode(addr: u8, bytes: &[u8]) -> Result<Self, FrameError> {
         match check_reply(addr, bytes, Self::LEN)? {
-            [version, major, minor, index] => Ok(Self {
+            [version, major, minor, index, cause] => Ok(Self {
                 protocol_version: *version,
                 firmware_version: [*major, *minor],
                 joint_index: *index,
+                reset_cause: ResetCause::from_code(*cause),
             }),
+            _ => Err(truncated(bytes, Self::LEN)),
+        }
+    }
+}
+
+/// Reply to READ_CONFIG: `[0x29, item, value lo, value hi, PEC]`. The
+/// opcode comes first, as in [`CommandReply`], so a master that reads the
+/// reply to a lost write sees the mismatch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ConfigReply {
+    /// Item read.
+    pub item: ConfigItem,
+    /// Its running value (unit given by the item name; signed items are
+    /// the `u16` bit pattern of an `i16`).
+    pub value: u16,
+}
+
+impl ConfigReply {
+    /// Reply length, PEC included.
+    pub const LEN: usize = 5;
+
+    /// Encodes the reply sent by the joint at `addr`.
+    pub fn encode(&self, addr: u8) -> Frame {
+        let [v0, v1] = self.value.to_le_bytes();
+        finish_read(addr, &[opcode::READ_CONFIG, self.item.code(), v0, v1])
+    }
+
+    /// Decodes a reply read from the joint at `addr`.
+    pub fn decode(addr: u8, bytes: &[u8]) -> Result<Self, FrameError> {
+        match check_reply(addr, bytes, Self::LEN)? {
+            [op, item, v0, v1] => {
+                if *op != opcode::READ_CONFIG {
+                    return Err(FrameError::BadValue {
+                        field: "config reply opcode",
+                        value: *op,
+                    });
+                }
+                Ok(Self {
+                    item: ConfigItem::try_from(*item)?,
+                    value: u16::from_le_bytes([*v0, *v1]),
+                })
+            }
             _ => Err(truncated(bytes, Self::LEN)),
         }
     }
@@ -1026,6 +1176,8 @@ pub enum JointReply {
     Identify(IdentifyReply),
     /// Command outcome.
     Command(CommandReply),
+    /// Configuration value.
+    Config(ConfigReply),
 }
 
 impl JointReply {
@@ -1036,6 +1188,7 @@ impl JointReply {
             Self::Status(_) => ReplyKind::Status,
             Self::Identify(_) => ReplyKind::Identify,
             Self::Command(_) => ReplyKind::Command,
+            Self::Config(_) => ReplyKind::Config,
         }
     }
 
@@ -1046,6 +1199,7 @@ impl JointReply {
             Self::Status(r) => r.encode(addr),
             Self::Identify(r) => r.encode(addr),
             Self::Command(r) => r.encode(addr),
+            Self::Config(r) => r.encode(addr),
         }
     }
 
@@ -1056,6 +1210,7 @@ impl JointReply {
             ReplyKind::Status => StatusReply::decode(addr, bytes).map(Self::Status),
             ReplyKind::Identify => IdentifyReply::decode(addr, bytes).map(Self::Identify),
             ReplyKind::Command => CommandReply::decode(addr, bytes).map(Self::Command),
+            ReplyKind::Config => ConfigReply::decode(addr, bytes).map(Self::Config),
         }
     }
 }
@@ -1244,12 +1399,16 @@ mod tests {
         assert_eq!(FaultCode::from_code(0x80), FaultCode::JointNotAnswering);
         assert_eq!(FaultCode::from_code(0x81), FaultCode::MoveTimeout);
         assert_eq!(FaultCode::from_code(0x82), FaultCode::StartLost);
-        assert!(FaultCode::from_code(0x83).is_master_side());
-        assert!(!FaultCode::from_code(0x83).is_known());
+        assert_eq!(FaultCode::from_code(0x83), FaultCode::EstopButton);
+        assert!(FaultCode::from_code(0x84).is_master_side());
+        assert!(!FaultCode::from_code(0x84).is_known());
         for f in FaultCode::KNOWN {
             let master_side = matches!(
                 f,
-                FaultCode::JointNotAnswering | FaultCode::MoveTimeout | FaultCode::StartLost
+                FaultCode::JointNotAnswering
+                    | FaultCode::MoveTimeout
+                    | FaultCode::StartLost
+                    | FaultCode::EstopButton
             );
             assert_eq!(f.is_master_side(), master_side, "{f:?}");
         }

@@ -176,6 +176,7 @@ macro_rules! open_code_enum {
 }
 
 pub mod i2c;
+pub mod limits;
 pub mod link;
 pub mod pec;
 pub mod timing;

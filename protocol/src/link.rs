@@ -243,6 +243,21 @@ pub enum HostToMaster {
     /// 13: the master's start-up discovery result; answered by
     /// `Discovery` (no bus traffic: the master answers from memory).
     GetDiscovery,
+    /// 14: read one configuration item of one joint (READ_CONFIG);
+    /// answered by `Config` or `Error`.
+    ReadConfig {
+        /// Joint index.
+        joint: u8,
+        /// Item.
+        item: ConfigItem,
+    },
+    /// 15: persist the running configuration of one or every joint to its
+    /// flash (SAVE_CONFIG); `Ack` or `Error` (a joint refuses unless it is
+    /// Locked with the stepper off).
+    SaveConfig {
+        /// Which joints.
+        joint: JointSel,
+    },
 }
 
 /// Frame-level refusal (the request was not understood at all).
@@ -510,6 +525,8 @@ pub enum MasterToHost {
     WatchdogTripped {
         /// Master clock at the trip, us.
         master_time_us: u64,
+        /// How long the master had heard no host frame when it tripped, ms.
+        silent_ms: u32,
     },
     /// 9: answer to `Identify`.
     Identity {
@@ -527,6 +544,27 @@ pub enum MasterToHost {
         /// One entry per configured joint position, in joint order.
         joints: heapless::Vec<JointPresence, MAX_JOINTS>,
     },
+    /// 11: answer to `ReadConfig`.
+    Config {
+        /// `seq` of the request.
+        reply_to: u16,
+        /// Joint index.
+        joint: u8,
+        /// Item read.
+        item: ConfigItem,
+        /// Its running value.
+        value: u16,
+    },
+    /// 12: unsolicited: the hardware E-stop input on the master board
+    /// changed. On `pressed` the master has already sent ESTOP; while it
+    /// stays pressed, motion and mode requests are refused with
+    /// `Error { code: Faulted, detail: FaultCode::EstopButton }`.
+    EstopInput {
+        /// Contact open (pressed) after debouncing.
+        pressed: bool,
+        /// Master clock at the change, us.
+        master_time_us: u64,
+    },
 }
 
 impl MasterToHost {
@@ -539,11 +577,13 @@ impl MasterToHost {
             | Self::Error { reply_to, .. }
             | Self::Status { reply_to, .. }
             | Self::Identity { reply_to, .. }
-            | Self::Discovery { reply_to, .. } => Some(*reply_to),
+            | Self::Discovery { reply_to, .. }
+            | Self::Config { reply_to, .. } => Some(*reply_to),
             Self::Telemetry(_)
             | Self::MoveDone { .. }
             | Self::Fault { .. }
-            | Self::WatchdogTripped { .. } => None,
+            | Self::WatchdogTripped { .. }
+            | Self::EstopInput { .. } => None,
         }
     }
 }
@@ -807,6 +847,7 @@ mod tests {
             protocol_version: PROTOCOL_VERSION,
             firmware_version: [0, 1],
             joint_index: 0,
+            reset_cause: crate::i2c::ResetCause::PowerOn,
         });
         assert!(found.usable());
         for p in [

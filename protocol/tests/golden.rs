@@ -3,7 +3,7 @@
 
 use navi_protocol::golden::*;
 use navi_protocol::i2c::{
-    CommandReply, GeneralCall, IdentifyReply, JointCommand, LatchedReply, StatusReply,
+    CommandReply, ConfigReply, GeneralCall, IdentifyReply, JointCommand, LatchedReply, StatusReply,
 };
 use navi_protocol::link::{decode_frame, encode_frame, HostToMaster, MasterToHost, MAX_LINK_FRAME};
 
@@ -63,6 +63,20 @@ fn replies_both_directions() {
         );
         assert_eq!(
             StatusReply::decode(v.addr, v.bytes),
+            Ok(v.value),
+            "decode {}",
+            v.name
+        );
+    }
+    for v in CONFIG_REPLIES {
+        assert_eq!(
+            v.value.encode(v.addr).as_slice(),
+            v.bytes,
+            "encode {}",
+            v.name
+        );
+        assert_eq!(
+            ConfigReply::decode(v.addr, v.bytes),
             Ok(v.value),
             "decode {}",
             v.name
@@ -236,6 +250,7 @@ fn doc_examples_are_golden_bytes() {
     known.extend(LATCHED_REPLIES.iter().map(|v| to_hex(v.bytes)));
     known.extend(STATUS_REPLIES.iter().map(|v| to_hex(v.bytes)));
     known.extend(IDENTIFY_REPLIES.iter().map(|v| to_hex(v.bytes)));
+    known.extend(CONFIG_REPLIES.iter().map(|v| to_hex(v.bytes)));
     known.extend(COMMAND_REPLIES.iter().map(|v| to_hex(v.bytes)));
     known.extend(HOST_TO_MASTER.iter().map(|v| to_hex(v.bytes)));
     known.extend(MASTER_TO_HOST.iter().map(|v| to_hex(v.bytes)));

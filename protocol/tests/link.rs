@@ -73,6 +73,7 @@ fn worst_case_messages_fit_the_buffers() {
                 protocol_version: 255,
                 firmware_version: [255, 255],
                 joint_index: 255,
+                reset_cause: navi_protocol::i2c::ResetCause::Unknown(255),
             }); MAX_JOINTS],
         ),
     };

@@ -44,6 +44,8 @@ fn joint_command() -> impl Strategy<Value = JointCommand> {
         sel(BrakeUnit::ALL).prop_map(|unit| JointCommand::CalibrateBrake { unit }),
         Just(JointCommand::Identify),
         Just(JointCommand::ClearFault),
+        sel(ConfigItem::ALL).prop_map(|item| JointCommand::ReadConfig { item }),
+        Just(JointCommand::SaveConfig),
     ]
 }
 
@@ -78,11 +80,12 @@ fn status() -> impl Strategy<Value = StatusReply> {
 }
 
 fn identify() -> impl Strategy<Value = IdentifyReply> {
-    (any::<u8>(), any::<[u8; 2]>(), any::<u8>()).prop_map(
-        |(protocol_version, firmware_version, joint_index)| IdentifyReply {
+    (any::<u8>(), any::<[u8; 2]>(), any::<u8>(), any::<u8>()).prop_map(
+        |(protocol_version, firmware_version, joint_index, cause)| IdentifyReply {
             protocol_version,
             firmware_version,
             joint_index,
+            reset_cause: ResetCause::from_code(cause),
         },
     )
 }
@@ -96,6 +99,10 @@ fn command_result() -> impl Strategy<Value = CommandResult> {
             detail
         }),
     ]
+}
+
+fn config_reply() -> impl Strategy<Value = ConfigReply> {
+    (sel(ConfigItem::ALL), any::<u16>()).prop_map(|(item, value)| ConfigReply { item, value })
 }
 
 fn command_reply() -> impl Strategy<Value = CommandReply> {
@@ -149,6 +156,9 @@ fn host_to_master() -> impl Strategy<Value = HostToMaster> {
             .prop_map(|(joint, unit)| HostToMaster::CalibrateBrake { joint, unit }),
         any::<u16>().prop_map(|rate_hz| HostToMaster::SetTelemetry { rate_hz }),
         Just(HostToMaster::GetDiscovery),
+        (any::<u8>(), sel(ConfigItem::ALL))
+            .prop_map(|(joint, item)| HostToMaster::ReadConfig { joint, item }),
+        joint_sel().prop_map(|joint| HostToMaster::SaveConfig { joint }),
     ]
 }
 
@@ -291,7 +301,30 @@ fn master_to_host() -> impl Strategy<Value = MasterToHost> {
                 code,
                 master_time_us
             }),
-        any::<u64>().prop_map(|master_time_us| MasterToHost::WatchdogTripped { master_time_us }),
+        (any::<u64>(), any::<u32>()).prop_map(|(master_time_us, silent_ms)| {
+            MasterToHost::WatchdogTripped {
+                master_time_us,
+                silent_ms,
+            }
+        }),
+        (
+            any::<u16>(),
+            any::<u8>(),
+            sel(ConfigItem::ALL),
+            any::<u16>()
+        )
+            .prop_map(|(reply_to, joint, item, value)| MasterToHost::Config {
+                reply_to,
+                joint,
+                item,
+                value,
+            }),
+        (any::<bool>(), any::<u64>()).prop_map(|(pressed, master_time_us)| {
+            MasterToHost::EstopInput {
+                pressed,
+                master_time_us,
+            }
+        }),
         (any::<u16>(), any::<u8>(), identify()).prop_map(|(reply_to, joint, identity)| {
             MasterToHost::Identity {
                 reply_to,
@@ -350,12 +383,12 @@ proptest! {
     }
 
     #[test]
-    fn replies_round_trip(l in latched(), s in status(), i in identify(), c in command_reply(), addr in any_addr()) {
+    fn replies_round_trip(l in latched(), s in status(), i in identify(), c in command_reply(), k in config_reply(), addr in any_addr()) {
         prop_assert_eq!(LatchedReply::decode(addr, &l.encode(addr)), Ok(l));
         prop_assert_eq!(StatusReply::decode(addr, &s.encode(addr)), Ok(s));
         prop_assert_eq!(IdentifyReply::decode(addr, &i.encode(addr)), Ok(i));
         prop_assert_eq!(CommandReply::decode(addr, &c.encode(addr)), Ok(c));
-        for r in [JointReply::Latched(l), JointReply::Status(s), JointReply::Identify(i), JointReply::Command(c)] {
+        for r in [JointReply::Latched(l), JointReply::Status(s), JointReply::Identify(i), JointReply::Command(c), JointReply::Config(k)] {
             let bytes = r.encode(addr);
             prop_assert_eq!(bytes.len(), r.kind().frame_len());
             prop_assert_eq!(JointReply::decode(r.kind(), addr, &bytes), Ok(r));
@@ -430,8 +463,8 @@ proptest! {
     }
 
     #[test]
-    fn bit_flips_in_replies_are_rejected(l in latched(), s in status(), i in identify(), c in command_reply(), addr in any_addr()) {
-        for r in [JointReply::Latched(l), JointReply::Status(s), JointReply::Identify(i), JointReply::Command(c)] {
+    fn bit_flips_in_replies_are_rejected(l in latched(), s in status(), i in identify(), c in command_reply(), k in config_reply(), addr in any_addr()) {
+        for r in [JointReply::Latched(l), JointReply::Status(s), JointReply::Identify(i), JointReply::Command(c), JointReply::Config(k)] {
             for_each_flip(&r.encode(addr), |bytes, bit| {
                 assert!(JointReply::decode(r.kind(), addr, bytes).is_err(), "bit {bit} of {r:?}");
             });

@@ -57,7 +57,7 @@ fn frame_counters(c: Counters) -> u32 {
         + u32::from(c.bad_value)
 }
 
-const REPLY_LEN: [(navi_protocol::i2c::ReplyKind, usize); 4] = [
+const REPLY_LEN: [(navi_protocol::i2c::ReplyKind, usize); 5] = [
     (navi_protocol::i2c::ReplyKind::Latched, LatchedReply::LEN),
     (
         navi_protocol::i2c::ReplyKind::Status,
@@ -70,6 +70,10 @@ const REPLY_LEN: [(navi_protocol::i2c::ReplyKind, usize); 4] = [
     (
         navi_protocol::i2c::ReplyKind::Command,
         navi_protocol::i2c::CommandReply::LEN,
+    ),
+    (
+        navi_protocol::i2c::ReplyKind::Config,
+        navi_protocol::i2c::ConfigReply::LEN,
     ),
 ];
 

@@ -26,6 +26,14 @@ pub enum Direction {
 }
 
 impl Direction {
+    /// The CONFIGURE / READ_CONFIG value: 0 = as wired, 1 = reversed.
+    pub const fn code(self) -> u16 {
+        match self {
+            Direction::Normal => 0,
+            Direction::Inverted => 1,
+        }
+    }
+
     /// The CONFIGURE value (`Direction`, `EncoderDirection`): 0 = as wired,
     /// 1 = reversed.
     pub const fn from_code(value: u16) -> Result<Self, ConfigError> {
@@ -123,6 +131,11 @@ pub struct LimitsConfig {
     pub position_tolerance_counts: u16,
     /// Largest final error that is still corrected; beyond it: fault.
     pub correction_max_counts: u16,
+    /// Largest drift from the held position while the stepper holds (no
+    /// move running) before the hold timer starts.
+    pub hold_tolerance_counts: u16,
+    /// How long the drift may persist before the joint faults (HoldError).
+    pub hold_time_ms: u16,
 }
 
 /// One brake/clutch unit (the two units are identical hardware; the
@@ -177,6 +190,12 @@ pub struct JointConfig {
 }
 
 pub use navi_protocol::i2c::ConfigItem;
+
+/// Joint 0's default angle range (the narrowest joint: +-60 deg).
+const DEFAULT_Q1_LIMITS: (i16, i16) = match navi_protocol::limits::default_angle_limits_counts(0) {
+    Some(l) => l,
+    None => (0, 0),
+};
 use navi_protocol::i2c::JOINT_BASE_ADDR as DEFAULT_I2C_BASE_ADDR;
 
 impl JointConfig {
@@ -204,12 +223,13 @@ impl JointConfig {
             max_jump_counts: 2000,
         },
         limits: LimitsConfig {
-            // +-150 deg (kinematics.md q2/q3; per-joint values via CONFIGURE).
-            min_angle_counts: -27_307,
-            max_angle_counts: 27_307,
+            // Joint 0's range; `for_joint` sets each joint's own from
+            // navi_protocol::limits (the one table of default limits).
+            min_angle_counts: DEFAULT_Q1_LIMITS.0,
+            max_angle_counts: DEFAULT_Q1_LIMITS.1,
             // 30 deg/s, 60 deg/s^2: slow, needle-guide positioning speeds.
-            max_speed_counts_per_s: 5461,
-            max_accel_counts_per_s2: 10_923,
+            max_speed_counts_per_s: navi_protocol::limits::DEFAULT_MAX_SPEED_COUNTS_PER_S,
+            max_accel_counts_per_s2: navi_protocol::limits::DEFAULT_MAX_ACCEL_COUNTS_PER_S2,
             // 0.5 deg: many microsteps (1 count = 2.44 usteps) but far below
             // what a stall or collision produces within a poll period.
             following_error_counts: 91,
@@ -217,6 +237,10 @@ impl JointConfig {
             position_tolerance_counts: 2,
             // 0.25 deg: larger residuals mean lost steps, not rounding.
             correction_max_counts: 45,
+            // 0.25 deg for 20 ms: far above encoder noise, far below a sag
+            // that moves a needle guide off its path.
+            hold_tolerance_counts: 45,
+            hold_time_ms: 20,
         },
         brakes: [
             BrakeConfig {
@@ -238,12 +262,42 @@ impl JointConfig {
         watchdog_ms: 500,
     };
 
-    /// Default configuration for joint `index` (address base + index).
+    /// Default configuration for joint `index` (address base + index, the
+    /// joint's own angle range from `navi_protocol::limits`; an index past
+    /// the arm keeps joint 0's range, the narrowest).
     pub const fn for_joint(index: u8) -> Self {
         let mut c = Self::DEFAULT;
         c.joint_index = index;
         c.i2c_address = DEFAULT_I2C_BASE_ADDR.wrapping_add(index);
+        if let Some((min, max)) = navi_protocol::limits::default_angle_limits_counts(index) {
+            c.limits.min_angle_counts = min;
+            c.limits.max_angle_counts = max;
+        }
         c
+    }
+
+    /// The running value of one configuration item, as READ_CONFIG
+    /// reports it (signed items as their `u16` bit pattern).
+    pub const fn get(&self, item: ConfigItem) -> u16 {
+        match item {
+            ConfigItem::MinCounts => self.limits.min_angle_counts as u16,
+            ConfigItem::MaxCounts => self.limits.max_angle_counts as u16,
+            ConfigItem::MaxSpeedCountsPerS => self.limits.max_speed_counts_per_s,
+            ConfigItem::MaxAccelCountsPerS2 => self.limits.max_accel_counts_per_s2,
+            ConfigItem::ClutchThresholdMa => self.brakes[0].threshold_ma,
+            ConfigItem::BrakeThresholdMa => self.brakes[1].threshold_ma,
+            ConfigItem::Address => self.i2c_address as u16,
+            ConfigItem::WatchdogMs => self.watchdog_ms,
+            ConfigItem::ZeroOffsetCounts => self.encoder.zero_offset_counts,
+            ConfigItem::Direction => self.motor.direction.code(),
+            ConfigItem::PositionToleranceCounts => self.limits.position_tolerance_counts,
+            ConfigItem::FollowingErrorCounts => self.limits.following_error_counts,
+            ConfigItem::GearRatio => self.motor.reducer_ratio,
+            ConfigItem::MicrostepsPerRev => self.motor.usteps_per_motor_rev,
+            ConfigItem::EncoderDirection => self.encoder.direction.code(),
+            ConfigItem::HoldToleranceCounts => self.limits.hold_tolerance_counts,
+            ConfigItem::HoldTimeMs => self.limits.hold_time_ms,
+        }
     }
 
     /// Speed limit in microsteps per second.
@@ -332,6 +386,8 @@ impl JointConfig {
             ConfigItem::GearRatio => next.motor.reducer_ratio = value,
             ConfigItem::MicrostepsPerRev => next.motor.usteps_per_motor_rev = value,
             ConfigItem::EncoderDirection => next.encoder.direction = Direction::from_code(value)?,
+            ConfigItem::HoldToleranceCounts => next.limits.hold_tolerance_counts = value,
+            ConfigItem::HoldTimeMs => next.limits.hold_time_ms = value,
         }
         next.validate()?;
         *self = next;
@@ -451,7 +507,7 @@ mod tests {
             c.set(ConfigItem::MinCounts, 30_000),
             Err(ConfigError::AngleRange {
                 min: 30_000,
-                max: 27_307
+                max: 10_923
             })
         );
         assert_eq!(
@@ -506,7 +562,10 @@ mod tests {
                 ConfigItem::FollowingErrorCounts => c.limits.following_error_counts,
                 ConfigItem::GearRatio => c.motor.reducer_ratio,
                 ConfigItem::MicrostepsPerRev => c.motor.usteps_per_motor_rev,
+                ConfigItem::HoldToleranceCounts => c.limits.hold_tolerance_counts,
+                ConfigItem::HoldTimeMs => c.limits.hold_time_ms,
             };
+            assert_eq!(c.get(*item), value, "get {item:?}");
             assert_eq!(c.set(*item, value), Ok(()), "{item:?}");
             assert_eq!(c, JointConfig::DEFAULT, "{item:?}");
         }

@@ -14,9 +14,9 @@
 use embedded_hal::digital::OutputPin;
 use embedded_hal::spi::SpiDevice;
 use navi_protocol::i2c::{
-    BrakeAction, CommandReply, CommandResult, FaultCode, FrameError, GeneralCall, IdentifyReply,
-    JointCommand, JointMode, JointReply, JointState, LatchedReply, LatchedStatus, RejectReason,
-    StatusReply, NO_MOVE_ID,
+    BrakeAction, CommandReply, CommandResult, ConfigReply, FaultCode, FrameError, GeneralCall,
+    IdentifyReply, JointCommand, JointMode, JointReply, JointState, LatchedReply, LatchedStatus,
+    RejectReason, ResetCause, StatusReply, NO_MOVE_ID,
 };
 
 use crate::brake::{
@@ -284,6 +284,10 @@ pub struct JointController<SPI, STEP, DIR, EN, HB, ADC> {
     step_base_usteps: i32,
     step_positive: bool,
     pin_error: bool,
+    /// Why the MCU last reset (the board reads its reset flags at boot).
+    reset_cause: ResetCause,
+    /// SAVE_CONFIG accepted, not yet taken by the board.
+    save_requested: bool,
 }
 
 impl<SPI, STEP, DIR, EN, HB, ADC> JointController<SPI, STEP, DIR, EN, HB, ADC>
@@ -343,6 +347,8 @@ where
             step_base_usteps: 0,
             step_positive: true,
             pin_error: false,
+            reset_cause: ResetCause::NotReported,
+            save_requested: false,
         };
         c.pin_error |= c.step_pin.set_low().is_err();
         c.set_enable(false);
@@ -356,6 +362,13 @@ where
             c.enter_fault(FaultCode::ConfigInvalid, now);
         }
         c
+    }
+
+    /// Records why the MCU last reset (from the board's reset flags);
+    /// IDENTIFY reports it so the host can tell a joint that rebooted
+    /// under it from one freshly powered.
+    pub fn set_reset_cause(&mut self, cause: ResetCause) {
+        self.reset_cause = cause;
     }
 
     // ---- accessors ------------------------------------------------------
@@ -1028,6 +1041,13 @@ where
                     protocol_version: navi_protocol::PROTOCOL_VERSION,
                     firmware_version: FIRMWARE_VERSION,
                     joint_index: self.cfg.joint_index,
+                    reset_cause: self.reset_cause,
+                })
+            }
+            JointCommand::ReadConfig { item } => {
+                return JointReply::Config(ConfigReply {
+                    item,
+                    value: self.cfg.get(item),
                 })
             }
             JointCommand::PrepareMove {
@@ -1040,6 +1060,7 @@ where
             JointCommand::Configure { item, value } => self.configure(item, value),
             JointCommand::CalibrateBrake { unit } => self.calibrate(unit, now),
             JointCommand::ClearFault => self.clear_fault(now),
+            JointCommand::SaveConfig => self.request_save(),
         };
         if let CommandResult::Rejected { .. } = result {
             self.counters.rejected_commands = self.counters.rejected_commands.saturating_add(1);
@@ -1048,6 +1069,28 @@ where
             opcode: cmd.opcode(),
             result,
         })
+    }
+
+    /// SAVE_CONFIG: only while Locked with the stepper off, since the
+    /// board's flash erase stalls the CPU. The core never touches flash: it
+    /// raises a request the board takes with [`Self::take_save_request`].
+    fn request_save(&mut self) -> CommandResult {
+        let state = self.joint_state();
+        if state != JointState::Locked || self.enabled {
+            return CommandResult::Rejected {
+                reason: RejectReason::WrongMode,
+                detail: state.code(),
+            };
+        }
+        self.save_requested = true;
+        CommandResult::Accepted
+    }
+
+    /// Whether the host asked (SAVE_CONFIG) to persist the configuration;
+    /// clears the request. The board then writes [`Self::config`] to its
+    /// store while the joint stays locked.
+    pub fn take_save_request(&mut self) -> bool {
+        core::mem::take(&mut self.save_requested)
     }
 
     fn latch(&mut self, sample_seq: u8, now: Ticks) {

@@ -314,7 +314,9 @@ fn repeated_start_ends_a_write_frame() {
     }
     // Repeated START for the read, no STOP in between.
     rig.ctrl.i2c_address_matched(false, true);
-    let bytes: Vec<u8> = (0..5).map(|_| rig.ctrl.i2c_byte_requested()).collect();
+    let bytes: Vec<u8> = (0..navi_protocol::i2c::IdentifyReply::LEN)
+        .map(|_| rig.ctrl.i2c_byte_requested())
+        .collect();
     let now = rig.now();
     rig.ctrl.i2c_stop(now);
     let id = navi_protocol::i2c::IdentifyReply::decode(rig.addr, &bytes).unwrap();

@@ -138,7 +138,8 @@ pub struct Master {
     tx: Deque<MasterToHost, TX_QUEUE_LEN>,
     telemetry: Deque<ArmSample, TELEMETRY_QUEUE_LEN>,
     tx_seq: u16,
-    tripped_at_us: Option<u64>,
+    /// When the watchdog tripped and how long the host had been silent.
+    tripped_at_us: Option<(u64, u32)>,
     stats: MasterStats,
 }
 
@@ -438,8 +439,11 @@ impl Master {
         self.session = Session::Connected;
         self.telemetry_every = 1;
         self.telemetry_countdown = 1;
-        if let Some(at) = self.tripped_at_us.take() {
-            self.push_tx(MasterToHost::WatchdogTripped { master_time_us: at });
+        if let Some((at, silent_ms)) = self.tripped_at_us.take() {
+            self.push_tx(MasterToHost::WatchdogTripped {
+                master_time_us: at,
+                silent_ms,
+            });
         }
     }
 
@@ -784,7 +788,8 @@ impl Master {
         self.urgent_acks.clear();
         self.session = Session::AwaitingHello;
         self.telemetry_every = 0;
-        self.tripped_at_us = Some(now_us);
+        let silent_ms = (now_us.saturating_sub(self.last_rx_us) / 1000).min(u64::from(u32::MAX));
+        self.tripped_at_us = Some((now_us, silent_ms as u32));
         // A host that is merely slow still learns its Move was cancelled
         // (a reply, so it goes out without a session, like a Nak).
         if let Some((seq, code, joint, detail)) = out.error {

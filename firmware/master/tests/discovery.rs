@@ -140,6 +140,7 @@ fn get_discovery_reports_every_position_without_bus_traffic() {
             protocol_version: PROTOCOL_VERSION,
             firmware_version: [0, 1],
             joint_index: i,
+            reset_cause: navi_protocol::i2c::ResetCause::PowerOn,
         })
     };
     let expected = MasterToHost::Discovery {

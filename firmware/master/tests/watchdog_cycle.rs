@@ -72,7 +72,7 @@ fn watchdog_trips_after_200_ms_without_host_while_active() {
         "{after:?}"
     );
     assert!(
-        matches!(after.get(1), Some(MasterToHost::WatchdogTripped { master_time_us })
+        matches!(after.get(1), Some(MasterToHost::WatchdogTripped { master_time_us, .. })
             if (200_000..=201_000).contains(&(*master_time_us - silent_from))),
         "{after:?}"
     );

@@ -150,7 +150,7 @@ pub struct StatusOut {
 /// One unsolicited message as text, `None` for the routine ones.
 pub fn event_text(msg: &MasterToHost) -> Option<String> {
     match msg {
-        MasterToHost::WatchdogTripped { master_time_us } => Some(format!(
+        MasterToHost::WatchdogTripped { master_time_us, .. } => Some(format!(
             "watchdog tripped at {:.3} s (no heartbeat): arm stopped, brakes locked",
             *master_time_us as f64 / 1e6
         )),

@@ -194,6 +194,7 @@ impl FakeJoint {
                     protocol_version: self.protocol_version,
                     firmware_version: [0, 1],
                     joint_index: self.index,
+                    reset_cause: navi_protocol::i2c::ResetCause::PowerOn,
                 }));
                 return;
             }

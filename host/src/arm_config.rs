@@ -1,0 +1,527 @@
+//! The arm configuration file: one place for every per-joint limit and
+//! setting the host writes to the joints and plans with.
+//!
+//! A TOML file (`navi.toml` by default, `--arm-config PATH` to choose) with
+//! one `[[joint]]` table per joint, in joint order. Every field is optional:
+//! a missing field takes the project default from
+//! [`navi_protocol::limits`] (the same constants the joint firmware boots
+//! with), so an empty file, or no file at all, is the spec's arm. Angles are
+//! in degrees in the file (what a person reads off a drawing) and radians
+//! everywhere in code; conversion happens here, once, through wire counts,
+//! so the limits the host plans with are exactly the ones the joints
+//! enforce (+180 deg is 32767 counts, 0.0055 deg short of pi).
+//!
+//! ```toml
+//! # navi.toml
+//! [[joint]]            # q1
+//! min_deg = -60
+//! max_deg = 60
+//! max_speed_deg_s = 30
+//! max_accel_deg_s2 = 60
+//! brake_threshold_ma = 600
+//! clutch_threshold_ma = 600
+//! hold_tolerance_deg = 0.25
+//! hold_time_ms = 20
+//! address = 0x20
+//! ```
+//!
+//! At connect the host writes each value to its joint with CONFIGURE
+//! ([`ArmConfig::configure_items`]) and reads it back (READ_CONFIG), so a
+//! joint that refuses a value is reported before any motion.
+
+use std::fmt;
+use std::path::Path;
+
+use navi_protocol::i2c::{ConfigItem, JOINT_BASE_ADDR};
+use navi_protocol::limits::{
+    deg_to_counts, DEFAULT_ANGLE_RANGES_DEG, DEFAULT_MAX_ACCEL_COUNTS_PER_S2,
+    DEFAULT_MAX_SPEED_COUNTS_PER_S,
+};
+use navi_protocol::{ENCODER_COUNTS_PER_REV, MAX_JOINTS};
+use serde::{Deserialize, Serialize};
+
+/// Radians per encoder count.
+pub const RAD_PER_COUNT: f64 = core::f64::consts::TAU / ENCODER_COUNTS_PER_REV as f64;
+/// Degrees per encoder count.
+pub const DEG_PER_COUNT: f64 = 360.0 / ENCODER_COUNTS_PER_REV as f64;
+
+/// Default file name looked up in the working directory.
+pub const DEFAULT_FILE: &str = "navi.toml";
+
+/// Joint firmware default hold tolerance, counts (0.25 deg).
+pub const DEFAULT_HOLD_TOLERANCE_COUNTS: u16 = 45;
+/// Joint firmware default hold time, ms.
+pub const DEFAULT_HOLD_TIME_MS: u16 = 20;
+/// Joint firmware default brake and clutch threshold, mA.
+pub const DEFAULT_THRESHOLD_MA: u16 = 600;
+
+/// One joint's settings, in counts and wire units (what the joint stores).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct JointSettings {
+    /// 7-bit I2C address.
+    pub address: u8,
+    /// Lowest allowed angle, counts.
+    pub min_counts: i16,
+    /// Highest allowed angle, counts.
+    pub max_counts: i16,
+    /// Speed limit, counts/s.
+    pub max_speed_counts_per_s: u16,
+    /// Acceleration limit, counts/s^2.
+    pub max_accel_counts_per_s2: u16,
+    /// Clutch lock threshold, mA.
+    pub clutch_threshold_ma: u16,
+    /// Brake lock threshold, mA.
+    pub brake_threshold_ma: u16,
+    /// Hold tolerance, counts.
+    pub hold_tolerance_counts: u16,
+    /// Hold time, ms.
+    pub hold_time_ms: u16,
+}
+
+impl JointSettings {
+    /// The project defaults for joint `index` (0-based).
+    pub fn default_for(index: usize) -> Self {
+        let r = DEFAULT_ANGLE_RANGES_DEG[index.min(MAX_JOINTS - 1)];
+        Self {
+            address: JOINT_BASE_ADDR + index as u8,
+            min_counts: deg_to_counts(r.min_deg),
+            max_counts: deg_to_counts(r.max_deg),
+            max_speed_counts_per_s: DEFAULT_MAX_SPEED_COUNTS_PER_S,
+            max_accel_counts_per_s2: DEFAULT_MAX_ACCEL_COUNTS_PER_S2,
+            clutch_threshold_ma: DEFAULT_THRESHOLD_MA,
+            brake_threshold_ma: DEFAULT_THRESHOLD_MA,
+            hold_tolerance_counts: DEFAULT_HOLD_TOLERANCE_COUNTS,
+            hold_time_ms: DEFAULT_HOLD_TIME_MS,
+        }
+    }
+
+    /// Lowest allowed angle, rad (exactly the joint's count limit).
+    pub fn min_rad(&self) -> f64 {
+        f64::from(self.min_counts) * RAD_PER_COUNT
+    }
+
+    /// Highest allowed angle, rad.
+    pub fn max_rad(&self) -> f64 {
+        f64::from(self.max_counts) * RAD_PER_COUNT
+    }
+
+    /// Speed limit, rad/s.
+    pub fn max_speed_rad_s(&self) -> f64 {
+        f64::from(self.max_speed_counts_per_s) * RAD_PER_COUNT
+    }
+
+    /// Acceleration limit, rad/s^2.
+    pub fn max_accel_rad_s2(&self) -> f64 {
+        f64::from(self.max_accel_counts_per_s2) * RAD_PER_COUNT
+    }
+
+    /// The CONFIGURE items that set this joint to these settings, limits
+    /// first (the address is not among them: moving a joint's address is
+    /// `navi configure --joint N --item address`, never a side effect of
+    /// connecting).
+    pub fn configure_items(&self) -> [(ConfigItem, u16); 8] {
+        [
+            (ConfigItem::MinCounts, self.min_counts as u16),
+            (ConfigItem::MaxCounts, self.max_counts as u16),
+            (ConfigItem::MaxSpeedCountsPerS, self.max_speed_counts_per_s),
+            (
+                ConfigItem::MaxAccelCountsPerS2,
+                self.max_accel_counts_per_s2,
+            ),
+            (ConfigItem::ClutchThresholdMa, self.clutch_threshold_ma),
+            (ConfigItem::BrakeThresholdMa, self.brake_threshold_ma),
+            (ConfigItem::HoldToleranceCounts, self.hold_tolerance_counts),
+            (ConfigItem::HoldTimeMs, self.hold_time_ms),
+        ]
+    }
+}
+
+/// The whole arm's configuration.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ArmConfig {
+    /// One entry per joint, in joint order.
+    pub joints: [JointSettings; MAX_JOINTS],
+}
+
+impl Default for ArmConfig {
+    fn default() -> Self {
+        Self {
+            joints: core::array::from_fn(JointSettings::default_for),
+        }
+    }
+}
+
+/// Why an arm configuration was refused.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ArmConfigError {
+    /// The file could not be read.
+    Io {
+        /// Path tried.
+        path: String,
+        /// The OS error, in words.
+        reason: String,
+    },
+    /// The file is not valid TOML or has an unknown field.
+    Parse {
+        /// Path.
+        path: String,
+        /// The parser's message (line and column included).
+        reason: String,
+    },
+    /// More `[[joint]]` tables than the arm has joints.
+    TooManyJoints {
+        /// Tables found.
+        found: usize,
+    },
+    /// A value is outside what the joint can hold or what makes sense.
+    BadValue {
+        /// Joint number, 1-based (as a person counts: q1..q6).
+        joint: usize,
+        /// Field name as in the file.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+        /// The accepted range, in words.
+        allowed: &'static str,
+    },
+    /// `min_deg` is not below `max_deg`.
+    EmptyRange {
+        /// Joint number, 1-based.
+        joint: usize,
+        /// Lower limit, deg.
+        min_deg: f64,
+        /// Upper limit, deg.
+        max_deg: f64,
+    },
+    /// Two joints share an I2C address.
+    DuplicateAddress {
+        /// The address.
+        address: u8,
+        /// The two joints, 1-based.
+        joints: (usize, usize),
+    },
+}
+
+impl fmt::Display for ArmConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Io { path, reason } => write!(f, "cannot read arm configuration {path}: {reason}"),
+            Self::Parse { path, reason } => {
+                write!(f, "arm configuration {path} is not valid: {reason}")
+            }
+            Self::TooManyJoints { found } => write!(
+                f,
+                "arm configuration has {found} [[joint]] tables; the arm has {MAX_JOINTS} joints"
+            ),
+            Self::BadValue {
+                joint,
+                field,
+                value,
+                allowed,
+            } => write!(
+                f,
+                "joint {joint}: {field} = {value} is outside {allowed}; fix it in the arm configuration file"
+            ),
+            Self::EmptyRange {
+                joint,
+                min_deg,
+                max_deg,
+            } => write!(
+                f,
+                "joint {joint}: min_deg {min_deg} must be below max_deg {max_deg}"
+            ),
+            Self::DuplicateAddress { address, joints } => write!(
+                f,
+                "joints {} and {} both have I2C address {address:#04x}",
+                joints.0, joints.1
+            ),
+        }
+    }
+}
+
+impl std::error::Error for ArmConfigError {}
+
+/// One `[[joint]]` table as written in the file (every field optional).
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+struct JointFile {
+    address: Option<u8>,
+    min_deg: Option<f64>,
+    max_deg: Option<f64>,
+    max_speed_deg_s: Option<f64>,
+    max_accel_deg_s2: Option<f64>,
+    clutch_threshold_ma: Option<u16>,
+    brake_threshold_ma: Option<u16>,
+    hold_tolerance_deg: Option<f64>,
+    hold_time_ms: Option<u16>,
+}
+
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+struct ArmFile {
+    #[serde(default)]
+    joint: Vec<JointFile>,
+}
+
+fn checked(
+    joint: usize,
+    field: &'static str,
+    value: f64,
+    lo: f64,
+    hi: f64,
+    allowed: &'static str,
+) -> Result<f64, ArmConfigError> {
+    if value.is_finite() && value >= lo && value <= hi {
+        Ok(value)
+    } else {
+        Err(ArmConfigError::BadValue {
+            joint,
+            field,
+            value,
+            allowed,
+        })
+    }
+}
+
+fn deg_to_counts_f(deg: f64) -> i16 {
+    (deg / DEG_PER_COUNT)
+        .round()
+        .clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
+}
+
+impl ArmConfig {
+    /// Parses the TOML text of an arm configuration (`origin` names it in
+    /// errors).
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ArmConfigError> {
+        let file: ArmFile = toml::from_str(text).map_err(|e| ArmConfigError::Parse {
+            path: origin.to_string(),
+            reason: e.to_string(),
+        })?;
+        if file.joint.len() > MAX_JOINTS {
+            return Err(ArmConfigError::TooManyJoints {
+                found: file.joint.len(),
+            });
+        }
+        let mut cfg = Self::default();
+        for (i, j) in file.joint.iter().enumerate() {
+            let n = i + 1;
+            let s = &mut cfg.joints[i];
+            if let Some(a) = j.address {
+                if !(0x08..=0x77).contains(&a) {
+                    return Err(ArmConfigError::BadValue {
+                        joint: n,
+                        field: "address",
+                        value: f64::from(a),
+                        allowed: "0x08..=0x77 (7-bit addresses I2C does not reserve)",
+                    });
+                }
+                s.address = a;
+            }
+            let range = "-180..=180 deg";
+            let min_deg = match j.min_deg {
+                Some(v) => checked(n, "min_deg", v, -180.0, 180.0, range)?,
+                None => f64::from(s.min_counts) * DEG_PER_COUNT,
+            };
+            let max_deg = match j.max_deg {
+                Some(v) => checked(n, "max_deg", v, -180.0, 180.0, range)?,
+                None => f64::from(s.max_counts) * DEG_PER_COUNT,
+            };
+            if min_deg >= max_deg {
+                return Err(ArmConfigError::EmptyRange {
+                    joint: n,
+                    min_deg,
+                    max_deg,
+                });
+            }
+            s.min_counts = deg_to_counts_f(min_deg);
+            s.max_counts = deg_to_counts_f(max_deg);
+            if let Some(v) = j.max_speed_deg_s {
+                // 360 deg/s is far beyond the joint (the step interrupt
+                // caps it lower) and keeps the count value inside u16.
+                let v = checked(n, "max_speed_deg_s", v, 0.1, 360.0, "0.1..=360 deg/s")?;
+                s.max_speed_counts_per_s = (v / DEG_PER_COUNT).round() as u16;
+            }
+            if let Some(v) = j.max_accel_deg_s2 {
+                let v = checked(n, "max_accel_deg_s2", v, 0.1, 360.0, "0.1..=360 deg/s^2")?;
+                s.max_accel_counts_per_s2 = (v / DEG_PER_COUNT).round() as u16;
+            }
+            if let Some(v) = j.clutch_threshold_ma {
+                checked(
+                    n,
+                    "clutch_threshold_ma",
+                    f64::from(v),
+                    50.0,
+                    1400.0,
+                    "50..=1400 mA",
+                )?;
+                s.clutch_threshold_ma = v;
+            }
+            if let Some(v) = j.brake_threshold_ma {
+                checked(
+                    n,
+                    "brake_threshold_ma",
+                    f64::from(v),
+                    50.0,
+                    1400.0,
+                    "50..=1400 mA",
+                )?;
+                s.brake_threshold_ma = v;
+            }
+            if let Some(v) = j.hold_tolerance_deg {
+                let v = checked(n, "hold_tolerance_deg", v, 0.02, 5.0, "0.02..=5 deg")?;
+                s.hold_tolerance_counts = (v / DEG_PER_COUNT).round() as u16;
+            }
+            if let Some(v) = j.hold_time_ms {
+                checked(n, "hold_time_ms", f64::from(v), 1.0, 1000.0, "1..=1000 ms")?;
+                s.hold_time_ms = v;
+            }
+        }
+        for a in 0..MAX_JOINTS {
+            for b in a + 1..MAX_JOINTS {
+                if cfg.joints[a].address == cfg.joints[b].address {
+                    return Err(ArmConfigError::DuplicateAddress {
+                        address: cfg.joints[a].address,
+                        joints: (a + 1, b + 1),
+                    });
+                }
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// Reads and parses a file.
+    pub fn load(path: &Path) -> Result<Self, ArmConfigError> {
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ArmConfigError::Io {
+            path: origin.clone(),
+            reason: e.to_string(),
+        })?;
+        Self::from_toml(&text, &origin)
+    }
+
+    /// `path` if given (it must exist), else [`DEFAULT_FILE`] in the working
+    /// directory if present, else the defaults.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Self, ArmConfigError> {
+        match path {
+            Some(p) => Self::load(p),
+            None if Path::new(DEFAULT_FILE).exists() => Self::load(Path::new(DEFAULT_FILE)),
+            None => Ok(Self::default()),
+        }
+    }
+
+    /// Joint angle limits in radians, `(lower, upper)` per joint.
+    pub fn limits_rad(&self) -> ([f64; MAX_JOINTS], [f64; MAX_JOINTS]) {
+        (
+            self.joints.map(|j| j.min_rad()),
+            self.joints.map(|j| j.max_rad()),
+        )
+    }
+
+    /// The file text of this configuration (what `navi config show` prints).
+    pub fn to_toml(&self) -> String {
+        let file = ArmFile {
+            joint: self
+                .joints
+                .iter()
+                .map(|j| JointFile {
+                    address: Some(j.address),
+                    min_deg: Some(round6(f64::from(j.min_counts) * DEG_PER_COUNT)),
+                    max_deg: Some(round6(f64::from(j.max_counts) * DEG_PER_COUNT)),
+                    max_speed_deg_s: Some(round6(
+                        f64::from(j.max_speed_counts_per_s) * DEG_PER_COUNT,
+                    )),
+                    max_accel_deg_s2: Some(round6(
+                        f64::from(j.max_accel_counts_per_s2) * DEG_PER_COUNT,
+                    )),
+                    clutch_threshold_ma: Some(j.clutch_threshold_ma),
+                    brake_threshold_ma: Some(j.brake_threshold_ma),
+                    hold_tolerance_deg: Some(round6(
+                        f64::from(j.hold_tolerance_counts) * DEG_PER_COUNT,
+                    )),
+                    hold_time_ms: Some(j.hold_time_ms),
+                })
+                .collect(),
+        };
+        toml::to_string(&file).unwrap_or_default()
+    }
+}
+
+fn round6(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_spec_limits_in_counts() {
+        let c = ArmConfig::default();
+        assert_eq!(c.joints[0].min_counts, -10_923);
+        assert_eq!(c.joints[0].max_counts, 10_923);
+        assert_eq!(c.joints[4].max_counts, 21_845);
+        assert_eq!(c.joints[5].max_counts, i16::MAX);
+        assert_eq!(c.joints[5].address, JOINT_BASE_ADDR + 5);
+        // +180 deg is one count short of pi: the host must never plan pi.
+        assert!(c.joints[5].max_rad() < core::f64::consts::PI);
+        assert!((c.joints[0].max_rad() - 60f64.to_radians()).abs() < RAD_PER_COUNT);
+    }
+
+    #[test]
+    fn an_empty_file_is_the_default_arm() {
+        assert_eq!(ArmConfig::from_toml("", "t").unwrap(), ArmConfig::default());
+    }
+
+    #[test]
+    fn a_partial_file_overrides_only_what_it_names() {
+        let c = ArmConfig::from_toml(
+            "[[joint]]\nmax_deg = 45\n[[joint]]\nmax_speed_deg_s = 10\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(c.joints[0].max_counts, deg_to_counts(45));
+        assert_eq!(c.joints[0].min_counts, -10_923);
+        assert_eq!(c.joints[1].max_speed_counts_per_s, 1820);
+        assert_eq!(c.joints[2], JointSettings::default_for(2));
+    }
+
+    #[test]
+    fn round_trips_through_its_own_text() {
+        let c = ArmConfig::from_toml("[[joint]]\nmin_deg = -30.5\n", "t").unwrap();
+        assert_eq!(ArmConfig::from_toml(&c.to_toml(), "t").unwrap(), c);
+    }
+
+    #[test]
+    fn bad_values_are_refused_with_the_field_and_range() {
+        let e = ArmConfig::from_toml("[[joint]]\nmax_deg = 200\n", "t").unwrap_err();
+        assert!(e.to_string().contains("joint 1: max_deg = 200"), "{e}");
+        let e = ArmConfig::from_toml("[[joint]]\nmin_deg = 10\nmax_deg = 5\n", "t").unwrap_err();
+        assert!(
+            matches!(e, ArmConfigError::EmptyRange { joint: 1, .. }),
+            "{e}"
+        );
+        let e = ArmConfig::from_toml("[[joint]]\nmax_speed_deg_s = nan\n", "t").unwrap_err();
+        assert!(matches!(
+            e,
+            ArmConfigError::BadValue {
+                field: "max_speed_deg_s",
+                ..
+            }
+        ));
+        let e = ArmConfig::from_toml("[[joint]]\nspeed = 3\n", "t").unwrap_err();
+        assert!(matches!(e, ArmConfigError::Parse { .. }), "{e}");
+        let e = ArmConfig::from_toml("[[joint]]\naddress = 0x21\n", "t").unwrap_err();
+        assert!(matches!(
+            e,
+            ArmConfigError::DuplicateAddress {
+                address: 0x21,
+                joints: (1, 2)
+            }
+        ));
+        let seven = "[[joint]]\n".repeat(7);
+        assert!(matches!(
+            ArmConfig::from_toml(&seven, "t"),
+            Err(ArmConfigError::TooManyJoints { found: 7 })
+        ));
+    }
+}
