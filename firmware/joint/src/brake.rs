@@ -5,6 +5,28 @@
 //! [`BrakeSm`] is the pure state machine of one unit: it is told the time
 //! and the measured current and answers with the H-bridge drive and an
 //! event. The controller owns two of them plus the hardware traits below.
+//!
+//! # When a lock is believed
+//! One ADC sample is never enough: a 1 ms spike or a sense amplifier stuck
+//! mid-scale would otherwise report `Locked` with the shoes still in the
+//! air. A lock is believed only when
+//! 1. the reading is at or above `threshold_ma` for
+//!    [`LOCK_CONFIRM_SAMPLES`] consecutive polls (a shorter excursion is
+//!    ignored and driving continues), and
+//! 2. at least `min_travel_ms` have passed since a lock from `Released`
+//!    began (from a part-done release: the same fraction of it; from
+//!    `Unknown` or `Locked` no minimum, the unit may already be on the
+//!    drum). A confirmed threshold before that is a sense fault
+//!    ([`BrakeFault::SenseImplausible`]): the shoes cannot be there yet, so
+//!    either the sensor lies or the slider jammed; neither is a lock.
+//!
+//! Independently of the threshold: any reading at or above
+//! `over_current_ma` after blanking, or at or above twice it during the
+//! inrush blanking (a short), faults at once ([`BrakeFault::OverCurrent`];
+//! the board's ADC analog watchdog is the hardware twin). With the bridge
+//! off the current must be near zero: [`IDLE_CONFIRM_SAMPLES`] readings
+//! above half the lock threshold while coasting are a stuck sense
+//! amplifier ([`BrakeFault::SenseStuck`]).
 
 use embedded_hal::digital::OutputPin;
 
@@ -106,6 +128,18 @@ pub enum BrakeFault {
     ZeroCurrent,
     /// The ADC failed.
     Sense,
+    /// The threshold held before the shoes could have reached the drum
+    /// (less than the minimum travel time since a lock from released):
+    /// the sense lies (stuck mid-scale) or the slider jammed.
+    SenseImplausible {
+        /// The reading that confirmed the threshold too early.
+        ma: u16,
+    },
+    /// Current flowing with the bridge off: the sense amplifier is stuck.
+    SenseStuck {
+        /// The reading.
+        ma: u16,
+    },
     /// The H-bridge pins failed.
     Drive,
     /// A calibration run saw no clear locking peak.
@@ -127,6 +161,14 @@ impl core::fmt::Display for BrakeFault {
             BrakeFault::OverCurrent { ma } => write!(f, "over-current {ma} mA: jam or short"),
             BrakeFault::ZeroCurrent => write!(f, "current stuck at zero: open motor lead or sense"),
             BrakeFault::Sense => write!(f, "current-sense ADC read failed"),
+            BrakeFault::SenseImplausible { ma } => write!(
+                f,
+                "{ma} mA at the lock threshold before the shoes can reach the drum: check the current sense and the slider for a jam"
+            ),
+            BrakeFault::SenseStuck { ma } => write!(
+                f,
+                "{ma} mA with the motor off: current-sense amplifier stuck; check the shunt and amplifier"
+            ),
             BrakeFault::Drive => write!(f, "H-bridge pin write failed"),
             BrakeFault::Calibration {
                 running_ma,
@@ -146,6 +188,14 @@ pub const CAL_RUNNING_WINDOW_MS: u64 = 100;
 /// after rising to at least twice the running current (motor stalled on the
 /// drum).
 pub const CAL_PLATEAU_MS: u64 = 50;
+/// Consecutive polls (~1 ms each) at or above the threshold that make a
+/// lock (a single spike is not a lock).
+pub const LOCK_CONFIRM_SAMPLES: u8 = 3;
+/// Consecutive polls with current above half the threshold while the
+/// bridge is off that make a stuck-sense fault.
+pub const IDLE_CONFIRM_SAMPLES: u8 = 3;
+/// `Locking::released_us` of a lock that starts from `Released`.
+pub const FULLY_RELEASED: u64 = u64::MAX;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -169,10 +219,17 @@ pub enum BrakeState {
     Locking {
         /// Drive start.
         since: Ticks,
+        /// How much release lies behind this lock, in microseconds of
+        /// reverse drive ([`FULLY_RELEASED`] from `Released`, 0 from
+        /// `Unknown`/`Locked`): sets how long before a threshold reading
+        /// can mean "on the drum".
+        released_us: u64,
         /// Last reading above the zero level (or the end of blanking).
         last_nonzero: Ticks,
         /// Highest reading after blanking.
         peak_ma: u16,
+        /// Consecutive readings at or above the threshold.
+        above: u8,
         /// Set while CALIBRATE_BRAKE runs.
         cal: Option<CalibrationRun>,
     },
@@ -238,6 +295,8 @@ pub enum BrakeBusy {
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct BrakeSm {
     state: BrakeState,
+    /// Consecutive idle (bridge off) readings above the idle limit.
+    idle_high: u8,
 }
 
 impl Default for BrakeSm {
@@ -251,6 +310,7 @@ impl BrakeSm {
     pub const fn new() -> Self {
         BrakeSm {
             state: BrakeState::Unknown,
+            idle_high: 0,
         }
     }
 
@@ -280,6 +340,7 @@ impl BrakeSm {
     /// The only writer of `state`.
     fn set_state(&mut self, next: BrakeState) {
         crate::log::trace_transition("brake", &self.state, &next);
+        self.idle_high = 0;
         self.state = next;
     }
 
@@ -303,10 +364,20 @@ impl BrakeSm {
                     samples: 0,
                     peak_at: now,
                 }));
+                let released_us = match self.state {
+                    // Known released: the full travel lies ahead.
+                    BrakeState::Released => FULLY_RELEASED,
+                    // Part of a release done: at most that part back.
+                    BrakeState::Releasing { since, .. } => now.us_since(since),
+                    // May already be on the drum.
+                    _ => 0,
+                };
                 self.set_state(BrakeState::Locking {
                     since: now,
+                    released_us,
                     last_nonzero: now,
                     peak_ma: 0,
+                    above: 0,
                     cal,
                 });
             }
@@ -340,9 +411,10 @@ impl BrakeSm {
         }
     }
 
-    /// Whether the next poll needs a current reading.
+    /// Whether the next poll needs a current reading: always but when
+    /// faulted (an idle unit's reading proves the sense is not stuck).
     pub fn wants_current(&self) -> bool {
-        self.is_busy()
+        !matches!(self.state, BrakeState::Fault(_))
     }
 
     /// Advances with the reading taken at `now` (`None` if the state does not
@@ -358,8 +430,10 @@ impl BrakeSm {
         match self.state {
             BrakeState::Locking {
                 since,
+                released_us,
                 last_nonzero,
                 peak_ma: old_peak,
+                above: old_above,
                 cal,
             } => {
                 let elapsed = now.us_since(since);
@@ -371,9 +445,17 @@ impl BrakeSm {
                         Err(f) => return self.fault(f),
                     };
                 let peak_ma = old_peak.max(ma);
+                let above = if ma >= unit.threshold_ma {
+                    old_above.saturating_add(1)
+                } else {
+                    0
+                };
                 match cal {
                     None => {
-                        if ma >= unit.threshold_ma {
+                        if above >= LOCK_CONFIRM_SAMPLES {
+                            if elapsed < min_travel_us(released_us, timing) {
+                                return self.fault(BrakeFault::SenseImplausible { ma });
+                            }
                             self.set_state(BrakeState::Locked);
                             return Some(BrakeEvent::Locked);
                         }
@@ -411,8 +493,10 @@ impl BrakeSm {
                         }
                         self.state = BrakeState::Locking {
                             since,
+                            released_us,
                             last_nonzero,
                             peak_ma,
+                            above,
                             cal: Some(CalibrationRun(c)),
                         };
                         return None;
@@ -424,8 +508,10 @@ impl BrakeSm {
                 // Same state, updated bookkeeping (not a transition).
                 self.state = BrakeState::Locking {
                     since,
+                    released_us,
                     last_nonzero,
                     peak_ma,
+                    above,
                     cal,
                 };
                 None
@@ -452,18 +538,45 @@ impl BrakeSm {
                 };
                 None
             }
-            // Idle states: nothing to do.
-            BrakeState::Unknown
-            | BrakeState::Released
-            | BrakeState::Locked
-            | BrakeState::Fault(_) => None,
+            // Bridge off: the current must be near zero, or the sense
+            // is stuck (and a later lock could not be believed).
+            BrakeState::Unknown | BrakeState::Released | BrakeState::Locked => {
+                let Some(ma) = current_ma else {
+                    // No reading while idle: the next drive checks the ADC.
+                    self.idle_high = 0;
+                    return None;
+                };
+                if ma > unit.threshold_ma / 2 {
+                    self.idle_high = self.idle_high.saturating_add(1);
+                    if self.idle_high >= IDLE_CONFIRM_SAMPLES {
+                        return self.fault(BrakeFault::SenseStuck { ma });
+                    }
+                } else {
+                    self.idle_high = 0;
+                }
+                None
+            }
+            // Latched.
+            BrakeState::Fault(_) => None,
         }
     }
 
     fn fault(&mut self, f: BrakeFault) -> Option<BrakeEvent> {
+        self.idle_high = 0;
         self.set_state(BrakeState::Fault(f));
         Some(BrakeEvent::Fault(f))
     }
+}
+
+/// The least drive time before a lock that started with `released_us` of
+/// release behind it can have reached the drum.
+fn min_travel_us(released_us: u64, timing: &BrakeTimingConfig) -> u64 {
+    let travel_us = timing.min_travel_ms as u64 * 1000;
+    if released_us == FULLY_RELEASED {
+        return travel_us;
+    }
+    let release_us = (timing.release_ms as u64 * 1000).max(1);
+    travel_us * released_us.min(release_us) / release_us
 }
 
 /// One current reading of a driven unit, past its inrush blanking.
@@ -486,7 +599,14 @@ fn sense_coil(
 ) -> Result<Option<CoilReading>, BrakeFault> {
     let blank_us = timing.blanking_ms as u64 * 1000;
     if now.us_since(since) < blank_us {
-        return Ok(None);
+        // Inrush may exceed the over-current limit, a short exceeds it by
+        // far: twice the limit faults even now.
+        return match current_ma {
+            Some(ma) if ma as u32 >= 2 * unit.over_current_ma as u32 => {
+                Err(BrakeFault::OverCurrent { ma })
+            }
+            _ => Ok(None),
+        };
     }
     let ma = current_ma.ok_or(BrakeFault::Sense)?;
     if ma >= unit.over_current_ma {
@@ -543,8 +663,9 @@ mod tests {
         assert_eq!(sm.drive(), Drive::Forward);
         let (t, e) = run(&mut sm, 0, 2000, locking_curve).unwrap();
         assert_eq!(e, BrakeEvent::Locked);
-        // 150 + 9 (t-300) >= 600  ->  t = 350.
-        assert_eq!(t, 350);
+        // 150 + 9 (t-300) >= 600 from t = 350, confirmed on the third
+        // consecutive sample.
+        assert_eq!(t, 350 + u64::from(LOCK_CONFIRM_SAMPLES) - 1);
         assert_eq!(sm.drive(), Drive::Coast);
         assert!(sm.is_locked());
     }
@@ -592,6 +713,120 @@ mod tests {
             .unwrap();
         let (_, e) = run(&mut sm, 9000, 3000, |_| None).unwrap();
         assert_eq!(e, BrakeEvent::Fault(BrakeFault::Sense));
+    }
+
+    /// A unit fully released at `t = 1000` ms.
+    fn released_sm() -> BrakeSm {
+        let mut sm = BrakeSm::new();
+        sm.command(BrakeCommand::Release, Ticks::ZERO).unwrap();
+        let (t, e) = run(&mut sm, 0, 3000, |t| Some(if t < 1000 { 120 } else { 0 })).unwrap();
+        assert_eq!((t, e), (1000, BrakeEvent::Released));
+        sm
+    }
+
+    /// Issue 10 #1: 200 ms of travel from released, one 1 ms 700 mA spike
+    /// 60 ms in: not a lock; the real contact is.
+    #[test]
+    fn a_one_ms_spike_during_travel_is_not_a_lock() {
+        let mut sm = released_sm();
+        sm.command(BrakeCommand::Lock, Ticks::from_ms(1000))
+            .unwrap();
+        let (t, e) = run(&mut sm, 1000, 2000, |t| {
+            Some(match t {
+                0..=10 => 1000,
+                60 => 700,
+                11..=199 => 150,
+                _ => 1000,
+            })
+        })
+        .unwrap();
+        assert_eq!(e, BrakeEvent::Locked);
+        assert_eq!(t, 200 + u64::from(LOCK_CONFIRM_SAMPLES) - 1);
+        // A longer excursion over the threshold before the shoes can be
+        // there (under min_travel_ms from released) is a sense fault.
+        let mut sm = released_sm();
+        sm.command(BrakeCommand::Lock, Ticks::from_ms(1000))
+            .unwrap();
+        let (t, e) = run(&mut sm, 1000, 2000, |t| {
+            Some(if (60..70).contains(&t) { 700 } else { 150 })
+        })
+        .unwrap();
+        assert_eq!(
+            (t, e),
+            (
+                62,
+                BrakeEvent::Fault(BrakeFault::SenseImplausible { ma: 700 })
+            )
+        );
+        assert_eq!(sm.drive(), Drive::Coast);
+    }
+
+    /// Issue 10 #1: a sense amplifier stuck mid-scale is detected, whether
+    /// above the threshold (too early to be a lock; current with the bridge
+    /// off) or below it (current with the bridge off).
+    #[test]
+    fn a_sense_amplifier_stuck_mid_scale_is_detected() {
+        let stuck = |_| Some(800);
+        // From released: the threshold "holds" right after blanking.
+        let mut sm = released_sm();
+        sm.command(BrakeCommand::Lock, Ticks::from_ms(1000))
+            .unwrap();
+        let (t, e) = run(&mut sm, 1000, 2000, stuck).unwrap();
+        assert_eq!(
+            (t, e),
+            (
+                32,
+                BrakeEvent::Fault(BrakeFault::SenseImplausible { ma: 800 })
+            )
+        );
+        // From unknown (power-up: may already be locked) it looks locked,
+        // but the current does not drop once the bridge is off.
+        let mut sm = BrakeSm::new();
+        sm.command(BrakeCommand::Lock, Ticks::ZERO).unwrap();
+        assert_eq!(run(&mut sm, 0, 100, stuck), Some((32, BrakeEvent::Locked)));
+        let (t, e) = run(&mut sm, 33, 100, stuck).unwrap();
+        assert_eq!(
+            (t, e),
+            (
+                u64::from(IDLE_CONFIRM_SAMPLES) - 1,
+                BrakeEvent::Fault(BrakeFault::SenseStuck { ma: 800 })
+            )
+        );
+        // Stuck below the threshold: seen while idle.
+        let mut sm = released_sm();
+        let (_, e) = run(&mut sm, 1001, 100, |_| Some(400)).unwrap();
+        assert_eq!(e, BrakeEvent::Fault(BrakeFault::SenseStuck { ma: 400 }));
+        // Noise while idle is fine.
+        let mut sm = released_sm();
+        assert_eq!(run(&mut sm, 1001, 100, |t| Some((t % 20) as u16)), None);
+    }
+
+    #[test]
+    fn over_current_is_independent_of_the_threshold() {
+        // A short during the inrush blanking: twice the limit faults.
+        let mut sm = BrakeSm::new();
+        sm.command(BrakeCommand::Lock, Ticks::ZERO).unwrap();
+        let (t, e) = run(&mut sm, 0, 100, |t| Some(if t < 5 { 1000 } else { 3000 })).unwrap();
+        assert_eq!(
+            (t, e),
+            (5, BrakeEvent::Fault(BrakeFault::OverCurrent { ma: 3000 }))
+        );
+        // While releasing (no threshold involved at all).
+        let mut sm = BrakeSm::new();
+        sm.command(BrakeCommand::Release, Ticks::ZERO).unwrap();
+        let (t, e) = run(&mut sm, 0, 2000, |t| Some(if t < 400 { 150 } else { 1500 })).unwrap();
+        assert_eq!(
+            (t, e),
+            (400, BrakeEvent::Fault(BrakeFault::OverCurrent { ma: 1500 }))
+        );
+        // An over-current sample in the middle of confirming a lock.
+        let mut sm = BrakeSm::new();
+        sm.command(BrakeCommand::Lock, Ticks::ZERO).unwrap();
+        let (t, e) = run(&mut sm, 0, 100, |t| Some(if t == 31 { 1600 } else { 700 })).unwrap();
+        assert_eq!(
+            (t, e),
+            (31, BrakeEvent::Fault(BrakeFault::OverCurrent { ma: 1600 }))
+        );
     }
 
     #[test]

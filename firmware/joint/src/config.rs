@@ -108,8 +108,9 @@ pub struct EncoderConfig {
     /// `EncoderDirection`): this defines the joint's positive sense, so wire
     /// angles are `raw - zero_offset_counts`, negated when `Inverted`.
     pub direction: Direction,
-    /// Largest plausible change between two consecutive samples; a bigger
-    /// jump is a sensor or wiring fault, not motion.
+    /// Ceiling of the plausible change between two consecutive samples (the
+    /// limit itself scales with the time between them); a bigger jump is
+    /// a sensor or wiring fault, not motion.
     pub max_jump_counts: u16,
 }
 
@@ -164,6 +165,10 @@ pub struct BrakeTimingConfig {
     pub zero_current_ms: u16,
     /// Readings at or below this count as zero.
     pub zero_current_ma: u16,
+    /// Shortest drive time from fully released to the shoes on the drum
+    /// (below the unit's real travel time, with margin): a lock threshold
+    /// confirmed sooner is a sense fault, not a lock.
+    pub min_travel_ms: u16,
 }
 
 /// Everything one joint controller is configured with.
@@ -218,8 +223,10 @@ impl JointConfig {
         encoder: EncoderConfig {
             zero_offset_counts: 0,
             direction: Direction::Normal,
-            // 30 deg/s max speed sampled at >= 10 Hz moves < 1000 counts;
-            // 2000 leaves margin and still catches bit errors in high bits.
+            // The ceiling only: the per-sample limit follows the time
+            // between samples (encoder::jump_limit_counts, 139 counts at a
+            // 1 ms poll); 2000 caps it after long gaps and still catches
+            // bit errors in the high bits.
             max_jump_counts: 2000,
         },
         limits: LimitsConfig {
@@ -258,6 +265,9 @@ impl JointConfig {
             release_ms: 1000,
             zero_current_ms: 100,
             zero_current_ma: 5,
+            // Half the fastest unit's travel (~200 ms from released on the
+            // bench unit, ~1 s on the emulated one).
+            min_travel_ms: 100,
         },
         watchdog_ms: 500,
     };
@@ -358,7 +368,51 @@ impl JointConfig {
         if self.i2c_address < 0x08 || self.i2c_address > 0x77 {
             return Err(ConfigError::Address(self.i2c_address));
         }
-        Ok(())
+        self.check_safety_ranges()
+    }
+
+    /// Every safety value between its floor and its ceiling
+    /// ([`SAFETY_RANGES`]), then the orderings between them: position
+    /// tolerance <= correction limit <= following-error limit, minimum
+    /// brake travel below the lock timeout.
+    fn check_safety_ranges(&self) -> Result<(), ConfigError> {
+        for r in SAFETY_RANGES {
+            let value = (r.get)(self);
+            if value < r.min || value > r.max {
+                return Err(ConfigError::OutOfRange {
+                    setting: r.name,
+                    value,
+                    min: r.min,
+                    max: r.max,
+                });
+            }
+        }
+        let l = &self.limits;
+        let ordered = |setting, value: u16, min: u16, max: u16| {
+            if value < min || value > max {
+                Err(ConfigError::OutOfRange {
+                    setting,
+                    value,
+                    min,
+                    max,
+                })
+            } else {
+                Ok(())
+            }
+        };
+        ordered(
+            "correction_max_counts",
+            l.correction_max_counts,
+            l.position_tolerance_counts,
+            l.following_error_counts,
+        )?;
+        let t = &self.brake_timing;
+        ordered(
+            "min_travel_ms",
+            t.min_travel_ms,
+            0,
+            t.lock_timeout_ms.saturating_sub(1),
+        )
     }
 
     /// Applies one CONFIGURE item. The change is applied only if the whole
@@ -398,6 +452,118 @@ impl JointConfig {
 impl Default for JointConfig {
     fn default() -> Self {
         Self::DEFAULT
+    }
+}
+
+/// Floor and ceiling of one safety value (checked by
+/// [`JointConfig::validate`], so neither CONFIGURE nor a stored
+/// configuration can switch a supervision off or make it meaningless).
+#[derive(Clone, Copy)]
+pub struct SafetyRange {
+    /// Field name, as in [`JointConfig`] (reported in [`ConfigError`]).
+    pub name: &'static str,
+    /// Reads the value.
+    pub get: fn(&JointConfig) -> u16,
+    /// Smallest allowed.
+    pub min: u16,
+    /// Largest allowed.
+    pub max: u16,
+}
+
+/// The table of safety ranges. Why each bound:
+/// - watchdog 50..=2000 ms: 0 would switch it off; more than 2 s of bus
+///   silence with the brake released is not supervision; under 50 ms a
+///   couple of lost frames trip it.
+/// - following error 5..=3641 counts (0.03..20 deg), hold tolerance
+///   2..=1820 (10 deg) and hold time 1..=1000 ms: 0 would fault on encoder
+///   noise or never trip; beyond the ceilings a sag or stall goes unseen.
+/// - position tolerance 1..=182 (1 deg), correction limit 1..=910 (5 deg).
+/// - brake/clutch threshold 50..=3000 mA and over-current 100..=5000 mA
+///   (the sense range); blanking 1..=200 ms (longer hides a short), lock
+///   timeout 100..=5000 ms, release 50..=5000 ms, zero-current time
+///   10..=1000 ms, zero level 0..=100 mA.
+/// - encoder jump ceiling 16..=16384 counts (the per-sample limit derives
+///   from the speed, this caps it after gaps).
+pub const SAFETY_RANGES: &[SafetyRange] = &[
+    range("watchdog_ms", |c| c.watchdog_ms, 50, 2000),
+    range(
+        "following_error_counts",
+        |c| c.limits.following_error_counts,
+        5,
+        3641,
+    ),
+    range(
+        "position_tolerance_counts",
+        |c| c.limits.position_tolerance_counts,
+        1,
+        182,
+    ),
+    range(
+        "correction_max_counts",
+        |c| c.limits.correction_max_counts,
+        1,
+        910,
+    ),
+    range(
+        "hold_tolerance_counts",
+        |c| c.limits.hold_tolerance_counts,
+        2,
+        1820,
+    ),
+    range("hold_time_ms", |c| c.limits.hold_time_ms, 1, 1000),
+    range(
+        "clutch threshold_ma",
+        |c| c.brakes[0].threshold_ma,
+        50,
+        3000,
+    ),
+    range("brake threshold_ma", |c| c.brakes[1].threshold_ma, 50, 3000),
+    range(
+        "clutch over_current_ma",
+        |c| c.brakes[0].over_current_ma,
+        100,
+        5000,
+    ),
+    range(
+        "brake over_current_ma",
+        |c| c.brakes[1].over_current_ma,
+        100,
+        5000,
+    ),
+    range("blanking_ms", |c| c.brake_timing.blanking_ms, 1, 200),
+    range(
+        "lock_timeout_ms",
+        |c| c.brake_timing.lock_timeout_ms,
+        100,
+        5000,
+    ),
+    range("release_ms", |c| c.brake_timing.release_ms, 50, 5000),
+    range(
+        "zero_current_ms",
+        |c| c.brake_timing.zero_current_ms,
+        10,
+        1000,
+    ),
+    range(
+        "zero_current_ma",
+        |c| c.brake_timing.zero_current_ma,
+        0,
+        100,
+    ),
+    range("max_jump_counts", |c| c.encoder.max_jump_counts, 16, 16384),
+];
+
+const fn range(
+    name: &'static str,
+    get: fn(&JointConfig) -> u16,
+    min: u16,
+    max: u16,
+) -> SafetyRange {
+    SafetyRange {
+        name,
+        get,
+        min,
+        max,
     }
 }
 
@@ -447,6 +613,18 @@ pub enum ConfigError {
     Address(u8),
     /// Direction must be 0 (as wired) or 1 (reversed).
     DirectionCode(u16),
+    /// A safety value outside its floor and ceiling ([`SAFETY_RANGES`], or
+    /// the ordering of tolerances).
+    OutOfRange {
+        /// Which value.
+        setting: &'static str,
+        /// The refused value.
+        value: u16,
+        /// Smallest allowed.
+        min: u16,
+        /// Largest allowed.
+        max: u16,
+    },
 }
 
 impl core::fmt::Display for ConfigError {
@@ -473,6 +651,12 @@ impl core::fmt::Display for ConfigError {
             ConfigError::BrakeTiming => write!(f, "brake blanking must be shorter than lock timeout"),
             ConfigError::Address(a) => write!(f, "I2C address {a:#04x} outside 0x08..=0x77"),
             ConfigError::DirectionCode(v) => write!(f, "direction {v} is neither 0 nor 1"),
+            ConfigError::OutOfRange {
+                setting,
+                value,
+                min,
+                max,
+            } => write!(f, "{setting} = {value} outside {min}..={max}; choose a value in range"),
         }
     }
 }

@@ -177,6 +177,18 @@ impl Sequence {
     }
 }
 
+/// Position supervision while the stepper holds a joint that is not moving
+/// (Active idle, Prepared, after a move): where it should stay and since
+/// when it has been away.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Hold {
+    /// The angle being held.
+    pub ref_counts: i16,
+    /// First poll of the current excursion beyond `hold_tolerance_counts`.
+    pub drift_since: Option<Ticks>,
+}
+
 /// What follows a controlled stop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -217,18 +229,38 @@ pub enum State {
     },
 }
 
-fn brake_fault_code(f: BrakeFault) -> FaultCode {
+/// The wire code of a unit's fault: the clutch has codes of its own, so
+/// the host can tell which unit to look at.
+fn brake_fault_code(unit: BrakeUnit, f: BrakeFault) -> FaultCode {
+    let clutch = unit == BrakeUnit::Clutch;
+    let pick = |brake, clutch_code| if clutch { clutch_code } else { brake };
     match f {
-        BrakeFault::Timeout { .. } | BrakeFault::Calibration { .. } => FaultCode::BrakeTimeout,
-        BrakeFault::OverCurrent { .. } => FaultCode::BrakeOverCurrent,
-        BrakeFault::ZeroCurrent => FaultCode::BrakeZeroCurrent,
-        BrakeFault::Sense | BrakeFault::Drive => FaultCode::Internal,
+        BrakeFault::Timeout { .. } | BrakeFault::Calibration { .. } => {
+            pick(FaultCode::BrakeTimeout, FaultCode::ClutchTimeout)
+        }
+        BrakeFault::OverCurrent { .. } => {
+            pick(FaultCode::BrakeOverCurrent, FaultCode::ClutchOverCurrent)
+        }
+        BrakeFault::ZeroCurrent => pick(FaultCode::BrakeZeroCurrent, FaultCode::ClutchZeroCurrent),
+        BrakeFault::Sense | BrakeFault::SenseImplausible { .. } | BrakeFault::SenseStuck { .. } => {
+            pick(FaultCode::BrakeSenseFault, FaultCode::ClutchSenseFault)
+        }
+        BrakeFault::Drive => FaultCode::Internal,
     }
+}
+
+/// How far a move may go against its commanded direction before the joint
+/// faults `WrongDirection`: a quarter of the following-error limit (so it
+/// trips first on a reversed motor, whose error grows twice as fast as its
+/// wrong-way travel), at least 4 counts (encoder noise plus a microstep).
+fn wrong_direction_margin_counts(lim: &crate::config::LimitsConfig) -> u16 {
+    (lim.following_error_counts / 4).max(4)
 }
 
 fn encoder_fault_code(e: EncoderError) -> FaultCode {
     match e {
         EncoderError::Jump { .. } => FaultCode::EncoderJump,
+        EncoderError::Stuck => FaultCode::EncoderStuck,
         _ => FaultCode::EncoderError,
     }
 }
@@ -270,6 +302,8 @@ pub struct JointController<SPI, STEP, DIR, EN, HB, ADC> {
     deviation_samples: u8,
     /// Consecutive polls with the end-of-move residual out of tolerance.
     settle_samples: u8,
+    /// Hold supervision (None while not holding with the stepper).
+    hold: Option<Hold>,
     latched: LatchedReply,
     pending_reply: Option<JointReply>,
     pending_address: Option<u8>,
@@ -332,6 +366,7 @@ where
             encoder_errors: 0,
             deviation_samples: 0,
             settle_samples: 0,
+            hold: None,
             latched: LatchedReply {
                 angle_counts: 0,
                 status: LatchedStatus::new(0),
@@ -518,11 +553,16 @@ where
     }
 
     fn sample_encoder(&mut self, now: Ticks) {
-        match self.encoder.sample(&self.cfg.encoder) {
+        let speed = self.cfg.limits.max_speed_counts_per_s as u32;
+        match self.encoder.sample(&self.cfg.encoder, now, speed) {
             Ok(a) => {
                 self.angle_counts = Some(a);
                 self.encoder_errors = 0;
             }
+            // Good and consistent so far: neither an error nor a reset of
+            // the error count (alternating bad and good samples still
+            // fault).
+            Err(EncoderError::Acquiring) => {}
             Err(e) => {
                 self.encoder_errors = self.encoder_errors.saturating_add(1);
                 if self.encoder_errors >= ENCODER_ERRORS_TO_FAULT {
@@ -544,7 +584,7 @@ where
                 self.units[i].poll(now, reading, &self.cfg.brakes[i], &self.cfg.brake_timing);
             self.apply_drive(i);
             match event {
-                Some(BrakeEvent::Fault(f)) => self.enter_fault(brake_fault_code(f), now),
+                Some(BrakeEvent::Fault(f)) => self.enter_fault(brake_fault_code(unit, f), now),
                 Some(BrakeEvent::Calibrated { threshold_ma, .. }) => {
                     self.cfg.brakes[i].threshold_ma = threshold_ma;
                 }
@@ -578,10 +618,43 @@ where
             State::Transition(_) => self.advance_sequence(now),
             State::Moving(run) => self.supervise_run(run, None, now),
             State::Stopping { run, then } => self.supervise_run(run, Some(then), now),
-            // Make sure the brake ends locked, then stop holding.
-            State::Faulted { .. } => self.release_fault_hold(),
-            // Nothing time-driven.
-            State::Idle | State::Prepared(_) => {}
+            // Lock what can lock, hold with the stepper what cannot.
+            State::Faulted { .. } => self.fault_safe_state(now),
+            // Standing still: the stepper's hold is supervised.
+            State::Idle | State::Prepared(_) => self.supervise_hold(now),
+        }
+    }
+
+    /// Whether the stepper is what holds the joint: coupled, brake free,
+    /// driver on.
+    fn stepper_holds(&self) -> bool {
+        self.enabled && self.coupled_and_free()
+    }
+
+    /// Drift from the held angle beyond `hold_tolerance_counts` for longer
+    /// than `hold_time_ms` (an external load back-driving the stepper, lost
+    /// holding torque) latches `HoldError`, which locks the brake.
+    fn supervise_hold(&mut self, now: Ticks) {
+        if !self.stepper_holds() {
+            self.hold = None;
+            return;
+        }
+        let Some(angle) = self.angle_counts else {
+            return;
+        };
+        let lim = self.cfg.limits;
+        let hold = self.hold.get_or_insert(Hold {
+            ref_counts: angle,
+            drift_since: None,
+        });
+        let drift = (angle as i32 - hold.ref_counts as i32).unsigned_abs();
+        if drift <= lim.hold_tolerance_counts as u32 {
+            hold.drift_since = None;
+            return;
+        }
+        let since = *hold.drift_since.get_or_insert(now);
+        if now.us_since(since) >= lim.hold_time_ms as u64 * 1000 {
+            self.enter_fault(FaultCode::HoldError, now);
         }
     }
 
@@ -599,7 +672,16 @@ where
         let err = (angle as i32 - commanded).unsigned_abs();
         let lim = &self.cfg.limits;
         let slack = lim.correction_max_counts as i32;
-        let deviation = if err > lim.following_error_counts as u32 {
+        // Progress along the commanded direction; clearly negative means the
+        // motor (or the encoder) is wired the other way round.
+        let progress = if run.positive {
+            angle as i32 - run.start_counts as i32
+        } else {
+            run.start_counts as i32 - angle as i32
+        };
+        let deviation = if progress < -(wrong_direction_margin_counts(lim) as i32) {
+            Some(FaultCode::WrongDirection)
+        } else if err > lim.following_error_counts as u32 {
             Some(FaultCode::FollowingError)
         } else if (angle as i32) < lim.min_angle_counts as i32 - slack
             || (angle as i32) > lim.max_angle_counts as i32 + slack
@@ -623,13 +705,16 @@ where
             return;
         }
         match stopping {
-            Some(AfterStop::Idle) => self.finish_motion(),
+            // Hold where it stopped.
+            Some(AfterStop::Idle) => self.finish_motion(angle),
             Some(AfterStop::Fault(code)) => self.enter_fault(code, now),
             None => {
                 let residual = run.target_counts as i32 - angle as i32;
                 let abs = residual.unsigned_abs();
                 if abs <= lim.position_tolerance_counts as u32 {
-                    self.finish_motion();
+                    // Hold the target: drift is measured from where the
+                    // joint is meant to be.
+                    self.finish_motion(run.target_counts);
                 } else if self.settle_samples.saturating_add(1)
                     < JointConfig::FOLLOWING_ERROR_SAMPLES
                 {
@@ -655,15 +740,20 @@ where
         }
     }
 
-    fn finish_motion(&mut self) {
+    fn finish_motion(&mut self, hold_counts: i16) {
         self.motion_permitted = false;
         self.settle_samples = 0;
+        self.hold = Some(Hold {
+            ref_counts: hold_counts,
+            drift_since: None,
+        });
         self.set_state(State::Idle);
     }
 
     fn check_watchdog(&mut self, now: Ticks) {
+        // validate() keeps it in 50..=2000 ms: never switched off.
         let ms = self.cfg.watchdog_ms;
-        if ms == 0 || now.us_since(self.last_valid_frame) < ms as u64 * 1000 {
+        if now.us_since(self.last_valid_frame) < ms as u64 * 1000 {
             return;
         }
         match self.state {
@@ -727,36 +817,56 @@ where
         self.state = next;
     }
 
-    /// Latches `code` (the first fault wins): no steps from now on, brake
-    /// locking, stepper ENABLE off as soon as the brake holds (see
-    /// [`Self::release_fault_hold`]).
+    /// Latches `code` (the first fault wins) and starts the safe state (see
+    /// [`Self::fault_safe_state`]): no steps from now on, brake locking.
     fn enter_fault(&mut self, code: FaultCode, now: Ticks) {
         if let State::Faulted { .. } = self.state {
             return;
         }
         self.gen.abort();
         self.motion_permitted = false;
-        let _ = self.units[1].command(BrakeCommand::Lock, now);
-        self.apply_drive(1);
+        self.hold = None;
         self.set_state(State::Faulted { code, at: now });
-        self.release_fault_hold();
+        self.fault_safe_state(now);
     }
 
-    /// While faulted (every poll): the stepper's holding torque is only
-    /// kept while it is the one thing holding the joint against gravity.
-    /// - Brake `Locked`: it holds; ENABLE off.
-    /// - Brake locking: keep holding with the stepper (if it is on) so the
-    ///   joint does not drop while the shoes close.
-    /// - Brake failed (can't lock, e.g. its current never reaches the
-    ///   threshold): if the clutch is locked, the stepper's holding torque
-    ///   is all that keeps a surgical arm from falling onto the patient,
-    ///   so ENABLE stays on; it never steps (`motion_permitted` stays
-    ///   false, the generator is aborted, only CLEAR_FAULT leaves). With
-    ///   the clutch not locked the stepper holds nothing: ENABLE off.
-    fn release_fault_hold(&mut self) {
-        let brake = &self.units[1];
-        let brake_failed = matches!(brake.state(), BrakeState::Fault(_));
-        if brake.is_locked() || (brake_failed && !self.units[0].is_locked()) {
+    /// The per-fault safe-state policy, applied on entry and every poll
+    /// while faulted: lock whatever can still lock, hold with the stepper
+    /// what nothing else holds, never step.
+    /// - Brake healthy: lock it (a refused or finished lock is re-driven;
+    ///   repeating a lock under way is a no-op). The stepper keeps its
+    ///   holding torque while the shoes close (never switched on for it),
+    ///   ENABLE off once the brake is `Locked`.
+    /// - Brake faulted (it cannot be trusted to lock): lock the clutch if it
+    ///   is healthy, and switch the stepper on so its holding torque keeps
+    ///   the joint up through the clutch; it never steps
+    ///   (`motion_permitted` false, generator aborted). ENABLE goes off only
+    ///   if the clutch is known released (it then holds nothing).
+    /// - Whatever could not lock shows as `BrakeState::Fault` in STATUS
+    ///   (brake / clutch byte), the first fault's code in `fault`.
+    fn fault_safe_state(&mut self, now: Ticks) {
+        let b = unit_index(BrakeUnit::Brake);
+        let c = unit_index(BrakeUnit::Clutch);
+        let brake_failed = matches!(self.units[b].state(), BrakeState::Fault(_));
+        if !brake_failed && !self.units[b].is_locked() {
+            // Cannot be refused: the unit is not faulted.
+            let _ = self.units[b].command(BrakeCommand::Lock, now);
+            self.apply_drive(b);
+        }
+        // A pin error just now may have faulted the brake.
+        let brake_failed = matches!(self.units[b].state(), BrakeState::Fault(_));
+        if brake_failed {
+            let clutch = self.units[c].state();
+            let clutch_ok = !matches!(clutch, BrakeState::Fault(_));
+            if clutch_ok && !self.units[c].is_locked() {
+                let _ = self.units[c].command(BrakeCommand::Lock, now);
+                self.apply_drive(c);
+            }
+            let decoupled = self.units[c].is_released();
+            if self.enabled == decoupled {
+                self.set_enable(!decoupled);
+            }
+        } else if self.units[b].is_locked() && self.enabled {
             self.set_enable(false);
         }
         self.motion_permitted = false;
@@ -789,7 +899,7 @@ where
                     if let Err(crate::brake::BrakeBusy::Faulted(f)) =
                         self.units[i].command(cmd, now)
                     {
-                        self.enter_fault(brake_fault_code(f), now);
+                        self.enter_fault(brake_fault_code(unit, f), now);
                         return;
                     }
                     self.apply_drive(i);
@@ -815,6 +925,7 @@ where
         self.step_positive = positive;
         self.deviation_samples = 0;
         self.settle_samples = 0;
+        self.hold = None;
         self.gen.start(profile);
         self.motion_permitted = self.coupled_and_free() && self.enabled;
     }
@@ -869,7 +980,29 @@ where
                 None,
             ],
         };
+        // A re-sent SET_MODE (the master lost the reply) for the mode
+        // already in force or under way: answered, nothing changes (a
+        // prepared move survives, a running sequence is not restarted).
+        let same_sequence = matches!(
+            self.state,
+            State::Transition(seq) if !seq.boot && seq.steps == steps
+        );
+        let in_mode =
+            matches!(self.state, State::Idle | State::Prepared(_)) && self.is_in_mode(mode);
+        if same_sequence || in_mode {
+            return CommandResult::Duplicate;
+        }
         self.start_sequence(steps, now)
+    }
+
+    /// Whether the units and the driver are exactly what `mode` sets up.
+    fn is_in_mode(&self, mode: JointMode) -> bool {
+        let (clutch, brake) = (&self.units[0], &self.units[1]);
+        match mode {
+            JointMode::Active => brake.is_released() && clutch.is_locked() && self.enabled,
+            JointMode::Passive => brake.is_released() && clutch.is_released() && !self.enabled,
+            JointMode::Locked => brake.is_locked() && !self.enabled,
+        }
     }
 
     fn set_brake(&mut self, unit: BrakeUnit, action: BrakeAction, now: Ticks) -> CommandResult {
@@ -997,6 +1130,8 @@ where
                     if let Some(raw) = self.encoder.last_raw() {
                         self.angle_counts = Some(raw_to_joint_counts(raw, &self.cfg.encoder));
                     }
+                    // A new zero is not a drift: hold from the new angle.
+                    self.hold = None;
                 }
                 CommandResult::Accepted
             }
@@ -1004,6 +1139,10 @@ where
             Err(ConfigError::DirectionCode(_)) => rejected(RejectReason::BadValue, 2),
             Err(ConfigError::AngleRange { .. }) | Err(ConfigError::BrakeThreshold { .. }) => {
                 rejected(RejectReason::OutsideLimits, 1)
+            }
+            // Detail: 0 = below the floor, 1 = above the ceiling.
+            Err(ConfigError::OutOfRange { value, max, .. }) => {
+                rejected(RejectReason::OutsideLimits, (value > max) as u8)
             }
             Err(ConfigError::Speed { usteps_per_s, .. }) => {
                 rejected(RejectReason::OutsideLimits, (usteps_per_s != 0) as u8)
@@ -1094,12 +1233,12 @@ where
     }
 
     fn latch(&mut self, sample_seq: u8, now: Ticks) {
-        let sample = self.encoder.sample(&self.cfg.encoder);
+        let speed = self.cfg.limits.max_speed_counts_per_s as u32;
+        let sample = self.encoder.sample(&self.cfg.encoder, now, speed);
         let ok = sample.is_ok();
         if let Ok(a) = sample {
             self.angle_counts = Some(a);
         }
-        let _ = now;
         let angle = self.angle_counts.unwrap_or(0);
         self.latched = LatchedReply {
             angle_counts: angle as u16,

@@ -85,7 +85,8 @@ fn negative_move_and_inverted_motor() {
     rig.general(GeneralCall::Start { move_id: 1 });
     rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Faulted)
         .unwrap();
-    assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+    // Named as what it is (issue 18 #12), before the following error.
+    assert_eq!(rig.ctrl.fault(), FaultCode::WrongDirection);
 
     let mut rig = active_rig();
     assert_eq!(prepare(&mut rig, -500, 1000, 2), CommandResult::Accepted);
@@ -326,9 +327,14 @@ fn repeated_start_ends_a_write_frame() {
 
 #[test]
 fn latch_samples_and_plain_read_returns_it() {
-    let mut rig = active_rig();
-    rig.plant.borrow_mut().usteps = 2441; // ~1000 counts
-    rig.ms();
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.plant.borrow_mut().usteps = 2441; // ~1000 counts, from power-up
+    rig.run_ms(5);
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .expect("reaches Active");
     rig.general(GeneralCall::Latch { sample_seq: 13 });
     rig.plant.borrow_mut().usteps = 2500; // moves after the latch instant
     rig.ms();
@@ -475,7 +481,8 @@ fn brake_faults_latch_and_lock() {
     });
     rig.run_until(1000, |r| r.ctrl.joint_state() == JointState::Faulted)
         .unwrap();
-    assert_eq!(rig.ctrl.fault(), FaultCode::BrakeZeroCurrent);
+    // The clutch's own code (issue 9 #6), not the brake's.
+    assert_eq!(rig.ctrl.fault(), FaultCode::ClutchZeroCurrent);
     assert!(matches!(
         rig.ctrl.brake_state(BrakeUnit::Clutch),
         BrakeState::Fault(_)
@@ -720,7 +727,8 @@ fn reversed_encoder_reports_negated_joint_counts_and_a_move_still_arrives() {
 }
 
 /// Reversing only the encoder leaves the motor turning the wrong way: the
-/// following-error check catches the inconsistent configuration.
+/// wrong-direction check names the inconsistent configuration before the
+/// following error would trip.
 #[test]
 fn reversed_encoder_with_the_motor_as_wired_faults_on_the_first_move() {
     let mut rig = Rig::new(JointConfig::DEFAULT);
@@ -738,7 +746,7 @@ fn reversed_encoder_with_the_motor_as_wired_faults_on_the_first_move() {
     rig.general(GeneralCall::Start { move_id: 1 });
     rig.run_until(2000, |r| r.ctrl.joint_state() == JointState::Faulted)
         .expect("faults");
-    assert_eq!(rig.ctrl.fault(), FaultCode::FollowingError);
+    assert_eq!(rig.ctrl.fault(), FaultCode::WrongDirection);
 }
 
 #[test]
@@ -787,8 +795,10 @@ fn a_persistent_following_error_still_faults_within_the_persistence_count() {
     prepare(&mut rig, 3000, 2000, 1);
     rig.general(GeneralCall::Start { move_id: 1 });
     rig.run_ms(300);
-    // A stall that shows at once: every read 500 counts behind from now.
-    rig.plant.borrow_mut().glitch_counts = vec![-500; 50];
+    // A stall that shows at once: every read 120 counts behind from now
+    // (within what the shaft can turn in one poll, so not an encoder jump;
+    // beyond the 91-count following-error limit).
+    rig.plant.borrow_mut().glitch_counts = vec![-120; 50];
     let took = rig
         .run_until(100, |r| r.ctrl.joint_state() == JointState::Faulted)
         .expect("faults");

@@ -5,7 +5,6 @@
 #![allow(dead_code)]
 
 use std::cell::RefCell;
-use std::convert::Infallible;
 use std::rc::Rc;
 
 use embedded_hal::digital::{ErrorType as PinErrorType, OutputPin};
@@ -35,8 +34,15 @@ pub struct Unit {
     pub drive_ms: u32,
     /// 0 = released, TRAVEL_MS = locked.
     pub travel_ms: u32,
-    /// Force the ADC reading (fault injection).
+    /// The drive current plateaus here (a weak or jammed unit; fault
+    /// injection): applies only while the bridge drives, off reads 0.
     pub current_override: Option<u16>,
+    /// The sense amplifier reads this whatever the motor does (stuck).
+    pub sense_stuck_ma: Option<u16>,
+    /// The ADC read of this unit fails.
+    pub adc_fails: bool,
+    /// The H-bridge pins of this unit fail to switch.
+    pub bridge_fails: bool,
 }
 
 impl Unit {
@@ -47,11 +53,12 @@ impl Unit {
         self.travel_ms == 0
     }
     fn current_ma(&self) -> u16 {
-        if let Some(c) = self.current_override {
+        if let Some(c) = self.sense_stuck_ma {
             return c;
         }
         match self.drive {
             HDrive::Coast => 0,
+            _ if self.current_override.is_some() => self.current_override.unwrap_or(0),
             _ if self.drive_ms < 10 => 2000,
             HDrive::Fwd if self.locked() => 1000,
             _ => 150,
@@ -76,6 +83,31 @@ pub struct Plant {
     /// Offset added to the next encoder reads only (a glitch), counts; one
     /// read each, consumed front first.
     pub glitch_counts: Vec<i16>,
+    /// The encoder's data line reads this byte throughout (0x00: dead
+    /// MISO held low; 0xFF: floating high).
+    pub encoder_line_stuck: Option<u8>,
+    /// Writes to these pins fail (Step, Dir, Enable).
+    pub pin_fails: [bool; 3],
+    /// The shaft is turned by an outside load (usteps added per ms, only
+    /// while the brake is not locked): an overload back-driving the stepper.
+    pub back_drive_usteps_per_ms: i64,
+}
+
+/// The error every fallible double returns (a failed pin write, ADC read
+/// or SPI transfer).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SimError;
+
+impl embedded_hal::digital::Error for SimError {
+    fn kind(&self) -> embedded_hal::digital::ErrorKind {
+        embedded_hal::digital::ErrorKind::Other
+    }
+}
+
+impl embedded_hal::spi::Error for SimError {
+    fn kind(&self) -> embedded_hal::spi::ErrorKind {
+        embedded_hal::spi::ErrorKind::Other
+    }
 }
 
 impl Plant {
@@ -85,6 +117,9 @@ impl Plant {
     /// One millisecond of brake mechanics.
     pub fn advance_ms(&mut self) {
         self.now_ms += 1;
+        if !self.units[1].locked() {
+            self.usteps += self.back_drive_usteps_per_ms;
+        }
         for u in &mut self.units {
             match u.drive {
                 HDrive::Fwd => u.travel_ms = (u.travel_ms + 1).min(TRAVEL_MS),
@@ -102,10 +137,10 @@ pub type Shared = Rc<RefCell<Plant>>;
 
 pub struct Spi(pub Shared, pub JointConfig);
 impl SpiErrorType for Spi {
-    type Error = Infallible;
+    type Error = SimError;
 }
 impl SpiDevice for Spi {
-    fn transaction(&mut self, ops: &mut [Operation<'_, u8>]) -> Result<(), Infallible> {
+    fn transaction(&mut self, ops: &mut [Operation<'_, u8>]) -> Result<(), SimError> {
         let mut p = self.0.borrow_mut();
         let glitch = if p.glitch_counts.is_empty() {
             0
@@ -114,7 +149,10 @@ impl SpiDevice for Spi {
         };
         let counts = p.angle_counts(&self.1).wrapping_add(glitch);
         let raw = joint_counts_to_raw(counts, &self.1.encoder);
-        let frame = encode_frame(raw, p.encoder_error);
+        let frame = match p.encoder_line_stuck {
+            Some(b) => [b; 3],
+            None => encode_frame(raw, p.encoder_error),
+        };
         for op in ops {
             if let Operation::TransferInPlace(buf) = op {
                 for (b, f) in buf.iter_mut().zip(frame) {
@@ -134,12 +172,20 @@ pub enum PinId {
 }
 
 pub struct Pin(pub Shared, pub PinId);
+impl Pin {
+    fn fails(&self, p: &Plant) -> bool {
+        p.pin_fails[self.1 as usize]
+    }
+}
 impl PinErrorType for Pin {
-    type Error = Infallible;
+    type Error = SimError;
 }
 impl OutputPin for Pin {
-    fn set_low(&mut self) -> Result<(), Infallible> {
+    fn set_low(&mut self) -> Result<(), SimError> {
         let mut p = self.0.borrow_mut();
+        if self.fails(&p) {
+            return Err(SimError);
+        }
         match self.1 {
             PinId::Step => p.step_high = false,
             PinId::Dir => p.dir_high = false,
@@ -147,8 +193,11 @@ impl OutputPin for Pin {
         }
         Ok(())
     }
-    fn set_high(&mut self) -> Result<(), Infallible> {
+    fn set_high(&mut self) -> Result<(), SimError> {
         let mut p = self.0.borrow_mut();
+        if self.fails(&p) {
+            return Err(SimError);
+        }
         match self.1 {
             PinId::Step => {
                 if !p.step_high {
@@ -173,9 +222,12 @@ impl OutputPin for Pin {
 
 pub struct Bridge(pub Shared, pub usize);
 impl Bridge {
-    fn set(&mut self, d: HDrive) -> Result<(), Infallible> {
+    fn set(&mut self, d: HDrive) -> Result<(), SimError> {
         let mut p = self.0.borrow_mut();
         let u = &mut p.units[self.1];
+        if u.bridge_fails {
+            return Err(SimError);
+        }
         if u.drive != d {
             u.drive = d;
             u.drive_ms = 0;
@@ -184,27 +236,32 @@ impl Bridge {
     }
 }
 impl HBridge for Bridge {
-    type Error = Infallible;
-    fn forward(&mut self) -> Result<(), Infallible> {
+    type Error = SimError;
+    fn forward(&mut self) -> Result<(), SimError> {
         self.set(HDrive::Fwd)
     }
-    fn reverse(&mut self) -> Result<(), Infallible> {
+    fn reverse(&mut self) -> Result<(), SimError> {
         self.set(HDrive::Rev)
     }
-    fn coast(&mut self) -> Result<(), Infallible> {
+    fn coast(&mut self) -> Result<(), SimError> {
         self.set(HDrive::Coast)
     }
 }
 
 pub struct Adc(pub Shared);
 impl CurrentSense for Adc {
-    type Error = Infallible;
-    fn read_ma(&mut self, unit: BrakeUnit) -> Result<u16, Infallible> {
+    type Error = SimError;
+    fn read_ma(&mut self, unit: BrakeUnit) -> Result<u16, SimError> {
         let i = match unit {
             BrakeUnit::Clutch => 0,
             BrakeUnit::Brake => 1,
         };
-        Ok(self.0.borrow().units[i].current_ma())
+        let p = self.0.borrow();
+        let u = &p.units[i];
+        if u.adc_fails {
+            return Err(SimError);
+        }
+        Ok(u.current_ma())
     }
 }
 
