@@ -164,7 +164,7 @@ impl SpiDevice for Spi {
     }
 }
 
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Debug)]
 pub enum PinId {
     Step,
     Dir,
