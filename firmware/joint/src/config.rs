@@ -725,6 +725,90 @@ mod tests {
         assert_eq!(c.motor.direction, Direction::Inverted);
     }
 
+    /// Issue 10 #3: every safety value has a floor and a ceiling; one past
+    /// either is refused, the bounds themselves are accepted (when the
+    /// orderings between values allow them).
+    #[test]
+    fn every_safety_value_has_a_floor_and_a_ceiling() {
+        type Set = fn(&mut JointConfig, u16);
+        let setters: [(&str, Set); 16] = [
+            ("watchdog_ms", |c, v| c.watchdog_ms = v),
+            ("following_error_counts", |c, v| {
+                c.limits.following_error_counts = v
+            }),
+            ("position_tolerance_counts", |c, v| {
+                c.limits.position_tolerance_counts = v
+            }),
+            ("correction_max_counts", |c, v| {
+                c.limits.correction_max_counts = v
+            }),
+            ("hold_tolerance_counts", |c, v| {
+                c.limits.hold_tolerance_counts = v
+            }),
+            ("hold_time_ms", |c, v| c.limits.hold_time_ms = v),
+            ("clutch threshold_ma", |c, v| c.brakes[0].threshold_ma = v),
+            ("brake threshold_ma", |c, v| c.brakes[1].threshold_ma = v),
+            ("clutch over_current_ma", |c, v| {
+                c.brakes[0].over_current_ma = v
+            }),
+            ("brake over_current_ma", |c, v| {
+                c.brakes[1].over_current_ma = v
+            }),
+            ("blanking_ms", |c, v| c.brake_timing.blanking_ms = v),
+            ("lock_timeout_ms", |c, v| c.brake_timing.lock_timeout_ms = v),
+            ("release_ms", |c, v| c.brake_timing.release_ms = v),
+            ("zero_current_ms", |c, v| c.brake_timing.zero_current_ms = v),
+            ("zero_current_ma", |c, v| c.brake_timing.zero_current_ma = v),
+            ("max_jump_counts", |c, v| c.encoder.max_jump_counts = v),
+        ];
+        assert_eq!(setters.len(), SAFETY_RANGES.len());
+        for (r, (name, set)) in SAFETY_RANGES.iter().zip(setters) {
+            assert_eq!(r.name, name);
+            let d = JointConfig::DEFAULT;
+            assert!((r.min..=r.max).contains(&(r.get)(&d)), "default {name}");
+            let mut c = d;
+            set(&mut c, r.max);
+            assert_eq!((r.get)(&c), r.max, "{name} setter");
+            if let Some(below) = r.min.checked_sub(1) {
+                let mut c = d;
+                set(&mut c, below);
+                assert!(
+                    matches!(
+                        c.validate(),
+                        Err(ConfigError::OutOfRange { .. })
+                            | Err(ConfigError::BrakeThreshold { .. })
+                    ),
+                    "{name} = {below}: {:?}",
+                    c.validate()
+                );
+            }
+            if let Some(above) = r.max.checked_add(1) {
+                let mut c = d;
+                set(&mut c, above);
+                assert!(c.validate().is_err(), "{name} = {above} accepted");
+            }
+        }
+        // Through CONFIGURE: refused, nothing changed.
+        let mut c = JointConfig::DEFAULT;
+        assert_eq!(
+            c.set(ConfigItem::WatchdogMs, 0),
+            Err(ConfigError::OutOfRange {
+                setting: "watchdog_ms",
+                value: 0,
+                min: 50,
+                max: 2000
+            })
+        );
+        assert_eq!(c, JointConfig::DEFAULT);
+        // Orderings: the correction limit lies between the tolerance and
+        // the following-error limit.
+        assert!(c.set(ConfigItem::FollowingErrorCounts, 40).is_err());
+        assert!(c.set(ConfigItem::PositionToleranceCounts, 46).is_err());
+        assert_eq!(c, JointConfig::DEFAULT);
+        assert_eq!(c.set(ConfigItem::WatchdogMs, 50), Ok(()));
+        assert_eq!(c.set(ConfigItem::WatchdogMs, 2000), Ok(()));
+    }
+
     /// Every CONFIGURE item the protocol defines is handled (a new item
     /// without a `set` arm does not compile; this checks none is refused).
     #[test]

@@ -591,30 +591,114 @@ mod tests {
         assert!(outs.contains(&StepOutput::Done));
     }
 
-    proptest! {
-        #![proptest_config(ProptestConfig::with_cases(48))]
-        #[test]
-        fn profiles_respect_limits_and_arrive(d in 0u32..40_000, ms in 1u16..6000) {
-            let lim = limits();
-            match plan(d, ms, &lim) {
-                Ok(p) => {
-                    prop_assert!(p.peak_speed_usteps_per_s() <= lim.max_speed_usteps_per_s as u64);
-                    prop_assert!(p.accel_usteps_per_s2() <= lim.max_accel_usteps_per_s2 as u64 + 1);
-                    prop_assert!(p.start_phase < ONE);
-                    prop_assert!(2 * p.accel_ticks <= p.total_ticks);
-                    let (steps, done) = run(&p);
-                    prop_assert_eq!(steps.len() as u32, d);
-                    if d > 0 {
-                        prop_assert_eq!(*steps.last().unwrap(), p.total_ticks);
+    /// Runs a profile to completion without recording every step (long
+    /// profiles have millions of ticks): (steps, tick of the last
+    /// StepHigh, tick of Done, smallest gap between two StepHigh).
+    fn run_lean(p: &Profile) -> (u32, u32, u32, u32) {
+        let mut g = StepGen::new();
+        g.start(p);
+        let (mut steps, mut last_high, mut min_gap) = (0u32, 0u32, u32::MAX);
+        for t in 1..=(p.total_ticks + 3) {
+            match g.step_tick() {
+                StepOutput::StepHigh => {
+                    if steps > 0 {
+                        min_gap = min_gap.min(t - last_high);
                     }
-                    prop_assert!(done <= p.total_ticks + 2);
+                    steps += 1;
+                    last_high = t;
                 }
-                Err(PlanError::TooFast { min_duration_ms, .. }) => {
-                    prop_assert!(min_duration_ms > ms);
-                    prop_assert!(plan(d, min_duration_ms, &lim).is_ok());
-                }
-                Err(e) => prop_assert!(false, "unexpected {e:?}"),
+                StepOutput::Done => return (steps, last_high, t, min_gap),
+                StepOutput::Idle => return (steps, last_high, 0, min_gap),
+                _ => {}
             }
         }
+        (steps, last_high, 0, min_gap)
+    }
+
+    /// Distances over the whole range (a full revolution and beyond is
+    /// 2^18 microsteps, the fixed-point format's limit) with the top of
+    /// it drawn often: that is where products of distance and duration
+    /// overflow first.
+    fn distance() -> impl Strategy<Value = u32> {
+        prop_oneof![
+            0u32..=MAX_DISTANCE_USTEPS,
+            (MAX_DISTANCE_USTEPS - 4096)..=MAX_DISTANCE_USTEPS,
+            0u32..64,
+        ]
+    }
+
+    /// Durations up to the wire's 65 535 ms, the long end drawn often.
+    fn duration() -> impl Strategy<Value = u16> {
+        prop_oneof![1u16..=u16::MAX, 60_000u16..=u16::MAX, 1u16..50]
+    }
+
+    /// The planner's promises for `(d, ms)`; the profile is run tick by
+    /// tick when `simulate` (long profiles cost millions of ticks, so the
+    /// wide property runs the short ones and the corner property below
+    /// the long ones).
+    fn check_plan(d: u32, ms: u16, simulate: bool) -> Result<(), TestCaseError> {
+        let lim = limits();
+        match plan(d, ms, &lim) {
+            Ok(p) => {
+                prop_assert!(p.peak_speed_usteps_per_s() <= lim.max_speed_usteps_per_s as u64);
+                prop_assert!(p.accel_usteps_per_s2() <= lim.max_accel_usteps_per_s2 as u64 + 1);
+                prop_assert!(p.start_phase < ONE);
+                prop_assert!(2 * p.accel_ticks <= p.total_ticks);
+                prop_assert_eq!(p.total_ticks as u64, ms_to_ticks(ms));
+                prop_assert_eq!(p.distance_usteps, d);
+                if simulate {
+                    let (steps, last_high, done, min_gap) = run_lean(&p);
+                    prop_assert_eq!(steps, d);
+                    if d > 0 {
+                        prop_assert_eq!(last_high, p.total_ticks);
+                    }
+                    prop_assert!(min_gap >= 2, "steps {} ticks apart", min_gap);
+                    prop_assert!(done > 0 && done <= p.total_ticks + 2);
+                }
+            }
+            Err(PlanError::TooFast {
+                min_duration_ms, ..
+            }) => {
+                prop_assert!(min_duration_ms > ms);
+                prop_assert!(plan(d, min_duration_ms, &lim).is_ok());
+            }
+            Err(e) => prop_assert!(false, "unexpected {e:?}"),
+        }
+        Ok(())
+    }
+
+    /// Profiles up to this many ticks (3 s) are simulated in the wide
+    /// property.
+    const SIMULATE_TICKS: u64 = 300_000;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+        /// The whole input range: every case checks the plan, the short
+        /// ones also run it.
+        #[test]
+        fn profiles_respect_limits_and_arrive(d in distance(), ms in duration()) {
+            check_plan(d, ms, ms_to_ticks(ms) <= SIMULATE_TICKS)?;
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        /// The overflow-sensitive corner, run tick by tick: near-full-range
+        /// distances over long durations (every feasible full-range move
+        /// takes at least ~20 s).
+        #[test]
+        fn long_full_range_profiles_arrive_to_the_tick(
+            d in (MAX_DISTANCE_USTEPS - 4096)..=MAX_DISTANCE_USTEPS,
+            ms in 20_000u16..=u16::MAX,
+        ) {
+            check_plan(d, ms, true)?;
+        }
+    }
+
+    #[test]
+    fn the_longest_farthest_move_arrives_to_the_tick() {
+        check_plan(MAX_DISTANCE_USTEPS, u16::MAX, true).unwrap();
+        check_plan(MAX_DISTANCE_USTEPS, 1, true).unwrap();
+        check_plan(1, u16::MAX, true).unwrap();
     }
 }
