@@ -4,8 +4,9 @@
 //! Entry points and who calls them:
 //! - [`JointController::step_tick`]: the step timer ISR, at
 //!   [`STEP_TICK_HZ`] (every 10 us);
-//! - [`JointController::poll`]: the main loop, every ~1 ms (at most 10 ms:
-//!   the encoder jump limit and brake blanking assume it);
+//! - [`JointController::poll`]: the main loop, every ~1 ms (the brake's
+//!   lock confirmation and the persistence counts are in polls and assume
+//!   it; the encoder jump limit follows the real time between samples);
 //! - `i2c_*`: the I2C event interrupt.
 //!
 //! All take `&mut self`; the board serialises them (e.g. one
@@ -218,9 +219,10 @@ pub enum State {
         /// What comes after.
         then: AfterStop,
     },
-    /// Fault latched: no motion until CLEAR_FAULT; the brake is (being)
-    /// locked, the stepper off once it holds (kept holding if the brake
-    /// failed with the clutch locked).
+    /// Fault latched: no motion until CLEAR_FAULT; whatever can still lock
+    /// is (being) locked, the stepper holds what nothing else holds (see
+    /// `fault_safe_state`: brake locked -> stepper off; brake failed ->
+    /// clutch locked and the stepper holding through it).
     Faulted {
         /// Which fault.
         code: FaultCode,

@@ -7,8 +7,8 @@
 //! brakes moved by small DC motors and controlled by their current
 //! (`shared/spec/hardware.md`). The layers, bottom up:
 //!
-//! - [`encoder`]: SPI wire format, parity/error flag, counts <-> angle,
-//!   implausible-jump check;
+//! - [`encoder`]: SPI wire format, parity/status bits, stuck-line check,
+//!   counts <-> angle, implausible-jump check scaled to the sample interval;
 //! - [`ramp`]: trapezoidal profile planner that arrives exactly at the
 //!   requested time (or rejects with the minimum feasible time) and the
 //!   integer-only step generator the timer ISR runs;
@@ -17,8 +17,9 @@
 //!   traits;
 //! - [`i2c`]: the byte-level I2C target (frames of `navi_protocol::i2c`);
 //! - [`controller`]: [`JointController`], the supervisor owning all of it:
-//!   modes and brake sequencing, moves, following error and residual
-//!   correction, watchdog, latched faults, READ_STATUS, counters;
+//!   modes and brake sequencing, moves, following error, wrong direction
+//!   and residual correction, hold supervision, watchdog, latched faults
+//!   and their safe states, READ_STATUS, counters;
 //! - [`config`]: [`JointConfig`], every tunable with its default in one
 //!   place (what CONFIGURE edits); [`time`]: [`Ticks`], time passed in.
 //!
