@@ -801,6 +801,35 @@ mod tests {
         assert_eq!(run(&mut sm, 1001, 100, |t| Some((t % 20) as u16)), None);
     }
 
+    /// A lock that interrupts a release half way needs half the minimum
+    /// travel; one from unknown none (it may already be on the drum).
+    #[test]
+    fn the_minimum_travel_follows_how_much_release_lies_behind() {
+        let at_threshold = |t: u64| Some(if t < 45 { 150 } else { 800 });
+        let half = u64::from(CFG.brake_timing.min_travel_ms) / 2;
+        for (confirm_at, locked) in [(half - 1, false), (half, true)] {
+            let mut sm = BrakeSm::new();
+            sm.command(BrakeCommand::Release, Ticks::ZERO).unwrap();
+            let release_ms = u64::from(CFG.brake_timing.release_ms);
+            assert_eq!(run(&mut sm, 0, release_ms / 2 - 1, |_| Some(120)), None);
+            sm.command(BrakeCommand::Lock, Ticks::from_ms(release_ms / 2))
+                .unwrap();
+            let first = confirm_at + 1 - u64::from(LOCK_CONFIRM_SAMPLES);
+            let (t, e) = run(&mut sm, release_ms / 2, 500, |t| {
+                Some(if t < first { 150 } else { 800 })
+            })
+            .unwrap();
+            assert_eq!(t, confirm_at);
+            assert_eq!(e == BrakeEvent::Locked, locked, "{e:?} at {t}");
+        }
+        let mut sm = BrakeSm::new();
+        sm.command(BrakeCommand::Lock, Ticks::ZERO).unwrap();
+        assert_eq!(
+            run(&mut sm, 0, 500, at_threshold),
+            Some((47, BrakeEvent::Locked))
+        );
+    }
+
     #[test]
     fn over_current_is_independent_of_the_threshold() {
         // A short during the inrush blanking: twice the limit faults.
