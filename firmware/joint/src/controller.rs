@@ -26,7 +26,8 @@ use crate::brake::{
 use crate::config::{ConfigError, ConfigItem, Direction, JointConfig, STEP_TICK_HZ};
 use crate::encoder::{raw_to_joint_counts, Encoder, EncoderError};
 use crate::i2c::{I2cTarget, WriteFrame};
-use crate::ramp::{self, MotionLimits, PlanError, Profile, StepGen, StepOutput};
+use crate::ramp::step::{IntoStepPort, LocalStepper, StepPort, StepTiming};
+use crate::ramp::{self, MotionLimits, PlanError, Profile, StepOutput};
 use crate::time::Ticks;
 
 /// Firmware version reported by IDENTIFY.
@@ -249,17 +250,19 @@ fn rejected(reason: RejectReason, detail: u8) -> CommandResult {
     CommandResult::Rejected { reason, detail }
 }
 
-/// The joint controller.
-pub struct JointController<SPI, STEP, DIR, EN, HB, ADC> {
+/// The joint controller. `STEP` is the STEP pin (the controller steps it
+/// from [`Self::step_tick`]) or a [`crate::ramp::step::SharedStep`] (the
+/// board's timer ISR steps it, outside the controller's lock).
+pub struct JointController<SPI, STEP: IntoStepPort, DIR, EN, HB, ADC> {
     cfg: JointConfig,
     encoder: Encoder<SPI>,
-    step_pin: STEP,
     dir_pin: DIR,
     enable_pin: EN,
     bridges: [HB; 2],
     current: ADC,
     units: [BrakeSm; 2],
-    gen: StepGen,
+    /// The step output: the generator runs on the other side of it.
+    gen: STEP::Port,
     state: State,
     /// Set in poll/START, read by the ISR: stepping allowed right now.
     motion_permitted: bool,
@@ -293,7 +296,7 @@ pub struct JointController<SPI, STEP, DIR, EN, HB, ADC> {
 impl<SPI, STEP, DIR, EN, HB, ADC> JointController<SPI, STEP, DIR, EN, HB, ADC>
 where
     SPI: SpiDevice,
-    STEP: OutputPin,
+    STEP: IntoStepPort,
     DIR: OutputPin,
     EN: OutputPin,
     HB: HBridge,
@@ -318,13 +321,12 @@ where
         let mut c = JointController {
             cfg,
             encoder: Encoder::new(hw.encoder),
-            step_pin: hw.step,
             dir_pin: hw.dir,
             enable_pin: hw.enable,
             bridges: [hw.clutch, hw.brake],
             current: hw.current,
             units: [BrakeSm::new(), BrakeSm::new()],
-            gen: StepGen::new(),
+            gen: hw.step.into_step_port(),
             state: State::Idle,
             motion_permitted: false,
             enabled: false,
@@ -350,7 +352,6 @@ where
             reset_cause: ResetCause::NotReported,
             save_requested: false,
         };
-        c.pin_error |= c.step_pin.set_low().is_err();
         c.set_enable(false);
         for b in &mut c.bridges {
             c.pin_error |= b.coast().is_err();
@@ -480,24 +481,9 @@ where
         self.latched
     }
 
-    // ---- ISR ------------------------------------------------------------
-
-    /// Step timer ISR body, at [`STEP_TICK_HZ`]. Decides whether to pulse
-    /// STEP this tick and writes the pin. Never steps unless
-    /// [`Self::motion_permitted`].
-    #[inline]
-    pub fn step_tick(&mut self) -> StepOutput {
-        if !self.motion_permitted {
-            self.gen.abort();
-        }
-        let out = self.gen.step_tick();
-        let r = match out {
-            StepOutput::StepHigh => self.step_pin.set_high(),
-            StepOutput::StepLow | StepOutput::Done => self.step_pin.set_low(),
-            StepOutput::Idle | StepOutput::Hold => Ok(()),
-        };
-        self.pin_error |= r.is_err();
-        out
+    /// Lateness statistics of the step ISR (see [`crate::ramp::step`]).
+    pub fn step_timing(&self) -> StepTiming {
+        self.gen.timing()
     }
 
     // ---- poll -----------------------------------------------------------
@@ -508,6 +494,7 @@ where
         self.last_now = now;
         self.sample_encoder(now);
         self.poll_brakes(now);
+        self.take_step_events(now);
         if self.pin_error {
             self.pin_error = false;
             self.enter_fault(FaultCode::Internal, now);
@@ -515,6 +502,16 @@ where
         self.supervise(now);
         self.check_watchdog(now);
         self.update_permission();
+    }
+
+    /// The step ISR's reports: a late tick (it has already stopped
+    /// stepping) latches StepLate; a STEP pin error joins the others.
+    fn take_step_events(&mut self, now: Ticks) {
+        let events = self.gen.take_events();
+        self.pin_error |= events.pin_error;
+        if events.late_fault {
+            self.enter_fault(FaultCode::StepLate, now);
+        }
     }
 
     fn sample_encoder(&mut self, now: Ticks) {
@@ -693,6 +690,9 @@ where
     fn update_permission(&mut self) {
         let moving = matches!(self.state, State::Moving(_) | State::Stopping { .. });
         self.motion_permitted = moving && self.coupled_and_free() && self.enabled;
+        // The ISR sees it from here on (every entry ends here or in
+        // update_permission_after_command).
+        self.gen.set_permitted(self.motion_permitted);
     }
 
     fn coupled_and_free(&self) -> bool {
@@ -815,8 +815,11 @@ where
         self.step_positive = positive;
         self.deviation_samples = 0;
         self.settle_samples = 0;
-        self.gen.start(profile);
+        // Permission before the profile: the ISR may tick in between and
+        // would abort a profile it sees without it.
         self.motion_permitted = self.coupled_and_free() && self.enabled;
+        self.gen.set_permitted(self.motion_permitted);
+        self.gen.start(profile);
     }
 
     // ---- commands -------------------------------------------------------
@@ -1209,6 +1212,7 @@ where
         if !matches!(self.state, State::Moving(_) | State::Stopping { .. }) {
             self.motion_permitted = false;
         }
+        self.gen.set_permitted(self.motion_permitted);
     }
 
     // ---- I2C events -----------------------------------------------------
@@ -1259,6 +1263,32 @@ where
                 self.cfg.i2c_address = addr;
             }
         }
+    }
+}
+
+impl<SPI, STEP, DIR, EN, HB, ADC> JointController<SPI, STEP, DIR, EN, HB, ADC>
+where
+    STEP: OutputPin,
+{
+    /// One step timer tick for single-threaded callers (host tests, the
+    /// emulator) whose controller owns the STEP pin, at
+    /// [`STEP_TICK_HZ`]: runs the ISR half of the step output on time.
+    /// Never steps unless [`Self::motion_permitted`] was so at the end of
+    /// the last `poll`/I2C event. (The board's ISR runs its own
+    /// [`crate::ramp::step::StepIsr`] instead.)
+    #[inline]
+    pub fn step_tick(&mut self) -> StepOutput {
+        self.local_stepper().tick()
+    }
+
+    /// One tick at `now_us` (microseconds, due every 10 us from 0): a test
+    /// hook for late ticks.
+    pub fn step_tick_at(&mut self, now_us: u32) -> StepOutput {
+        self.local_stepper().tick_at(now_us)
+    }
+
+    fn local_stepper(&mut self) -> &mut LocalStepper<STEP> {
+        &mut self.gen
     }
 }
 

@@ -32,6 +32,11 @@
 
 use crate::config::STEP_TICK_HZ;
 
+// The ISR half's hand-off lives beside the generator it runs (its file is
+// `src/step.rs`; `navi_joint::ramp::step`).
+#[path = "step.rs"]
+pub mod step;
+
 /// Fraction bits of the fixed-point position/velocity.
 pub const FRAC_BITS: u32 = 45;
 /// Largest move distance the fixed-point format holds (2^18 microsteps,
