@@ -1024,7 +1024,10 @@ mod tests {
                 r.ms();
             }
             assert_eq!(r.plant.borrow().usteps, at_fault, "no step after");
-            assert!(!r.plant.borrow().enabled, "stepper off once the brake holds");
+            assert!(
+                !r.plant.borrow().enabled,
+                "stepper off once the brake holds"
+            );
             assert_eq!(r.ctrl.step_timing().late_faults, 1);
         }
 
@@ -1042,7 +1045,11 @@ mod tests {
         fn step_jitter_within_the_bound_does_not_fault() {
             let on_time = jittered_move([0; 5]);
             let r = jittered_move([0, 2, 5, 3, 1]);
-            assert_eq!(r.ctrl.joint_state(), JointState::Active, "move ended normally");
+            assert_eq!(
+                r.ctrl.joint_state(),
+                JointState::Active,
+                "move ended normally"
+            );
             assert_eq!(r.ctrl.fault(), FaultCode::None);
             assert_eq!(
                 r.ctrl.status().step_position,

@@ -14,16 +14,36 @@
 //! with an empty body and subtracted. QEMU counts instructions, not cycles:
 //! a real M4 spends more cycles (wait states, pipeline refills on
 //! branches), so treat the figures as a lower bound on cycles.
+//!
+//! # Masked windows
+//! The board's budget (issue 10): the step interrupt may be masked for at
+//! most 2 us, 190 instructions at 96 MHz if one instruction took one cycle
+//! (the assumption behind every figure here). Two figures per core entry
+//! ("path": poll, each I2C event, PREPARE planned and infeasible, LATCH):
+//! - `masked_before_<path>`: the path's own length, which is how long the
+//!   old board (every entry in one PRIMASK critical section) kept the step
+//!   tick masked;
+//! - `masked_<path>`: measured with the board's arrangement: SysTick as the
+//!   step interrupt at the highest priority every 960 instructions (the
+//!   10 us tick at 96 MHz), each path run in thread mode under the core's
+//!   BASEPRI lock (ceiling = the I2C priority), while a scripted session
+//!   (activate, moves, LATCH every ms, READ_STATUS, infeasible PREPAREs,
+//!   STOP) runs; the figure is the largest delay, from the tick's due time
+//!   to its handler, seen while that path ran (SysTick resolution: 40
+//!   instructions; exception entry included). The bench fails if any is
+//!   over budget, or if the step ISR's worst tick is.
 #![no_std]
 #![no_main]
 
 use core::cell::RefCell;
 use core::convert::Infallible;
 use core::hint::black_box;
+use core::sync::atomic::{AtomicU32, Ordering};
 
+use cortex_m::peripheral::scb::SystemHandler;
 use cortex_m::peripheral::syst::SystClkSource;
 use cortex_m::peripheral::SYST;
-use cortex_m_rt::entry;
+use cortex_m_rt::{entry, exception};
 use cortex_m_semihosting::{debug, hprintln};
 use embedded_hal::digital::{ErrorType as PinErrorType, OutputPin};
 use embedded_hal::spi::{ErrorType as SpiErrorType, Operation, SpiDevice};
@@ -32,6 +52,7 @@ use navi_joint::brake::{
 };
 use navi_joint::controller::{JointController, JointHardware};
 use navi_joint::encoder::{decode_frame, encode_frame, joint_counts_to_raw, EncoderError};
+use navi_joint::ramp::step::{SharedStep, StepChannel, StepClock, StepIsr, StepPort};
 use navi_joint::ramp::{self, MotionLimits, PlanError, StepGen, StepOutput};
 use navi_joint::{JointConfig, Ticks};
 use navi_protocol::i2c::{
@@ -760,6 +781,378 @@ fn bench(clock: &mut Clock) -> TestResult {
         step_avg > 0 && poll_avg > step_avg,
         "implausible bench numbers"
     );
+    check!(
+        step_max <= STEP_ISR_BUDGET_INSNS,
+        "step_tick worst call over 190 instructions"
+    );
+    Ok(())
+}
+
+// ---- masked windows ---------------------------------------------------
+
+/// 2 us at 96 MHz, at one instruction per cycle.
+const MASKED_BUDGET_INSNS: u64 = 190;
+/// The step ISR's worst tick, same budget: while it runs it masks itself
+/// and everything below it.
+const STEP_ISR_BUDGET_INSNS: u64 = 190;
+/// SysTick counts per step tick: 960 instructions (10 us at 96 MHz) at 40
+/// instructions per count (checked against the calibration).
+const TICK_PERIOD_COUNTS: u32 = 24;
+/// The core lock's BASEPRI ceiling (the I2C priority); SysTick, the step
+/// interrupt here, runs at priority 0 above it.
+const CORE_CEILING: u8 = 0x80;
+
+/// A core entry, as the board runs it (one poll, one I2C interrupt).
+#[derive(Clone, Copy)]
+enum Path {
+    Idle,
+    Poll,
+    AddrWrite,
+    ByteWritten,
+    StopReadStatus,
+    StopPrepare,
+    StopPrepareInfeasible,
+    StopLatch,
+    StopStart,
+    StopStopCall,
+    AddrRead,
+    ByteRequested,
+    StopRead,
+}
+
+const PATHS: [(Path, &str); 12] = [
+    (Path::Poll, "poll"),
+    (Path::AddrWrite, "i2c_addr_write"),
+    (Path::ByteWritten, "i2c_byte_written"),
+    (Path::StopReadStatus, "i2c_stop_read_status"),
+    (Path::StopPrepare, "i2c_stop_prepare"),
+    (Path::StopPrepareInfeasible, "i2c_stop_prepare_infeasible"),
+    (Path::StopLatch, "i2c_stop_latch"),
+    (Path::StopStart, "i2c_stop_start"),
+    (Path::StopStopCall, "i2c_stop_stop"),
+    (Path::AddrRead, "i2c_addr_read"),
+    (Path::ByteRequested, "i2c_byte_requested"),
+    (Path::StopRead, "i2c_stop_after_read"),
+];
+const NPATHS: usize = 13;
+
+/// Which path thread mode is in (read by the SysTick handler).
+static CURRENT_PATH: AtomicU32 = AtomicU32::new(0);
+/// Per path: the largest tick delay (SysTick counts) or length (counts).
+static PATH_MAX: [AtomicU32; NPATHS] = [const { AtomicU32::new(0) }; NPATHS];
+static TICKS: AtomicU32 = AtomicU32::new(0);
+
+#[exception]
+fn SysTick() {
+    // Due when the counter hit 0; it reloads on the next count.
+    let current = SYST::get_current();
+    let late = if current == 0 {
+        0
+    } else {
+        SYST::get_reload() + 1 - current
+    };
+    let path = CURRENT_PATH.load(Ordering::Relaxed) as usize;
+    if let Some(m) = PATH_MAX.get(path) {
+        m.fetch_max(late, Ordering::Relaxed);
+    }
+    TICKS.fetch_add(1, Ordering::Relaxed);
+}
+
+/// How a session runs each path.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// No tick; record each path's length (the old global lock's window).
+    Length,
+    /// Tick on; paths under the BASEPRI ceiling lock (the board now).
+    Basepri,
+    /// Tick on; paths under PRIMASK (the board before): the control.
+    Primask,
+}
+
+fn run_path<R>(mode: Mode, path: Path, f: impl FnOnce() -> R) -> R {
+    CURRENT_PATH.store(path as u32, Ordering::Relaxed);
+    let r = match mode {
+        Mode::Length => {
+            let a = SYST::get_current();
+            let r = f();
+            let b = SYST::get_current();
+            let counts = a.wrapping_sub(b) & 0x00FF_FFFF;
+            PATH_MAX[path as usize].fetch_max(counts, Ordering::Relaxed);
+            r
+        }
+        Mode::Basepri => {
+            cortex_m::register::basepri_max::write(CORE_CEILING);
+            let r = f();
+            // SAFETY: back to thread mode's level (no lock held).
+            unsafe { cortex_m::register::basepri::write(0) };
+            r
+        }
+        Mode::Primask => cortex_m::interrupt::free(|_| f()),
+    };
+    CURRENT_PATH.store(Path::Idle as u32, Ordering::Relaxed);
+    r
+}
+
+fn bus_write(rig: &mut Rig<'_>, mode: Mode, gc: bool, bytes: &[u8], stop: Path) {
+    run_path(mode, Path::AddrWrite, || {
+        rig.ctrl.i2c_address_matched(gc, false)
+    });
+    for b in bytes {
+        run_path(mode, Path::ByteWritten, || rig.ctrl.i2c_byte_written(*b));
+    }
+    let now = rig.now();
+    run_path(mode, stop, || rig.ctrl.i2c_stop(now));
+}
+
+fn bus_command(rig: &mut Rig<'_>, mode: Mode, cmd: JointCommand, stop: Path) -> bool {
+    let addr = rig.ctrl.i2c_address();
+    bus_write(rig, mode, false, &cmd.encode(addr), stop);
+    run_path(mode, Path::AddrRead, || {
+        rig.ctrl.i2c_address_matched(false, true)
+    });
+    let mut buf = [0u8; 16];
+    let n = cmd.reply_len().min(buf.len());
+    for b in buf.iter_mut().take(n) {
+        *b = run_path(mode, Path::ByteRequested, || rig.ctrl.i2c_byte_requested());
+    }
+    let now = rig.now();
+    run_path(mode, Path::StopRead, || rig.ctrl.i2c_stop(now));
+    accepted(JointReply::decode(cmd.reply_kind(), addr, &buf[..n]).ok())
+}
+
+/// One millisecond of the board: 100 step ticks (the emulated step ISR,
+/// not a path), LATCH from the master, poll.
+fn session_ms(rig: &mut Rig<'_>, mode: Mode) {
+    for _ in 0..100 {
+        rig.tick += 1;
+        black_box(rig.ctrl.step_tick());
+    }
+    rig.plant.borrow_mut().advance_ms();
+    rig.now_ms += 1;
+    let latch = GeneralCall::Latch {
+        sample_seq: rig.now_ms as u8,
+    };
+    bus_write(rig, mode, true, &latch.encode(), Path::StopLatch);
+    if rig.now_ms.is_multiple_of(10) {
+        bus_command(rig, mode, JointCommand::ReadStatus, Path::StopReadStatus);
+    }
+    let now = rig.now();
+    run_path(mode, Path::Poll, || rig.ctrl.poll(now));
+}
+
+/// The scripted session: activate, then moves (one stopped early) with
+/// infeasible PREPAREs between them.
+fn masked_session(mode: Mode) -> TestResult {
+    for m in &PATH_MAX {
+        m.store(0, Ordering::Relaxed);
+    }
+    let plant = RefCell::new(Plant::default());
+    let mut rig = Rig::new(&plant);
+    rig.ms();
+    rig.command(JointCommand::SetMode {
+        mode: JointMode::Active,
+    });
+    check!(
+        rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active),
+        "session: not active"
+    );
+    for round in 0..6u8 {
+        let target = if round % 2 == 0 { 600 } else { 0 };
+        // Within the angle limits, far too fast: planned, then the
+        // bisection for the shortest feasible time (the longest path).
+        let infeasible = JointCommand::PrepareMove {
+            target_counts: 5000,
+            duration_ms: 100 + round as u16,
+            move_id: 100 + round,
+        };
+        check!(
+            !bus_command(&mut rig, mode, infeasible, Path::StopPrepareInfeasible),
+            "session: infeasible move accepted"
+        );
+        let prepare = JointCommand::PrepareMove {
+            target_counts: target,
+            duration_ms: 800,
+            move_id: round + 1,
+        };
+        check!(
+            bus_command(&mut rig, mode, prepare, Path::StopPrepare),
+            "session: prepare refused"
+        );
+        let start = GeneralCall::Start { move_id: round + 1 };
+        bus_write(&mut rig, mode, true, &start.encode(), Path::StopStart);
+        let stop_at = if round == 5 { 300 } else { u32::MAX };
+        for ms in 0..1000 {
+            if ms == stop_at {
+                bus_write(
+                    &mut rig,
+                    mode,
+                    true,
+                    &GeneralCall::Stop.encode(),
+                    Path::StopStopCall,
+                );
+            }
+            session_ms(&mut rig, mode);
+        }
+        check!(
+            rig.ctrl.joint_state() == JointState::Active,
+            "session: move did not end"
+        );
+    }
+    check!(
+        rig.ctrl.fault() == navi_protocol::i2c::FaultCode::None,
+        "session: faulted"
+    );
+    Ok(())
+}
+
+/// Runs the session in `mode` with the step tick on (unless `Length`);
+/// returns the per-path maxima in instructions.
+fn masked_windows(clock: &mut Clock, mode: Mode) -> Result<[u64; NPATHS], &'static str> {
+    // SAFETY: single-threaded set-up; SysTick has no other user now.
+    let mut p = unsafe { cortex_m::Peripherals::steal() };
+    if mode != Mode::Length {
+        // SAFETY: priority 0 for the step interrupt, as on the board.
+        unsafe { p.SCB.set_priority(SystemHandler::SysTick, 0) };
+        p.SYST.set_reload(TICK_PERIOD_COUNTS - 1);
+        p.SYST.clear_current();
+        p.SYST.enable_interrupt();
+    }
+    TICKS.store(0, Ordering::Relaxed);
+    let r = masked_session(mode);
+    p.SYST.disable_interrupt();
+    p.SYST.set_reload(0x00FF_FFFF);
+    p.SYST.clear_current();
+    r?;
+    if mode != Mode::Length {
+        check!(
+            TICKS.load(Ordering::Relaxed) > 10_000,
+            "step tick never ran"
+        );
+    }
+    let pair = if mode == Mode::Length {
+        clock.counts(|| {})
+    } else {
+        0
+    };
+    let mut out = [0u64; NPATHS];
+    for (o, m) in out.iter_mut().zip(&PATH_MAX) {
+        *o = clock.insns(m.load(Ordering::Relaxed).saturating_sub(pair) as u64);
+    }
+    Ok(out)
+}
+
+fn masked_bench(clock: &mut Clock) -> TestResult {
+    check!(
+        (clock.insns_per_kcount * TICK_PERIOD_COUNTS as u64 / 1024).abs_diff(960) <= 48,
+        "SysTick is not 40 instructions per count: fix TICK_PERIOD_COUNTS"
+    );
+    // The lock is real: BASEPRI reads back what it was set to.
+    cortex_m::register::basepri_max::write(CORE_CEILING);
+    let basepri = cortex_m::register::basepri::read();
+    // SAFETY: back to no masking.
+    unsafe { cortex_m::register::basepri::write(0) };
+    check!(basepri != 0, "BASEPRI not implemented");
+
+    let before = masked_windows(clock, Mode::Length)?;
+    let after = masked_windows(clock, Mode::Basepri)?;
+    let primask = masked_windows(clock, Mode::Primask)?;
+    let mut worst_after = 0;
+    for (path, name) in PATHS {
+        let i = path as usize;
+        hprintln!("bench masked_before_{} insns {}", name, before[i]);
+        hprintln!("bench masked_{} insns {}", name, after[i]);
+        worst_after = worst_after.max(after[i]);
+    }
+    hprintln!("bench masked_window_max insns {}", worst_after);
+    hprintln!(
+        "bench masked_window_max_primask insns {}",
+        primask.iter().max().copied().unwrap_or(0)
+    );
+    // The meter can fail: under PRIMASK the planning paths delay ticks
+    // past the budget (by up to a period: a later tick merges).
+    check!(
+        primask[Path::StopPrepareInfeasible as usize] > MASKED_BUDGET_INSNS,
+        "the masked-window meter does not see a PRIMASK window"
+    );
+    check!(
+        worst_after <= MASKED_BUDGET_INSNS,
+        "a path masks the step interrupt longer than 190 instructions"
+    );
+    Ok(())
+}
+
+/// The board's step ISR body: `StepIsr::tick` on a static channel, the
+/// producer a `SharedStep`, mid-move (cruise) and at a profile start.
+static BENCH_CHANNEL: StepChannel = StepChannel::new();
+
+struct NullPin;
+impl PinErrorType for NullPin {
+    type Error = Infallible;
+}
+impl OutputPin for NullPin {
+    fn set_low(&mut self) -> Result<(), Infallible> {
+        Ok(())
+    }
+    fn set_high(&mut self) -> Result<(), Infallible> {
+        Ok(())
+    }
+}
+
+fn step_isr_bench(clock: &mut Clock) -> TestResult {
+    let clk = StepClock::for_time_base(96_000_000);
+    let mut isr = StepIsr::new(NullPin, clk, 0);
+    let mut port = SharedStep::new(&BENCH_CHANNEL);
+    port.set_permitted(true);
+    let p = ramp::plan(100_000, 20_000, &limits()).map_err(|_| "plan")?;
+    port.start(&p);
+    let mut now = 0u32;
+    for _ in 0..500_000 {
+        isr.tick(&BENCH_CHANNEL, now);
+        now = now.wrapping_add(clk.period);
+    }
+    check!(
+        port.is_running() && port.steps_done() > 0,
+        "isr not stepping"
+    );
+    const N: u32 = 10_000;
+    let empty = clock.counts(|| {
+        for _ in 0..N {
+            black_box(());
+        }
+    });
+    let ch = &BENCH_CHANNEL;
+    let i = &mut isr;
+    let total = clock.counts(|| {
+        for _ in 0..N {
+            black_box(i.tick(ch, black_box(now)));
+            now = now.wrapping_add(clk.period);
+        }
+    });
+    let avg = clock.insns(total.saturating_sub(empty) as u64) / N as u64;
+    let pair = clock.counts(|| {});
+    let mut worst = 0u32;
+    for k in 0..3000u32 {
+        if k % 1000 == 999 {
+            // The rare paths: a new profile to pick up.
+            port.start(&p);
+        }
+        let c = clock.counts(|| {
+            black_box(i.tick(ch, black_box(now)));
+        });
+        now = now.wrapping_add(clk.period);
+        worst = worst.max(c.saturating_sub(pair));
+    }
+    let worst = clock.insns(worst as u64);
+    check!(
+        port.take_events().late_fault == false,
+        "isr bench saw a late tick"
+    );
+    hprintln!("bench step_isr insns {}", avg);
+    hprintln!("bench step_isr_max insns {}", worst);
+    check!(
+        worst <= STEP_ISR_BUDGET_INSNS,
+        "step ISR worst tick over 190 instructions"
+    );
     Ok(())
 }
 
@@ -808,14 +1201,21 @@ fn main() -> ! {
         }
     };
     let mut clock = Clock::new(syst);
-    match bench(&mut clock) {
-        Ok(()) => {
-            passed += 1;
-            hprintln!("test bench ... ok");
-        }
-        Err(msg) => {
-            failed += 1;
-            hprintln!("test bench ... FAILED: {}", msg);
+    let benches: [(&str, fn(&mut Clock) -> TestResult); 3] = [
+        ("bench", bench),
+        ("bench_step_isr", step_isr_bench),
+        ("bench_masked_windows", masked_bench),
+    ];
+    for (name, run) in benches {
+        match run(&mut clock) {
+            Ok(()) => {
+                passed += 1;
+                hprintln!("test {} ... ok", name);
+            }
+            Err(msg) => {
+                failed += 1;
+                hprintln!("test {} ... FAILED: {}", name, msg);
+            }
         }
     }
     hprintln!("{} passed, {} failed", passed, failed);

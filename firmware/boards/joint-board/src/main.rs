@@ -3,10 +3,35 @@
 //! Wires the STM32F411's peripherals to the `navi-joint` core:
 //! - I2C1 as the chain's target at the joint's address (plus general call),
 //!   event by event from its interrupts ([`i2c_target`]);
-//! - TIM2's update interrupt at the core's step tick rate, raising and
-//!   lowering STEP as the step generator says;
+//! - TIM2 as a free-running 32-bit counter at the timer clock whose
+//!   compare channel 1 fires every step tick (Klipper-style scheduling:
+//!   the ISR programs the next due time); the ISR runs the core's
+//!   [`StepIsr`] (generator + STEP pin) on its own, outside the core's lock;
 //! - `poll(now)` from the thread-mode loop, with the encoder on SPI1, the
 //!   clutch and brake H-bridges and their current on ADC1 ([`hw`]);
+//!
+//! # Locking: why BASEPRI and not one global critical section
+//! The core (`JointController`) is used by thread-mode `poll` and by both
+//! I2C interrupts, and each of those entries takes long (poll's blocking
+//! SPI encoder read, LATCH's SPI read, PREPARE's planning: 15-130 us).
+//! Under a PRIMASK critical section that masked the 10 us step tick and
+//! merged ticks silently. Now:
+//! - the step ISR (TIM2, priority P0, the highest) never touches the core:
+//!   it owns the generator and the STEP pin and talks to the core through
+//!   the lock-free `navi_joint::ramp::step::StepChannel` (atomics only);
+//! - the core is a resource with a ceiling (RTIC's stack resource policy):
+//!   [`CoreCell::lock`] raises BASEPRI to the I2C interrupts' priority
+//!   (P2), the highest priority of any user, so poll and the I2C handlers
+//!   exclude each other while TIM2 (and the time driver, P1) stay live.
+//!   The I2C handlers share one priority and so never pre-empt each other.
+//!
+//! An embassy `InterruptExecutor` at a higher priority would also work, but
+//! the step tick is a 10 us periodic ISR with no await points: a plain
+//! top-priority handler is cheaper and its worst case is simpler to bound.
+//! What still masks TIM2 is outside the core: embassy-time's driver and
+//! executor queue (short `critical_section`s, PRIMASK) and defmt-rtt while
+//! a log line is written (so `DEFMT_LOG` stays at `info`: nothing is
+//! logged while moving).
 //! - a panic/HardFault path that turns the stepper off and locks the brake
 //!   ([`safe_state`]).
 //!
@@ -14,16 +39,18 @@
 #![no_std]
 #![no_main]
 
+// `hw::Joint` still names the STEP pin as its step type (the old, in-lock
+// stepping); this image uses `Joint` below until hw.rs follows.
+#[allow(dead_code)]
 mod hw;
 mod i2c_target;
 mod pins;
 mod safe_state;
 
-use core::cell::RefCell;
+use core::cell::UnsafeCell;
 
 use board_logic::brake_lock::LockParams;
 use board_logic::i2c_target::{I2cTarget, TargetEvents};
-use critical_section::Mutex;
 use defmt::info;
 use defmt_rtt as _;
 use embassy_executor::Spawner;
@@ -33,19 +60,25 @@ use embassy_stm32::i2c::{self, Address, I2c, OwnAddresses, SlaveAddrConfig};
 use embassy_stm32::interrupt;
 use embassy_stm32::interrupt::{InterruptExt, Priority};
 use embassy_stm32::pac;
+use embassy_stm32::pac::timer::regs::SrGp16;
 use embassy_stm32::spi::{self, Spi};
 use embassy_stm32::time::Hertz;
-use embassy_stm32::timer::low_level::{RoundTo, Timer};
+use embassy_stm32::timer::low_level::Timer;
 use embassy_stm32::wdg::IndependentWatchdog;
 use embassy_time::{Delay, Duration, Instant, Ticker};
 use embedded_hal_bus::spi::ExclusiveDevice;
 use navi_joint::brake::{unit_index, BrakeUnit, PinHBridge};
-use navi_joint::config::{JointConfig, STEP_TICK_HZ};
-use navi_joint::controller::JointHardware;
+use navi_joint::config::JointConfig;
+use navi_joint::controller::{JointController, JointHardware};
+use navi_joint::ramp::step::{SharedStep, StepChannel, StepClock, StepIsr};
 use navi_joint::time::Ticks;
 
-use crate::hw::{ActiveLow, Joint};
+use crate::hw::{ActiveLow, AdcCurrentSense, Bridge, EncoderSpi, Pin};
 use crate::i2c_target::PacRegs;
+
+/// The joint core on this board, its step output in the TIM2 ISR. (Until
+/// `hw::Joint` names `SharedStep` as its step type, it goes unused.)
+type Joint = JointController<EncoderSpi, SharedStep, Pin, ActiveLow<Pin>, Bridge, AdcCurrentSense>;
 
 /// How often `poll` runs (the core asks for ~1 ms, at most 10 ms).
 const POLL_PERIOD: Duration = Duration::from_millis(1);
@@ -55,16 +88,72 @@ const POLL_PERIOD: Duration = Duration::from_millis(1);
 const WATCHDOG_TIMEOUT_US: u32 = 100_000;
 /// The status LED toggles every this many polls (1 Hz blink: alive).
 const HEARTBEAT_POLLS: u32 = 500;
-/// The longest `poll` of the last this many polls is logged (debug level):
-/// `poll` holds the lock the 10 us step tick needs, so a poll longer than
-/// one tick period delays steps (see README, "Not supported").
+/// The longest `poll` and the step ISR's lateness over this many polls
+/// are logged (debug level).
 const POLL_STATS_POLLS: u32 = 1_000;
 
-/// The core, shared by the step tick, the I2C interrupts and `poll`. One
-/// critical-section mutex serialises them, as the core asks.
-static JOINT: Mutex<RefCell<Option<Joint>>> = Mutex::new(RefCell::new(None));
-/// The I2C1 target driver (only the I2C interrupts use it).
-static TARGET: Mutex<RefCell<Option<I2cTarget<PacRegs>>>> = Mutex::new(RefCell::new(None));
+/// Priority of the step tick: above everything (P0).
+const STEP_PRIORITY: Priority = Priority::P0;
+/// embassy-time's TIM5 interrupt: below the step tick.
+const TIME_DRIVER_PRIORITY: Priority = Priority::P1;
+/// Both I2C1 interrupts; also the ceiling of the core's lock.
+const BUS_PRIORITY: Priority = Priority::P2;
+
+/// A resource shared by thread mode and the I2C interrupts, locked by
+/// raising BASEPRI to their ceiling ([`BUS_PRIORITY`]): no PRIMASK, so the
+/// step tick is never masked by it.
+struct CoreCell<T>(UnsafeCell<Option<T>>);
+
+// SAFETY: every access goes through `lock` (BASEPRI at the ceiling of all
+// users, so no user pre-empts another) or `init` (before any user's
+// interrupt is enabled); single core.
+unsafe impl<T: Send> Sync for CoreCell<T> {}
+
+impl<T> CoreCell<T> {
+    const fn new() -> Self {
+        CoreCell(UnsafeCell::new(None))
+    }
+
+    /// Fills the cell; only from `main` before the users' interrupts are
+    /// enabled.
+    fn init(&self, value: T) {
+        self.lock(|slot| *slot = Some(value));
+    }
+
+    /// Runs `f` with the resource; not re-entrant (never lock inside `f`).
+    fn lock<R>(&self, f: impl FnOnce(&mut Option<T>) -> R) -> R {
+        let old = cortex_m::register::basepri::read();
+        // Raises only: an I2C handler (already at the ceiling) keeps it.
+        cortex_m::register::basepri_max::write(u8::from(BUS_PRIORITY));
+        // SAFETY: at the ceiling no other user of the cell can run.
+        let r = f(unsafe { &mut *self.0.get() });
+        // SAFETY: restores the level this context had on entry.
+        unsafe { cortex_m::register::basepri::write(old) };
+        r
+    }
+}
+
+/// Everything the core's users share.
+struct Core {
+    joint: Joint,
+    /// The I2C1 target driver (only the I2C interrupts use it).
+    target: I2cTarget<PacRegs>,
+}
+
+static CORE: CoreCell<Core> = CoreCell::new();
+
+/// The hand-off between the core (producer) and the step ISR (consumer).
+static STEP_CHANNEL: StepChannel = StepChannel::new();
+
+/// The step ISR's own state: filled by `main` before TIM2's interrupt is
+/// enabled, then touched by that handler only.
+struct IsrOwned<T>(UnsafeCell<Option<T>>);
+
+// SAFETY: see the type's doc: one writer before the interrupt exists, one
+// user (the TIM2 handler, which does not pre-empt itself) after.
+unsafe impl<T: Send> Sync for IsrOwned<T> {}
+
+static STEP_ISR: IsrOwned<StepIsr<Pin>> = IsrOwned(UnsafeCell::new(None));
 
 /// `now` for the core: embassy-time runs at 1 MHz (tick-hz-1_000_000), so
 /// its ticks are the core's microseconds.
@@ -118,11 +207,26 @@ async fn main(_spawner: Spawner) {
     let current =
         hw::AdcCurrentSense::new(Adc::new(p.ADC1), p.PA1.degrade_adc(), p.PA2.degrade_adc());
 
+    // Step timer: TIM2 counts freely at its clock (96 MHz: APB1 x 2);
+    // compare channel 1 is re-armed by the ISR one period ahead.
+    let step_timer = Timer::new(p.TIM2);
+    let step_clock = StepClock::for_time_base(step_timer.get_clock_frequency().0);
+    let tim = pac::TIM2;
+    tim.psc().write_value(0);
+    tim.arr().write_value(u32::MAX);
+    tim.egr().write(|w| w.set_ug(true));
+    tim.sr().write_value(SrGp16(0));
+    let first_due = tim.cnt().read().wrapping_add(step_clock.period);
+    tim.ccr(0).write_value(first_due);
+    tim.dier().modify(|w| w.set_ccie(0, true));
+    // SAFETY: TIM2's interrupt is not enabled yet; nothing else uses it.
+    unsafe { *STEP_ISR.0.get() = Some(StepIsr::new(step, step_clock, first_due)) };
+
     let joint = Joint::new(
         config,
         JointHardware {
             encoder,
-            step,
+            step: SharedStep::new(&STEP_CHANNEL),
             dir,
             enable,
             clutch,
@@ -132,7 +236,6 @@ async fn main(_spawner: Spawner) {
         now(),
     );
     let address = joint.i2c_address();
-    critical_section::with(|cs| JOINT.borrow_ref_mut(cs).replace(joint));
 
     // I2C1 target: embassy configures clocks, pins, timing, own address and
     // general call; board_logic::i2c_target then runs it event by event.
@@ -141,30 +244,26 @@ async fn main(_spawner: Spawner) {
             addr: OwnAddresses::OA1(Address::SevenBit(address)),
             general_call: true,
         });
-    critical_section::with(|cs| {
-        TARGET
-            .borrow_ref_mut(cs)
-            .replace(I2cTarget::new(PacRegs::new(pac::I2C1)))
+    CORE.init(Core {
+        joint,
+        target: I2cTarget::new(PacRegs::new(pac::I2C1)),
     });
 
-    // Step tick: TIM2's update interrupt at the core's fixed rate.
-    let step_timer = Timer::new(p.TIM2);
-    step_timer.set_frequency(Hertz(STEP_TICK_HZ), RoundTo::Faster);
-    step_timer.enable_update_interrupt(true);
-
-    // Priorities: the step tick pre-empts the bus (its timing is the
-    // motion's timing); poll() runs in thread mode below both.
-    interrupt::TIM2.set_priority(Priority::P1);
-    interrupt::I2C1_EV.set_priority(Priority::P2);
-    interrupt::I2C1_ER.set_priority(Priority::P2);
-    // SAFETY: the handlers below only touch state behind the mutexes,
-    // which are filled above.
+    // Priorities: the step tick above everything (its timing is the
+    // motion's timing), then the time driver, then the bus; poll() runs in
+    // thread mode below all.
+    interrupt::TIM2.set_priority(STEP_PRIORITY);
+    interrupt::TIM5.set_priority(TIME_DRIVER_PRIORITY);
+    interrupt::I2C1_EV.set_priority(BUS_PRIORITY);
+    interrupt::I2C1_ER.set_priority(BUS_PRIORITY);
+    // SAFETY: the handlers below only touch CORE (through its lock),
+    // STEP_ISR and STEP_CHANNEL, all filled above.
     unsafe {
         interrupt::I2C1_EV.enable();
         interrupt::I2C1_ER.enable();
         interrupt::TIM2.enable();
     }
-    step_timer.start();
+    tim.cr1().modify(|w| w.set_cen(true));
 
     // Halted by a debugger, the watchdog stops too (DBGMCU freeze).
     pac::DBGMCU.apb1fzr().modify(|w| w.set_iwdg(true));
@@ -182,17 +281,19 @@ async fn main(_spawner: Spawner) {
     loop {
         let now = now();
         let started = cortex_m::peripheral::DWT::cycle_count();
-        let params = critical_section::with(|cs| {
-            JOINT.borrow_ref_mut(cs).as_mut().map(|joint| {
-                joint.poll(now);
-                lock_params(joint.config())
+        let params = CORE.lock(|core| {
+            core.as_mut().map(|core| {
+                core.joint.poll(now);
+                (lock_params(core.joint.config()), core.joint.step_timing())
             })
         });
         let poll_cycles = cortex_m::peripheral::DWT::cycle_count().wrapping_sub(started);
         max_poll_cycles = max_poll_cycles.max(poll_cycles);
         // A brake calibration changes the threshold the panic path uses.
-        if let Some(params) = params {
+        let mut step_timing = None;
+        if let Some((params, timing)) = params {
             safe_state::set_params(&params);
+            step_timing = Some(timing);
         }
         watchdog.pet();
         polls = polls.wrapping_add(1);
@@ -205,6 +306,14 @@ async fn main(_spawner: Spawner) {
                 max_poll_cycles,
                 max_poll_cycles / (board_common::SYSCLK_HZ / 1_000_000)
             );
+            if let Some(t) = step_timing {
+                defmt::debug!(
+                    "step ticks: {=u32} late, {=u32} faults, worst {=u32} timer counts late",
+                    t.late_ticks,
+                    t.late_faults,
+                    t.max_lateness
+                );
+            }
             max_poll_cycles = 0;
         }
         ticker.next().await;
@@ -239,10 +348,8 @@ impl TargetEvents for BusEvents<'_> {
 /// made (CONFIGURE of the address takes effect after the reply was read).
 fn with_bus(f: impl FnOnce(&mut I2cTarget<PacRegs>, &mut BusEvents<'_>)) {
     let now = now();
-    critical_section::with(|cs| {
-        let mut target = TARGET.borrow_ref_mut(cs);
-        let mut joint = JOINT.borrow_ref_mut(cs);
-        if let (Some(target), Some(joint)) = (target.as_mut(), joint.as_mut()) {
+    CORE.lock(|core| {
+        if let Some(Core { joint, target }) = core.as_mut() {
             f(target, &mut BusEvents { joint, now });
             let address = joint.i2c_address();
             let oar1 = pac::I2C1.oar1();
@@ -253,14 +360,34 @@ fn with_bus(f: impl FnOnce(&mut I2cTarget<PacRegs>, &mut BusEvents<'_>)) {
     });
 }
 
+/// The step tick: no lock, no critical section. Judges the tick's
+/// lateness against the compare time it was due at, steps, and re-arms the
+/// compare one period after that due time (or after now, re-phased, if it
+/// was late).
 #[interrupt]
 fn TIM2() {
-    pac::TIM2.sr().write(|w| w.set_uif(false));
-    critical_section::with(|cs| {
-        if let Some(joint) = JOINT.borrow_ref_mut(cs).as_mut() {
-            joint.step_tick();
-        }
-    });
+    let tim = pac::TIM2;
+    // SR flags are rc_w0: write 0 to CC1IF only.
+    let mut clear = SrGp16(!0);
+    clear.set_ccif(0, false);
+    tim.sr().write_value(clear);
+    let now = tim.cnt().read();
+    // SAFETY: after main filled it, only this handler touches STEP_ISR.
+    let Some(isr) = (unsafe { &mut *STEP_ISR.0.get() }).as_mut() else {
+        return;
+    };
+    isr.tick(&STEP_CHANNEL, now);
+    let next = isr.next_due();
+    tim.ccr(0).write_value(next);
+    // The next due time is at least half a period after `now`, so this
+    // only trips under a debugger halt; a compare in the past would not
+    // fire for 44 s: take the next tick one period from now (it then
+    // comes late and the core re-phases, or faults if moving).
+    let after = tim.cnt().read();
+    if (after.wrapping_sub(next) as i32) >= 0 {
+        tim.ccr(0)
+            .write_value(after.wrapping_add(isr.clock().period));
+    }
 }
 
 #[interrupt]
