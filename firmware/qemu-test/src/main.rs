@@ -62,6 +62,7 @@ use navi_protocol::i2c::{
 
 type TestResult = Result<(), &'static str>;
 type Test = (&'static str, fn() -> TestResult);
+type Bench = (&'static str, fn(&mut Clock) -> TestResult);
 
 macro_rules! check {
     ($cond:expr, $msg:expr) => {
@@ -1143,10 +1144,7 @@ fn step_isr_bench(clock: &mut Clock) -> TestResult {
         worst = worst.max(c.saturating_sub(pair));
     }
     let worst = clock.insns(worst as u64);
-    check!(
-        port.take_events().late_fault == false,
-        "isr bench saw a late tick"
-    );
+    check!(!port.take_events().late_fault, "isr bench saw a late tick");
     hprintln!("bench step_isr insns {}", avg);
     hprintln!("bench step_isr_max insns {}", worst);
     check!(
@@ -1201,7 +1199,7 @@ fn main() -> ! {
         }
     };
     let mut clock = Clock::new(syst);
-    let benches: [(&str, fn(&mut Clock) -> TestResult); 3] = [
+    let benches: [Bench; 3] = [
         ("bench", bench),
         ("bench_step_isr", step_isr_bench),
         ("bench_masked_windows", masked_bench),
