@@ -2,14 +2,17 @@
 //! the I2C target, and runs the supervisor state machine.
 //!
 //! Entry points and who calls them:
-//! - [`JointController::step_tick`]: the step timer ISR, at
-//!   [`STEP_TICK_HZ`] (every 10 us);
+//! - the step timer ISR, at [`STEP_TICK_HZ`] (every 10 us): either
+//!   [`JointController::step_tick`] (the controller owns the STEP pin;
+//!   single-threaded callers) or, on the board, a
+//!   [`crate::ramp::step::StepIsr`] of its own that never touches the
+//!   controller (the step type is then a [`crate::ramp::step::SharedStep`]);
 //! - [`JointController::poll`]: the main loop, every ~1 ms (at most 10 ms:
 //!   the encoder jump limit and brake blanking assume it);
 //! - `i2c_*`: the I2C event interrupt.
 //!
-//! All take `&mut self`; the board serialises them (e.g. one
-//! critical-section mutex).
+//! All take `&mut self`; the board serialises poll and the I2C events (a
+//! lock that need not, and on the board does not, mask the step ISR).
 
 use embedded_hal::digital::OutputPin;
 use embedded_hal::spi::SpiDevice;

@@ -856,7 +856,16 @@ fn SysTick() {
     if let Some(m) = PATH_MAX.get(path) {
         m.fetch_max(late, Ordering::Relaxed);
     }
-    TICKS.fetch_add(1, Ordering::Relaxed);
+    let tick = TICKS.fetch_add(1, Ordering::Relaxed) + 1;
+    // SAFETY: only this handler touches BOARD_ISR while it is Some (the
+    // test fills it before enabling the tick and empties it after).
+    if let Some(isr) = unsafe { &mut *BOARD_ISR.0.get() }.as_mut() {
+        // Time in instructions: due time plus the measured delay.
+        let now = isr.next_due().wrapping_add(late * 40);
+        if isr.tick(&BOARD_CHANNEL, now) == StepOutput::StepHigh {
+            BOARD_LAST_STEP_TICK.store(tick, Ordering::Relaxed);
+        }
+    }
 }
 
 /// How a session runs each path.
@@ -1154,6 +1163,235 @@ fn step_isr_bench(clock: &mut Clock) -> TestResult {
     Ok(())
 }
 
+// ---- the board's arrangement, with real pre-emption -------------------
+
+/// The step output as on the board: the SysTick handler (the step
+/// interrupt, every 960 instructions) runs a `StepIsr` on this channel
+/// while thread mode runs poll and the I2C events; the shaft position is
+/// an atomic the ISR's STEP pin moves.
+static BOARD_CHANNEL: StepChannel = StepChannel::new();
+static BOARD_ISR: IsrCell<StepIsr<BoardStepPin>> = IsrCell(core::cell::UnsafeCell::new(None));
+static BOARD_USTEPS: AtomicU32 = AtomicU32::new(0);
+static BOARD_DIR_HIGH: AtomicU32 = AtomicU32::new(0);
+static BOARD_LAST_STEP_TICK: AtomicU32 = AtomicU32::new(0);
+
+struct IsrCell<T>(core::cell::UnsafeCell<Option<T>>);
+// SAFETY: single core; filled and emptied with the tick disabled.
+unsafe impl<T> Sync for IsrCell<T> {}
+
+struct BoardStepPin(bool);
+impl PinErrorType for BoardStepPin {
+    type Error = Infallible;
+}
+impl OutputPin for BoardStepPin {
+    fn set_low(&mut self) -> Result<(), Infallible> {
+        self.0 = false;
+        Ok(())
+    }
+    fn set_high(&mut self) -> Result<(), Infallible> {
+        if !self.0 {
+            let d = if BOARD_DIR_HIGH.load(Ordering::Relaxed) != 0 {
+                1
+            } else {
+                u32::MAX
+            };
+            BOARD_USTEPS.fetch_add(d, Ordering::Relaxed);
+        }
+        self.0 = true;
+        Ok(())
+    }
+}
+
+struct BoardDirPin;
+impl PinErrorType for BoardDirPin {
+    type Error = Infallible;
+}
+impl OutputPin for BoardDirPin {
+    fn set_low(&mut self) -> Result<(), Infallible> {
+        BOARD_DIR_HIGH.store(0, Ordering::Relaxed);
+        Ok(())
+    }
+    fn set_high(&mut self) -> Result<(), Infallible> {
+        BOARD_DIR_HIGH.store(1, Ordering::Relaxed);
+        Ok(())
+    }
+}
+
+struct BoardSpi;
+impl SpiErrorType for BoardSpi {
+    type Error = Infallible;
+}
+impl SpiDevice for BoardSpi {
+    fn transaction(&mut self, ops: &mut [Operation<'_, u8>]) -> Result<(), Infallible> {
+        let usteps = BOARD_USTEPS.load(Ordering::Relaxed) as i32 as i64;
+        let counts = CFG.motor.usteps_to_counts(usteps) as i16;
+        let frame = encode_frame(joint_counts_to_raw(counts, &CFG.encoder), false);
+        for op in ops {
+            if let Operation::TransferInPlace(buf) = op {
+                for (b, f) in buf.iter_mut().zip(frame) {
+                    *b = f;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+type BoardCtrl<'a> =
+    JointController<BoardSpi, SharedStep, BoardDirPin, Pin<'a>, Bridge<'a>, Adc<'a>>;
+
+/// Thread mode's side: one ms of work once the ISR has ticked 100 times.
+fn board_ms(ctrl: &mut BoardCtrl<'_>, plant: &RefCell<Plant>, now_ms: &mut u64, ticks: &mut u32) {
+    *ticks += 100;
+    while TICKS.load(Ordering::Relaxed) < *ticks {
+        core::hint::spin_loop();
+    }
+    plant.borrow_mut().advance_ms();
+    *now_ms += 1;
+    let now = Ticks::from_ms(*now_ms);
+    let latch = GeneralCall::Latch {
+        sample_seq: *now_ms as u8,
+    }
+    .encode();
+    board_write(ctrl, true, &latch, now);
+    ctrl.poll(now);
+}
+
+fn board_write(ctrl: &mut BoardCtrl<'_>, gc: bool, bytes: &[u8], now: Ticks) {
+    ctrl.i2c_address_matched(gc, false);
+    for b in bytes {
+        ctrl.i2c_byte_written(*b);
+    }
+    ctrl.i2c_stop(now);
+}
+
+fn board_command(ctrl: &mut BoardCtrl<'_>, cmd: JointCommand, now: Ticks) -> bool {
+    let addr = ctrl.i2c_address();
+    board_write(ctrl, false, &cmd.encode(addr), now);
+    ctrl.i2c_address_matched(false, true);
+    let mut buf = [0u8; 16];
+    let n = cmd.reply_len().min(buf.len());
+    for b in buf.iter_mut().take(n) {
+        *b = ctrl.i2c_byte_requested();
+    }
+    ctrl.i2c_stop(now);
+    accepted(JointReply::decode(cmd.reply_kind(), addr, &buf[..n]).ok())
+}
+
+fn board_move_session() -> TestResult {
+    let plant = RefCell::new(Plant::default());
+    let hw = JointHardware {
+        encoder: BoardSpi,
+        step: SharedStep::new(&BOARD_CHANNEL),
+        dir: BoardDirPin,
+        enable: Pin(&plant, 2),
+        clutch: Bridge(&plant, 0),
+        brake: Bridge(&plant, 1),
+        current: Adc(&plant),
+    };
+    let mut ctrl: BoardCtrl<'_> = JointController::new(CFG, hw, Ticks::ZERO);
+    let (mut now_ms, mut ticks) = (0u64, TICKS.load(Ordering::Relaxed));
+    let mut ms = |ctrl: &mut BoardCtrl<'_>| board_ms(ctrl, &plant, &mut now_ms, &mut ticks);
+    ms(&mut ctrl);
+    let now = Ticks::from_ms(1);
+    check!(
+        board_command(
+            &mut ctrl,
+            JointCommand::SetMode {
+                mode: JointMode::Active
+            },
+            now
+        ),
+        "board: set mode"
+    );
+    for _ in 0..3000 {
+        if ctrl.joint_state() == JointState::Active {
+            break;
+        }
+        ms(&mut ctrl);
+    }
+    check!(
+        ctrl.joint_state() == JointState::Active,
+        "board: not active"
+    );
+    let now = Ticks::from_ms(5000);
+    let prepare = JointCommand::PrepareMove {
+        target_counts: 1820,
+        duration_ms: 1000,
+        move_id: 1,
+    };
+    check!(board_command(&mut ctrl, prepare, now), "board: prepare");
+    // The ISR picks the profile up on its next tick: that is its tick 1.
+    let start_tick = TICKS.load(Ordering::Relaxed);
+    board_write(
+        &mut ctrl,
+        true,
+        &GeneralCall::Start { move_id: 1 }.encode(),
+        now,
+    );
+    let start_tick = start_tick.max(TICKS.load(Ordering::Relaxed).saturating_sub(1));
+    for _ in 0..1500 {
+        ms(&mut ctrl);
+        if ctrl.joint_state() == JointState::Active {
+            break;
+        }
+    }
+    check!(
+        ctrl.joint_state() == JointState::Active,
+        "board: move never ended"
+    );
+    check!(
+        ctrl.fault() == navi_protocol::i2c::FaultCode::None,
+        "board: faulted"
+    );
+    let usteps = BOARD_USTEPS.load(Ordering::Relaxed) as i32;
+    let expected = CFG.motor.counts_to_usteps(1820) as i32;
+    check!(usteps == expected, "board: wrong step count");
+    check!(
+        ctrl.status().step_position == expected,
+        "board: step position"
+    );
+    let arrival = BOARD_LAST_STEP_TICK
+        .load(Ordering::Relaxed)
+        .wrapping_sub(start_tick);
+    check!(arrival.abs_diff(100_000) <= 1, "board: last step not at T");
+    let t = ctrl.step_timing();
+    check!(
+        t.late_faults == 0 && t.late_ticks == 0,
+        "board: late step ticks"
+    );
+    Ok(())
+}
+
+/// The controller with a `SharedStep`, its `StepIsr` in the step
+/// interrupt pre-empting poll and the I2C events at will (no lock: thread
+/// mode is the only core user): the move arrives to the step, on time.
+fn controller_moves_with_a_preempting_step_isr() -> TestResult {
+    // SAFETY: set-up with SysTick idle; the handler is the only other user.
+    let mut p = unsafe { cortex_m::Peripherals::steal() };
+    unsafe {
+        *BOARD_ISR.0.get() = Some(StepIsr::new(
+            BoardStepPin(false),
+            StepClock::for_time_base(96_000_000),
+            0,
+        ));
+        p.SCB.set_priority(SystemHandler::SysTick, 0);
+    }
+    BOARD_USTEPS.store(0, Ordering::Relaxed);
+    p.SYST.set_clock_source(SystClkSource::Core);
+    p.SYST.set_reload(TICK_PERIOD_COUNTS - 1);
+    p.SYST.clear_current();
+    p.SYST.enable_interrupt();
+    p.SYST.enable_counter();
+    let r = board_move_session();
+    p.SYST.disable_interrupt();
+    p.SYST.set_reload(0x00FF_FFFF);
+    p.SYST.clear_current();
+    // SAFETY: the tick is off.
+    unsafe { *BOARD_ISR.0.get() = None };
+    r
+}
+
 #[entry]
 fn main() -> ! {
     let tests: [Test; 10] = [
@@ -1199,7 +1437,10 @@ fn main() -> ! {
         }
     };
     let mut clock = Clock::new(syst);
-    let benches: [Bench; 3] = [
+    let benches: [Bench; 4] = [
+        ("controller_moves_with_a_preempting_step_isr", |_| {
+            controller_moves_with_a_preempting_step_isr()
+        }),
         ("bench", bench),
         ("bench_step_isr", step_isr_bench),
         ("bench_masked_windows", masked_bench),

@@ -266,7 +266,11 @@ async fn main(_spawner: Spawner) {
     tim.cr1().modify(|w| w.set_cen(true));
 
     // Halted by a debugger, the watchdog stops too (DBGMCU freeze).
-    pac::DBGMCU.apb1fzr().modify(|w| w.set_iwdg(true));
+    // TIM2 too, so a halt does not leave its compare behind the counter.
+    pac::DBGMCU.apb1fzr().modify(|w| {
+        w.set_iwdg(true);
+        w.set_tim2(true);
+    });
     let mut watchdog = IndependentWatchdog::new(p.IWDG, WATCHDOG_TIMEOUT_US);
     watchdog.unleash();
 
