@@ -28,10 +28,15 @@
 //! An embassy `InterruptExecutor` at a higher priority would also work, but
 //! the step tick is a 10 us periodic ISR with no await points: a plain
 //! top-priority handler is cheaper and its worst case is simpler to bound.
-//! What still masks TIM2 is outside the core: embassy-time's driver and
-//! executor queue (short `critical_section`s, PRIMASK) and defmt-rtt while
-//! a log line is written (so `DEFMT_LOG` stays at `info`: nothing is
-//! logged while moving).
+//! What still masks TIM2 is outside the core and not measured (no QEMU
+//! model of this board): embassy-time's TIM5 interrupt (a short
+//! `critical_section`, PRIMASK, twice per 65 ms: `poll` is paced by reading
+//! the clock, so no alarm interrupt runs every millisecond) and defmt-rtt
+//! while a log line is written (so `DEFMT_LOG` stays at `info`: nothing is
+//! logged while moving; at `debug` the core's transition logs would add
+//! PRIMASK windows inside poll and the I2C events). A step tick delayed
+//! past 5 us by any of these still never goes unseen: the core counts it
+//! and faults StepLate.
 //! - a panic/HardFault path that turns the stepper off and locks the brake
 //!   ([`safe_state`]).
 //!
@@ -65,7 +70,7 @@ use embassy_stm32::spi::{self, Spi};
 use embassy_stm32::time::Hertz;
 use embassy_stm32::timer::low_level::Timer;
 use embassy_stm32::wdg::IndependentWatchdog;
-use embassy_time::{Delay, Duration, Instant, Ticker};
+use embassy_time::{Delay, Duration, Instant};
 use embedded_hal_bus::spi::ExclusiveDevice;
 use navi_joint::brake::{unit_index, BrakeUnit, PinHBridge};
 use navi_joint::config::JointConfig;
@@ -281,7 +286,7 @@ async fn main(_spawner: Spawner) {
     let mut core_peripherals = unsafe { cortex_m::Peripherals::steal() };
     core_peripherals.DCB.enable_trace();
     core_peripherals.DWT.enable_cycle_counter();
-    let mut ticker = Ticker::every(POLL_PERIOD);
+    let mut next_poll = Instant::now();
     loop {
         let now = now();
         let started = cortex_m::peripheral::DWT::cycle_count();
@@ -320,7 +325,21 @@ async fn main(_spawner: Spawner) {
             }
             max_poll_cycles = 0;
         }
-        ticker.next().await;
+        // Wait by reading the clock, not with an embassy-time alarm
+        // (Ticker): the time driver's alarm interrupt walks the timer
+        // queue inside a PRIMASK critical section, a window that would
+        // mask the step tick every millisecond. Without alarms its
+        // interrupt only runs twice per 65 ms counter period (short).
+        // Thread mode has nothing else to do; the interrupts pre-empt it.
+        next_poll += POLL_PERIOD;
+        let now = Instant::now();
+        if next_poll < now {
+            // Overran (a long flash erase): no burst of catch-up polls.
+            next_poll = now;
+        }
+        while Instant::now() < next_poll {
+            core::hint::spin_loop();
+        }
         // The peripherals' owners live as long as the program.
         let _ = (&i2c_target, &step_timer);
     }
