@@ -12,6 +12,9 @@
 //! - [`ramp`]: trapezoidal profile planner that arrives exactly at the
 //!   requested time (or rejects with the minimum feasible time) and the
 //!   integer-only step generator the timer ISR runs;
+//! - [`step`]: the lock-free hand-off between the controller and the step
+//!   interrupt (which owns the generator and the STEP pin on the board), and
+//!   late-tick detection (StepLate);
 //! - [`brake`]: the current-threshold state machine of one brake unit
 //!   (lock, release, calibrate, faults) and the `HBridge`/`CurrentSense`
 //!   traits;
@@ -63,6 +66,7 @@ pub mod controller;
 pub mod encoder;
 pub mod i2c;
 pub mod ramp;
+pub mod step;
 pub mod time;
 
 pub use config::JointConfig;

@@ -32,6 +32,10 @@
 
 use crate::config::STEP_TICK_HZ;
 
+// The ISR half's hand-off (`crate::step`) is re-exported beside the
+// generator it runs, so `navi_joint::ramp::step` keeps working.
+pub use crate::step;
+
 /// Fraction bits of the fixed-point position/velocity.
 pub const FRAC_BITS: u32 = 45;
 /// Largest move distance the fixed-point format holds (2^18 microsteps,
