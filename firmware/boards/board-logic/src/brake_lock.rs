@@ -77,8 +77,57 @@ pub fn lock_brake(p: &LockParams, hw: &mut impl LockHw) -> LockOutcome {
     outcome
 }
 
+/// What the whole panic-path sequence needs besides the brake: the
+/// stepper driver's enable and the other outputs.
+pub trait SafeStopHw: LockHw {
+    /// STEP low (no more steps), clutch motor off, brake motor off. The
+    /// stepper driver's enable is left as it is.
+    fn park_outputs(&mut self);
+    /// Stepper driver on (holding torque at the standstill current, no
+    /// steps) or off (no torque).
+    fn stepper_enable(&mut self, on: bool);
+}
+
+/// How the panic-path sequence ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct SafeStopOutcome {
+    /// The brake lock attempt.
+    pub lock: LockOutcome,
+    /// Whether the stepper held the joint while the brake locked (it was
+    /// enabled when the fault hit).
+    pub held_torque: bool,
+}
+
+/// The panic path's stop, in the order the core's own fault policy uses:
+/// stop stepping, keep the stepper holding (if it was enabled: a joint
+/// under load must not drop during the ~200 ms the brake shoes travel),
+/// lock the brake by current threshold (bounded by the lock timeout), and
+/// only then take the torque off. A stepper that was off stays off: the
+/// fault path never energises a motor that was not already holding.
+///
+/// The stepper is disabled after the attempt whatever its outcome: a
+/// halted MCU cannot supervise a holding motor (no encoder check, no
+/// thermal limit), so the hold is bounded by `lock_timeout_ms`.
+pub fn safe_stop(
+    p: &LockParams,
+    stepper_was_enabled: bool,
+    hw: &mut impl SafeStopHw,
+) -> SafeStopOutcome {
+    hw.park_outputs();
+    hw.stepper_enable(stepper_was_enabled);
+    let lock = lock_brake(p, hw);
+    hw.stepper_enable(false);
+    SafeStopOutcome {
+        lock,
+        held_torque: stepper_was_enabled,
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    extern crate std;
+
     use super::*;
 
     /// Current as a function of milliseconds since switch-on; records the
@@ -206,5 +255,116 @@ mod tests {
         );
         assert!(!hw.driving);
         assert_eq!(hw.drive_changes, 2);
+    }
+
+    /// Everything the panic path does, in order, with the brake current
+    /// following the time since the lock drive came on.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    enum Ev {
+        Park,
+        Enable(bool),
+        Drive(bool),
+        Wait { enabled: bool },
+    }
+
+    struct Joint {
+        log: std::vec::Vec<Ev>,
+        enabled: bool,
+        ms: u16,
+        lock_at_ms: u16,
+    }
+
+    impl LockHw for Joint {
+        fn drive_lock(&mut self, on: bool) {
+            self.log.push(Ev::Drive(on));
+        }
+        fn wait_1ms(&mut self) {
+            self.ms += 1;
+            self.log.push(Ev::Wait {
+                enabled: self.enabled,
+            });
+        }
+        fn current_ma(&mut self) -> Option<u16> {
+            Some(if self.ms >= self.lock_at_ms { 900 } else { 300 })
+        }
+    }
+
+    impl SafeStopHw for Joint {
+        fn park_outputs(&mut self) {
+            self.log.push(Ev::Park);
+        }
+        fn stepper_enable(&mut self, on: bool) {
+            self.enabled = on;
+            self.log.push(Ev::Enable(on));
+        }
+    }
+
+    fn joint(enabled: bool, lock_at_ms: u16) -> Joint {
+        Joint {
+            log: std::vec::Vec::new(),
+            enabled,
+            ms: 0,
+            lock_at_ms,
+        }
+    }
+
+    #[test]
+    fn panic_path_holds_torque_until_the_brake_is_locked() {
+        // Issue 10 #4: the stepper keeps holding (no steps) through the
+        // ~200 ms of shoe travel, and is switched off only after the lock.
+        let mut hw = joint(true, 200);
+        let out = safe_stop(&P, true, &mut hw);
+        assert_eq!(
+            out,
+            SafeStopOutcome {
+                lock: LockOutcome::Locked {
+                    after_ms: 200,
+                    current_ma: 900
+                },
+                held_torque: true,
+            }
+        );
+        assert_eq!(hw.log.first(), Some(&Ev::Park));
+        let waits: std::vec::Vec<_> = hw
+            .log
+            .iter()
+            .filter(|e| matches!(e, Ev::Wait { .. }))
+            .collect();
+        assert_eq!(waits.len(), 200);
+        assert!(
+            waits.iter().all(|e| **e == Ev::Wait { enabled: true }),
+            "torque dropped while the brake was still travelling"
+        );
+        // Motor off first, then the torque: the brake holds by itself.
+        assert_eq!(
+            hw.log.get(hw.log.len() - 2..),
+            Some(&[Ev::Drive(false), Ev::Enable(false)][..])
+        );
+        assert!(!hw.enabled);
+    }
+
+    #[test]
+    fn panic_path_hold_is_bounded_by_the_lock_timeout() {
+        // The brake never reaches its threshold: the stepper holds for the
+        // lock timeout, no longer, then goes off.
+        let mut hw = joint(true, u16::MAX);
+        let out = safe_stop(&P, true, &mut hw);
+        assert_eq!(out.lock, LockOutcome::Timeout { after_ms: 1_500 });
+        assert_eq!(hw.ms, 1_500);
+        assert!(!hw.enabled);
+        assert_eq!(hw.log.last(), Some(&Ev::Enable(false)));
+    }
+
+    #[test]
+    fn panic_path_never_enables_a_stepper_that_was_off() {
+        let mut hw = joint(false, 120);
+        let out = safe_stop(&P, false, &mut hw);
+        assert!(!out.held_torque);
+        assert!(!hw.log.contains(&Ev::Enable(true)));
+        assert!(hw
+            .log
+            .iter()
+            .filter(|e| matches!(e, Ev::Wait { .. }))
+            .all(|e| *e == Ev::Wait { enabled: false }));
     }
 }

@@ -5,7 +5,12 @@
 //!   state machine over a small register trait: it turns status flags into
 //!   the joint core's byte-level bus events, in bus order;
 //! - [`brake_lock`]: the panic path's "lock the brake by current threshold"
-//!   loop over a small hardware trait (drive, wait 1 ms, read current).
+//!   loop over a small hardware trait (drive, wait 1 ms, read current), and
+//!   the whole panic-path sequence around it (stepper holds until locked);
+//! - [`i2c_recovery`]: freeing a stuck bus (9 clocks, START + STOP as the
+//!   F4 BUSY-flag erratum asks) and the target's stuck-block watch;
+//! - [`reset_cause`]: `RCC_CSR` reset flags to the protocol's `ResetCause`;
+//! - [`estop`]: the master's hardware E-stop contact level to "pressed".
 //!
 //! The board crates implement the traits with `embassy_stm32::pac` register
 //! access; tests implement them with fakes.
@@ -28,4 +33,7 @@
 #![no_std]
 
 pub mod brake_lock;
+pub mod estop;
+pub mod i2c_recovery;
 pub mod i2c_target;
+pub mod reset_cause;

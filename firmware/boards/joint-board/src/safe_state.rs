@@ -1,23 +1,30 @@
-//! The joint's last resort: on a panic or a HardFault, turn the stepper
-//! driver off and lock the brake, then halt.
+//! The joint's last resort: on a panic or a HardFault, stop stepping, lock
+//! the brake while the stepper still holds, then take the torque off and
+//! halt.
 //!
 //! This path touches registers directly (no driver objects, no locks): the
 //! panic may have happened anywhere, including inside the core's critical
-//! section or before `main` configured the pins. It
-//! 1. disables the stepper driver (nENABLE high) and parks STEP low,
-//! 2. stops the clutch motor (the clutch is self-locking: it keeps its state),
-//! 3. drives the brake motor forward until its current passes the lock
-//!    threshold (after the inrush blanking time) or the lock timeout runs
-//!    out, then cuts it: the brake is self-locking, so it stays locked
-//!    without power (hardware.md, 2.5-2.7).
+//! section or before `main` configured the pins. It follows the core's own
+//! fault policy (torque until the brake holds), as
+//! `board_logic::brake_lock::safe_stop`, tested on the host:
+//! 1. parks STEP low (no more steps) and stops the clutch motor (the clutch
+//!    is self-locking: it keeps its state); the stepper driver's enable is
+//!    left as it was, so a joint under load keeps its holding torque;
+//! 2. drives the brake motor forward until its current passes the lock
+//!    threshold (after the inrush blanking time), or over-current, or the
+//!    lock timeout, then cuts it: the brake is self-locking, so it stays
+//!    locked without power (hardware.md, 2.5-2.7);
+//! 3. only then disables the stepper driver (nENABLE high). A driver that
+//!    was off is never switched on.
 //!
 //! Every wait is a bounded busy loop counted in core cycles, so the path
 //! ends even when clocks or the ADC are not set up (at the 16 MHz reset clock
-//! the waits just last longer).
+//! the waits just last longer). A fault inside this path (second entry)
+//! switches everything off at once, stepper included.
 
 use core::sync::atomic::{AtomicBool, AtomicU16, Ordering};
 
-use board_logic::brake_lock::{lock_brake, LockHw, LockOutcome, LockParams};
+use board_logic::brake_lock::{safe_stop, LockHw, LockParams, SafeStopHw, SafeStopOutcome};
 use embassy_stm32::pac;
 use embassy_stm32::pac::gpio::vals::Moder;
 
@@ -53,26 +60,36 @@ fn params() -> LockParams {
 /// Core cycles per millisecond at the configured clock.
 const CYCLES_PER_MS: u32 = board_common::SYSCLK_HZ / 1_000;
 
-/// Stepper off, clutch motor off, brake locked. `None` if the path had
-/// already run (a fault inside the fault path): outputs are forced safe
-/// again, the lock is not retried.
-pub fn enter() -> Option<LockOutcome> {
+/// Brake locked with the stepper holding, then stepper off. `None` if the
+/// path had already run (a fault inside the fault path): every output,
+/// the stepper included, is forced off again and the lock is not retried.
+pub fn enter() -> Option<SafeStopOutcome> {
+    pac::RCC.ahb1enr().modify(|w| w.set_gpioben(true));
+    let stepper_was_enabled = stepper_enabled_now();
     // Outputs first, before anything that could fault again.
-    stepper_off_and_motors_idle();
+    park_outputs();
     if ENTERED.swap(true, Ordering::AcqRel) {
+        set_stepper_enabled(false);
         return None;
     }
     adc_setup();
-    Some(lock_brake(&params(), &mut RawBrake))
+    Some(safe_stop(&params(), stepper_was_enabled, &mut RawJoint))
 }
 
-fn stepper_off_and_motors_idle() {
+/// Whether the stepper driver is on: nENABLE is an output driven low. At
+/// reset (or before `main` set it up) the pin is an input: off.
+fn stepper_enabled_now() -> bool {
     let gpiob = pac::GPIOB;
-    pac::RCC.ahb1enr().modify(|w| w.set_gpioben(true));
+    gpiob.moder().read().moder(pins::NENABLE_PIN) == Moder::OUTPUT
+        && gpiob.odr().read().odr(pins::NENABLE_PIN) == pac::gpio::vals::Odr::LOW
+}
+
+/// STEP low, both H-bridges idle; nENABLE untouched.
+fn park_outputs() {
+    let gpiob = pac::GPIOB;
     // Levels before modes, so each pin turns into an output already at its
     // safe level.
     gpiob.bsrr().write(|w| {
-        w.set_bs(pins::NENABLE_PIN, true);
         w.set_br(pins::STEP_PIN, true);
         w.set_br(pins::CLUTCH_LOCK_PIN, true);
         w.set_br(pins::CLUTCH_RELEASE_PIN, true);
@@ -81,7 +98,6 @@ fn stepper_off_and_motors_idle() {
     });
     gpiob.moder().modify(|w| {
         for pin in [
-            pins::NENABLE_PIN,
             pins::STEP_PIN,
             pins::CLUTCH_LOCK_PIN,
             pins::CLUTCH_RELEASE_PIN,
@@ -91,6 +107,21 @@ fn stepper_off_and_motors_idle() {
             w.set_moder(pin, Moder::OUTPUT);
         }
     });
+}
+
+/// nENABLE low (driver on) or high (off), as an output.
+fn set_stepper_enabled(on: bool) {
+    let gpiob = pac::GPIOB;
+    gpiob.bsrr().write(|w| {
+        if on {
+            w.set_br(pins::NENABLE_PIN, true);
+        } else {
+            w.set_bs(pins::NENABLE_PIN, true);
+        }
+    });
+    gpiob
+        .moder()
+        .modify(|w| w.set_moder(pins::NENABLE_PIN, Moder::OUTPUT));
 }
 
 /// Reloads the independent watchdog (a no-op if it was never started).
@@ -103,12 +134,22 @@ fn pet_watchdog() {
         .write(|w| w.set_key(pac::iwdg::vals::Key::RESET));
 }
 
-/// The brake H-bridge and current channel by raw register access.
-struct RawBrake;
+/// The stepper enable, the brake H-bridge and its current channel by raw
+/// register access.
+struct RawJoint;
 
-impl LockHw for RawBrake {
+impl SafeStopHw for RawJoint {
+    fn park_outputs(&mut self) {
+        park_outputs();
+    }
+    fn stepper_enable(&mut self, on: bool) {
+        set_stepper_enabled(on);
+    }
+}
+
+impl LockHw for RawJoint {
     fn drive_lock(&mut self, on: bool) {
-        // The release side stays low (set by stepper_off_and_motors_idle).
+        // The release side stays low (set by park_outputs).
         pac::GPIOB.bsrr().write(|w| {
             if on {
                 w.set_bs(pins::BRAKE_LOCK_PIN, true);
@@ -165,7 +206,7 @@ fn panic(info: &core::panic::PanicInfo) -> ! {
     cortex_m::interrupt::disable();
     let outcome = enter();
     defmt::error!("panic: {}", defmt::Display2Format(info));
-    defmt::error!("safe state: stepper off, brake lock {}", outcome);
+    defmt::error!("safe state: brake lock with the stepper holding, then off: {}", outcome);
     // Let a debugger see it (probe-rs stops on the HardFault and prints a
     // backtrace); without one, the HardFault handler below halts.
     cortex_m::asm::udf()
