@@ -37,6 +37,8 @@
 //! - every transaction gets exactly one `stop`, however it ended (stop
 //!   condition, final NAK, bus error, or both a NAK and a stop).
 
+use crate::i2c_recovery::{TargetStuckWatch, TARGET_STUCK_MS};
+
 /// The SR1 flags the driver looks at, from one register read.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -86,6 +88,12 @@ pub trait TargetRegs {
     fn clear_ovr(&mut self);
     /// Clears ARLO, TIMEOUT and PECERR.
     fn clear_other_errors(&mut self);
+    /// SR2.BUSY: a transaction is on the bus as this block sees it.
+    fn bus_busy(&mut self) -> bool;
+    /// Resets a stuck block (CR1.SWRST) and configures it again as it was
+    /// (timing, own address, general call, ACK, event/error interrupts),
+    /// buffer interrupts off.
+    fn reset_block(&mut self);
 }
 
 /// The core's side of the target: one call per bus event.
@@ -120,6 +128,8 @@ pub struct TargetErrors {
     pub overruns: u32,
     /// Bytes received while not addressed for a write (dropped).
     pub stray_bytes: u32,
+    /// Resets of a block found stuck ([`I2cTarget::check_stuck`]).
+    pub stuck_resets: u32,
 }
 
 /// The interrupt driver: call [`I2cTarget::on_event`] from the event
@@ -128,6 +138,9 @@ pub struct I2cTarget<R> {
     regs: R,
     state: TargetState,
     errors: TargetErrors,
+    /// Interrupts handled (wraps): progress for the stuck watch.
+    interrupts: u32,
+    stuck_watch: TargetStuckWatch,
 }
 
 impl<R: TargetRegs> I2cTarget<R> {
@@ -140,7 +153,32 @@ impl<R: TargetRegs> I2cTarget<R> {
             regs,
             state: TargetState::Idle,
             errors: TargetErrors::default(),
+            interrupts: 0,
+            stuck_watch: TargetStuckWatch::new(TARGET_STUCK_MS),
         }
+    }
+
+    /// Call from `poll` (about every 1 ms): when the block has been busy or
+    /// inside a transaction with no interrupt for
+    /// [`crate::i2c_recovery::TARGET_STUCK_MS`], it is reset (SWRST and
+    /// reconfigured) and a transaction in progress gets its `stop`, so the
+    /// core drops the partial frame. Returns whether it reset the block.
+    pub fn check_stuck(&mut self, now_ms: u32, core: &mut impl TargetEvents) -> bool {
+        let busy = self.regs.bus_busy();
+        let in_transaction = self.state != TargetState::Idle;
+        if !self
+            .stuck_watch
+            .check(now_ms, busy, in_transaction, self.interrupts)
+        {
+            return false;
+        }
+        self.errors.stuck_resets = self.errors.stuck_resets.wrapping_add(1);
+        self.regs.reset_block();
+        if self.state != TargetState::Idle {
+            core.stop();
+            self.set_state(TargetState::Idle);
+        }
+        true
     }
 
     pub fn state(&self) -> TargetState {
@@ -167,6 +205,7 @@ impl<R: TargetRegs> I2cTarget<R> {
 
     /// The event interrupt: address match, data, stop.
     pub fn on_event(&mut self, core: &mut impl TargetEvents) {
+        self.interrupts = self.interrupts.wrapping_add(1);
         let sr1 = self.regs.sr1();
         // A byte of the current write goes before a repeated start that may
         // already be pending (ADDR set together with RXNE).
@@ -217,6 +256,7 @@ impl<R: TargetRegs> I2cTarget<R> {
     /// The error interrupt: the master's final NAK of a read, bus errors,
     /// overruns.
     pub fn on_error(&mut self, core: &mut impl TargetEvents) {
+        self.interrupts = self.interrupts.wrapping_add(1);
         let sr1 = self.regs.sr1();
         if sr1.af {
             // The normal end of a read: the master NAKs its last byte.
@@ -270,6 +310,8 @@ mod tests {
         tx: Vec<u8>,
         ack: bool,
         buffer_interrupts: bool,
+        busy: bool,
+        resets: u32,
     }
 
     impl TargetRegs for FakeRegs {
@@ -313,6 +355,16 @@ mod tests {
         }
         fn clear_other_errors(&mut self) {
             self.sr1.other_error = false;
+        }
+        fn bus_busy(&mut self) -> bool {
+            self.busy
+        }
+        fn reset_block(&mut self) {
+            self.resets += 1;
+            self.busy = false;
+            self.sr1 = Sr1::default();
+            self.ack = true;
+            self.buffer_interrupts = false;
         }
     }
 
@@ -588,5 +640,41 @@ mod tests {
         assert_eq!(t.errors().overruns, 1);
         assert!(!t.regs().sr1.ovr && !t.regs().sr1.other_error);
         assert!(core.events.is_empty());
+    }
+
+    #[test]
+    fn block_stuck_mid_read_is_reset_and_the_core_gets_its_stop() {
+        let (mut t, mut core) = (target(), FakeCore::default());
+        address(&mut t, &mut core, false, true);
+        // The master vanished mid-read: BUSY stays set, no interrupt comes.
+        t.regs.busy = true;
+        let mut reset_at = None;
+        for ms in 0..40u32 {
+            if t.check_stuck(ms, &mut core) {
+                reset_at.get_or_insert(ms);
+            }
+        }
+        assert_eq!(reset_at, Some(TARGET_STUCK_MS));
+        assert_eq!(t.regs().resets, 1);
+        assert_eq!(t.errors().stuck_resets, 1);
+        assert_eq!(t.state(), TargetState::Idle);
+        assert_eq!(core.events.last(), Some(&Ev::Stop));
+        assert_eq!(core.events.iter().filter(|e| **e == Ev::Stop).count(), 1);
+    }
+
+    #[test]
+    fn a_busy_bus_with_progress_is_never_reset() {
+        let (mut t, mut core) = (target(), FakeCore::default());
+        for ms in 0..200u32 {
+            // Every cycle: the LATCH general call (an interrupt for us)
+            // while the bus is busy with the other joints.
+            t.regs.busy = true;
+            if ms % 2 == 0 {
+                address(&mut t, &mut core, true, false);
+                stop(&mut t, &mut core);
+            }
+            assert!(!t.check_stuck(ms, &mut core));
+        }
+        assert_eq!(t.regs().resets, 0);
     }
 }

@@ -3,7 +3,8 @@
 //! Both run on an STM32F411CE ("Black Pill" class board: 25 MHz crystal,
 //! 512 KiB flash, 128 KiB RAM). This crate holds the one clock tree both use,
 //! so the I2C timing of the master and of the joints is derived from the same
-//! numbers.
+//! numbers, and the boot-time read of the reset flags
+//! ([`take_reset_flags`], decoded by `board_logic::reset_cause::from_csr`).
 //!
 //! ```ignore
 //! let p = embassy_stm32::init(board_common::embassy_config());
@@ -44,4 +45,15 @@ pub fn embassy_config() -> embassy_stm32::Config {
     config.rcc.apb2_pre = APBPrescaler::DIV1;
     config.rcc.sys = Sysclk::PLL1_P;
     config
+}
+
+/// Reads `RCC_CSR` (the reset flags of the reset that started this boot)
+/// and clears the flags (RMVF), so the next boot sees only its own cause.
+/// Call it once, first thing in `main`: the flags are sticky until cleared
+/// and nothing else in the images touches them.
+pub fn take_reset_flags() -> u32 {
+    let rcc = embassy_stm32::pac::RCC;
+    let flags = rcc.csr().read().0;
+    rcc.csr().modify(|w| w.set_rmvf(true));
+    flags
 }

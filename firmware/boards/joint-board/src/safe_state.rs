@@ -206,7 +206,10 @@ fn panic(info: &core::panic::PanicInfo) -> ! {
     cortex_m::interrupt::disable();
     let outcome = enter();
     defmt::error!("panic: {}", defmt::Display2Format(info));
-    defmt::error!("safe state: brake lock with the stepper holding, then off: {}", outcome);
+    defmt::error!(
+        "safe state: brake lock with the stepper holding, then off: {}",
+        outcome
+    );
     // Let a debugger see it (probe-rs stops on the HardFault and prints a
     // backtrace); without one, the HardFault handler below halts.
     cortex_m::asm::udf()

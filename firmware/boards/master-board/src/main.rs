@@ -11,10 +11,17 @@
 //!   400 kHz, short enough for the USB loops to wait), and moves the core's
 //!   outgoing frames into `HOST_TX`, whole frames only, dropping frames
 //!   (counted) when the host does not read, so a stalled host never stalls
-//!   the bus cycle.
+//!   the bus cycle. The bridge also samples the hardware E-stop input
+//!   (PB0, normally closed to GND, pull-up: open = pressed) before every
+//!   `poll` and feeds the independent watchdog.
+//!
+//! At boot the reset flags are read (and logged; see [`RESET_CAUSE`]), and
+//! a joint bus left stuck by the previous run is freed before I2C1 is set
+//! up ([`bus_recovery`]).
 #![no_std]
 #![no_main]
 
+mod bus_recovery;
 mod panic;
 mod usb_id;
 
@@ -24,8 +31,10 @@ use embassy_executor::Spawner;
 use embassy_futures::join::join4;
 use embassy_futures::select::{select, Either};
 use embassy_futures::yield_now;
+use embassy_stm32::gpio::{Input, Pull};
 use embassy_stm32::i2c::{self, I2c};
 use embassy_stm32::time::Hertz;
+use embassy_stm32::wdg::IndependentWatchdog;
 use embassy_stm32::{bind_interrupts, peripherals, usb};
 use embassy_sync::blocking_mutex::raw::CriticalSectionRawMutex;
 use embassy_sync::pipe::Pipe;
@@ -34,7 +43,10 @@ use embassy_usb::class::cdc_acm::{CdcAcmClass, Receiver, Sender, State};
 use embassy_usb::driver::EndpointError;
 use embassy_usb::Builder;
 use navi_master::{Master, MasterConfig};
+use navi_protocol::i2c::ResetCause;
 use navi_protocol::link::MAX_LINK_FRAME;
+
+use crate::bus_recovery::RecoveringI2c;
 
 /// Joint bus clock. 400 kHz is the thesis' bus; `--features i2c-1mhz` is a
 /// bench option outside the F411 datasheet (its I2C block stops at 400 kHz).
@@ -49,6 +61,27 @@ const USB_PACKET_BYTES: u16 = 64;
 const HOST_RX_BYTES: usize = 512;
 /// Master -> host buffer: a few link frames (the core queues the rest).
 const HOST_TX_BYTES: usize = 2 * MAX_LINK_FRAME;
+
+/// Independent watchdog of the master, fed by the bridge loop. The longest
+/// stretch without a feed is one blocking `poll` with a dead bus: discovery
+/// or a cycle with every transfer timing out (2 ms each, write and read,
+/// 1 + 3 attempts, 6 joints: about 100 ms, plus up to 2 ms of recovery per
+/// failed attempt: about 150 ms). 500 ms nominal covers that even with the
+/// LSI at its fastest (47 kHz instead of 32: 340 ms); at its slowest
+/// (17 kHz) a hang resets the master within about 0.95 s. When the master
+/// resets, its I2C pins float (the chain's pull-ups keep the bus idle), the
+/// joints hear no frame, and each joint's own bus watchdog
+/// (`JointConfig::watchdog_ms`, default 500 ms) stops it and locks its
+/// brake; after the reboot the master frees the bus (a joint may have been
+/// mid-read), rediscovers the joints (all Locked) and the host reconnects.
+const WATCHDOG_TIMEOUT_US: u32 = 500_000;
+/// The bridge never sleeps longer than this, so the E-stop input is sampled
+/// at least this often while the bus is idle. Worst case from the contact
+/// opening to the ESTOP general call on the wire: one whole `poll` that has
+/// just started (a full-state cycle, 782 us at 400 kHz), then the sample,
+/// then the general call (about 70 us): under 1 ms. While the bus is idle
+/// the figure is this period plus the general call.
+const ESTOP_SAMPLE_US: u64 = 100;
 
 type UsbDriver<'d> = usb::Driver<'d, peripherals::USB_OTG_FS>;
 
@@ -86,20 +119,39 @@ const fn parse_u8(s: &str) -> u8 {
 
 #[embassy_executor::main]
 async fn main(_spawner: Spawner) {
+    // Before anything else: the flags are sticky until cleared.
+    let reset_cause = board_logic::reset_cause::from_csr(board_common::take_reset_flags());
     let p = embassy_stm32::init(board_common::embassy_config());
     info!(
-        "navi master: usb {=u16:#x}:{=u16:#x}, i2c {} Hz",
+        "navi master: usb {=u16:#x}:{=u16:#x}, i2c {} Hz, reset cause {}",
         usb_id::USB_VID,
         usb_id::USB_PID,
-        I2C_BUS_HZ
+        I2C_BUS_HZ,
+        reset_cause
     );
+    if reset_cause.is_unexpected() {
+        warn!(
+            "master restarted unexpectedly ({}): the joints locked on their own watchdogs",
+            reset_cause
+        );
+    }
+
+    // A joint that was mid-read when this master reset still holds SDA.
+    match bus_recovery::at_boot() {
+        Ok(0) => {}
+        Ok(clocks) => warn!("i2c: bus freed at boot after {} clocks", clocks),
+        Err(e) => warn!("i2c: bus still stuck at boot: {}", e),
+    }
 
     let mut i2c_config = i2c::Config::default();
     i2c_config.frequency = Hertz(I2C_BUS_HZ);
     // A joint stretching the clock longer than this is a bus error the core
     // reports; no transfer waits forever.
     i2c_config.timeout = Duration::from_millis(2);
-    let i2c = I2c::new_blocking(p.I2C1, p.PB6, p.PB7, i2c_config);
+    let i2c = RecoveringI2c::new(I2c::new_blocking(p.I2C1, p.PB6, p.PB7, i2c_config));
+    // Normally closed contact to GND: closed reads low, open (pressed, or
+    // a broken wire) reads high through the pull-up.
+    let estop = Input::new(p.PB0, Pull::Up);
 
     let mut ep_out_buffer = [0u8; 256];
     let mut usb_config = usb::Config::default();
@@ -137,11 +189,18 @@ async fn main(_spawner: Spawner) {
     let mut usb_dev = builder.build();
     let (sender, receiver) = class.split();
 
+    // Halted by a debugger, the watchdog stops too (DBGMCU freeze).
+    embassy_stm32::pac::DBGMCU
+        .apb1fzr()
+        .modify(|w| w.set_iwdg(true));
+    let mut watchdog = IndependentWatchdog::new(p.IWDG, WATCHDOG_TIMEOUT_US);
+    watchdog.unleash();
+
     join4(
         usb_dev.run(),
         host_rx(receiver),
         host_tx(sender),
-        bridge(i2c),
+        bridge(i2c, estop, watchdog, reset_cause),
     )
     .await;
 }
@@ -189,7 +248,12 @@ async fn host_tx<'d>(mut tx: Sender<'d, UsbDriver<'d>>) -> ! {
 }
 
 /// The core between the host pipes and the bus.
-async fn bridge(mut i2c: I2c<'_, embassy_stm32::mode::Blocking, i2c::Master>) -> ! {
+async fn bridge(
+    mut i2c: RecoveringI2c<'_>,
+    estop: Input<'_>,
+    mut watchdog: IndependentWatchdog<'_, peripherals::IWDG>,
+    reset_cause: ResetCause,
+) -> ! {
     let mut cfg = MasterConfig::default_arm(FIRMWARE_BUILD_ID);
     cfg.bus_hz = I2C_BUS_HZ;
     let mut master = match Master::new(cfg) {
@@ -197,17 +261,37 @@ async fn bridge(mut i2c: I2c<'_, embassy_stm32::mode::Blocking, i2c::Master>) ->
         // The configuration is a constant of this image: a build bug.
         Err(e) => defmt::panic!("master config: {}", e),
     };
+    master_reset_cause(&mut master, reset_cause);
     let mut rx = [0u8; USB_PACKET_BYTES as usize];
     let mut frame = [0u8; MAX_LINK_FRAME];
     let mut next_us = now_us();
+    let mut estop_was_pressed = false;
+    let mut estop_input = EstopInput { last_sent_us: None };
+    let mut recoveries_logged = 0;
     loop {
-        // Sleep until the core's next deadline or until the host sends.
+        watchdog.pet();
+        // Sleep until the core's next deadline or until the host sends,
+        // but never longer than the E-stop sampling period.
+        let wake_us = next_us.min(now_us().saturating_add(ESTOP_SAMPLE_US));
         let wake = select(
-            Timer::at(Instant::from_micros(next_us)),
+            Timer::at(Instant::from_micros(wake_us)),
             HOST_RX.read(&mut rx),
         )
         .await;
         let now = now_us();
+        let pressed = board_logic::estop::pressed_from_level(estop.is_high());
+        if pressed != estop_was_pressed {
+            warn!(
+                "e-stop input: {}",
+                if pressed {
+                    "pressed (open)"
+                } else {
+                    "released (closed)"
+                }
+            );
+            estop_was_pressed = pressed;
+        }
+        estop_input.sample(&mut master, &mut i2c, pressed, now);
         if let Either::Second(n) = wake {
             master.on_host_bytes(rx.get(..n).unwrap_or(&[]), now);
         }
@@ -215,6 +299,10 @@ async fn bridge(mut i2c: I2c<'_, embassy_stm32::mode::Blocking, i2c::Master>) ->
             master.on_host_bytes(rx.get(..n).unwrap_or(&[]), now);
         }
         next_us = master.poll(&mut i2c, now);
+        if i2c.recoveries != recoveries_logged {
+            recoveries_logged = i2c.recoveries;
+            warn!("i2c: {} bus recoveries so far", recoveries_logged);
+        }
         // Whole frames only, and only while they fit: what does not fit
         // stays in the core's bounded queues (its drop policy applies), so a
         // host that stops reading never stalls the bus cycle.
@@ -229,3 +317,67 @@ async fn bridge(mut i2c: I2c<'_, embassy_stm32::mode::Blocking, i2c::Master>) ->
         yield_now().await;
     }
 }
+
+/// Hands the raw E-stop level to the master core, every sample.
+struct EstopInput {
+    /// When the fallback last sent ESTOP itself (without `core-estop`).
+    #[cfg_attr(feature = "core-estop", allow(dead_code))]
+    last_sent_us: Option<u64>,
+}
+
+/// While the input stays pressed, the fallback repeats ESTOP this often
+/// (a joint that missed it, or one cleared by the host meanwhile, latches
+/// it again) without taking the bus from the cycles.
+#[cfg(not(feature = "core-estop"))]
+const ESTOP_REPEAT_US: u64 = 10_000;
+
+impl EstopInput {
+    /// The core's `set_estop_input` (the master branch) sends ESTOP on the
+    /// press, reports `MasterToHost::EstopInput` and refuses motion while
+    /// it is pressed.
+    #[cfg(feature = "core-estop")]
+    fn sample(
+        &mut self,
+        master: &mut Master,
+        _i2c: &mut RecoveringI2c<'_>,
+        pressed: bool,
+        now_us: u64,
+    ) {
+        master.set_estop_input(pressed, now_us);
+    }
+
+    /// Until the core has `set_estop_input`: send the ESTOP general call
+    /// directly on the press and every `ESTOP_REPEAT_US` while pressed (the
+    /// joints stop, lock and latch the E-stop fault), so the button works,
+    /// though the host is not told why.
+    #[cfg(not(feature = "core-estop"))]
+    fn sample(
+        &mut self,
+        _master: &mut Master,
+        i2c: &mut RecoveringI2c<'_>,
+        pressed: bool,
+        now_us: u64,
+    ) {
+        if !pressed {
+            self.last_sent_us = None;
+            return;
+        }
+        let due = self
+            .last_sent_us
+            .is_none_or(|t| now_us.saturating_sub(t) >= ESTOP_REPEAT_US);
+        if due {
+            self.last_sent_us = Some(now_us);
+            let mut stats = navi_master::bus::BusStats::default();
+            let _ = navi_master::bus::general_call(
+                i2c,
+                navi_protocol::i2c::GeneralCall::Estop,
+                navi_master::config::DEFAULT_RETRIES,
+                &mut stats,
+            );
+        }
+    }
+}
+
+/// The master's own reset cause to its core. Until the core takes it (the
+/// master branch), it is only logged at boot (see `main`).
+fn master_reset_cause(_master: &mut Master, _cause: ResetCause) {}
