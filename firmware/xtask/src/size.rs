@@ -1,11 +1,18 @@
 //! `cargo xtask size`: build both board images in release and report their
 //! flash and static RAM use, failing when one is over budget.
 //!
-//! Output is exactly one line per image (CI greps it):
+//! Output is one line per image (CI greps it), then the same numbers as
+//! the Markdown table of `firmware/boards/README.md` ("Size budget"), ready
+//! to paste:
 //!
 //! ```text
 //! image joint-board flash 23456 ram 4096
 //! image master-board flash 34567 ram 8192
+//!
+//! | image          | flash (bytes) | of 64 KiB | static RAM (bytes) | of 16 KiB |
+//! |----------------|---------------|-----------|--------------------|-----------|
+//! | `joint-board`  | 23456         | 36 %      | 4096               | 25 %      |
+//! | `master-board` | 34567         | 53 %      | 8192               | 50 %      |
 //! ```
 //!
 //! flash = text + data (everything the image loads: vector table, code,
@@ -41,6 +48,7 @@ pub fn run() -> Result<(), String> {
     build_images(&boards_dir, &target_dir)?;
 
     let mut over_budget = Vec::new();
+    let mut measured = Vec::new();
     for name in IMAGES {
         let elf_path = target_dir.join(TARGET).join("release").join(name);
         let bytes = std::fs::read(&elf_path)
@@ -53,12 +61,35 @@ pub fn run() -> Result<(), String> {
         if let Err(e) = sizes.check_budget() {
             over_budget.push(format!("{name}: {e}"));
         }
+        measured.push((name, sizes));
     }
+    println!();
+    print!("{}", markdown_table(&measured));
     if over_budget.is_empty() {
         Ok(())
     } else {
         Err(over_budget.join("; "))
     }
+}
+
+/// The README's size table for `images` (name, sizes); percentages of the
+/// budget, rounded up so a table never shows more room than there is.
+pub fn markdown_table(images: &[(&str, ImageSizes)]) -> String {
+    let pct = |used: u64, budget: u64| (used * 100).div_ceil(budget);
+    let mut out = String::from(
+        "| image          | flash (bytes) | of 64 KiB | static RAM (bytes) | of 16 KiB |\n\
+         |----------------|---------------|-----------|--------------------|-----------|\n",
+    );
+    for (name, s) in images {
+        let name = format!("`{name}`");
+        let flash_pct = format!("{} %", pct(s.flash_bytes, FLASH_BUDGET_BYTES));
+        let ram_pct = format!("{} %", pct(s.ram_bytes, RAM_BUDGET_BYTES));
+        out.push_str(&format!(
+            "| {name:<14} | {:<13} | {flash_pct:<9} | {:<18} | {ram_pct:<9} |\n",
+            s.flash_bytes, s.ram_bytes
+        ));
+    }
+    out
 }
 
 /// firmware/boards, found from this crate's own location so the task works
@@ -433,6 +464,38 @@ mod tests {
         assert!(
             msg.contains("flash 65546") && msg.contains("static RAM 16404"),
             "{msg}"
+        );
+    }
+
+    #[test]
+    fn markdown_table_has_the_readme_layout() {
+        let t = markdown_table(&[
+            (
+                "joint-board",
+                ImageSizes {
+                    flash_bytes: 31_300,
+                    ram_bytes: 2_172,
+                },
+            ),
+            (
+                "master-board",
+                ImageSizes {
+                    flash_bytes: 65_536,
+                    ram_bytes: 1,
+                },
+            ),
+        ]);
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines.len(), 4);
+        assert!(lines.iter().all(|l| l.len() == lines[0].len()), "{t}");
+        assert_eq!(
+            lines[2],
+            "| `joint-board`  | 31300         | 48 %      | 2172               | 14 %      |"
+        );
+        // Rounded up: a full budget shows 100 %, one byte shows 1 %.
+        assert_eq!(
+            lines[3],
+            "| `master-board` | 65536         | 100 %     | 1                  | 1 %       |"
         );
     }
 }

@@ -1,28 +1,39 @@
-//! The README repeats two tables whose source of truth is code: the joint
-//! pin map (`joint-board/src/pins.rs`) and the master's USB identity
+//! The README repeats tables whose source of truth is code: the joint and
+//! master pin maps (`joint-board/src/pins.rs`, `master-board/src/pins.rs`)
+//! and the master's USB identity
 //! (`protocol/src/usb.rs`, the definition the host's auto-detect shares, plus
 //! the serial string in `master-board/src/usb_id.rs`). These tests fail when
 //! they drift.
 
 const README: &str = include_str!("../../README.md");
 const PINS_RS: &str = include_str!("../../joint-board/src/pins.rs");
+const MASTER_PINS_RS: &str = include_str!("../../master-board/src/pins.rs");
 const USB_ID_RS: &str = include_str!("../../master-board/src/usb_id.rs");
 const PROTOCOL_USB_RS: &str = include_str!("../../../../protocol/src/usb.rs");
 
-#[test]
-fn readme_pin_map_matches_pins_rs() {
-    let rows: Vec<&str> = PINS_RS
+fn assert_table_in_readme(source: &str, name: &str, min_rows: usize) {
+    let rows: Vec<&str> = source
         .lines()
         .filter_map(|l| l.strip_prefix("//! "))
         .filter(|l| l.starts_with('|'))
         .collect();
-    assert!(rows.len() > 10, "pin table not found in pins.rs");
+    assert!(rows.len() >= min_rows, "pin table not found in {name}");
     for row in rows {
         assert!(
             README.lines().any(|l| l == row),
-            "README.md lacks the pins.rs row:\n{row}"
+            "README.md lacks the {name} row:\n{row}"
         );
     }
+}
+
+#[test]
+fn readme_pin_map_matches_pins_rs() {
+    assert_table_in_readme(PINS_RS, "joint-board/src/pins.rs", 11);
+}
+
+#[test]
+fn readme_master_pin_map_matches_master_pins_rs() {
+    assert_table_in_readme(MASTER_PINS_RS, "master-board/src/pins.rs", 7);
 }
 
 #[test]

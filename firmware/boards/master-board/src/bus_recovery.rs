@@ -18,9 +18,8 @@ use embassy_stm32::pac;
 use embassy_stm32::pac::gpio::vals::{Moder, Ot};
 use embedded_hal::i2c::{ErrorKind, ErrorType, Operation};
 
-/// Port B pins of I2C1.
-const SCL_PIN: usize = 6;
-const SDA_PIN: usize = 7;
+use crate::pins::{SCL_PIN, SDA_PIN};
+
 /// Half a 100 kHz clock period in core cycles.
 const HALF_BIT_CYCLES: u32 = board_common::SYSCLK_HZ / 200_000;
 

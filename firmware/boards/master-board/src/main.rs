@@ -23,6 +23,7 @@
 
 mod bus_recovery;
 mod panic;
+mod pins;
 mod usb_id;
 
 use defmt::{info, warn};
@@ -77,9 +78,9 @@ const HOST_TX_BYTES: usize = 2 * MAX_LINK_FRAME;
 const WATCHDOG_TIMEOUT_US: u32 = 500_000;
 /// The bridge never sleeps longer than this, so the E-stop input is sampled
 /// at least this often while the bus is idle. Worst case from the contact
-/// opening to the ESTOP general call on the wire: one whole `poll` that has
+/// opening to the end of the ESTOP general call on the wire: one whole `poll` that has
 /// just started (a full-state cycle, 782 us at 400 kHz), then the sample,
-/// then the general call (about 70 us): under 1 ms. While the bus is idle
+/// then the 3-byte general call (93 us): under 1 ms. While the bus is idle
 /// the figure is this period plus the general call.
 const ESTOP_SAMPLE_US: u64 = 100;
 
