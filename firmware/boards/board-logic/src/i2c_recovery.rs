@@ -12,8 +12,9 @@
 //!
 //! The START + STOP is done exactly as the STM32F4 errata's workaround for
 //! **"I2C analog filter may provide wrong value, locking BUSY flag and
-//! preventing master mode entry"** (ES0287 for the F411, section 2.8.7 in
-//! the revision the issue cites) asks: each line driven low then high with
+//! preventing master mode entry"** (ES0287, the F411 errata, I2C section;
+//! 2.8.7 in the revision this work cites, the number moves between
+//! revisions) asks: each line driven low then high with
 //! PE=0, every level checked on the input register, then SWRST. That
 //! erratum's BUSY lock survives SWRST and even a system reset, because the
 //! analog filter's output only updates on a line transition; toggling the
@@ -148,6 +149,14 @@ fn wait_scl_high(hw: &mut impl BusLines) -> Result<(), RecoveryError> {
     } else {
         Err(RecoveryError::SclStuckLow)
     }
+}
+
+/// Whether the master should run a recovery after a failed transfer: not
+/// for a NAK (a joint absent or busy; the bus itself is fine), but when the
+/// bus looks stuck with no transfer of ours running: the block's BUSY flag
+/// still set, or either line held low.
+pub const fn master_needs_recovery(nak: bool, busy: bool, scl_high: bool, sda_high: bool) -> bool {
+    !nak && (busy || !scl_high || !sda_high)
 }
 
 /// Detects a joint's own I2C block stuck in a transaction (see the module
@@ -354,5 +363,18 @@ mod tests {
         assert!(!w.check(start, true, false, 0));
         assert!(!w.check(start.wrapping_add(TARGET_STUCK_MS - 1), true, false, 0));
         assert!(w.check(start.wrapping_add(TARGET_STUCK_MS), true, false, 0));
+    }
+
+    #[test]
+    fn master_recovers_only_a_stuck_bus_and_never_after_a_nak() {
+        // A NAK: the joint is absent; the bus is fine even if a line reads
+        // low at that instant.
+        assert!(!master_needs_recovery(true, true, true, false));
+        // A timeout with the bus idle and both lines high: nothing to free.
+        assert!(!master_needs_recovery(false, false, true, true));
+        // BUSY stuck (the analog-filter erratum), SDA held, SCL held.
+        assert!(master_needs_recovery(false, true, true, true));
+        assert!(master_needs_recovery(false, false, true, false));
+        assert!(master_needs_recovery(false, false, false, true));
     }
 }

@@ -11,7 +11,7 @@
 //!   or a line low while idle), the lines are recovered and the peripheral
 //!   reset and reconfigured, so the core's next retry can succeed.
 
-use board_logic::i2c_recovery::{recover_lines, BusLines, RecoveryError};
+use board_logic::i2c_recovery::{master_needs_recovery, recover_lines, BusLines, RecoveryError};
 use embassy_stm32::i2c::{self, I2c};
 use embassy_stm32::mode::Blocking;
 use embassy_stm32::pac;
@@ -108,15 +108,13 @@ impl<'d> RecoveringI2c<'d> {
 
     /// After a failed transfer: recover if the bus is stuck.
     fn after_error(&mut self, e: &i2c::Error) {
-        if matches!(
+        let nak = matches!(
             embedded_hal::i2c::Error::kind(e),
             ErrorKind::NoAcknowledge(_)
-        ) {
-            return; // a joint absent or busy: the bus itself is fine
-        }
+        );
         let regs = pac::I2C1;
-        let stuck = regs.sr2().read().busy() || !level(SCL_PIN) || !level(SDA_PIN);
-        if !stuck {
+        let busy = regs.sr2().read().busy();
+        if !master_needs_recovery(nak, busy, level(SCL_PIN), level(SDA_PIN)) {
             return;
         }
         self.recoveries = self.recoveries.wrapping_add(1);
