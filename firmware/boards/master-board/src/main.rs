@@ -15,7 +15,8 @@
 //!   (PB0, normally closed to GND, pull-up: open = pressed) before every
 //!   `poll` and feeds the independent watchdog.
 //!
-//! At boot the reset flags are read (and logged; see [`RESET_CAUSE`]), and
+//! At boot the reset flags are read and logged (the cause goes to the core
+//! once it takes one), and
 //! a joint bus left stuck by the previous run is freed before I2C1 is set
 //! up ([`bus_recovery`]).
 #![no_std]
@@ -78,10 +79,11 @@ const HOST_TX_BYTES: usize = 2 * MAX_LINK_FRAME;
 const WATCHDOG_TIMEOUT_US: u32 = 500_000;
 /// The bridge never sleeps longer than this, so the E-stop input is sampled
 /// at least this often while the bus is idle. Worst case from the contact
-/// opening to the end of the ESTOP general call on the wire: one whole `poll` that has
-/// just started (a full-state cycle, 782 us at 400 kHz), then the sample,
-/// then the 3-byte general call (93 us): under 1 ms. While the bus is idle
-/// the figure is this period plus the general call.
+/// opening to the end of the ESTOP general call on the wire: one whole
+/// `poll` that has just started (a full-state cycle, 782 us at 400 kHz),
+/// then the sample, then the 3-byte general call (93 us): under 1 ms. While
+/// the bus is idle it is this period plus the general call. (A `poll` whose
+/// transfers time out, 2 ms each, delays the sample accordingly.)
 const ESTOP_SAMPLE_US: u64 = 100;
 
 type UsbDriver<'d> = usb::Driver<'d, peripherals::USB_OTG_FS>;
@@ -132,7 +134,7 @@ async fn main(_spawner: Spawner) {
     );
     if reset_cause.is_unexpected() {
         warn!(
-            "master restarted unexpectedly ({}): the joints locked on their own watchdogs",
+            "master restarted unexpectedly ({}): active joints stopped on their own bus watchdogs",
             reset_cause
         );
     }
