@@ -78,7 +78,7 @@ impl<P: embedded_hal::digital::OutputPin> embedded_hal::digital::OutputPin for A
 /// The joint core on this board's hardware.
 pub type Joint = navi_joint::controller::JointController<
     EncoderSpi,
-    Pin,
+    navi_joint::ramp::step::SharedStep,
     Pin,
     ActiveLow<Pin>,
     Bridge,

@@ -44,9 +44,6 @@
 #![no_std]
 #![no_main]
 
-// `hw::Joint` still names the STEP pin as its step type (the old, in-lock
-// stepping); this image uses `Joint` below until hw.rs follows.
-#[allow(dead_code)]
 mod hw;
 mod i2c_target;
 mod pins;
@@ -74,16 +71,12 @@ use embassy_time::{Delay, Duration, Instant};
 use embedded_hal_bus::spi::ExclusiveDevice;
 use navi_joint::brake::{unit_index, BrakeUnit, PinHBridge};
 use navi_joint::config::JointConfig;
-use navi_joint::controller::{JointController, JointHardware};
+use navi_joint::controller::JointHardware;
 use navi_joint::ramp::step::{SharedStep, StepChannel, StepClock, StepIsr};
 use navi_joint::time::Ticks;
 
-use crate::hw::{ActiveLow, AdcCurrentSense, Bridge, EncoderSpi, Pin};
+use crate::hw::{ActiveLow, Joint, Pin};
 use crate::i2c_target::PacRegs;
-
-/// The joint core on this board, its step output in the TIM2 ISR. (Until
-/// `hw::Joint` names `SharedStep` as its step type, it goes unused.)
-type Joint = JointController<EncoderSpi, SharedStep, Pin, ActiveLow<Pin>, Bridge, AdcCurrentSense>;
 
 /// How often `poll` runs (the core asks for ~1 ms, at most 10 ms).
 const POLL_PERIOD: Duration = Duration::from_millis(1);
@@ -179,12 +172,15 @@ fn lock_params(config: &JointConfig) -> LockParams {
 
 #[embassy_executor::main]
 async fn main(_spawner: Spawner) {
+    // Read (and clear) the reset flags before anything else can reset.
+    let reset_cause = board_logic::reset_cause::from_csr(board_common::take_reset_flags());
     let p = embassy_stm32::init(board_common::embassy_config());
     let config = JointConfig::for_joint(pins::JOINT_INDEX);
     info!(
-        "navi joint {}: i2c address {=u8:#x}",
+        "navi joint {}: i2c address {=u8:#x}, reset cause {}",
         pins::JOINT_INDEX,
-        config.i2c_address
+        config.i2c_address,
+        defmt::Debug2Format(&reset_cause)
     );
     safe_state::set_params(&lock_params(&config));
 
@@ -227,7 +223,7 @@ async fn main(_spawner: Spawner) {
     // SAFETY: TIM2's interrupt is not enabled yet; nothing else uses it.
     unsafe { *STEP_ISR.0.get() = Some(StepIsr::new(step, step_clock, first_due)) };
 
-    let joint = Joint::new(
+    let mut joint = Joint::new(
         config,
         JointHardware {
             encoder,
@@ -240,6 +236,7 @@ async fn main(_spawner: Spawner) {
         },
         now(),
     );
+    joint.set_reset_cause(reset_cause);
     let address = joint.i2c_address();
 
     // I2C1 target: embassy configures clocks, pins, timing, own address and
@@ -304,6 +301,15 @@ async fn main(_spawner: Spawner) {
             safe_state::set_params(&params);
             step_timing = Some(timing);
         }
+        let now_ms = (Instant::now().as_micros() / 1_000) as u32;
+        with_bus(|target, events| {
+            if target.check_stuck(now_ms, events) {
+                defmt::warn!(
+                    "i2c: target block stuck, reset ({=u32} so far)",
+                    target.errors().stuck_resets
+                );
+            }
+        });
         watchdog.pet();
         polls = polls.wrapping_add(1);
         if polls % HEARTBEAT_POLLS == 0 {
