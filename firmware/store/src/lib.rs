@@ -1,19 +1,18 @@
 //! `navi-store`: the configuration that survives power-off, for the joint
-//! and the master firmware. `no_std`, no heap.
+//! and the master firmware. `no_std`, no heap, no executor.
 //!
 //! Layers, bottom up:
 //! - a blocking `embedded-storage` NOR flash: the STM32F411's on-chip flash
-//!   on the boards (embassy-stm32's 16 KiB-sector region), or
+//!   on the boards (a window over the store's 16 KiB sectors), or
 //!   [`ram::RamFlash`] in the host tests and the emulator. The store uses
-//!   the whole flash it is given (`0..capacity()`), so the board hands it a
-//!   window over the store's sectors only;
-//! - [`sequential-storage`](https://docs.rs/sequential-storage)'s map: an
-//!   append-only log of items over two or more erase pages, with CRCs,
-//!   power-fail repair and garbage collection (live items are copied to the
-//!   next page before an old page is erased). Its futures run through a
-//!   tiny poll loop (`adapter`), since every flash operation here blocks;
-//! - a [`record`]: version, length, payload, CRC-32, so a record checks
-//!   itself independently of the layer below;
+//!   the whole flash it is given (`0..capacity()`, at least 2 erase pages);
+//! - a ring of pages cut into fixed [`record::SLOT_LEN`]-byte slots. A save
+//!   appends one [`record`] (kind, sequence number, version, payload,
+//!   CRC-32) to the first blank slot after the newest copy; when that page
+//!   is full it erases the *next* page and starts there. The page holding
+//!   the newest copy is never erased, so a power cut at any point leaves
+//!   it intact. A load scans every slot and takes the CRC-valid record with
+//!   the highest sequence number; it never writes;
 //! - [`Persist`]: each configuration type encodes itself into a payload and
 //!   rebuilds itself on top of the running firmware's defaults.
 //!   `JointConfig` stores the `(ConfigItem code, u16)` pair of every
@@ -21,19 +20,33 @@
 //!   `JointConfig::set` over `JointConfig::for_joint(index)`, so a new
 //!   configuration item needs no change here.
 //!
-//! Loading never fails to give a configuration: [`load`] returns the
-//! stored one ([`LoadOutcome::Loaded`]) or the defaults with the reason
+//! One flash window holds one record kind (each MCU stores exactly one:
+//! the joint its `JointConfig`, the master its `MasterConfig`).
+//!
+//! Loading always gives a configuration: [`load`] returns the stored one
+//! ([`LoadOutcome::Loaded`]) or the defaults with the reason
 //! ([`LoadOutcome::Defaults`]); a [`DefaultsReason::Corrupt`] outcome must
 //! latch a `ConfigInvalid` fault. Only a flash driver error is an `Err`
-//! (and then the caller boots with the defaults too).
+//! (and then the caller boots with the defaults and the fault too).
 //!
-//! Power loss: a save cut at any point leaves either the previous or the
-//! new configuration loadable, exactly (tested with a cut at every word
-//! program and every erase of a sequence of saves, with garbage collection,
-//! in `tests/power_cut.rs`). A damaged newest copy cannot be told apart
-//! from a cut save, so [`load`] then returns the previous intact copy if
-//! one is still in flash, else the defaults with
+//! Power loss: a save cut at any word program or erase (cleanly, with a
+//! half-programmed word, or with a page erased only in its first or only in
+//! its second half) leaves exactly the previous or the new configuration
+//! loadable: `tests/power_cut.rs`. A damaged newest copy cannot be told
+//! apart from a cut save, so [`load`] then returns the previous intact copy
+//! if one is still in flash, else the defaults with
 //! [`CorruptReason::NoValidCopy`].
+//!
+//! Why not `sequential-storage` (the issue suggests it): version 8.0.2 was
+//! tried first (git history of this crate). It survives clean cuts and
+//! torn writes, but a page erase cut so that the page's end marker is
+//! erased and its start marker is not (the erase order inside a flash
+//! sector is not specified; embedded-storage says "contents of the page are
+//! undefined") makes that page look "partially open" with its old items,
+//! and the next load returned a configuration configuration 0 while 8 was the
+//! newest intact copy: a wrong configuration loaded, the one thing the store must never do. Its
+//! "newest" is positional; this store's is a sequence number under a CRC,
+//! so half-erased leftovers can only ever be older.
 //!
 //! # When to write, and the flash stall
 //!
@@ -41,31 +54,30 @@
 //! accepts SAVE_CONFIG only then and raises `take_save_request()`). While
 //! the STM32F4 programs or erases its flash, every instruction fetch and
 //! vector fetch from flash stalls: a 16 KiB sector erase takes 250 ms
-//! typical, 500 ms max (128 KiB: 1-2 s; RM0383 / DS10314 at x32
-//! parallelism), longer than the 100 ms IWDG period, and no interrupt runs
-//! meanwhile (no step tick, no I2C service). Most saves only program
-//! ~80 bytes (about 20 words x 16 us); one save in ~200 fills a 16 KiB page
-//! and erases the next. Rules for the board:
-//! 1. Before a save (and before the boot-time [`load`], which may repair
-//!    and so erase after a power cut): lengthen the IWDG to >= 4 s
-//!    (prescaler /64, reload 4095: 8.2 s at the nominal 32 kHz LSI, 5.6 s
-//!    at its 47 kHz maximum), feed it, save, then restore the normal
-//!    period. An erase cannot be interrupted, so feeding "during" it is
-//!    impossible.
+//! typical, 500 ms max (128 KiB: 1-2 s; DS10314 at x32 parallelism),
+//! longer than the 100 ms IWDG period, and no interrupt runs meanwhile (no
+//! step tick, no I2C service). A save programs one slot (at most 32 words,
+//! 16 us each: about 0.5 ms); one save in 128 (16 KiB / 128 B) erases the
+//! next sector first. Rules for the board:
+//! 1. Before a save, lengthen the IWDG to >= 4 s (prescaler /64, reload
+//!    4095: 8.2 s at the nominal 32 kHz LSI, 5.6 s at its 47 kHz maximum),
+//!    feed it, save, then restore the normal period. An erase cannot be
+//!    interrupted, so feeding "during" it is impossible. [`load`] never
+//!    writes, so boot needs nothing special.
 //! 2. Take the I2C target off the bus for the save (clear ACK and ENGC,
 //!    or PE): a joint that ACKs an address and then stalls holds SCL low
 //!    and blocks the whole chain. The master sees that joint NAK for up to
 //!    ~0.5 s after acknowledging SAVE_CONFIG.
-//! 3. Use the 16 KiB sectors 1-3 (`0x0800_4000..0x0801_0000`, 3 pages) for
-//!    the store, the image in sector 0 (vector table) and from sector 4 on:
-//!    `memory.x` gets `_stext = ORIGIN(FLASH) + 0x10000;` (cortex-m-rt
-//!    places `.text` there). probe-rs then never erases the store when
-//!    flashing, so the configuration survives a firmware update.
+//! 3. Use the 16 KiB sectors 1-3 ([`STM32F411_STORE_SECTORS`],
+//!    `0x0800_4000..0x0801_0000`, 3 pages of 128 slots) for the store, the
+//!    image in sector 0 (vector table) and from sector 4 on: `memory.x`
+//!    gets `_stext = ORIGIN(FLASH) + 0x10000;` (cortex-m-rt places `.text`
+//!    there). probe-rs then never erases the store when flashing, so the
+//!    configuration survives a firmware update.
 
 #![no_std]
 #![deny(missing_docs)]
 
-mod adapter;
 #[cfg(feature = "joint")]
 mod joint;
 #[cfg(feature = "master")]
@@ -76,12 +88,9 @@ pub mod record;
 use core::fmt;
 
 use embedded_storage::nor_flash::NorFlash;
-use sequential_storage::cache::{Cache, Uncached};
-use sequential_storage::map::{MapConfig, MapStorage};
 
-use adapter::{block_on, Blocking};
 pub use record::Persist;
-use record::{encode_record, open_record, MAX_RECORD_LEN};
+use record::{check_slot, encode_record, is_blank, payload_of, Header, SLOT_LEN};
 
 #[cfg(feature = "joint")]
 pub use joint::{load_joint, save_joint, MAX_JOINT_ITEMS};
@@ -93,10 +102,6 @@ pub use master::{load_master, save_master};
 /// window must cover.
 pub const STM32F411_STORE_SECTORS: core::ops::Range<u32> = 0x4000..0x1_0000;
 
-/// Buffer `sequential-storage` reads items into: the largest record plus
-/// the key, rounded up to whole words.
-const ITEM_BUF_LEN: usize = (MAX_RECORD_LEN + 1).next_multiple_of(4);
-
 /// Why a stored configuration was not used.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -105,15 +110,11 @@ pub enum CorruptReason {
     /// The store holds data but no intact copy of this record: a damaged
     /// copy, or the first save ever was cut by a power loss.
     NoValidCopy,
-    /// The store's own bookkeeping is damaged beyond `sequential-storage`'s
-    /// repair (an item header, a page marker).
-    StoreDamaged,
-    /// The record's CRC-32 does not match.
-    Crc {
-        /// CRC in the record.
-        stored: u32,
-        /// CRC of the bytes read.
-        computed: u32,
+    /// The newest record in the window is of another kind (the window was
+    /// used by other firmware, e.g. a master image on a joint board).
+    OtherKind {
+        /// Kind of the record found.
+        key: u8,
     },
     /// Written by firmware with another payload format.
     Version {
@@ -121,11 +122,6 @@ pub enum CorruptReason {
         found: u8,
         /// Version this firmware reads.
         supported: u8,
-    },
-    /// The record's length fields disagree with its size.
-    Length {
-        /// Bytes in the record.
-        len: usize,
     },
     /// The payload's layout is wrong (count and length disagree).
     Malformed,
@@ -168,19 +164,14 @@ impl fmt::Display for CorruptReason {
                 f,
                 "no intact stored copy (damaged, or the first save was cut); configure and save again"
             ),
-            Self::StoreDamaged => write!(
+            Self::OtherKind { key } => write!(
                 f,
-                "flash store structure damaged; save again (the store is rewritten)"
-            ),
-            Self::Crc { stored, computed } => write!(
-                f,
-                "record CRC {stored:#010x} != computed {computed:#010x}; save again"
+                "store holds records of kind {key:#04x}, not this firmware's; erase the store and save"
             ),
             Self::Version { found, supported } => write!(
                 f,
                 "record format version {found}, this firmware reads {supported}; configure and save again"
             ),
-            Self::Length { len } => write!(f, "record length {len} inconsistent; save again"),
             Self::Malformed => write!(f, "record payload malformed; save again"),
             Self::UnknownItem(c) => write!(
                 f,
@@ -240,12 +231,12 @@ impl LoadOutcome {
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum SaveOutcome {
     /// A new copy was written and read back.
-    Written,
-    /// The stored copy was already identical: nothing written (no wear).
+    Written {
+        /// Whether a page was erased first (the long stall).
+        erased: bool,
+    },
+    /// The newest copy was already identical: nothing written (no wear).
     Unchanged,
-    /// The store was damaged beyond repair, so it was erased and the new
-    /// copy written into the empty store (older copies are gone).
-    WrittenAfterErase,
 }
 
 /// Errors of [`load`] and [`save`]; `E` is the flash driver's error.
@@ -256,172 +247,269 @@ pub enum StoreError<E> {
     /// The flash driver failed (on the board: a flash programming error
     /// flag, or write protection in the option bytes).
     Flash(E),
-    /// The flash's page size or capacity cannot hold a store (at least 2
-    /// erase pages, page size a multiple of the word size).
+    /// The flash window cannot hold a store: it needs at least 2 erase
+    /// pages, each a multiple of [`record::SLOT_LEN`], and a word size
+    /// dividing it.
     Geometry,
     /// The configuration is refused before writing (it would not load).
     Refused(CorruptReason),
-    /// The record does not fit [`record::MAX_RECORD_LEN`] (a firmware bug).
+    /// The payload does not fit a slot (a firmware bug; the joint's item
+    /// count is checked at compile time).
     TooLarge,
-    /// The store is full of other records (more kinds than pages hold).
-    Full,
-    /// The copy read back after writing differs: the flash is failing.
+    /// The window holds records of another kind: saving would bury them.
+    /// Erase the window ([`erase_all`]) if it is really this firmware's.
+    OtherKind {
+        /// Kind of the newest record found.
+        key: u8,
+    },
+    /// The erased page or the written slot reads back wrong: the flash is
+    /// failing (or its write protection is on).
     Verify,
-    /// The flash driver did not complete within the poll bound (only a
-    /// non-blocking driver could do this; the boards use blocking ones).
-    WouldBlock,
-    /// `sequential-storage` reported an internal error (a bug there).
-    Internal,
+    /// 2^32 saves: the sequence number would wrap (never in practice).
+    SequenceExhausted,
 }
 
 impl<E: fmt::Debug> fmt::Display for StoreError<E> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Flash(e) => write!(f, "flash driver error {e:?}; check write protection"),
-            Self::Geometry => write!(f, "flash window too small for a store (needs >= 2 pages)"),
+            Self::Geometry => write!(
+                f,
+                "flash window unusable: needs >= 2 pages, each a multiple of {SLOT_LEN} bytes"
+            ),
             Self::Refused(r) => write!(f, "configuration not saved: {r}"),
-            Self::TooLarge => write!(f, "record larger than {MAX_RECORD_LEN} bytes"),
-            Self::Full => write!(f, "store full; erase it and save again"),
-            Self::Verify => write!(f, "read-back differs after write; the flash is failing"),
-            Self::WouldBlock => write!(f, "flash driver did not complete"),
-            Self::Internal => write!(f, "internal store error"),
+            Self::TooLarge => write!(f, "record larger than a {SLOT_LEN}-byte slot"),
+            Self::OtherKind { key } => write!(
+                f,
+                "store holds records of kind {key:#04x}; erase it first if it is this firmware's"
+            ),
+            Self::Verify => write!(
+                f,
+                "flash reads back wrong after erase/write; the flash is failing"
+            ),
+            Self::SequenceExhausted => write!(f, "sequence number exhausted; erase the store"),
         }
     }
 }
 
-type Map<'f, F> = MapStorage<u8, Blocking<&'f mut F>, Cache<Uncached, Uncached, Uncached, u8>>;
-
-fn open<F: NorFlash>(flash: &mut F) -> Result<Map<'_, F>, StoreError<F::Error>> {
-    let capacity = u32::try_from(flash.capacity()).map_err(|_| StoreError::Geometry)?;
-    // Round down to whole pages so a window that is not a page multiple
-    // still works on its complete pages.
-    let end = capacity - capacity % (F::ERASE_SIZE.max(1) as u32);
-    let config =
-        MapConfig::<Blocking<&mut F>>::try_new(0..end).map_err(|_| StoreError::Geometry)?;
-    Ok(MapStorage::new(
-        Blocking(flash),
-        config,
-        Cache::new_uncached(),
-    ))
+/// Pages and slots of a flash window.
+#[derive(Clone, Copy)]
+struct Geometry {
+    page_len: u32,
+    pages: u32,
+    slots_per_page: u32,
 }
 
-/// A `sequential-storage` error other than "corrupted" as a [`StoreError`].
-fn store_error<E>(e: sequential_storage::Error<E>) -> StoreError<E> {
-    match e {
-        sequential_storage::Error::Storage { value, .. } => StoreError::Flash(value),
-        sequential_storage::Error::FullStorage => StoreError::Full,
-        sequential_storage::Error::ItemTooBig
-        | sequential_storage::Error::BufferTooSmall(_)
-        | sequential_storage::Error::BufferTooBig => StoreError::TooLarge,
-        _ => StoreError::Internal,
-    }
-}
-
-/// Whether the whole flash reads as erased.
-fn is_blank<F: NorFlash>(flash: &mut F) -> Result<bool, F::Error> {
-    let mut chunk = [0u8; 64];
-    let capacity = flash.capacity();
-    let mut offset = 0;
-    while offset < capacity {
-        let n = chunk.len().min(capacity - offset);
-        flash.read(offset as u32, &mut chunk[..n])?;
-        if chunk[..n].iter().any(|&b| b != 0xFF) {
-            return Ok(false);
+impl Geometry {
+    fn of<F: NorFlash>(flash: &F) -> Result<Self, StoreError<F::Error>> {
+        let page_len = F::ERASE_SIZE;
+        let word = F::WRITE_SIZE.max(F::READ_SIZE).max(1);
+        if page_len == 0 || page_len % SLOT_LEN != 0 || SLOT_LEN % word != 0 {
+            return Err(StoreError::Geometry);
         }
-        offset += n;
+        let pages = flash.capacity() / page_len;
+        if pages < 2 {
+            return Err(StoreError::Geometry);
+        }
+        Ok(Self {
+            page_len: u32::try_from(page_len).map_err(|_| StoreError::Geometry)?,
+            pages: u32::try_from(pages).map_err(|_| StoreError::Geometry)?,
+            slots_per_page: (page_len / SLOT_LEN) as u32,
+        })
     }
-    Ok(true)
+
+    fn offset(&self, page: u32, slot: u32) -> u32 {
+        page * self.page_len + slot * SLOT_LEN as u32
+    }
 }
 
-/// Loads the stored `T`, or returns `defaults` with the reason.
-///
-/// May write to flash: after a power cut `sequential-storage` repairs a
-/// half-written page (re-erasing it), so apply the watchdog rule of the
-/// crate docs before calling it at boot.
+/// Where the newest record is.
+#[derive(Clone, Copy)]
+struct Newest {
+    page: u32,
+    slot: u32,
+    header: Header,
+}
+
+/// What a scan of the whole window found.
+struct Scan {
+    /// The CRC-valid record with the highest sequence number; its bytes
+    /// are in the scan buffer.
+    newest: Option<Newest>,
+    /// Whether any slot was programmed at all.
+    any_data: bool,
+}
+
+/// Reads every slot; leaves the newest record's slot in `buf`.
+fn scan<F: NorFlash>(
+    flash: &mut F,
+    g: &Geometry,
+    buf: &mut [u8; SLOT_LEN],
+) -> Result<Scan, StoreError<F::Error>> {
+    let mut found = Scan {
+        newest: None,
+        any_data: false,
+    };
+    for page in 0..g.pages {
+        for slot in 0..g.slots_per_page {
+            flash
+                .read(g.offset(page, slot), buf)
+                .map_err(StoreError::Flash)?;
+            found.any_data |= !is_blank(buf);
+            if let Some(header) = check_slot(buf) {
+                if found.newest.is_none_or(|n| header.seq > n.header.seq) {
+                    found.newest = Some(Newest { page, slot, header });
+                }
+            }
+        }
+    }
+    if let Some(n) = found.newest {
+        flash
+            .read(g.offset(n.page, n.slot), buf)
+            .map_err(StoreError::Flash)?;
+    }
+    Ok(found)
+}
+
+/// Loads the stored `T`, or returns `defaults` with the reason. Reads only.
 pub fn load<F: NorFlash, T: Persist>(
     flash: &mut F,
     defaults: T,
 ) -> Result<(T, LoadOutcome), StoreError<F::Error>> {
     let corrupt = |reason| LoadOutcome::Defaults(DefaultsReason::Corrupt { reason });
-    let mut buf = [0u8; ITEM_BUF_LEN];
-    let fetched = {
-        let mut map = open(flash)?;
-        block_on(map.fetch_item::<&[u8]>(&mut buf, &T::KEY)).ok_or(StoreError::WouldBlock)?
-    };
-    match fetched {
-        Ok(Some(record)) => match open_record::<T>(record).and_then(|p| T::decode(&defaults, p)) {
-            Ok(value) => Ok((value, LoadOutcome::Loaded)),
-            Err(reason) => Ok((defaults, corrupt(reason))),
+    let g = Geometry::of(flash)?;
+    let mut buf = [0u8; SLOT_LEN];
+    let found = scan(flash, &g, &mut buf)?;
+    Ok(match found.newest {
+        Some(n) if n.header.key != T::KEY => (
+            defaults,
+            corrupt(CorruptReason::OtherKind { key: n.header.key }),
+        ),
+        Some(n) => match payload_of::<T>(&buf, &n.header).and_then(|p| T::decode(&defaults, p)) {
+            Ok(value) => (value, LoadOutcome::Loaded),
+            Err(reason) => (defaults, corrupt(reason)),
         },
-        Ok(None) => {
-            if is_blank(flash).map_err(StoreError::Flash)? {
-                Ok((defaults, LoadOutcome::Defaults(DefaultsReason::NoRecord)))
-            } else {
-                Ok((defaults, corrupt(CorruptReason::NoValidCopy)))
-            }
+        None if !found.any_data => (defaults, LoadOutcome::Defaults(DefaultsReason::NoRecord)),
+        None => (defaults, corrupt(CorruptReason::NoValidCopy)),
+    })
+}
+
+/// Whether every slot of `page` reads erased.
+fn page_is_blank<F: NorFlash>(
+    flash: &mut F,
+    g: &Geometry,
+    page: u32,
+    buf: &mut [u8; SLOT_LEN],
+) -> Result<bool, StoreError<F::Error>> {
+    for slot in 0..g.slots_per_page {
+        flash
+            .read(g.offset(page, slot), buf)
+            .map_err(StoreError::Flash)?;
+        if !is_blank(buf) {
+            return Ok(false);
         }
-        Err(sequential_storage::Error::Storage { value, .. }) => Err(StoreError::Flash(value)),
-        // Unrepairable structure, an item too large for this firmware's
-        // buffer or a key that does not parse: the store is not usable.
-        Err(_) => Ok((defaults, corrupt(CorruptReason::StoreDamaged))),
+    }
+    Ok(true)
+}
+
+/// Erases `page` and checks it reads blank.
+fn erase_page<F: NorFlash>(
+    flash: &mut F,
+    g: &Geometry,
+    page: u32,
+    buf: &mut [u8; SLOT_LEN],
+) -> Result<(), StoreError<F::Error>> {
+    let start = g.offset(page, 0);
+    flash
+        .erase(start, start + g.page_len)
+        .map_err(StoreError::Flash)?;
+    if page_is_blank(flash, g, page, buf)? {
+        Ok(())
+    } else {
+        Err(StoreError::Verify)
     }
 }
 
-/// Stores `value` (after [`Persist::validate`]), then reads it back.
+/// Stores `value` (after [`Persist::validate`]) as the newest copy, then
+/// reads it back.
 ///
 /// Call only with the joint Locked and the stepper disabled, and with the
-/// watchdog lengthened (crate docs): it may erase a sector.
+/// watchdog lengthened (crate docs): it may erase a page.
 pub fn save<F: NorFlash, T: Persist>(
     flash: &mut F,
     value: &T,
 ) -> Result<SaveOutcome, StoreError<F::Error>> {
     value.validate().map_err(StoreError::Refused)?;
-    let mut record = [0u8; MAX_RECORD_LEN];
-    let n = encode_record(value, &mut record).ok_or(StoreError::TooLarge)?;
-    let record = &record[..n];
-    let mut buf = [0u8; ITEM_BUF_LEN];
-    let mut map = open(flash)?;
+    let g = Geometry::of(flash)?;
+    let mut buf = [0u8; SLOT_LEN];
+    let found = scan(flash, &g, &mut buf)?;
 
-    // An identical copy costs nothing to keep: no write, no wear.
-    if let Ok(Some(current)) =
-        block_on(map.fetch_item::<&[u8]>(&mut buf, &T::KEY)).ok_or(StoreError::WouldBlock)?
-    {
-        if current == record {
-            return Ok(SaveOutcome::Unchanged);
+    let mut record = [0xFFu8; SLOT_LEN];
+    let (seq, target) = match found.newest {
+        Some(n) if n.header.key != T::KEY => {
+            return Err(StoreError::OtherKind { key: n.header.key })
         }
-    }
-
-    let stored =
-        block_on(map.store_item(&mut buf, &T::KEY, &record)).ok_or(StoreError::WouldBlock)?;
-    let outcome = match stored {
-        Ok(()) => SaveOutcome::Written,
-        Err(sequential_storage::Error::Corrupted { .. }) => {
-            // Damaged beyond the crate's own repair: the stored copies are
-            // unreadable anyway, and `value` is in RAM. Start afresh.
-            block_on(map.erase_all())
-                .ok_or(StoreError::WouldBlock)?
-                .map_err(store_error)?;
-            block_on(map.store_item(&mut buf, &T::KEY, &record))
-                .ok_or(StoreError::WouldBlock)?
-                .map_err(store_error)?;
-            SaveOutcome::WrittenAfterErase
+        Some(n) => {
+            // Same bytes under the same sequence number: nothing to do.
+            encode_record(value, n.header.seq, &mut record).ok_or(StoreError::TooLarge)?;
+            if record == buf {
+                return Ok(SaveOutcome::Unchanged);
+            }
+            let seq = n
+                .header
+                .seq
+                .checked_add(1)
+                .ok_or(StoreError::SequenceExhausted)?;
+            // The first blank slot after the newest copy in its page (a
+            // slot cut by power loss is skipped), else the next page.
+            let mut target = None;
+            for slot in n.slot + 1..g.slots_per_page {
+                flash
+                    .read(g.offset(n.page, slot), &mut buf)
+                    .map_err(StoreError::Flash)?;
+                if is_blank(&buf) {
+                    target = Some((n.page, slot, false));
+                    break;
+                }
+            }
+            match target {
+                Some(t) => (seq, t),
+                None => {
+                    let next = (n.page + 1) % g.pages;
+                    (seq, (next, 0, !page_is_blank(flash, &g, next, &mut buf)?))
+                }
+            }
         }
-        Err(e) => return Err(store_error(e)),
+        // No valid copy: start at page 0, erased first unless blank.
+        None => (1, (0, 0, !page_is_blank(flash, &g, 0, &mut buf)?)),
     };
+    let (page, slot, erase) = target;
+    let len = encode_record(value, seq, &mut record).ok_or(StoreError::TooLarge)?;
 
-    match block_on(map.fetch_item::<&[u8]>(&mut buf, &T::KEY)).ok_or(StoreError::WouldBlock)? {
-        Ok(Some(back)) if back == record => Ok(outcome),
-        Ok(_) => Err(StoreError::Verify),
-        Err(e) => Err(store_error(e)),
+    // Never the page holding the newest copy: that copy survives any cut.
+    if erase {
+        erase_page(flash, &g, page, &mut buf)?;
     }
+    let words = len.next_multiple_of(F::WRITE_SIZE.max(1));
+    let at = g.offset(page, slot);
+    flash
+        .write(at, &record[..words])
+        .map_err(StoreError::Flash)?;
+    flash.read(at, &mut buf).map_err(StoreError::Flash)?;
+    if buf != record {
+        return Err(StoreError::Verify);
+    }
+    Ok(SaveOutcome::Written { erased: erase })
 }
 
-/// Erases the whole store (every record): the next [`load`] returns the
+/// Erases the whole window (every record): the next [`load`] returns the
 /// defaults with [`DefaultsReason::NoRecord`]. Same stall rules as
-/// [`save`].
+/// [`save`], once per page.
 pub fn erase_all<F: NorFlash>(flash: &mut F) -> Result<(), StoreError<F::Error>> {
-    let mut map = open(flash)?;
-    block_on(map.erase_all())
-        .ok_or(StoreError::WouldBlock)?
-        .map_err(store_error)
+    let g = Geometry::of(flash)?;
+    let mut buf = [0u8; SLOT_LEN];
+    for page in 0..g.pages {
+        erase_page(flash, &g, page, &mut buf)?;
+    }
+    Ok(())
 }

@@ -1,39 +1,43 @@
-//! The record format: what one configuration looks like in flash, inside
-//! one `sequential-storage` map item (whose own header CRC and data CRC
-//! sit around it).
+//! The record format: one configuration copy in one fixed-size flash slot.
 //!
-//! | bytes        | field                                             |
-//! |--------------|---------------------------------------------------|
-//! | 0            | payload format version ([`Persist::VERSION`])      |
-//! | 1..3         | payload length `n`, u16 little-endian             |
-//! | 3..3+n       | payload ([`Persist::encode`])                     |
-//! | 3+n..7+n     | CRC-32/ISO-HDLC of bytes 0..3+n, little-endian    |
+//! | bytes        | field                                                   |
+//! |--------------|---------------------------------------------------------|
+//! | 0            | record kind ([`Persist::KEY`])                          |
+//! | 1..5         | sequence number, u32 little-endian (higher = newer)     |
+//! | 5            | payload format version ([`Persist::VERSION`])           |
+//! | 6..8         | payload length `n`, u16 little-endian                   |
+//! | 8..8+n       | payload ([`Persist::encode`])                           |
+//! | 8+n..12+n    | CRC-32/ISO-HDLC of bytes 0..8+n, little-endian          |
+//! | 12+n..SLOT   | `0xFF` (never programmed)                               |
 //!
-//! The map key is [`Persist::KEY`] (one byte per record kind), so one store
-//! could hold several kinds; each MCU stores exactly one.
+//! A slot is a copy only if its CRC matches: a write cut by power loss,
+//! a half-erased page or a flipped bit fail the CRC (CRC-32 catches every
+//! error burst up to 32 bits and all but 2^-32 of the rest).
 
 use crate::CorruptReason;
 
-/// CRC-32/ISO-HDLC (the zlib/Ethernet CRC): any single-byte change is
-/// caught, and it is independent of `sequential-storage`'s internal CRC so
-/// the record checks itself whatever the layer below does.
+/// CRC-32/ISO-HDLC (the zlib/Ethernet CRC).
 pub const RECORD_CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
 
-/// Bytes around the payload: version (1), length (2), CRC (4).
-pub const RECORD_OVERHEAD: usize = 7;
+/// Bytes of one slot: a record never straddles two slots. 128 keeps every
+/// slot inside one page for any power-of-two page of 128 bytes or more, and
+/// a word multiple for any flash word up to 128 bytes.
+pub const SLOT_LEN: usize = 128;
 
-/// Largest record (overhead included) any [`Persist`] type may produce; the
-/// store's buffers are sized from it.
-pub const MAX_RECORD_LEN: usize = 120;
+/// Header bytes before the payload: kind, sequence, version, length.
+pub const HEADER_LEN: usize = 8;
 
-/// Largest payload: [`MAX_RECORD_LEN`] minus the overhead.
-pub const MAX_PAYLOAD_LEN: usize = MAX_RECORD_LEN - RECORD_OVERHEAD;
+/// Bytes around the payload: header and CRC.
+pub const RECORD_OVERHEAD: usize = HEADER_LEN + 4;
+
+/// Largest payload one record carries.
+pub const MAX_PAYLOAD_LEN: usize = SLOT_LEN - RECORD_OVERHEAD;
 
 /// A configuration that can be stored: encodes itself into a small byte
 /// payload and rebuilds itself from one on top of the running firmware's
 /// defaults.
 pub trait Persist: Sized {
-    /// Map key of this record kind (distinct per type).
+    /// Record kind (distinct per type): a flash window holds one kind.
     const KEY: u8;
     /// Payload format version; a record with another version is refused
     /// ([`CorruptReason::Version`]) and the device boots with defaults.
@@ -53,45 +57,72 @@ pub trait Persist: Sized {
     fn decode(defaults: &Self, payload: &[u8]) -> Result<Self, CorruptReason>;
 }
 
-/// Frames `value` into `out` (at least [`MAX_RECORD_LEN`] bytes); returns
-/// the record length, or `None` if the payload does not fit.
-pub fn encode_record<T: Persist>(value: &T, out: &mut [u8]) -> Option<usize> {
-    let out = out.get_mut(..MAX_RECORD_LEN)?;
-    let n = value.encode(&mut out[3..3 + MAX_PAYLOAD_LEN])?;
+/// The checked header of a slot that holds a record.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Header {
+    /// Record kind.
+    pub key: u8,
+    /// Sequence number.
+    pub seq: u32,
+    /// Payload format version.
+    pub version: u8,
+    /// Payload length.
+    pub len: usize,
+}
+
+/// Frames `value` as record number `seq` into `slot` (at least
+/// [`SLOT_LEN`] bytes, filled with `0xFF` past the record); returns the
+/// record length, or `None` if the payload does not fit.
+pub fn encode_record<T: Persist>(value: &T, seq: u32, slot: &mut [u8]) -> Option<usize> {
+    let slot = slot.get_mut(..SLOT_LEN)?;
+    slot.fill(0xFF);
+    let n = value.encode(&mut slot[HEADER_LEN..HEADER_LEN + MAX_PAYLOAD_LEN])?;
     if n > MAX_PAYLOAD_LEN {
         return None;
     }
-    out[0] = T::VERSION;
-    out[1..3].copy_from_slice(&(n as u16).to_le_bytes());
-    let crc = RECORD_CRC.checksum(&out[..3 + n]);
-    out[3 + n..7 + n].copy_from_slice(&crc.to_le_bytes());
+    slot[0] = T::KEY;
+    slot[1..5].copy_from_slice(&seq.to_le_bytes());
+    slot[5] = T::VERSION;
+    slot[6..8].copy_from_slice(&(n as u16).to_le_bytes());
+    let crc = RECORD_CRC.checksum(&slot[..HEADER_LEN + n]);
+    slot[HEADER_LEN + n..RECORD_OVERHEAD + n].copy_from_slice(&crc.to_le_bytes());
     Some(n + RECORD_OVERHEAD)
 }
 
-/// Checks a record's framing and CRC and returns its payload.
-pub fn open_record<T: Persist>(record: &[u8]) -> Result<&[u8], CorruptReason> {
-    let len = record.len();
-    if len < RECORD_OVERHEAD {
-        return Err(CorruptReason::Length { len });
+/// The header of the record in `slot`, if its CRC matches.
+pub fn check_slot(slot: &[u8]) -> Option<Header> {
+    let header = slot.get(..HEADER_LEN)?;
+    let len = usize::from(u16::from_le_bytes([header[6], header[7]]));
+    let body = slot.get(..HEADER_LEN + len)?;
+    let crc = slot.get(HEADER_LEN + len..RECORD_OVERHEAD + len)?;
+    if RECORD_CRC.checksum(body).to_le_bytes() != crc {
+        return None;
     }
-    let n = u16::from_le_bytes([record[1], record[2]]) as usize;
-    if n + RECORD_OVERHEAD != len {
-        return Err(CorruptReason::Length { len });
-    }
-    let stored = u32::from_le_bytes([record[3 + n], record[4 + n], record[5 + n], record[6 + n]]);
-    let computed = RECORD_CRC.checksum(&record[..3 + n]);
-    if stored != computed {
-        return Err(CorruptReason::Crc { stored, computed });
-    }
-    // Version after the CRC: a wrong version byte that passes the CRC was
-    // really written by other firmware, not damaged.
-    if record[0] != T::VERSION {
+    Some(Header {
+        key: header[0],
+        seq: u32::from_le_bytes([header[1], header[2], header[3], header[4]]),
+        version: header[5],
+        len,
+    })
+}
+
+/// Whether `slot` was never programmed.
+pub fn is_blank(bytes: &[u8]) -> bool {
+    bytes.iter().all(|&b| b == 0xFF)
+}
+
+/// The payload of a checked record of kind `T`, or why it is refused.
+pub fn payload_of<'s, T: Persist>(slot: &'s [u8], h: &Header) -> Result<&'s [u8], CorruptReason> {
+    // The version is checked after the CRC: a version byte that passes the
+    // CRC was really written by other firmware, not damaged.
+    if h.version != T::VERSION {
         return Err(CorruptReason::Version {
-            found: record[0],
+            found: h.version,
             supported: T::VERSION,
         });
     }
-    Ok(&record[3..3 + n])
+    slot.get(HEADER_LEN..HEADER_LEN + h.len)
+        .ok_or(CorruptReason::Malformed)
 }
 
 #[cfg(test)]
@@ -120,47 +151,53 @@ mod tests {
 
     #[test]
     fn record_layout_golden() {
-        let mut buf = [0u8; MAX_RECORD_LEN];
-        let n = encode_record(&Two(0xAB, 0xCD), &mut buf).unwrap();
-        let crc = RECORD_CRC.checksum(&[3, 2, 0, 0xAB, 0xCD]).to_le_bytes();
+        let mut slot = [0u8; SLOT_LEN];
+        let n = encode_record(&Two(0xAB, 0xCD), 0x0102_0304, &mut slot).unwrap();
+        let head = [0x7F, 4, 3, 2, 1, 3, 2, 0, 0xAB, 0xCD];
+        let crc = RECORD_CRC.checksum(&head).to_le_bytes();
+        assert_eq!(n, 14);
+        assert_eq!(&slot[..10], &head);
+        assert_eq!(&slot[10..14], &crc);
+        assert!(is_blank(&slot[14..]));
+        let h = check_slot(&slot).unwrap();
         assert_eq!(
-            &buf[..n],
-            &[3, 2, 0, 0xAB, 0xCD, crc[0], crc[1], crc[2], crc[3]]
+            h,
+            Header {
+                key: 0x7F,
+                seq: 0x0102_0304,
+                version: 3,
+                len: 2
+            }
         );
-        assert_eq!(open_record::<Two>(&buf[..n]), Ok(&[0xAB, 0xCD][..]));
+        assert_eq!(payload_of::<Two>(&slot, &h), Ok(&[0xAB, 0xCD][..]));
     }
 
     #[test]
-    fn every_single_byte_change_is_refused() {
-        let mut buf = [0u8; MAX_RECORD_LEN];
-        let n = encode_record(&Two(1, 2), &mut buf).unwrap();
+    fn every_single_byte_change_fails_the_crc() {
+        let mut slot = [0u8; SLOT_LEN];
+        let n = encode_record(&Two(1, 2), 9, &mut slot).unwrap();
         for i in 0..n {
             for flip in [0x01u8, 0x80, 0xFF] {
-                let mut bad = buf;
+                let mut bad = slot;
                 bad[i] ^= flip;
-                assert!(
-                    open_record::<Two>(&bad[..n]).is_err(),
-                    "byte {i} ^ {flip:#x}"
-                );
+                assert_eq!(check_slot(&bad), None, "byte {i} ^ {flip:#x}");
             }
         }
-        assert_eq!(
-            open_record::<Two>(&buf[..n - 1]),
-            Err(CorruptReason::Length { len: n - 1 })
-        );
-        assert_eq!(
-            open_record::<Two>(&[]),
-            Err(CorruptReason::Length { len: 0 })
-        );
+        assert_eq!(check_slot(&[0xFF; SLOT_LEN]), None);
+        assert_eq!(check_slot(&[0x00; SLOT_LEN]), None);
+        assert_eq!(check_slot(&[]), None);
     }
 
     #[test]
     fn other_version_with_good_crc_is_a_version_error() {
-        let mut rec = [9u8, 0, 0, 0, 0, 0, 0];
-        let crc = RECORD_CRC.checksum(&rec[..3]).to_le_bytes();
-        rec[3..].copy_from_slice(&crc);
+        let mut slot = [0u8; SLOT_LEN];
+        encode_record(&Two(1, 2), 1, &mut slot).unwrap();
+        let h = Header {
+            version: 9,
+            ..check_slot(&slot).unwrap()
+        };
         assert_eq!(
-            open_record::<Two>(&rec),
+            payload_of::<Two>(&slot, &h),
             Err(CorruptReason::Version {
                 found: 9,
                 supported: 3
