@@ -71,41 +71,107 @@ impl Persist for JointConfig {
     }
 }
 
+/// Most `JointConfig::set` calls one load may spend finding an order
+/// (about 1 us each on the F411: a few ms in the worst case, at boot only).
+const APPLY_BUDGET: u32 = 20_000;
+
+/// A refused item: what `JointConfig::set` said.
+type Refusal = (ConfigItem, u16, ConfigError);
+
 /// Applies `items` with `JointConfig::set`, which keeps the configuration
 /// valid after every single item. The stored set is valid as a whole, but
-/// one item at a time over the defaults may pass through an invalid state
-/// (a stored range above the default maximum must raise the maximum
-/// before the minimum), so items that are refused are retried after the
-/// others, until all apply or a whole pass makes no progress (at most
-/// `items.len()` passes).
+/// one item at a time over the defaults may pass through an invalid state:
+/// a range above the default maximum needs the maximum raised first; one
+/// microstep per revolution with a slow speed or acceleration needs the
+/// microsteps and gear ratio changed before the speed, or the speed rounds
+/// to zero. The configuration after a set of items does not depend on the
+/// order, so this looks for an order: repeated passes in protocol order
+/// (an item refused now may fit later), and if that sticks, the same with
+/// one or two items held back until the others are in (the item that
+/// blocked the rest). A value that no tried order accepts is refused.
 fn apply_items(
-    mut cfg: JointConfig,
+    defaults: JointConfig,
     items: &[(ConfigItem, u16)],
 ) -> Result<JointConfig, CorruptReason> {
-    let mut done = [false; MAX_JOINT_ITEMS];
-    loop {
-        let mut progress = false;
-        let mut refused: Option<(ConfigItem, u16, ConfigError)> = None;
-        for (i, &(item, value)) in items.iter().enumerate() {
-            if done[i] {
-                continue;
-            }
-            match cfg.set(item, value) {
-                Ok(()) => {
-                    done[i] = true;
-                    progress = true;
-                }
-                Err(error) => refused = refused.or(Some((item, value, error))),
-            }
-        }
-        match refused {
-            None => return Ok(cfg),
-            Some((item, value, error)) if !progress => {
-                return Err(CorruptReason::JointRefused { item, value, error })
-            }
-            Some(_) => {}
+    // Items already at their default need no `set`.
+    let mut todo: Vec<(ConfigItem, u16), MAX_JOINT_ITEMS> = Vec::new();
+    for &(item, value) in items {
+        if defaults.get(item) != value {
+            // Capacity: `items` holds at most MAX_JOINT_ITEMS entries.
+            let _ = todo.push((item, value));
         }
     }
+    let n = todo.len();
+    let mut budget = APPLY_BUDGET;
+    let first = match passes(defaults, &todo, 0, &mut budget) {
+        Ok(cfg) => return Ok(cfg),
+        Err(r) => r,
+    };
+    let refused = match first {
+        Some((item, value, error)) => CorruptReason::JointRefused { item, value, error },
+        // A dead end always has a refusal; stay total all the same.
+        None => CorruptReason::Malformed,
+    };
+    for a in 0..n {
+        for b in a..n {
+            let held = (1u64 << a) | (1u64 << b);
+            match passes(defaults, &todo, held, &mut budget) {
+                Ok(cfg) => return Ok(cfg),
+                Err(_) if budget == 0 => break,
+                Err(_) => {}
+            }
+        }
+    }
+    Err(refused)
+}
+
+/// Repeated passes over `todo` in order, items in `held` (bit mask) tried
+/// only in a pass where no other item was accepted; at a dead end (or out
+/// of budget) the first refusal.
+fn passes(
+    mut cfg: JointConfig,
+    todo: &[(ConfigItem, u16)],
+    held: u64,
+    budget: &mut u32,
+) -> Result<JointConfig, Option<Refusal>> {
+    let mut done: u64 = 0;
+    let all: u64 = if todo.len() >= 64 {
+        u64::MAX
+    } else {
+        (1u64 << todo.len()) - 1
+    };
+    let mut refusal: Option<Refusal> = None;
+    while done != all {
+        let mut progress = false;
+        for with_held in [false, true] {
+            for (i, &(item, value)) in todo.iter().enumerate() {
+                let bit = 1u64 << i;
+                if done & bit != 0 || (held & bit != 0) != with_held {
+                    continue;
+                }
+                if *budget == 0 {
+                    return Err(refusal);
+                }
+                *budget -= 1;
+                match cfg.set(item, value) {
+                    Ok(()) => {
+                        done |= bit;
+                        progress = true;
+                    }
+                    Err(e) => {
+                        refusal.get_or_insert((item, value, e));
+                    }
+                }
+            }
+            if progress {
+                break;
+            }
+        }
+        if !progress {
+            return Err(refusal);
+        }
+    }
+    Ok(cfg)
 }
 
 /// Loads joint `index`'s configuration: the stored one, or
@@ -158,6 +224,22 @@ mod tests {
         let mut cfg = JointConfig::for_joint(0);
         cfg.set(ConfigItem::MaxCounts, 14_563).unwrap();
         cfg.set(ConfigItem::MinCounts, 12_743).unwrap();
+        let (buf, n) = payload(&cfg);
+        assert_eq!(
+            JointConfig::decode(&JointConfig::for_joint(0), &buf[..n]),
+            Ok(cfg)
+        );
+    }
+
+    #[test]
+    fn a_set_that_needs_the_gear_ratio_before_the_speed_loads() {
+        // Found by the property test: greedy protocol order applies the
+        // slow speed first, after which neither the gear ratio (too many
+        // microsteps) nor the microsteps (speed rounds to zero) fit.
+        let mut cfg = JointConfig::for_joint(0);
+        cfg.set(ConfigItem::MicrostepsPerRev, 1).unwrap();
+        cfg.set(ConfigItem::GearRatio, 109).unwrap();
+        cfg.set(ConfigItem::MaxSpeedCountsPerS, 301).unwrap();
         let (buf, n) = payload(&cfg);
         assert_eq!(
             JointConfig::decode(&JointConfig::for_joint(0), &buf[..n]),
