@@ -38,14 +38,14 @@
 //! [`CorruptReason::NoValidCopy`].
 //!
 //! Why not `sequential-storage` (the issue suggests it): version 8.0.2 was
-//! tried first (git history of this crate). It survives clean cuts and
-//! torn writes, but a page erase cut so that the page's end marker is
-//! erased and its start marker is not (the erase order inside a flash
-//! sector is not specified; embedded-storage says "contents of the page are
-//! undefined") makes that page look "partially open" with its old items,
-//! and the next load returned a configuration configuration 0 while 8 was the
-//! newest intact copy: a wrong configuration loaded, the one thing the store must never do. Its
-//! "newest" is positional; this store's is a sequence number under a CRC,
+//! tried first. It survives clean cuts and torn writes, but a page erase
+//! cut so that the page's end marker is erased and its start marker is not
+//! (the erase order inside a flash sector is not specified; embedded-storage
+//! says "contents of the page are undefined") makes that page look
+//! "partially open" with its old items, and the next fetch returns a value
+//! saved many saves earlier: a wrong configuration loaded, the one thing
+//! the store must never do (`tests/sequential_storage.rs` reproduces it).
+//! Its "newest" is positional; here it is a sequence number under a CRC,
 //! so half-erased leftovers can only ever be older.
 //!
 //! # When to write, and the flash stall
