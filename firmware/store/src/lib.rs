@@ -308,7 +308,8 @@ impl Geometry {
             return Err(StoreError::Geometry);
         }
         let pages = flash.capacity() / page_len;
-        if pages < 2 {
+        // Offsets are u32: the used part of the window must fit.
+        if pages < 2 || u32::try_from(pages * page_len).is_err() {
             return Err(StoreError::Geometry);
         }
         Ok(Self {
