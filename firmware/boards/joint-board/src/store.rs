@@ -11,9 +11,9 @@
 //!
 //! [`save_guarded`] is the only way the image writes the store: it
 //! stretches the independent watchdog to ~8 s for the save (an erase
-//! cannot be fed through), takes the I2C target off the bus (a stalled
-//! target that ACKed would hold SCL low and block the whole chain), saves,
-//! then restores both. The core accepts SAVE_CONFIG only with the joint
+//! cannot be fed through), switches the I2C target off (a stalled target
+//! that matched its address would hold SCL low and block the whole
+//! chain), saves, then restores both. The core accepts SAVE_CONFIG only with the joint
 //! Locked and the stepper off, so nothing moves while the CPU stalls.
 
 use embassy_stm32::flash::{Bank1Region1, Blocking, Error as FlashError};
@@ -142,11 +142,25 @@ fn iwdg_set(pr: pac::iwdg::vals::Pr, rl: u16) {
         .write(|w| w.set_key(pac::iwdg::vals::Key::RESET));
 }
 
+/// Waits (bounded, ~2 ms) for a moment with no I2C traffic, so the target
+/// is switched off between two frames rather than inside one.
+fn wait_bus_idle() {
+    for _ in 0..50_000 {
+        if !pac::I2C1.sr2().read().busy() {
+            return;
+        }
+    }
+}
+
 /// Saves `cfg` with the watchdog stretched and the I2C target off the bus,
 /// then restores the watchdog period that was set before and the target.
 /// Call from the thread-mode loop after `take_save_request()`, outside the
-/// joint's critical section (the I2C interrupt stays enabled; with ACK and
-/// general call off it has nothing to answer).
+/// joint's critical section.
+///
+/// The target is switched off (PE = 0: pins released, nothing matched),
+/// not merely NACKing: with the CPU stalled, a matched address (ADDR set)
+/// could stretch SCL until the erase ends and block the whole chain. The
+/// master sees this joint absent (address NAK) for up to ~0.6 s.
 pub fn save_guarded(
     flash: &mut StoreFlash<'_>,
     cfg: &JointConfig,
@@ -154,17 +168,18 @@ pub fn save_guarded(
     let old_pr = pac::IWDG.pr().read().pr();
     let old_rl = pac::IWDG.rlr().read().rl();
     iwdg_set(SAVE_IWDG_PR, SAVE_IWDG_RL);
-    // NACK our address and the general call: the master sees this joint
-    // absent for the save instead of a bus held low.
     let cr1 = pac::I2C1.cr1().read();
-    pac::I2C1.cr1().modify(|w| {
-        w.set_ack(false);
-        w.set_engc(false);
-    });
+    wait_bus_idle();
+    pac::I2C1.cr1().modify(|w| w.set_pe(false));
     let result = navi_store::save_joint(flash, cfg);
+    // PE = 0 cleared ACK; own address, general call and clock set-up are
+    // kept. Re-enable with the bits as they were.
+    pac::I2C1.cr1().modify(|w| w.set_pe(true));
+    // ACK can be set only once PE = 1: a second write.
     pac::I2C1.cr1().modify(|w| {
         w.set_ack(cr1.ack());
         w.set_engc(cr1.engc());
+        w.set_nostretch(cr1.nostretch());
     });
     iwdg_set(old_pr, old_rl);
     result
