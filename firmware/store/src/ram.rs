@@ -36,6 +36,21 @@ pub enum Cut {
     /// the page to `0xFF` (the erase order inside a sector is not
     /// documented, so both halves are tried).
     TornTail,
+    /// "Undefined" (embedded-storage's word for an interrupted erase),
+    /// from a seed: a word program clears a pseudo-random subset of the
+    /// bits it should clear; a page erase leaves each byte of the page
+    /// either as it was, erased, or pseudo-random garbage.
+    Random(u32),
+}
+
+/// xorshift32: a tiny deterministic generator for [`Cut::Random`].
+fn next_random(state: &mut u32) -> u32 {
+    let mut x = if *state == 0 { 0x9E37_79B9 } else { *state };
+    x ^= x << 13;
+    x ^= x >> 17;
+    x ^= x << 5;
+    *state = x;
+    x
 }
 
 /// Errors of the RAM flash.
@@ -201,6 +216,14 @@ impl<const SIZE: usize, const PAGE: usize> RamFlash<SIZE, PAGE> {
                 }
                 Err(RamFlashError::PowerCut)
             }
+            Some(Cut::Random(mut seed)) => {
+                let mask = next_random(&mut seed).to_le_bytes();
+                for ((c, w), m) in cell.iter_mut().zip(word).zip(mask) {
+                    let to_clear = *c & !w;
+                    *c &= !(to_clear & m);
+                }
+                Err(RamFlashError::PowerCut)
+            }
         }
     }
 
@@ -220,6 +243,17 @@ impl<const SIZE: usize, const PAGE: usize> RamFlash<SIZE, PAGE> {
             }
             Some(Cut::TornTail) => {
                 page[PAGE / 2..].fill(0xFF);
+                Err(RamFlashError::PowerCut)
+            }
+            Some(Cut::Random(mut seed)) => {
+                for b in page.iter_mut() {
+                    let r = next_random(&mut seed);
+                    match r % 3 {
+                        0 => {}
+                        1 => *b = 0xFF,
+                        _ => *b = (r >> 8) as u8,
+                    }
+                }
                 Err(RamFlashError::PowerCut)
             }
         }
@@ -337,6 +371,25 @@ mod tests {
         f.cut_after(0, Cut::Torn);
         assert_eq!(f.write(0, &[0x00; 4]), Err(RamFlashError::PowerCut));
         assert_eq!(&f.bytes()[..4], &[0xAA; 4]);
+    }
+
+    #[test]
+    fn random_cut_leaves_old_erased_and_garbage_bytes() {
+        let mut f = RamFlash::<1024, 1024>::new();
+        f.write(0, &[0; 1024]).unwrap();
+        f.cut_after(0, Cut::Random(7));
+        assert_eq!(f.erase(0, 1024), Err(RamFlashError::PowerCut));
+        let old = f.bytes().iter().filter(|&&b| b == 0).count();
+        let erased = f.bytes().iter().filter(|&&b| b == 0xFF).count();
+        assert!(
+            old > 200 && erased > 200 && old + erased < 1000,
+            "{old} {erased}"
+        );
+        let mut g = Small::new();
+        g.cut_after(0, Cut::Random(3));
+        assert_eq!(g.write(0, &[0; 4]), Err(RamFlashError::PowerCut));
+        assert_ne!(&g.bytes()[..4], &[0xFF; 4]);
+        assert_ne!(&g.bytes()[..4], &[0; 4]);
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! THE store test: a power cut at every point of a save (every word
-//! program and every page erase, cut cleanly or leaving a half-programmed
-//! word / half-erased page), over a sequence of saves long enough that the
+//! program and every page erase, cut cleanly, leaving a half-programmed
+//! word / half-erased page, or leaving "undefined" bytes), over a sequence of saves long enough that the
 //! store fills and garbage-collects several times. After each cut the
 //! joint "reboots" and loads: it must get exactly the old or the new
 //! configuration, never defaults when a good copy existed, never anything
@@ -22,7 +22,13 @@ type Small = RamFlash<1024, 256>;
 /// The board's geometry: STM32F411 sectors 1-3, 16 KiB each.
 type Board = RamFlash<{ 48 * 1024 }, { 16 * 1024 }>;
 
-const CUTS: [Cut; 3] = [Cut::Clean, Cut::Torn, Cut::TornTail];
+const CUTS: [Cut; 5] = [
+    Cut::Clean,
+    Cut::Torn,
+    Cut::TornTail,
+    Cut::Random(1),
+    Cut::Random(0xDEAD_BEEF),
+];
 
 /// A distinct valid configuration of joint `index` for each `k`.
 fn joint_config(index: u8, k: u16) -> JointConfig {

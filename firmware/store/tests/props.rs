@@ -32,7 +32,12 @@ fn edits() -> impl Strategy<Value = Vec<(usize, u16)>> {
 }
 
 fn cut() -> impl Strategy<Value = Cut> {
-    prop_oneof![Just(Cut::Clean), Just(Cut::Torn), Just(Cut::TornTail)]
+    prop_oneof![
+        Just(Cut::Clean),
+        Just(Cut::Torn),
+        Just(Cut::TornTail),
+        any::<u32>().prop_map(Cut::Random),
+    ]
 }
 
 proptest! {
