@@ -21,7 +21,9 @@
 //!   configuration item needs no change here.
 //!
 //! One flash window holds one record kind (each MCU stores exactly one:
-//! the joint its `JointConfig`, the master its `MasterConfig`).
+//! the joint its `JointConfig`, the master its `MasterConfig`); a record
+//! of another kind (other firmware ran on this MCU) is not loaded, and the
+//! next save supersedes it.
 //!
 //! Loading always gives a configuration: [`load`] returns the stored one
 //! ([`LoadOutcome::Loaded`]) or the defaults with the reason
@@ -111,7 +113,8 @@ pub enum CorruptReason {
     /// copy, or the first save ever was cut by a power loss.
     NoValidCopy,
     /// The newest record in the window is of another kind (the window was
-    /// used by other firmware, e.g. a master image on a joint board).
+    /// used by other firmware, e.g. a master image on a joint board); the
+    /// next save replaces it.
     OtherKind {
         /// Kind of the record found.
         key: u8,
@@ -166,7 +169,7 @@ impl fmt::Display for CorruptReason {
             ),
             Self::OtherKind { key } => write!(
                 f,
-                "store holds records of kind {key:#04x}, not this firmware's; erase the store and save"
+                "store holds a record of kind {key:#04x} from other firmware; configure and save"
             ),
             Self::Version { found, supported } => write!(
                 f,
@@ -256,12 +259,6 @@ pub enum StoreError<E> {
     /// The payload does not fit a slot (a firmware bug; the joint's item
     /// count is checked at compile time).
     TooLarge,
-    /// The window holds records of another kind: saving would bury them.
-    /// Erase the window ([`erase_all`]) if it is really this firmware's.
-    OtherKind {
-        /// Kind of the newest record found.
-        key: u8,
-    },
     /// The erased page or the written slot reads back wrong: the flash is
     /// failing (or its write protection is on).
     Verify,
@@ -279,10 +276,6 @@ impl<E: fmt::Debug> fmt::Display for StoreError<E> {
             ),
             Self::Refused(r) => write!(f, "configuration not saved: {r}"),
             Self::TooLarge => write!(f, "record larger than a {SLOT_LEN}-byte slot"),
-            Self::OtherKind { key } => write!(
-                f,
-                "store holds records of kind {key:#04x}; erase it first if it is this firmware's"
-            ),
             Self::Verify => write!(
                 f,
                 "flash reads back wrong after erase/write; the flash is failing"
@@ -447,11 +440,11 @@ pub fn save<F: NorFlash, T: Persist>(
 
     let mut record = [0xFFu8; SLOT_LEN];
     let (seq, target) = match found.newest {
-        Some(n) if n.header.key != T::KEY => {
-            return Err(StoreError::OtherKind { key: n.header.key })
-        }
         Some(n) => {
-            // Same bytes under the same sequence number: nothing to do.
+            // Same bytes under the same sequence number: nothing to do. (A
+            // newest record of another kind, left by other firmware on this
+            // MCU, never compares equal: the running firmware's record
+            // goes after it and becomes the newest.)
             encode_record(value, n.header.seq, &mut record).ok_or(StoreError::TooLarge)?;
             if record == buf {
                 return Ok(SaveOutcome::Unchanged);

@@ -185,13 +185,13 @@ fn power_cut_with_the_board_geometry_through_garbage_collection() {
     eprintln!("board geometry: {tried} cut points, {gc} erasing saves cut");
 }
 
-/// One window holds one record kind: a joint never loads or buries a
-/// master's record (a board flashed with the other image).
+/// One window holds one record kind: a joint never loads a master's record
+/// (a board flashed with the other image before); its first save takes the
+/// window over, with no erase command needed.
 #[test]
-fn a_window_of_another_kind_is_neither_loaded_nor_overwritten() {
+fn a_record_of_another_kind_is_not_loaded_and_the_next_save_supersedes_it() {
     let mut f = Small::new();
     save_master(&mut f, &master_config(3)).unwrap();
-    let before = f.bytes().to_vec();
     let (cfg, out) = load_joint(&mut f, 0).unwrap();
     assert_eq!(cfg, JointConfig::for_joint(0));
     assert_eq!(
@@ -200,20 +200,21 @@ fn a_window_of_another_kind_is_neither_loaded_nor_overwritten() {
             reason: CorruptReason::OtherKind { key: 0x02 }
         })
     );
+    let j = joint_config(0, 1);
     assert_eq!(
-        save_joint(&mut f, &joint_config(0, 1)),
-        Err(StoreError::OtherKind { key: 0x02 })
-    );
-    assert_eq!(f.bytes(), &before[..]);
-    assert_eq!(
-        load_master(&mut f, MasterConfig::default_arm(42)).unwrap(),
-        (master_config(3), LoadOutcome::Loaded)
-    );
-    erase_all(&mut f).unwrap();
-    assert!(matches!(
-        save_joint(&mut f, &joint_config(0, 1)),
+        save_joint(&mut f, &j),
         Ok(SaveOutcome::Written { erased: false })
-    ));
+    );
+    assert_eq!(load_joint(&mut f, 0).unwrap(), (j, LoadOutcome::Loaded));
+    // And back: the master firmware sees the joint's record as foreign.
+    let (m, out) = load_master(&mut f, MasterConfig::default_arm(42)).unwrap();
+    assert_eq!(m, MasterConfig::default_arm(42));
+    assert!(out.is_fault());
+    erase_all(&mut f).unwrap();
+    assert_eq!(
+        load_joint(&mut f, 0).unwrap(),
+        (cfg, LoadOutcome::Defaults(DefaultsReason::NoRecord))
+    );
 }
 
 #[test]
