@@ -405,6 +405,13 @@ where
         c
     }
 
+    /// The board found a stored configuration it could not use (corrupt,
+    /// another format) and booted with the defaults: latch ConfigInvalid so
+    /// the host is told and nothing moves until CLEAR_FAULT.
+    pub fn report_config_invalid(&mut self, now: Ticks) {
+        self.enter_fault(FaultCode::ConfigInvalid, now);
+    }
+
     /// Records why the MCU last reset (from the board's reset flags);
     /// IDENTIFY reports it so the host can tell a joint that rebooted
     /// under it from one freshly powered.

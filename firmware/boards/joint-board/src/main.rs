@@ -48,6 +48,7 @@ mod hw;
 mod i2c_target;
 mod pins;
 mod safe_state;
+mod store;
 
 use core::cell::UnsafeCell;
 
@@ -175,7 +176,27 @@ async fn main(_spawner: Spawner) {
     // Read (and clear) the reset flags before anything else can reset.
     let reset_cause = board_logic::reset_cause::from_csr(board_common::take_reset_flags());
     let p = embassy_stm32::init(board_common::embassy_config());
-    let config = JointConfig::for_joint(pins::JOINT_INDEX);
+    // The stored configuration (address, zero offset, limits, thresholds),
+    // or the defaults for this joint index; a stored copy that cannot be
+    // used latches ConfigInvalid below.
+    let mut store_flash = store::StoreFlash::new(
+        embassy_stm32::flash::Flash::new_blocking(p.FLASH)
+            .into_blocking_regions()
+            .bank1_region1,
+    );
+    let (config, stored) = match navi_store::load_joint(&mut store_flash, pins::JOINT_INDEX) {
+        Ok(loaded) => loaded,
+        Err(e) => {
+            defmt::warn!("config store unreadable: {}", e);
+            (
+                JointConfig::for_joint(pins::JOINT_INDEX),
+                navi_store::LoadOutcome::Defaults(navi_store::DefaultsReason::Corrupt {
+                    reason: navi_store::CorruptReason::NoValidCopy,
+                }),
+            )
+        }
+    };
+    info!("config: {}", stored);
     info!(
         "navi joint {}: i2c address {=u8:#x}, reset cause {}",
         pins::JOINT_INDEX,
@@ -237,6 +258,9 @@ async fn main(_spawner: Spawner) {
         now(),
     );
     joint.set_reset_cause(reset_cause);
+    if stored.is_fault() {
+        joint.report_config_invalid(now());
+    }
     let address = joint.i2c_address();
 
     // I2C1 target: embassy configures clocks, pins, timing, own address and
@@ -290,16 +314,30 @@ async fn main(_spawner: Spawner) {
         let params = CORE.lock(|core| {
             core.as_mut().map(|core| {
                 core.joint.poll(now);
-                (lock_params(core.joint.config()), core.joint.step_timing())
+                let save = core.joint.take_save_request().then(|| *core.joint.config());
+                (
+                    lock_params(core.joint.config()),
+                    core.joint.step_timing(),
+                    save,
+                )
             })
         });
         let poll_cycles = cortex_m::peripheral::DWT::cycle_count().wrapping_sub(started);
         max_poll_cycles = max_poll_cycles.max(poll_cycles);
         // A brake calibration changes the threshold the panic path uses.
         let mut step_timing = None;
-        if let Some((params, timing)) = params {
+        if let Some((params, timing, save)) = params {
             safe_state::set_params(&params);
             step_timing = Some(timing);
+            // SAVE_CONFIG (accepted only while locked, stepper off): write
+            // outside the core's lock, watchdog stretched, target off the
+            // bus for the erase (store::save_guarded).
+            if let Some(cfg) = save {
+                match store::save_guarded(&mut store_flash, &cfg) {
+                    Ok(outcome) => info!("config saved: {}", outcome),
+                    Err(e) => defmt::warn!("config save failed: {}", e),
+                }
+            }
         }
         let now_ms = (Instant::now().as_micros() / 1_000) as u32;
         with_bus(|target, events| {
