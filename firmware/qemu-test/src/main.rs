@@ -195,8 +195,10 @@ fn brake_lock_on_threshold() -> TestResult {
     sm.command(BrakeCommand::Lock, Ticks::ZERO)
         .map_err(|_| "cmd")?;
     check!(
-        run_brake(&mut sm, locking_curve) == Some((350, BrakeEvent::Locked)),
-        "not locked at 350 ms"
+        // The threshold (600 mA) is crossed at 350 ms; a lock is believed
+        // after three consecutive samples at or above it (brake.rs).
+        run_brake(&mut sm, locking_curve) == Some((352, BrakeEvent::Locked)),
+        "not locked at 352 ms"
     );
     Ok(())
 }
