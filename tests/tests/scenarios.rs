@@ -365,19 +365,20 @@ fn a_brake_that_never_reaches_its_threshold_faults_with_brake_timeout() {
     // The brake cannot hold: the coupled stepper keeps its holding torque
     // (a surgical arm must not fall), but never steps.
     assert!(j.stepper_enabled(), "keeps holding without a brake");
-    let usteps = link(&arm)
-        .arm
-        .joint(4)
-        .expect("joint")
-        .physics
-        .snapshot()
-        .driver_usteps;
+    let before = link(&arm).arm.joint(4).expect("joint").physics.snapshot();
     hold(&mut arm, Duration::from_millis(1000)).expect("alive");
     let snap = link(&arm).arm.joint(4).expect("joint").physics.snapshot();
-    assert_eq!(snap.driver_usteps, usteps, "not a step while faulted");
-    println!(
-        "weak brake: holding {} (plateau current below the clamping threshold)",
-        brake_holding(&arm, 4)
+    assert_eq!(
+        snap.driver_usteps, before.driver_usteps,
+        "not a step while faulted"
+    );
+    // The weak brake still clamps the drum (below the firmware's current
+    // threshold, above the 2 N*m gravity load), and the joint stays put.
+    assert!(brake_holding(&arm, 4), "weak brake holds the load");
+    assert_eq!(
+        counts_of(snap.angle_rad),
+        counts_of(before.angle_rad),
+        "the joint stayed where it stopped"
     );
     for i in [0, 1, 2, 3, 5] {
         assert!(brake_holding(&arm, i), "joint {i} locked");
@@ -452,7 +453,7 @@ fn glitch_outcome(seed: u64, rate: &str) -> Result<(), (u8, FaultCode)> {
 fn encoder_glitches_end_on_target_or_in_a_named_fault() {
     // Rare glitches: seed 27 happens to see only far-off ones.
     let rare = glitch_outcome(27, "0.0002");
-    println!("rate 2e-4: {rare:?}");
+    assert_eq!(rare, Ok(()), "rate 2e-4: far-off glitches are refused");
     // 1 %: isolated glitches, near or far, are ridden out (a following
     // error must persist for JointConfig::FOLLOWING_ERROR_SAMPLES polls).
     for seed in [27, 32, 33] {
@@ -616,4 +617,311 @@ fn an_idle_session_after_power_up_never_trips_the_watchdog() {
         assert_eq!(node.core.0.fault(), FaultCode::None, "joint {i}");
         assert!(!node.core.0.stepper_enabled(), "joint {i} stepper off");
     }
+}
+
+/// Joint `i`'s latched fault and whether it is safe: not moving, brake
+/// holding, stepper off (the brake carries the load).
+fn assert_stopped_and_locked(arm: &ArmClient<EmuLink>, i: usize) {
+    let j = &link(arm).arm.joint(i).expect("joint").core.0;
+    assert_ne!(j.joint_state(), JointState::Moving, "joint {i} stopped");
+    assert!(!j.motion_permitted(), "joint {i}: no motion while faulted");
+    assert!(brake_holding(arm, i), "joint {i} brake locked");
+    assert!(!j.stepper_enabled(), "joint {i}: brake locked, stepper off");
+}
+
+#[test]
+fn a_reversed_motor_faults_on_its_first_move() {
+    // Joint 3 (index 2) wired with one coil pair swapped: every step turns
+    // it the other way, so the encoder runs away from the plan.
+    let mut config = fast_config(6, 35);
+    config.apply_fault_spec("reversed-motor=2").expect("spec");
+    let mut arm = active_arm(config);
+    let before = physics_counts(&arm, 2);
+    arm.start_move(12, 2000, &targets(&Q_RAD))
+        .expect("move accepted");
+    let err = arm
+        .wait_move_done(12, Duration::from_secs(5))
+        .expect_err("the reversed joint cannot follow");
+    // The joint branch adds FaultCode::WrongDirection (encoder moving
+    // against the commanded direction); until it is merged the same motion
+    // is caught as a following error. TODO(lead): after the merge, accept
+    // only WrongDirection here.
+    assert!(
+        matches!(
+            err,
+            ClientError::Fault {
+                joint: 2,
+                code: FaultCode::WrongDirection | FaultCode::FollowingError
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("joint 3"), "{err}");
+    hold(&mut arm, Duration::from_millis(1500)).expect("alive");
+    assert_stopped_and_locked(&arm, 2);
+    let at = physics_counts(&arm, 2);
+    // It went the wrong way (target +0.4 rad), and not far: the fault
+    // stopped it within a few following-error windows.
+    println!(
+        "reversed motor: joint 3 moved {} counts (target +{}) before the fault locked it",
+        at - before,
+        counts_of(Q_RAD[2])
+    );
+    assert!(at < before, "moved against the plan: {before} -> {at}");
+    assert!(before - at <= 400, "ran away {} counts", before - at);
+    // The healthy joints were stopped short of their targets too.
+    for i in [0, 1, 3, 4, 5] {
+        let s = link(&arm).arm.joint(i).expect("joint").core.0.joint_state();
+        assert_ne!(s, JointState::Moving, "joint {i} {s:?}");
+        assert!(
+            (physics_counts(&arm, i) - counts_of(Q_RAD[i])).abs() > 100,
+            "joint {i} stopped short"
+        );
+    }
+}
+
+#[test]
+#[ignore = "needs master branch: Master::set_estop_input (switch on drive_estop_input in hil/src/arm/real.rs)"]
+fn the_estop_button_during_a_move_stops_and_locks_every_joint() {
+    let mut arm = active_arm(fast_config(6, 36));
+    arm.start_move(13, 3000, &targets(&Q_RAD))
+        .expect("move accepted");
+    hold(&mut arm, Duration::from_millis(500)).expect("moving");
+    let pressed_ns = link(&arm).arm.now_ns();
+    arm.transport_mut()
+        .arm
+        .master_mut()
+        .set_estop_button(Some(pressed_ns));
+    hold(&mut arm, Duration::from_millis(1500)).expect("alive");
+    // The master sent ESTOP itself, within about a bus cycle of the press
+    // (debounce plus the transaction under way).
+    let estop_ns = link(&arm)
+        .arm
+        .bus()
+        .log()
+        .iter()
+        .find(|t| {
+            t.address == 0
+                && t.start_ns >= pressed_ns
+                && t.written().first() == Some(&opcode::ESTOP)
+        })
+        .map(|t| t.end_ns)
+        .expect("ESTOP general call on the bus");
+    let after_us = (estop_ns - pressed_ns) / 1000;
+    println!("E-stop button: ESTOP on the bus {after_us} us after the press");
+    assert!(after_us <= 2_000, "ESTOP {after_us} us after the press");
+    // The host was told: the button, then the joints' faults.
+    let events = arm.take_events();
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, MasterToHost::EstopInput { pressed: true, .. })),
+        "{events:?}"
+    );
+    assert!(
+        !events
+            .iter()
+            .any(|e| matches!(e, MasterToHost::MoveDone { move_id: 13 })),
+        "{events:?}"
+    );
+    for i in 0..6 {
+        assert_stopped_and_locked(&arm, i);
+        let j = &link(&arm).arm.joint(i).expect("joint").core.0;
+        assert_eq!(j.fault(), FaultCode::Estop, "joint {i}");
+        assert!(
+            (physics_counts(&arm, i) - counts_of(Q_RAD[i])).abs() > 100,
+            "joint {i} stopped short"
+        );
+    }
+    // While it stays pressed, motion is refused and changes nothing.
+    let err = arm
+        .start_move(14, 2000, &targets(&[0.0; 6]))
+        .expect_err("refused while pressed");
+    assert!(matches!(err, ClientError::Refused { .. }), "{err}");
+    for i in 0..6 {
+        assert!(brake_holding(&arm, i), "joint {i} still locked");
+    }
+}
+
+/// Where the overload of [`overload_outcome`] is applied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum OverloadAt {
+    /// Standing still in Active mode, no move.
+    Idle,
+    /// Just before a move is sent.
+    BeforeMove,
+    /// 500 ms into a 2 s move.
+    DuringMove,
+}
+
+/// What happened to the overloaded joint (index 1). Sag = how far the
+/// joint moved against what its step generator commanded since the
+/// overload (for the idle case: how far it moved), counts.
+#[derive(Debug)]
+struct OverloadOutcome {
+    code: FaultCode,
+    /// Sag when the host got the fault report.
+    sag_at_fault_counts: i32,
+    /// Sag once the brake held (the joint keeps sagging while it locks).
+    sag_locked_counts: i32,
+    /// Emulated time from the overload to the fault report, and on to the
+    /// brake holding, ms.
+    fault_after_ms: u64,
+    locked_after_ms: u64,
+}
+
+/// Joint `j`'s true angle and step-generator position, counts.
+fn angle_and_commanded(arm: &ArmClient<EmuLink>, j: usize) -> (i32, i32) {
+    let node = link(arm).arm.joint(j).expect("joint");
+    let usteps = i64::from(node.core.0.step_position_usteps());
+    let counts_per_ustep = f64::from(navi_protocol::ENCODER_COUNTS_PER_REV)
+        / navi_hil::physics::DriveParams::DEFAULT.usteps_per_joint_rev();
+    (
+        physics_counts(arm, j),
+        (usteps as f64 * counts_per_ustep).round() as i32,
+    )
+}
+
+/// 13 N*m extra load on joint 2 (index 1): with gravity 2 N*m above the
+/// stepper's 14 N*m at the joint, below the clutch's 20 N*m, so the clutch
+/// stays coupled and the rotor is back-driven: the joint sags (issue 18).
+fn overload_outcome(seed: u64, at: OverloadAt) -> OverloadOutcome {
+    const J: usize = 1;
+    let mut arm = active_arm(fast_config(6, seed));
+    hold(&mut arm, Duration::from_millis(200)).expect("alive");
+    let overload = |arm: &mut ArmClient<EmuLink>| {
+        let now = link(arm).arm.now_ns();
+        arm.transport_mut()
+            .arm
+            .joint_mut(J)
+            .expect("joint")
+            .physics
+            .set_faults(JointFaults {
+                overload_from_ns: Some((now, 13.0)),
+                ..JointFaults::default()
+            });
+        (now, angle_and_commanded(arm, J))
+    };
+    let (t0, (q0, c0)) = match at {
+        OverloadAt::Idle => overload(&mut arm),
+        OverloadAt::BeforeMove => {
+            let s = overload(&mut arm);
+            arm.start_move(15, 2000, &targets(&Q_RAD))
+                .expect("move accepted");
+            s
+        }
+        OverloadAt::DuringMove => {
+            arm.start_move(15, 2000, &targets(&Q_RAD))
+                .expect("move accepted");
+            hold(&mut arm, Duration::from_millis(500)).expect("moving");
+            overload(&mut arm)
+        }
+    };
+    let sag = |arm: &ArmClient<EmuLink>| {
+        let (q, c) = angle_and_commanded(arm, J);
+        (q - q0) - (c - c0)
+    };
+    let ms_since = |arm: &ArmClient<EmuLink>| (link(arm).arm.now_ns() - t0) / 1_000_000;
+    // Wait (heartbeating) for the fault report, at most 2 s.
+    let code = loop {
+        match arm.check_events() {
+            Err(ClientError::Fault { joint, code }) => {
+                assert_eq!(
+                    usize::from(joint),
+                    J,
+                    "{at:?}: the overloaded joint is named"
+                );
+                break code;
+            }
+            Err(e) => panic!("{at:?}: {e}"),
+            Ok(()) => {}
+        }
+        let s = link(&arm).arm.joint(J).expect("joint").core.0.joint_state();
+        assert!(
+            ms_since(&arm) < 2000,
+            "{at:?}: no fault within 2 s; joint 2 {s:?} sagged {} counts",
+            sag(&arm)
+        );
+        arm.keep_alive().expect("alive");
+        arm.pump(Duration::from_millis(1)).expect("alive");
+    };
+    let sag_at_fault_counts = sag(&arm);
+    let fault_after_ms = ms_since(&arm);
+    while !brake_holding(&arm, J) && ms_since(&arm) < fault_after_ms + 3000 {
+        arm.keep_alive().expect("alive");
+        arm.pump(Duration::from_millis(1)).expect("alive");
+    }
+    let locked_after_ms = ms_since(&arm);
+    hold(&mut arm, Duration::from_millis(500)).expect("alive");
+    assert_stopped_and_locked(&arm, J);
+    let sag_locked_counts = sag(&arm);
+    // Locked means held: no further sag.
+    hold(&mut arm, Duration::from_millis(500)).expect("alive");
+    assert_eq!(sag(&arm), sag_locked_counts, "{at:?}: the brake holds");
+    for i in 0..6 {
+        let s = link(&arm).arm.joint(i).expect("joint").core.0.joint_state();
+        assert_ne!(s, JointState::Moving, "{at:?}: joint {i} stopped");
+    }
+    let o = OverloadOutcome {
+        code,
+        sag_at_fault_counts,
+        sag_locked_counts,
+        fault_after_ms,
+        locked_after_ms,
+    };
+    println!("overload {at:?}: {o:?}");
+    // The brake's lock travel (about 1 s from released) bounds the sag time.
+    assert!(
+        o.locked_after_ms - o.fault_after_ms <= 1300,
+        "{at:?}: brake held {} ms after the fault",
+        o.locked_after_ms - o.fault_after_ms
+    );
+    o
+}
+
+/// Largest sag until the brake holds: what the fault detection allowed
+/// plus the back-driven rotor's slip speed (0.2 rad/s, ~2100 counts/s)
+/// for the brake's lock travel (about 1 s from released), with 20 %
+/// margin. The lock travel dominates: a joint overloaded beyond its
+/// stepper falls about 11 deg before a released brake can catch it.
+fn max_sag_counts(o: &OverloadOutcome) -> i32 {
+    let slip_counts_per_s = navi_hil::physics::DriveParams::DEFAULT.slip_speed_joint_rad_s
+        / std::f64::consts::TAU
+        * f64::from(navi_protocol::ENCODER_COUNTS_PER_REV);
+    o.sag_at_fault_counts.abs() + (1.2 * slip_counts_per_s) as i32
+}
+
+#[test]
+#[ignore = "needs joint branch: HoldError"]
+fn an_overloaded_joint_standing_still_faults_with_hold_error() {
+    let o = overload_outcome(37, OverloadAt::Idle);
+    assert_eq!(o.code, FaultCode::HoldError, "{o:?}");
+    // Hold tolerance (45 counts) for the hold time (20 ms), plus the
+    // slip during that time and the report's way to the host.
+    assert!(o.sag_at_fault_counts.abs() <= 200, "{o:?}");
+    assert!(o.sag_locked_counts.abs() <= max_sag_counts(&o), "{o:?}");
+}
+
+#[test]
+fn an_overload_applied_before_a_move_faults_the_joint() {
+    let o = overload_outcome(38, OverloadAt::BeforeMove);
+    // Before the move starts the hold supervision (HoldError) sees the sag,
+    // once it runs the following error does (91 counts for 3 polls).
+    assert!(
+        matches!(o.code, FaultCode::HoldError | FaultCode::FollowingError),
+        "{o:?}"
+    );
+    assert!(o.sag_at_fault_counts.abs() <= 200, "{o:?}");
+    assert!(o.sag_locked_counts.abs() <= max_sag_counts(&o), "{o:?}");
+}
+
+#[test]
+fn an_overload_applied_during_a_move_faults_the_joint() {
+    let o = overload_outcome(39, OverloadAt::DuringMove);
+    assert!(
+        matches!(o.code, FaultCode::HoldError | FaultCode::FollowingError),
+        "{o:?}"
+    );
+    assert!(o.sag_at_fault_counts.abs() <= 200, "{o:?}");
+    assert!(o.sag_locked_counts.abs() <= max_sag_counts(&o), "{o:?}");
 }

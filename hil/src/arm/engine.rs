@@ -61,6 +61,9 @@ pub struct ArmFaults {
     pub link: LinkFaults,
     /// Per joint physics faults (index = joint; missing = none).
     pub joints: Vec<JointFaults>,
+    /// From this emulated time (ns) the master board's E-stop button is
+    /// pressed (its normally-closed contact open), and stays pressed.
+    pub estop_button_at_ns: Option<u64>,
 }
 
 /// Loop periods, emulated ns.

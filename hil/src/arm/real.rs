@@ -111,6 +111,19 @@ pub struct RealMaster {
     pub master: Master,
     /// Encoded frames not yet taken by the pty.
     pending: VecDeque<u8>,
+    /// From this emulated time (ns) the board's E-stop button is pressed.
+    estop_button_at_ns: Option<u64>,
+}
+
+/// The master board's E-stop input as its GPIO read would give it, every
+/// master poll (the core debounces and reacts to the level).
+///
+/// Not yet connected: the master branch adds `Master::set_estop_input`;
+/// once it is merged, switch the one commented line on (and un-ignore the
+/// scenario test `the_estop_button_during_a_move_stops_and_locks_every_joint`).
+fn drive_estop_input(master: &mut Master, pressed: bool, now_us: u64) {
+    // master.set_estop_input(pressed, now_us);
+    let _ = (master, pressed, now_us);
 }
 
 impl RealMaster {
@@ -122,7 +135,19 @@ impl RealMaster {
         Ok(Self {
             master,
             pending: VecDeque::new(),
+            estop_button_at_ns: None,
         })
+    }
+
+    /// Presses the board's E-stop button from `at_ns` of emulated time on
+    /// (`None`: released from now on).
+    pub fn set_estop_button(&mut self, at_ns: Option<u64>) {
+        self.estop_button_at_ns = at_ns;
+    }
+
+    /// Whether the E-stop button is pressed at `now_ns`.
+    pub fn estop_button_pressed(&self, now_ns: u64) -> bool {
+        self.estop_button_at_ns.is_some_and(|t| now_ns >= t)
     }
 }
 
@@ -148,6 +173,8 @@ impl LinkEndpoint for RealMaster {
 
 impl<B: I2c> MasterCore<B> for RealMaster {
     fn poll(&mut self, bus: &mut B, now_ns: u64) -> u64 {
+        let pressed = self.estop_button_pressed(now_ns);
+        drive_estop_input(&mut self.master, pressed, now_ns / 1000);
         self.master.poll(bus, now_ns / 1000).saturating_mul(1000)
     }
 }
@@ -158,7 +185,9 @@ pub type EmulatedArm = ArmEngine<RealJoint, RealMaster>;
 impl ArmEngine<RealJoint, RealMaster> {
     /// Builds the arm: `config.joints` joints with the firmware defaults,
     /// physics from `config.joint_params` (stepper polarity forced to what
-    /// the joint firmware drives), the protocol crate's 400 kHz timing.
+    /// the joint firmware drives; a reversed motor is a fault to inject,
+    /// [`crate::physics::JointFaults::reversed_motor`]), the protocol
+    /// crate's 400 kHz timing.
     pub fn new(config: ArmConfig) -> Result<Self, ArmError> {
         let mut config = config;
         // The joint core's step generator assumes its ISR runs at STEP_TICK_HZ.
@@ -174,7 +203,8 @@ impl ArmEngine<RealJoint, RealMaster> {
             p.polarity = JOINT_POLARITY;
         }
         config.joint_params = params;
-        let master = RealMaster::new(n.min(navi_protocol::MAX_JOINTS))?;
+        let mut master = RealMaster::new(n.min(navi_protocol::MAX_JOINTS))?;
+        master.set_estop_button(config.faults.estop_button_at_ns);
         ArmEngine::build(
             &config,
             Box::new(ProtocolTiming(BusTiming::FAST)),

@@ -473,20 +473,32 @@ fn encoder_error_faults_the_joint() {
 
 #[test]
 fn same_seed_same_run_with_the_real_cores() {
-    let run = || {
-        let mut config = fast_config(3, 11);
+    let run = |seed: u64| {
+        let mut config = fast_config(3, seed);
         config.faults.bus.bit_error_rate = 1e-4;
         let mut arm = EmulatedArm::new(config).unwrap();
         let mut host = Host::new();
         host.handshake(&mut arm);
         host.run(&mut arm, 200);
+        let flips = arm.bus().stats().injected_bit_flips;
         (
             arm.bus().log().iter().cloned().collect::<Vec<_>>(),
             host.telemetry,
             host.inbox.clone(),
+            flips,
         )
     };
-    assert_eq!(run(), run());
+    let a = run(11);
+    // The seed matters at all: the run injected faults, so a seed that
+    // were ignored (or a stream not forked from it) would show here.
+    assert!(
+        a.3 > 0,
+        "no bit flips injected: nothing for the seed to decide"
+    );
+    assert_eq!(a, run(11), "same seed, same run");
+    // Control: another seed flips other bits, so the bus log differs.
+    let b = run(12);
+    assert_ne!(a.0, b.0, "seeds 11 and 12 gave the same bus log");
 }
 
 #[test]

@@ -21,6 +21,8 @@ weak-brake=JOINT[:MA]     brake current plateaus at MA (default 300): never reac
 weak-clutch=JOINT[:MA]    the same for the clutch
 encoder-error=JOINT[@TIME] encoder reports its error flag
 encoder-glitch=JOINT:RATE a random encoder reading with probability RATE per read
+reversed-motor=JOINT      motor wired reversed: it turns against DIR, the encoder moves the wrong way
+estop-button=TIME         the master board's E-stop button is pressed at TIME and stays pressed
 link-garbage=RATE         insert a random byte before each link byte with probability RATE (both ways)
 link-drop=RATE            drop each link byte with probability RATE (both ways)
 link-disappear=TIME       the pty closes at TIME";
@@ -161,6 +163,16 @@ impl ArmConfig {
                 let rate = arg.and_then(parse_rate).ok_or_else(bad)?;
                 self.joint_params_mut(j).encoder_noise.glitch_rate = rate;
             }
+            "reversed-motor" => {
+                if arg.is_some() || value.contains('@') {
+                    return Err(bad());
+                }
+                let j = joint()?;
+                self.joint_faults(j).reversed_motor = true;
+            }
+            "estop-button" => {
+                self.faults.estop_button_at_ns = Some(parse_time_ns(value).ok_or_else(bad)?)
+            }
             "link-garbage" => {
                 let r = parse_rate(value).ok_or_else(bad)?;
                 self.faults.link.from_host.garbage_rate = r;
@@ -214,6 +226,8 @@ mod tests {
             "link-garbage=0.001",
             "link-drop=0.002",
             "link-disappear=10s",
+            "reversed-motor=3",
+            "estop-button=2.5s",
         ] {
             c.apply_fault_spec(spec)
                 .unwrap_or_else(|e| panic!("{spec}: {e}"));
@@ -237,6 +251,9 @@ mod tests {
         assert_eq!(f.link.to_host.garbage_rate, 0.001);
         assert_eq!(f.link.from_host.drop_rate, 0.002);
         assert_eq!(f.link.disappear_at_ns, Some(10_000_000_000));
+        assert!(f.joints[3].reversed_motor);
+        assert!(!f.joints[2].reversed_motor);
+        assert_eq!(f.estop_button_at_ns, Some(2_500_000_000));
     }
 
     #[test]
@@ -263,6 +280,10 @@ mod tests {
         assert!(c.apply_fault_spec("silent=1@-2s").is_err());
         assert!(c.apply_fault_spec("overload=1").is_err());
         assert!(c.apply_fault_spec("overload=1:NaN").is_err());
+        assert!(c.apply_fault_spec("reversed-motor=1@2s").is_err());
+        assert!(c.apply_fault_spec("reversed-motor=x").is_err());
+        assert!(c.apply_fault_spec("estop-button=-1").is_err());
+        assert!(c.apply_fault_spec("estop-button=soon").is_err());
         let msg = c.apply_fault_spec("nope").unwrap_err().to_string();
         assert!(msg.contains("bus-bit-error=RATE"), "{msg}");
         assert_eq!(

@@ -54,6 +54,8 @@ pub struct JointSignals {
     encoder_raw: AtomicU32,
     /// Encoder ERR flag (fault injection).
     encoder_error: AtomicBool,
+    /// Motor wired reversed (fault injection): DIR has the opposite effect.
+    dir_reversed: AtomicBool,
 }
 
 impl JointSignals {
@@ -69,6 +71,7 @@ impl JointSignals {
             current_ma: Default::default(),
             encoder_raw: AtomicU32::new(0),
             encoder_error: AtomicBool::new(false),
+            dir_reversed: AtomicBool::new(false),
         })
     }
 
@@ -114,11 +117,17 @@ impl JointSignals {
         )
     }
 
+    /// Wires the motor reversed (true) or as the polarity says (false).
+    pub(crate) fn set_dir_reversed(&self, reversed: bool) {
+        self.dir_reversed.store(reversed, Relaxed);
+    }
+
     fn set_step(&self, high: bool) {
         let was = self.step.swap(high, Relaxed);
         // The driver steps on the rising edge, in the direction DIR shows then.
         if high && !was && self.driver_enabled() {
-            let positive = self.dir.load(Relaxed) == self.polarity.dir_high_positive;
+            let positive = (self.dir.load(Relaxed) == self.polarity.dir_high_positive)
+                != self.dir_reversed.load(Relaxed);
             self.driver_usteps
                 .fetch_add(if positive { 1 } else { -1 }, Relaxed);
         }

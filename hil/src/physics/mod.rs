@@ -191,6 +191,11 @@ pub struct JointFaults {
     pub unit_plateau_ma: [Option<u16>; 2],
     /// From this time the encoder reports its ERR flag.
     pub encoder_error_from_ns: Option<u64>,
+    /// The motor is wired reversed (one coil pair swapped): DIR high turns
+    /// it the way the firmware calls negative, so the encoder moves against
+    /// the commanded direction. Applies from [`JointPhysics::set_faults`]
+    /// on (the emulator otherwise forces the polarity the firmware drives).
+    pub reversed_motor: bool,
 }
 
 /// What a scripted hand does at one instant.
@@ -338,6 +343,7 @@ impl JointPhysics {
     /// Installs faults (replacing earlier ones).
     pub fn set_faults(&mut self, faults: JointFaults) {
         self.faults = faults;
+        self.signals.set_dir_reversed(faults.reversed_motor);
         for (u, plateau) in self.units.iter_mut().zip(faults.unit_plateau_ma) {
             u.set_plateau_ma(plateau);
         }

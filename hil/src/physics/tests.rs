@@ -280,3 +280,30 @@ fn pushing_an_active_joint_harder_than_the_stepper_loses_steps() {
     assert_eq!(p.snapshot().missed_usteps, 200);
     assert!(p.angle_rad() < 0.0, "the push back-drives the joint");
 }
+
+#[test]
+fn reversed_motor_turns_the_joint_against_dir() {
+    let (mut p, mut io) = joint(active_params());
+    pulse(&mut p, &mut io, 1600, true);
+    assert!(p.angle_rad() > 0.0);
+    let before = p.angle_rad();
+    p.set_faults(JointFaults {
+        reversed_motor: true,
+        ..JointFaults::default()
+    });
+    // DIR high ("positive") now turns the joint negative, the same amount.
+    pulse(&mut p, &mut io, 1600, true);
+    assert!(
+        p.angle_rad().abs() < 1e-9,
+        "{} from {before}",
+        p.angle_rad()
+    );
+    assert_eq!(
+        p.snapshot().driver_usteps,
+        0,
+        "the driver's count follows the motor"
+    );
+    p.set_faults(JointFaults::default());
+    pulse(&mut p, &mut io, 1600, true);
+    assert!((p.angle_rad() - before).abs() < 1e-9, "{}", p.angle_rad());
+}
