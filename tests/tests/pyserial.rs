@@ -1,8 +1,9 @@
 //! The emulated master on its pseudo-terminal, driven by Python's pyserial
 //! with raw bytes from the golden vectors and its own COBS/CRC/postcard
 //! decoding (`tests/python/hello_golden.py`): a client this project did not
-//! write. Skipped (with a notice) when python3 or pyserial is missing,
-//! unless `NAVI_REQUIRE_PYSERIAL=1` (CI).
+//! write. Reported as ignored (with the reason) when the build found no
+//! python3 with pyserial (`tests/build.rs`), unless `NAVI_REQUIRE_PYSERIAL=1`
+//! (CI), where a missing pyserial fails it.
 
 use std::process::Command;
 
@@ -15,15 +16,21 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 #[test]
+#[cfg_attr(
+    navi_no_pyserial,
+    ignore = "skipped: python3 with pyserial not found at build time (pip install pyserial, then touch tests/build.rs)"
+)]
 fn pyserial_speaks_golden_bytes_to_the_emulated_master() {
-    let python = match python_with_pyserial() {
-        Ok(p) => p,
-        Err(why) if !pyserial_required() => {
-            eprintln!("SKIPPED pyserial_speaks_golden_bytes_to_the_emulated_master: {why}");
-            return;
-        }
-        Err(why) => panic!("NAVI_REQUIRE_PYSERIAL=1 but {why}"),
-    };
+    // Run anyway (`--ignored`, CI, or pyserial removed since the build):
+    // never pass without having spoken to the device.
+    let python = python_with_pyserial().unwrap_or_else(|why| {
+        let ci = if pyserial_required() {
+            "NAVI_REQUIRE_PYSERIAL=1 but "
+        } else {
+            ""
+        };
+        panic!("{ci}{why}")
+    });
     let hello = golden::HOST_TO_MASTER
         .iter()
         .find(|v| v.name == "hello")
