@@ -5,15 +5,17 @@
 
 use std::time::Duration;
 
-use navi_hil::arm::{EmulatedArm, RealJoint};
+use navi_hil::arm::{EmulatedArm, LinkHost, RealJoint, EMULATOR_BUILD_ID};
 use navi_hil::i2c::I2cTarget;
 use navi_joint::controller::Counters;
 use navi_protocol::golden;
 use navi_protocol::i2c::{
-    CommandResult, FrameError, JointReply, JointState, LatchedReply, RejectReason,
+    CommandResult, FaultCode, FrameError, JointCommand, JointMode, JointReply, JointState,
+    LatchedReply, RejectReason,
 };
 use navi_protocol::link::{
-    decode_frame, FeedEvent, FrameAccumulator, LinkError, MasterToHost, NakReason, MAX_LINK_FRAME,
+    decode_frame, encode_frame, ErrorCode, FeedEvent, FrameAccumulator, Header, HostToMaster,
+    JointSel, LinkError, MasterToHost, NakReason, MAX_LINK_FRAME,
 };
 use navi_tests::fast_config;
 
@@ -216,52 +218,345 @@ fn master_replies(arm: &mut EmulatedArm, bytes: &[u8]) -> Vec<MasterToHost> {
     msgs
 }
 
-#[test]
-fn the_master_decodes_every_golden_host_frame() {
-    let mut arm = arm();
-    for v in golden::HOST_TO_MASTER {
-        let replies = master_replies(&mut arm, v.bytes);
-        let reply = replies
-            .iter()
-            .find(|m| m.reply_to() == Some(v.header.seq))
-            .unwrap_or_else(|| {
-                panic!(
-                    "{}: no reply naming seq {}: {replies:?}",
-                    v.name, v.header.seq
-                )
-            });
-        assert!(
-            !matches!(reply, MasterToHost::Nak { .. }),
-            "{}: {reply:?}",
+/// A fresh arm whose joints finished their power-up lock cycle, in a
+/// session, after `setup`; the master's output so far drained.
+fn settled_arm(setup: impl FnOnce(&mut EmulatedArm, &mut LinkHost)) -> EmulatedArm {
+    let mut arm = EmulatedArm::new(fast_config(6, 41)).expect("arm");
+    let mut host = LinkHost::new();
+    host.handshake(&mut arm).expect("runs").expect("HelloReply");
+    host.run_ms(&mut arm, 3000).expect("runs");
+    setup(&mut arm, &mut host);
+    host.pump(&mut arm);
+    arm
+}
+
+fn encode(seq: u16, msg: &HostToMaster) -> Vec<u8> {
+    let mut buf = [0u8; MAX_LINK_FRAME];
+    let n = encode_frame(&Header::new(seq), msg, &mut buf).expect("encodes");
+    buf[..n].to_vec()
+}
+
+/// Every joint command the master wrote on the bus from log entry `from`
+/// on, decoded, with the joint index.
+fn joint_commands(arm: &EmulatedArm, from_ns: u64) -> Vec<(u8, JointCommand)> {
+    arm.bus()
+        .log()
+        .iter()
+        .filter(|t| t.start_ns >= from_ns && t.address != 0)
+        .filter_map(|t| {
+            let w = t.written();
+            if w.is_empty() {
+                return None;
+            }
+            let cmd = JointCommand::decode(t.address, &w).expect("the master's frames decode");
+            Some((t.address - navi_protocol::i2c::JOINT_BASE_ADDR, cmd))
+        })
+        .filter(|(_, c)| !matches!(c, JointCommand::ReadLatched | JointCommand::ReadStatus))
+        .collect()
+}
+
+/// The golden frame, after a Hello that puts the seq window just before
+/// it; returns the master's reply to it (exactly one, nothing else naming
+/// its seq) and the joint commands it caused.
+fn golden_request(
+    arm: &mut EmulatedArm,
+    v: &golden::LinkVector<HostToMaster>,
+) -> (MasterToHost, Vec<(u8, JointCommand)>) {
+    let mut bytes = Vec::new();
+    if v.name != "hello" {
+        bytes = encode(
+            v.header.seq.wrapping_sub(1),
+            &HostToMaster::Hello {
+                protocol_version: navi_protocol::PROTOCOL_VERSION,
+                host_build: 0,
+            },
+        );
+    }
+    bytes.extend_from_slice(v.bytes);
+    let from_ns = arm.now_ns();
+    let replies = master_replies(arm, &bytes);
+    let mine: Vec<_> = replies
+        .iter()
+        .filter(|m| m.reply_to() == Some(v.header.seq))
+        .cloned()
+        .collect();
+    assert_eq!(
+        mine.len(),
+        1,
+        "{}: one reply to its seq: {replies:?}",
+        v.name
+    );
+    (mine[0].clone(), joint_commands(arm, from_ns))
+}
+
+fn ack(seq: u16) -> MasterToHost {
+    MasterToHost::Ack { reply_to: seq }
+}
+
+/// Until the master branch forwards READ_CONFIG / SAVE_CONFIG, the master
+/// answers `Unsupported` and puts nothing on the bus. TODO(lead): after the
+/// merge, drop this and require the forwarded outcome.
+fn unsupported_until_master_merge(
+    v: &golden::LinkVector<HostToMaster>,
+    reply: &MasterToHost,
+    cmds: &[(u8, JointCommand)],
+) -> bool {
+    let unsupported = matches!(
+        reply,
+        MasterToHost::Error {
+            code: ErrorCode::Unsupported,
+            ..
+        }
+    );
+    if unsupported {
+        assert!(cmds.is_empty(), "{}: refused but sent {cmds:?}", v.name);
+        eprintln!(
+            "{}: master answers Unsupported (master branch not merged)",
             v.name
         );
-        if v.name == "hello" {
-            assert!(
-                matches!(
+    }
+    unsupported
+}
+
+#[test]
+fn the_master_decodes_every_golden_host_frame() {
+    let mut checked = 0;
+    for v in golden::HOST_TO_MASTER {
+        let seq = v.header.seq;
+        match (v.name, &v.value) {
+            ("hello", _) => {
+                let mut arm = EmulatedArm::new(fast_config(6, 41)).expect("arm");
+                arm.run_for(Duration::from_millis(20)).expect("discovery");
+                let (reply, cmds) = golden_request(&mut arm, v);
+                assert_eq!(
                     reply,
                     MasterToHost::HelloReply {
-                        protocol_version: 1,
+                        reply_to: seq,
+                        protocol_version: navi_protocol::PROTOCOL_VERSION,
+                        firmware_build_id: EMULATOR_BUILD_ID,
                         joint_count: 6,
-                        ..
+                        bus_clock_hz: 400_000,
+                    },
+                    "{}",
+                    v.name
+                );
+                assert!(cmds.is_empty(), "{}: {cmds:?}", v.name);
+            }
+            ("heartbeat", _) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                assert_eq!(reply, ack(seq), "{}", v.name);
+                assert!(cmds.is_empty(), "{}: {cmds:?}", v.name);
+            }
+            (
+                "move",
+                HostToMaster::Move {
+                    move_id,
+                    duration_ms,
+                    targets_counts,
+                },
+            ) => {
+                let mut arm = settled_arm(|arm, host| {
+                    host.send(
+                        arm,
+                        &HostToMaster::SetMode {
+                            joint: JointSel::All,
+                            mode: JointMode::Active,
+                        },
+                    )
+                    .expect("sends");
+                    host.run_ms(arm, 3000).expect("runs");
+                    for i in 0..6 {
+                        let s = arm.joint(i).expect("joint").core.0.joint_state();
+                        assert_eq!(s, JointState::Active, "joint {i}");
                     }
-                ),
-                "{reply:?}"
-            );
+                });
+                let (reply, cmds) = golden_request(&mut arm, v);
+                // Every joint was prepared with exactly its decoded target.
+                let prepared: Vec<_> = cmds
+                    .iter()
+                    .filter_map(|(j, c)| match c {
+                        JointCommand::PrepareMove {
+                            target_counts,
+                            duration_ms: d,
+                            move_id: id,
+                        } if *d == *duration_ms && *id == *move_id => Some((*j, *target_counts)),
+                        _ => None,
+                    })
+                    .collect();
+                let want: Vec<_> = (0u8..).zip(targets_counts.iter().copied()).collect();
+                assert_eq!(prepared, want, "{}: {cmds:?}", v.name);
+                // The golden move is too fast for joint 6 at the default
+                // limits (0.53 rad in 1.5 s needs 1.52 s at 0.52 rad/s and
+                // 1 rad/s^2): refused by that joint, on its decoded value.
+                assert_eq!(
+                    reply,
+                    MasterToHost::Error {
+                        reply_to: seq,
+                        code: ErrorCode::JointRejected(RejectReason::Infeasible),
+                        joint: Some(5),
+                        detail: 152,
+                    },
+                    "{}",
+                    v.name
+                );
+                arm.run_for(Duration::from_millis(50)).expect("runs");
+                for i in 0..6 {
+                    let node = arm.joint(i).expect("joint");
+                    let s = node.core.0.joint_state();
+                    assert_ne!(s, JointState::Moving, "{}: joint {i} refused", v.name);
+                    assert_eq!(node.physics.snapshot().driver_usteps, 0, "joint {i}");
+                }
+            }
+            ("set_mode_all", HostToMaster::SetMode { mode, .. }) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                assert_eq!(reply, ack(seq), "{}", v.name);
+                let want: Vec<_> = (0..6)
+                    .map(|j| (j, JointCommand::SetMode { mode: *mode }))
+                    .collect();
+                assert_eq!(cmds, want, "{}", v.name);
+                for i in 0..6 {
+                    let s = arm.joint(i).expect("joint").core.0.joint_state();
+                    assert_eq!(s, JointState::Transition, "{}: joint {i}", v.name);
+                }
+            }
+            ("configure", HostToMaster::Configure { joint, item, value }) => {
+                let mut arm = settled_arm(|_, _| {});
+                let config_of = |arm: &EmulatedArm, i: u8| {
+                    let node = arm.joint(usize::from(i)).expect("joint");
+                    node.core.0.config().get(*item)
+                };
+                let before: Vec<u16> = (0..6).map(|i| config_of(&arm, i)).collect();
+                assert_ne!(
+                    before[usize::from(*joint)],
+                    *value,
+                    "the vector changes something"
+                );
+                let (reply, cmds) = golden_request(&mut arm, v);
+                assert_eq!(reply, ack(seq), "{}", v.name);
+                assert_eq!(
+                    cmds,
+                    vec![(
+                        *joint,
+                        JointCommand::Configure {
+                            item: *item,
+                            value: *value
+                        }
+                    )],
+                    "{}",
+                    v.name
+                );
+                for i in 0..6u8 {
+                    let want = if i == *joint {
+                        *value
+                    } else {
+                        before[usize::from(i)]
+                    };
+                    assert_eq!(config_of(&arm, i), want, "{}: joint {i} {item:?}", v.name);
+                }
+            }
+            ("clear_fault_one", HostToMaster::ClearFault { joint }) => {
+                let JointSel::One(target) = *joint else {
+                    panic!("{}: one joint", v.name)
+                };
+                // ESTOP latches a fault in every joint; wait for the brakes.
+                let mut arm = settled_arm(|arm, host| {
+                    host.send(arm, &HostToMaster::Estop).expect("sends");
+                    host.run_ms(arm, 1500).expect("runs");
+                });
+                let (reply, cmds) = golden_request(&mut arm, v);
+                assert_eq!(reply, ack(seq), "{}", v.name);
+                assert_eq!(cmds, vec![(target, JointCommand::ClearFault)], "{}", v.name);
+                for i in 0..6u8 {
+                    let f = arm.joint(usize::from(i)).expect("joint").core.0.fault();
+                    let want = if i == target {
+                        FaultCode::None
+                    } else {
+                        FaultCode::Estop
+                    };
+                    assert_eq!(f, want, "{}: joint {i}", v.name);
+                }
+            }
+            ("get_discovery", _) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                let MasterToHost::Discovery { reply_to, joints } = &reply else {
+                    panic!("{}: {reply:?}", v.name)
+                };
+                assert_eq!(*reply_to, seq);
+                assert_eq!(joints.len(), 6, "{reply:?}");
+                assert!(joints.iter().all(|p| p.usable()), "{reply:?}");
+                assert!(cmds.is_empty(), "{}: {cmds:?}", v.name);
+            }
+            ("read_config", HostToMaster::ReadConfig { joint, item }) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                if !unsupported_until_master_merge(v, &reply, &cmds) {
+                    let value = arm
+                        .joint(usize::from(*joint))
+                        .expect("joint")
+                        .core
+                        .0
+                        .config()
+                        .get(*item);
+                    assert_eq!(
+                        reply,
+                        MasterToHost::Config {
+                            reply_to: seq,
+                            joint: *joint,
+                            item: *item,
+                            value
+                        },
+                        "{}",
+                        v.name
+                    );
+                    assert_eq!(
+                        cmds,
+                        vec![(*joint, JointCommand::ReadConfig { item: *item })]
+                    );
+                }
+            }
+            ("save_config_all" | "save_config_one", HostToMaster::SaveConfig { joint }) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                if !unsupported_until_master_merge(v, &reply, &cmds) {
+                    assert_eq!(reply, ack(seq), "{}", v.name);
+                    let want: Vec<_> = (0..6u8)
+                        .filter(|j| match joint {
+                            JointSel::All => true,
+                            JointSel::One(k) => k == j,
+                        })
+                        .map(|j| (j, JointCommand::SaveConfig))
+                        .collect();
+                    assert_eq!(cmds, want, "{}", v.name);
+                    for (j, _) in want {
+                        let core = &mut arm.joint_mut(usize::from(j)).expect("joint").core.0;
+                        assert!(core.take_save_request(), "{}: joint {j}", v.name);
+                    }
+                }
+            }
+            _ => panic!("{}: a golden host frame this test does not check", v.name),
         }
+        checked += 1;
     }
+    assert_eq!(checked, golden::HOST_TO_MASTER.len());
 }
 
 #[test]
 fn the_master_naks_every_golden_negative_frame_with_its_reason() {
     for v in golden::LINK_NEGATIVE {
         let mut arm = arm();
+        let from_ns = arm.now_ns();
         let replies = master_replies(&mut arm, v.bytes);
+        // Every negative vector gets exactly one NAK, with the reason its
+        // error maps to (a too-short frame is a framing error).
         let want = match v.error {
-            LinkError::Crc { .. } => Some(NakReason::Crc),
-            LinkError::Cobs => Some(NakReason::Framing),
-            LinkError::IncompatibleVersion { .. } => Some(NakReason::Version),
-            LinkError::Decode => Some(NakReason::Decode),
-            _ => None,
+            LinkError::Crc { .. } => NakReason::Crc,
+            LinkError::Cobs | LinkError::Truncated { .. } => NakReason::Framing,
+            LinkError::IncompatibleVersion { .. } => NakReason::Version,
+            LinkError::Decode => NakReason::Decode,
+            other => panic!("{}: no NAK reason for {other:?}", v.name),
         };
         let naks: Vec<_> = replies
             .iter()
@@ -270,10 +565,7 @@ fn the_master_naks_every_golden_negative_frame_with_its_reason() {
                 _ => None,
             })
             .collect();
-        match want {
-            Some(reason) => assert_eq!(naks, vec![reason], "{}: {replies:?}", v.name),
-            None => assert!(naks.len() <= 1, "{}: {replies:?}", v.name),
-        }
+        assert_eq!(naks, vec![want], "{}: {replies:?}", v.name);
         // Nothing but the NAK: a damaged frame never causes an action.
         assert!(
             replies
@@ -282,5 +574,7 @@ fn the_master_naks_every_golden_negative_frame_with_its_reason() {
             "{}: {replies:?}",
             v.name
         );
+        let cmds = joint_commands(&arm, from_ns);
+        assert!(cmds.is_empty(), "{}: reached the joints: {cmds:?}", v.name);
     }
 }
