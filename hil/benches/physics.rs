@@ -6,9 +6,18 @@
 //!
 //! The `arm` group does the same for the whole arm with the real cores.
 //!
-//! Run: `cargo bench -p navi-hil --bench physics`
+//! Before the criterion groups it prints the README's figures, one line
+//! each starting with `figure`: emulated seconds per wall second (median
+//! and range of 5 runs of 1 s emulated, one thread) for the physics alone,
+//! the whole arm idle and the whole arm moving all six joints. They are
+//! measurements of this machine (a shared or loaded one reads lower).
+//!
+//! Run: `cargo bench -p navi-hil --bench physics` (figures only:
+//! `cargo bench -p navi-hil --bench physics -- figures-only`)
 
-use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, BatchSize, Criterion, Throughput};
 use embedded_hal::digital::OutputPin;
 use navi_hil::physics::{
     default_encoder_frame, BrakeStart, JointIo, JointParams, JointPhysics, BRAKE, DEFAULT_STEP_NS,
@@ -69,7 +78,6 @@ fn bench(c: &mut Criterion) {
 #[cfg(feature = "cores")]
 fn bench_arm(c: &mut Criterion) {
     use navi_hil::arm::{ArmConfig, Clock, EmulatedArm};
-    use std::time::Duration;
     let mut g = c.benchmark_group("arm");
     g.throughput(Throughput::Elements(10_000));
     g.bench_function("6_joints_real_cores_10ms_emulated", |b| {
@@ -93,5 +101,119 @@ fn bench_arm(c: &mut Criterion) {
 #[cfg(not(feature = "cores"))]
 fn bench_arm(_: &mut Criterion) {}
 
+/// Median, min and max of `runs` measurements of emulated seconds per
+/// wall second: `setup` once per run (not timed), then `run` emulating
+/// `emulated`.
+fn speedup<T>(
+    runs: usize,
+    emulated: Duration,
+    mut setup: impl FnMut() -> T,
+    mut run: impl FnMut(&mut T),
+) -> (f64, f64, f64) {
+    let mut x: Vec<f64> = (0..runs)
+        .map(|_| {
+            let mut state = setup();
+            let t0 = Instant::now();
+            run(&mut state);
+            emulated.as_secs_f64() / t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    x.sort_by(f64::total_cmp);
+    (x[x.len() / 2], x[0], x[x.len() - 1])
+}
+
+fn print_figure(name: &str, (median, lo, hi): (f64, f64, f64), what: &str) {
+    println!(
+        "figure {name}: {median:.0}x real time (median of 5 runs of 1 s emulated, range {lo:.0}-{hi:.0}x, one thread; {what})"
+    );
+}
+
+fn figures() {
+    const RUNS: usize = 5;
+    let second = Duration::from_secs(1);
+    let physics = speedup(RUNS, second, arm, |a| {
+        for _ in 0..(second.as_nanos() as u64 / (STEPS_PER_ITER * DEFAULT_STEP_NS)) {
+            run(a);
+        }
+    });
+    print_figure(
+        "emulator_physics_6_joints_stepping",
+        physics,
+        "physics only, 10 us step, 20 kHz STEP on every joint",
+    );
+    #[cfg(feature = "cores")]
+    {
+        use navi_hil::arm::{ArmConfig, Clock, EmulatedArm, LinkHost};
+        use navi_protocol::i2c::JointMode;
+        use navi_protocol::link::{HostToMaster, JointSel};
+        let config = || ArmConfig {
+            clock: Clock::AsFastAsPossible,
+            ..ArmConfig::default()
+        };
+        let idle = speedup(
+            RUNS,
+            second,
+            || {
+                let mut arm = EmulatedArm::new(config()).expect("arm");
+                arm.run_for(Duration::from_millis(5)).expect("discovery");
+                arm
+            },
+            |arm| arm.run_for(second).expect("runs"),
+        );
+        print_figure(
+            "emulator_whole_arm_idle",
+            idle,
+            "real cores, 1 kHz full-state cycles, no host",
+        );
+        let moving = speedup(
+            RUNS,
+            second,
+            || {
+                let mut arm = EmulatedArm::new(config()).expect("arm");
+                let mut host = LinkHost::new();
+                host.handshake(&mut arm).expect("runs").expect("HelloReply");
+                host.send(
+                    &mut arm,
+                    &HostToMaster::SetMode {
+                        joint: JointSel::All,
+                        mode: JointMode::Active,
+                    },
+                )
+                .expect("sends");
+                host.run_ms(&mut arm, 3000).expect("runs");
+                let mut targets = heapless::Vec::new();
+                for _ in 0..6 {
+                    targets.push(5000u16).expect("six");
+                }
+                host.send(
+                    &mut arm,
+                    &HostToMaster::Move {
+                        move_id: 1,
+                        duration_ms: 10_000,
+                        targets_counts: targets,
+                    },
+                )
+                .expect("sends");
+                host.run_ms(&mut arm, 2000).expect("runs");
+                (arm, host)
+            },
+            |(arm, host)| host.run_ms(arm, 1000).expect("runs"),
+        );
+        print_figure(
+            "emulator_whole_arm_moving",
+            moving,
+            "real cores, all six joints stepping, host heartbeats and telemetry in process",
+        );
+    }
+}
+
 criterion_group!(benches, bench, bench_arm);
-criterion_main!(benches);
+
+fn main() {
+    figures();
+    if std::env::args().any(|a| a == "figures-only") {
+        return;
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

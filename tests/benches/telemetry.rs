@@ -10,7 +10,14 @@
 //!   sample-to-host latency in emulated time (LATCH instant to the moment
 //!   the sample's last byte is handed to the host), in process.
 //!
-//! Run: `cargo bench -p navi-tests --bench telemetry`
+//! The README's figures are the lines starting with `figure`: the master's
+//! highest cycle rate (a model figure from `MasterConfig::max_cycle_hz`,
+//! then run on the emulated arm at that rate), and the pty's samples per
+//! wall second with both clocks (median and range of 5 runs of 2000
+//! samples; wall-clock figures of this machine, lower when it is loaded).
+//!
+//! Run: `cargo bench -p navi-tests --bench telemetry` (figures only:
+//! `cargo bench -p navi-tests --bench telemetry -- figures-only`)
 
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
@@ -154,6 +161,63 @@ impl Client {
     }
 }
 
+/// The master's highest cycle rate: the model's figure, then the emulated
+/// master configured to it for 2 s of emulated time with a host.
+fn cycle_rate_figure() {
+    use navi_hil::arm::{LinkHost, EMULATOR_BUILD_ID};
+    use navi_master::config::MasterConfig;
+    let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
+    let max_hz = cfg.max_cycle_hz();
+    println!(
+        "figure master_max_cycle_rate: {max_hz} Hz for 6 joints at 400 kHz (model figure: MasterConfig::max_cycle_hz, one full-state cycle plus one command slot)"
+    );
+    cfg.cycle_hz = max_hz;
+    let mut arm = EmulatedArm::with_master_config(
+        ArmConfig {
+            seed: 61,
+            clock: Clock::AsFastAsPossible,
+            ..ArmConfig::default()
+        },
+        cfg,
+    )
+    .expect("the model's maximum is accepted");
+    let mut host = LinkHost::new();
+    host.handshake(&mut arm).expect("runs").expect("HelloReply");
+    host.run_ms(&mut arm, 200).expect("runs");
+    let before = *arm.master().master.stats();
+    let samples = host.telemetry;
+    let span_ms = 2000;
+    host.run_ms(&mut arm, span_ms).expect("runs");
+    let after = arm.master().master.stats();
+    let per_s = |n: u64| n as f64 * 1000.0 / span_ms as f64;
+    println!(
+        "figure master_cycle_rate_emulated: {:.0} cycles and {:.0} samples per emulated second at cycle_hz {max_hz}, {} missed, {} late (6 joints, 400 kHz, heartbeats every 50 ms)",
+        per_s(u64::from(after.cycles - before.cycles)),
+        per_s(host.telemetry - samples),
+        after.missed_cycles - before.missed_cycles,
+        after.late_cycles - before.late_cycles,
+    );
+}
+
+/// Samples per wall second over the pty: median and range of 5 runs.
+fn pty_figure(name: &str, clock: Clock, what: &str) {
+    const N: u64 = 2000;
+    let mut client = Client::new(clock);
+    client.samples(200);
+    let mut rates: Vec<f64> = (0..5)
+        .map(|_| {
+            let t0 = Instant::now();
+            client.samples(N);
+            N as f64 / t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    println!(
+        "figure {name}: {:.0} samples/s wall (median of 5 runs of {N} samples, range {:.0}-{:.0}; {what})",
+        rates[2], rates[0], rates[4]
+    );
+}
+
 fn pty(c: &mut Criterion) {
     let mut g = c.benchmark_group("telemetry");
     g.sample_size(10)
@@ -173,6 +237,20 @@ criterion_group!(benches, pty);
 
 fn main() {
     in_process_figures();
+    cycle_rate_figure();
+    pty_figure(
+        "telemetry_pty_realtime",
+        Clock::RealTime,
+        "what `navi sim` serves: the 1 kHz cycle",
+    );
+    pty_figure(
+        "telemetry_pty_fast",
+        Clock::AsFastAsPossible,
+        "`navi sim --fast`: what the pty path carries at all",
+    );
+    if std::env::args().any(|a| a == "figures-only") {
+        return;
+    }
     benches();
     Criterion::default().configure_from_args().final_summary();
 }

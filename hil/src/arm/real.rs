@@ -131,6 +131,11 @@ impl RealMaster {
     pub fn new(joints: usize) -> Result<Self, ArmError> {
         let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
         cfg.joint_addrs.truncate(joints);
+        Self::with_config(cfg)
+    }
+
+    /// A master with `cfg` (cycle rate, bus clock, watchdog, addresses).
+    pub fn with_config(cfg: MasterConfig) -> Result<Self, ArmError> {
         let master = Master::new(cfg).map_err(|e| ArmError::Core(format!("{e:?}")))?;
         Ok(Self {
             master,
@@ -189,6 +194,15 @@ impl ArmEngine<RealJoint, RealMaster> {
     /// [`crate::physics::JointFaults::reversed_motor`]), the protocol
     /// crate's 400 kHz timing.
     pub fn new(config: ArmConfig) -> Result<Self, ArmError> {
+        let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
+        cfg.joint_addrs.truncate(config.joints);
+        Self::with_master_config(config, cfg)
+    }
+
+    /// As [`ArmEngine::new`], with the master core configured by `master`
+    /// (e.g. another cycle rate); the bus runs at `master.bus_hz` and the
+    /// master must drive exactly `config.joints` joints.
+    pub fn with_master_config(config: ArmConfig, master: MasterConfig) -> Result<Self, ArmError> {
         let mut config = config;
         // The joint core's step generator assumes its ISR runs at STEP_TICK_HZ.
         if config.periods.step_ns != u64::from(navi_joint::controller::STEP_TICK_US) * 1000 {
@@ -197,17 +211,29 @@ impl ArmEngine<RealJoint, RealMaster> {
             ));
         }
         let n = config.joints;
+        let max = navi_protocol::MAX_JOINTS;
+        if n == 0 || n > max {
+            return Err(ArmError::JointCount { joints: n, max });
+        }
+        if master.joint_addrs.len() != n {
+            return Err(ArmError::Core(format!(
+                "the master configuration names {} joints, the arm has {n}",
+                master.joint_addrs.len()
+            )));
+        }
+        let timing = BusTiming::for_clock_hz(master.bus_hz)
+            .map_err(|e| ArmError::Core(format!("bus clock: {e}")))?;
         let mut params = config.joint_params.clone();
         params.resize(n.max(params.len()), JointParams::DEFAULT);
         for p in &mut params {
             p.polarity = JOINT_POLARITY;
         }
         config.joint_params = params;
-        let mut master = RealMaster::new(n.min(navi_protocol::MAX_JOINTS))?;
+        let mut master = RealMaster::with_config(master)?;
         master.set_estop_button(config.faults.estop_button_at_ns);
         ArmEngine::build(
             &config,
-            Box::new(ProtocolTiming(BusTiming::FAST)),
+            Box::new(ProtocolTiming(timing)),
             |i, io| Ok(RealJoint::new(i, io)),
             master,
             joint_encoder_frame,
