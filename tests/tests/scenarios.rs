@@ -724,12 +724,12 @@ fn the_estop_button_during_a_move_stops_and_locks_every_joint() {
             .any(|e| matches!(e, MasterToHost::MoveDone { move_id: 13 })),
         "{events:?}"
     );
-    for i in 0..6 {
+    for (i, &q) in Q_RAD.iter().enumerate() {
         assert_stopped_and_locked(&arm, i);
         let j = &link(&arm).arm.joint(i).expect("joint").core.0;
         assert_eq!(j.fault(), FaultCode::Estop, "joint {i}");
         assert!(
-            (physics_counts(&arm, i) - counts_of(Q_RAD[i])).abs() > 100,
+            (physics_counts(&arm, i) - counts_of(q)).abs() > 100,
             "joint {i} stopped short"
         );
     }
