@@ -128,8 +128,21 @@ fn print_figure(name: &str, (median, lo, hi): (f64, f64, f64), what: &str) {
     );
 }
 
+/// The machine the figures were taken on.
+fn print_machine() {
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load = load
+        .split_whitespace()
+        .take(3)
+        .collect::<Vec<_>>()
+        .join(" ");
+    println!("machine: {cpus} CPUs, load average {load} (wall-clock figures read lower on a loaded machine)");
+}
+
 fn figures() {
     const RUNS: usize = 5;
+    print_machine();
     let second = Duration::from_secs(1);
     let physics = speedup(RUNS, second, arm, |a| {
         for _ in 0..(second.as_nanos() as u64 / (STEPS_PER_ITER * DEFAULT_STEP_NS)) {
@@ -205,6 +218,7 @@ fn figures() {
             "real cores, all six joints stepping, host heartbeats and telemetry in process",
         );
     }
+    print_machine();
 }
 
 criterion_group!(benches, bench, bench_arm);

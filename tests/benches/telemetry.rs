@@ -166,37 +166,54 @@ impl Client {
 fn cycle_rate_figure() {
     use navi_hil::arm::{LinkHost, EMULATOR_BUILD_ID};
     use navi_master::config::MasterConfig;
-    let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
+    let cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
     let max_hz = cfg.max_cycle_hz();
     println!(
         "figure master_max_cycle_rate: {max_hz} Hz for 6 joints at 400 kHz (model figure: MasterConfig::max_cycle_hz, one full-state cycle plus one command slot)"
     );
-    cfg.cycle_hz = max_hz;
-    let mut arm = EmulatedArm::with_master_config(
-        ArmConfig {
-            seed: 61,
-            clock: Clock::AsFastAsPossible,
-            ..ArmConfig::default()
-        },
-        cfg,
-    )
-    .expect("the model's maximum is accepted");
-    let mut host = LinkHost::new();
-    host.handshake(&mut arm).expect("runs").expect("HelloReply");
-    host.run_ms(&mut arm, 200).expect("runs");
-    let before = *arm.master().master.stats();
-    let samples = host.telemetry;
-    let span_ms = 2000;
-    host.run_ms(&mut arm, span_ms).expect("runs");
-    let after = arm.master().master.stats();
-    let per_s = |n: u64| n as f64 * 1000.0 / span_ms as f64;
-    println!(
-        "figure master_cycle_rate_emulated: {:.0} cycles and {:.0} samples per emulated second at cycle_hz {max_hz}, {} missed, {} late (6 joints, 400 kHz, heartbeats every 50 ms)",
-        per_s(u64::from(after.cycles - before.cycles)),
-        per_s(host.telemetry - samples),
-        after.missed_cycles - before.missed_cycles,
-        after.late_cycles - before.late_cycles,
-    );
+    for cycle_hz in [cfg.cycle_hz, max_hz] {
+        let mut cfg = cfg.clone();
+        cfg.cycle_hz = cycle_hz;
+        let mut arm = EmulatedArm::with_master_config(
+            ArmConfig {
+                seed: 61,
+                clock: Clock::AsFastAsPossible,
+                ..ArmConfig::default()
+            },
+            cfg,
+        )
+        .expect("the model's maximum is accepted");
+        let mut host = LinkHost::new();
+        host.handshake(&mut arm).expect("runs").expect("HelloReply");
+        host.run_ms(&mut arm, 200).expect("runs");
+        let before = *arm.master().master.stats();
+        let samples = host.telemetry;
+        let span_ms = 2000;
+        host.run_ms(&mut arm, span_ms).expect("runs");
+        let after = *arm.master().master.stats();
+        let per_s = |n: u64| n as f64 * 1000.0 / span_ms as f64;
+        println!(
+            "figure master_cycle_rate_emulated_{cycle_hz}_hz: {:.0} cycles and {:.0} samples per emulated second, {} missed, {} of {} late (LATCH up to {} us after its slot; 6 joints, 400 kHz, heartbeats every 50 ms)",
+            per_s(u64::from(after.cycles - before.cycles)),
+            per_s(host.telemetry - samples),
+            after.missed_cycles - before.missed_cycles,
+            after.late_cycles - before.late_cycles,
+            after.cycles - before.cycles,
+            after.max_latch_delay_us,
+        );
+    }
+}
+
+/// The machine the wall-clock figures were taken on.
+fn print_machine() {
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load = load
+        .split_whitespace()
+        .take(3)
+        .collect::<Vec<_>>()
+        .join(" ");
+    println!("machine: {cpus} CPUs, load average {load} (wall-clock figures read lower on a loaded machine)");
 }
 
 /// Samples per wall second over the pty: median and range of 5 runs.
@@ -236,6 +253,7 @@ fn pty(c: &mut Criterion) {
 criterion_group!(benches, pty);
 
 fn main() {
+    print_machine();
     in_process_figures();
     cycle_rate_figure();
     pty_figure(
@@ -248,6 +266,7 @@ fn main() {
         Clock::AsFastAsPossible,
         "`navi sim --fast`: what the pty path carries at all",
     );
+    print_machine();
     if std::env::args().any(|a| a == "figures-only") {
         return;
     }

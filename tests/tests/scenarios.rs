@@ -393,12 +393,14 @@ fn a_clutch_that_never_reaches_its_threshold_faults_and_keeps_the_brake_locked()
     let err = arm
         .set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)
         .expect_err("clutch cannot lock");
+    // The joint branch names the unit (ClutchTimeout); before it the clutch
+    // shared BrakeTimeout. TODO(lead): after the merge, ClutchTimeout only.
     assert!(
         matches!(
             err,
             ClientError::Fault {
                 joint: 2,
-                code: FaultCode::BrakeTimeout
+                code: FaultCode::ClutchTimeout | FaultCode::BrakeTimeout
             }
         ),
         "{err}"
@@ -663,7 +665,7 @@ fn a_reversed_motor_faults_on_its_first_move() {
     // It went the wrong way (target +0.4 rad), and not far: the fault
     // stopped it within a few following-error windows.
     println!(
-        "reversed motor: joint 3 moved {} counts (target +{}) before the fault locked it",
+        "reversed motor: {err}; joint 3 moved {} counts (target +{}) before the fault locked it",
         at - before,
         counts_of(Q_RAD[2])
     );
@@ -684,6 +686,8 @@ fn a_reversed_motor_faults_on_its_first_move() {
 #[ignore = "needs master branch: Master::set_estop_input (switch on drive_estop_input in hil/src/arm/real.rs)"]
 fn the_estop_button_during_a_move_stops_and_locks_every_joint() {
     let mut arm = active_arm(fast_config(6, 36));
+    // Keep the whole bus log: the ESTOP is looked up after 1.5 s.
+    arm.transport_mut().arm.bus_mut().set_log_capacity(1 << 20);
     arm.start_move(13, 3000, &targets(&Q_RAD))
         .expect("move accepted");
     hold(&mut arm, Duration::from_millis(500)).expect("moving");

@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::physics::HandAction;
-use navi_protocol::i2c::{JointMode, JointState};
+use navi_protocol::i2c::{FaultCode, JointMode, JointState};
 use navi_protocol::link::{
     decode_frame, encode_frame, FeedEvent, FrameAccumulator, Header, HostToMaster, JointSel,
     MasterToHost, MAX_LINK_FRAME,
@@ -285,18 +285,16 @@ fn clutch_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
     activate(&mut host, &mut arm);
     host.run(&mut arm, 500);
     let j = arm.joint(2).unwrap();
-    assert_eq!(
-        j.core.0.fault(),
-        navi_protocol::i2c::FaultCode::BrakeTimeout
+    // The joint branch names the unit (ClutchTimeout); before it the clutch
+    // shared BrakeTimeout. TODO(lead): after the merge, ClutchTimeout only.
+    let code = j.core.0.fault();
+    assert!(
+        matches!(code, FaultCode::ClutchTimeout | FaultCode::BrakeTimeout),
+        "{code:?}"
     );
     assert!(j.physics.snapshot().brake_holding, "fault locks the brake");
     assert!(!j.core.0.stepper_enabled(), "brake locked: stepper off");
-    assert_eq!(
-        fault_msg(&host, 2),
-        Some(navi_protocol::i2c::FaultCode::BrakeTimeout),
-        "inbox {:?}",
-        host.inbox
-    );
+    assert_eq!(fault_msg(&host, 2), Some(code), "inbox {:?}", host.inbox);
     // The healthy joints are active.
     assert_eq!(
         arm.joint(1).unwrap().core.0.joint_state(),
