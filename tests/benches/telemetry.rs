@@ -96,7 +96,7 @@ fn in_process_figures() {
     let p99 = lat_us.get(n * 99 / 100).copied().unwrap_or(0);
     let max = lat_us.last().copied().unwrap_or(0);
     println!(
-        "in process: {:.0} samples per emulated second; sample-to-host latency (emulated) mean {mean:.0} us, p99 {p99} us, max {max} us",
+        "figure telemetry_in_process: {:.0} samples per emulated second; sample-to-host latency (emulated) mean {mean:.0} us, p99 {p99} us, max {max} us",
         lat_us.len() as f64 / (span_ns as f64 / 1e9),
     );
 }
