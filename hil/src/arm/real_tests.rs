@@ -655,21 +655,19 @@ fn a_master_configuration_for_another_arm_is_refused() {
         EmulatedArm::new(fast_config(7, 0)),
         Err(ArmError::JointCount { joints: 7, .. })
     ));
-    // At 1 MHz the bus runs faster: a full-state cycle takes less bus time.
+    // The bus follows the master's clock: a LATCH is shorter at 1 MHz.
     let cycle_ns = |bus_hz: u32| {
         let mut cfg = cfg.clone();
         cfg.bus_hz = bus_hz;
         let mut arm = EmulatedArm::with_master_config(fast_config(3, 0), cfg).unwrap();
         arm.run_for(Duration::from_millis(30)).unwrap();
-        let latch = arm
-            .bus()
+        arm.bus()
             .log()
             .iter()
             .rev()
             .find(|t| t.address == 0x00)
             .map(|t| t.end_ns - t.start_ns)
-            .expect("a LATCH");
-        latch
+            .expect("a LATCH")
     };
     assert!(cycle_ns(1_000_000) < cycle_ns(400_000));
 }
