@@ -671,3 +671,15 @@ fn a_master_configuration_for_another_arm_is_refused() {
     };
     assert!(cycle_ns(1_000_000) < cycle_ns(400_000));
 }
+
+#[test]
+fn the_estop_button_spec_reaches_the_master_board_input() {
+    let mut config = fast_config(6, 0);
+    config.apply_fault_spec("estop-button=0.5").unwrap();
+    let mut arm = EmulatedArm::new(config).unwrap();
+    assert!(!arm.master().estop_button_pressed(499_999_999));
+    assert!(arm.master().estop_button_pressed(500_000_000));
+    assert!(arm.master().estop_button_pressed(u64::MAX), "stays pressed");
+    arm.master_mut().set_estop_button(None);
+    assert!(!arm.master().estop_button_pressed(u64::MAX), "released");
+}
