@@ -261,6 +261,12 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
     assert!(brake_holding(&arm, 2));
     assert!(!silent.stepper_enabled(), "brake locked: stepper off");
     // A mode change for every joint is refused, naming the lost one ...
+    let healthy = [0, 1, 3, 4, 5];
+    let state_of = |arm: &ArmClient<EmuLink>, i: usize| {
+        let j = &link(arm).arm.joint(i).expect("joint").core.0;
+        (j.joint_state(), brake_holding(arm, i))
+    };
+    let before: Vec<_> = healthy.iter().map(|&i| state_of(&arm, i)).collect();
     let err = arm
         .set_mode_and_wait(JointMode::Locked, Duration::from_secs(3))
         .expect_err("joint 3 is lost");
@@ -275,14 +281,28 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
         ),
         "{err}"
     );
-    // ... and, since the joints before it already took it, the master
-    // ends the split arm itself: STOP then ESTOP, every brake locked.
     hold(&mut arm, Duration::from_millis(1500)).expect("alive");
-    for i in [0, 1, 3, 4, 5] {
-        let j = &link(&arm).arm.joint(i).expect("joint").core.0;
-        assert!(brake_holding(&arm, i), "joint {i} locked");
-        assert_eq!(j.fault(), FaultCode::Estop, "joint {i} ESTOPed");
-        assert!(!j.stepper_enabled(), "joint {i} stepper off");
+    let estopped = healthy
+        .iter()
+        .all(|&i| link(&arm).arm.joint(i).expect("joint").core.0.fault() == FaultCode::Estop);
+    if estopped {
+        // ... and, since the joints before it already took it, the master
+        // ends the split arm itself: STOP then ESTOP, every brake locked.
+        // (Before the master branch's SET_MODE pre-check. TODO(lead): after
+        // the merge only the branch below, "a refusal changes nothing".)
+        for i in healthy {
+            let j = &link(&arm).arm.joint(i).expect("joint").core.0;
+            assert!(brake_holding(&arm, i), "joint {i} locked");
+            assert!(!j.stepper_enabled(), "joint {i} stepper off");
+        }
+    } else {
+        // ... and the refusal changed nothing: checked against every joint
+        // before any took it, each healthy joint is as it was, unfaulted.
+        for (k, &i) in healthy.iter().enumerate() {
+            let j = &link(&arm).arm.joint(i).expect("joint").core.0;
+            assert_eq!(j.fault(), FaultCode::None, "joint {i}");
+            assert_eq!(state_of(&arm, i), before[k], "joint {i} unchanged");
+        }
     }
 }
 
