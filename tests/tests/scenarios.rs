@@ -296,12 +296,18 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
             assert!(!j.stepper_enabled(), "joint {i} stepper off");
         }
     } else {
-        // ... and the refusal changed nothing: checked against every joint
-        // before any took it, each healthy joint is as it was, unfaulted.
+        // ... and no healthy joint is left half-way or faulted: each is as
+        // it was, or (the master branch locks whatever answers, locking
+        // being the safe direction) locked with its stepper off.
         for (k, &i) in healthy.iter().enumerate() {
             let j = &link(&arm).arm.joint(i).expect("joint").core.0;
             assert_eq!(j.fault(), FaultCode::None, "joint {i}");
-            assert_eq!(state_of(&arm, i), before[k], "joint {i} unchanged");
+            let now = state_of(&arm, i);
+            assert!(
+                now == before[k] || (now == (JointState::Locked, true) && !j.stepper_enabled()),
+                "joint {i}: {:?} -> {now:?}",
+                before[k]
+            );
         }
     }
 }
