@@ -10,7 +10,14 @@
 //!   sample-to-host latency in emulated time (LATCH instant to the moment
 //!   the sample's last byte is handed to the host), in process.
 //!
-//! Run: `cargo bench -p navi-tests --bench telemetry`
+//! The README's figures are the lines starting with `figure`: the master's
+//! highest cycle rate (a model figure from `MasterConfig::max_cycle_hz`,
+//! then run on the emulated arm at that rate), and the pty's samples per
+//! wall second with both clocks (median and range of 5 runs of 2000
+//! samples; wall-clock figures of this machine, lower when it is loaded).
+//!
+//! Run: `cargo bench -p navi-tests --bench telemetry` (figures only:
+//! `cargo bench -p navi-tests --bench telemetry -- figures-only`)
 
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
@@ -89,7 +96,7 @@ fn in_process_figures() {
     let p99 = lat_us.get(n * 99 / 100).copied().unwrap_or(0);
     let max = lat_us.last().copied().unwrap_or(0);
     println!(
-        "in process: {:.0} samples per emulated second; sample-to-host latency (emulated) mean {mean:.0} us, p99 {p99} us, max {max} us",
+        "figure telemetry_in_process: {:.0} samples per emulated second; sample-to-host latency (emulated) mean {mean:.0} us, p99 {p99} us, max {max} us",
         lat_us.len() as f64 / (span_ns as f64 / 1e9),
     );
 }
@@ -154,6 +161,80 @@ impl Client {
     }
 }
 
+/// The master's highest cycle rate: the model's figure, then the emulated
+/// master configured to it for 2 s of emulated time with a host.
+fn cycle_rate_figure() {
+    use navi_hil::arm::{LinkHost, EMULATOR_BUILD_ID};
+    use navi_master::config::MasterConfig;
+    let cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
+    let max_hz = cfg.max_cycle_hz();
+    println!(
+        "figure master_max_cycle_rate: {max_hz} Hz for 6 joints at 400 kHz (model figure: MasterConfig::max_cycle_hz, one full-state cycle plus one command slot)"
+    );
+    for cycle_hz in [cfg.cycle_hz, max_hz] {
+        let mut cfg = cfg.clone();
+        cfg.cycle_hz = cycle_hz;
+        let mut arm = EmulatedArm::with_master_config(
+            ArmConfig {
+                seed: 61,
+                clock: Clock::AsFastAsPossible,
+                ..ArmConfig::default()
+            },
+            cfg,
+        )
+        .expect("the model's maximum is accepted");
+        let mut host = LinkHost::new();
+        host.handshake(&mut arm).expect("runs").expect("HelloReply");
+        host.run_ms(&mut arm, 200).expect("runs");
+        let before = *arm.master().master.stats();
+        let samples = host.telemetry;
+        let span_ms = 2000;
+        host.run_ms(&mut arm, span_ms).expect("runs");
+        let after = *arm.master().master.stats();
+        let per_s = |n: u64| n as f64 * 1000.0 / span_ms as f64;
+        println!(
+            "figure master_cycle_rate_emulated_{cycle_hz}_hz: {:.0} cycles and {:.0} samples per emulated second, {} missed, {} of {} late (LATCH up to {} us after its slot; 6 joints, 400 kHz, heartbeats every 50 ms)",
+            per_s(u64::from(after.cycles - before.cycles)),
+            per_s(host.telemetry - samples),
+            after.missed_cycles - before.missed_cycles,
+            after.late_cycles - before.late_cycles,
+            after.cycles - before.cycles,
+            after.max_latch_delay_us,
+        );
+    }
+}
+
+/// The machine the wall-clock figures were taken on.
+fn print_machine() {
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load = load
+        .split_whitespace()
+        .take(3)
+        .collect::<Vec<_>>()
+        .join(" ");
+    println!("machine: {cpus} CPUs, load average {load} (wall-clock figures read lower on a loaded machine)");
+}
+
+/// Samples per wall second over the pty: median and range of 5 runs.
+fn pty_figure(name: &str, clock: Clock, what: &str) {
+    const N: u64 = 2000;
+    let mut client = Client::new(clock);
+    client.samples(200);
+    let mut rates: Vec<f64> = (0..5)
+        .map(|_| {
+            let t0 = Instant::now();
+            client.samples(N);
+            N as f64 / t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    println!(
+        "figure {name}: {:.0} samples/s wall (median of 5 runs of {N} samples, range {:.0}-{:.0}; {what})",
+        rates[2], rates[0], rates[4]
+    );
+}
+
 fn pty(c: &mut Criterion) {
     let mut g = c.benchmark_group("telemetry");
     g.sample_size(10)
@@ -172,7 +253,23 @@ fn pty(c: &mut Criterion) {
 criterion_group!(benches, pty);
 
 fn main() {
+    print_machine();
     in_process_figures();
+    cycle_rate_figure();
+    pty_figure(
+        "telemetry_pty_realtime",
+        Clock::RealTime,
+        "what `navi sim` serves: the 1 kHz cycle",
+    );
+    pty_figure(
+        "telemetry_pty_fast",
+        Clock::AsFastAsPossible,
+        "`navi sim --fast`: what the pty path carries at all",
+    );
+    print_machine();
+    if std::env::args().any(|a| a == "figures-only") {
+        return;
+    }
     benches();
     Criterion::default().configure_from_args().final_summary();
 }

@@ -111,6 +111,19 @@ pub struct RealMaster {
     pub master: Master,
     /// Encoded frames not yet taken by the pty.
     pending: VecDeque<u8>,
+    /// From this emulated time (ns) the board's E-stop button is pressed.
+    estop_button_at_ns: Option<u64>,
+}
+
+/// The master board's E-stop input as its GPIO read would give it, every
+/// master poll (the core debounces and reacts to the level).
+///
+/// Not yet connected: the master branch adds `Master::set_estop_input`;
+/// once it is merged, switch the one commented line on (and un-ignore the
+/// scenario test `the_estop_button_during_a_move_stops_and_locks_every_joint`).
+fn drive_estop_input(master: &mut Master, pressed: bool, now_us: u64) {
+    // master.set_estop_input(pressed, now_us);
+    let _ = (master, pressed, now_us);
 }
 
 impl RealMaster {
@@ -118,11 +131,28 @@ impl RealMaster {
     pub fn new(joints: usize) -> Result<Self, ArmError> {
         let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
         cfg.joint_addrs.truncate(joints);
+        Self::with_config(cfg)
+    }
+
+    /// A master with `cfg` (cycle rate, bus clock, watchdog, addresses).
+    pub fn with_config(cfg: MasterConfig) -> Result<Self, ArmError> {
         let master = Master::new(cfg).map_err(|e| ArmError::Core(format!("{e:?}")))?;
         Ok(Self {
             master,
             pending: VecDeque::new(),
+            estop_button_at_ns: None,
         })
+    }
+
+    /// Presses the board's E-stop button from `at_ns` of emulated time on
+    /// (`None`: released from now on).
+    pub fn set_estop_button(&mut self, at_ns: Option<u64>) {
+        self.estop_button_at_ns = at_ns;
+    }
+
+    /// Whether the E-stop button is pressed at `now_ns`.
+    pub fn estop_button_pressed(&self, now_ns: u64) -> bool {
+        self.estop_button_at_ns.is_some_and(|t| now_ns >= t)
     }
 }
 
@@ -148,6 +178,8 @@ impl LinkEndpoint for RealMaster {
 
 impl<B: I2c> MasterCore<B> for RealMaster {
     fn poll(&mut self, bus: &mut B, now_ns: u64) -> u64 {
+        let pressed = self.estop_button_pressed(now_ns);
+        drive_estop_input(&mut self.master, pressed, now_ns / 1000);
         self.master.poll(bus, now_ns / 1000).saturating_mul(1000)
     }
 }
@@ -158,8 +190,19 @@ pub type EmulatedArm = ArmEngine<RealJoint, RealMaster>;
 impl ArmEngine<RealJoint, RealMaster> {
     /// Builds the arm: `config.joints` joints with the firmware defaults,
     /// physics from `config.joint_params` (stepper polarity forced to what
-    /// the joint firmware drives), the protocol crate's 400 kHz timing.
+    /// the joint firmware drives; a reversed motor is a fault to inject,
+    /// [`crate::physics::JointFaults::reversed_motor`]), the protocol
+    /// crate's 400 kHz timing.
     pub fn new(config: ArmConfig) -> Result<Self, ArmError> {
+        let mut cfg = MasterConfig::default_arm(EMULATOR_BUILD_ID);
+        cfg.joint_addrs.truncate(config.joints);
+        Self::with_master_config(config, cfg)
+    }
+
+    /// As [`ArmEngine::new`], with the master core configured by `master`
+    /// (e.g. another cycle rate); the bus runs at `master.bus_hz` and the
+    /// master must drive exactly `config.joints` joints.
+    pub fn with_master_config(config: ArmConfig, master: MasterConfig) -> Result<Self, ArmError> {
         let mut config = config;
         // The joint core's step generator assumes its ISR runs at STEP_TICK_HZ.
         if config.periods.step_ns != u64::from(navi_joint::controller::STEP_TICK_US) * 1000 {
@@ -168,16 +211,29 @@ impl ArmEngine<RealJoint, RealMaster> {
             ));
         }
         let n = config.joints;
+        let max = navi_protocol::MAX_JOINTS;
+        if n == 0 || n > max {
+            return Err(ArmError::JointCount { joints: n, max });
+        }
+        if master.joint_addrs.len() != n {
+            return Err(ArmError::Core(format!(
+                "the master configuration names {} joints, the arm has {n}",
+                master.joint_addrs.len()
+            )));
+        }
+        let timing = BusTiming::for_clock_hz(master.bus_hz)
+            .map_err(|e| ArmError::Core(format!("bus clock: {e}")))?;
         let mut params = config.joint_params.clone();
         params.resize(n.max(params.len()), JointParams::DEFAULT);
         for p in &mut params {
             p.polarity = JOINT_POLARITY;
         }
         config.joint_params = params;
-        let master = RealMaster::new(n.min(navi_protocol::MAX_JOINTS))?;
+        let mut master = RealMaster::with_config(master)?;
+        master.set_estop_button(config.faults.estop_button_at_ns);
         ArmEngine::build(
             &config,
-            Box::new(ProtocolTiming(BusTiming::FAST)),
+            Box::new(ProtocolTiming(timing)),
             |i, io| Ok(RealJoint::new(i, io)),
             master,
             joint_encoder_frame,

@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::physics::HandAction;
-use navi_protocol::i2c::{JointMode, JointState};
+use navi_protocol::i2c::{FaultCode, JointMode, JointState};
 use navi_protocol::link::{
     decode_frame, encode_frame, FeedEvent, FrameAccumulator, Header, HostToMaster, JointSel,
     MasterToHost, MAX_LINK_FRAME,
@@ -285,18 +285,16 @@ fn clutch_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
     activate(&mut host, &mut arm);
     host.run(&mut arm, 500);
     let j = arm.joint(2).unwrap();
-    assert_eq!(
-        j.core.0.fault(),
-        navi_protocol::i2c::FaultCode::BrakeTimeout
+    // The joint branch names the unit (ClutchTimeout); before it the clutch
+    // shared BrakeTimeout. TODO(lead): after the merge, ClutchTimeout only.
+    let code = j.core.0.fault();
+    assert!(
+        matches!(code, FaultCode::ClutchTimeout | FaultCode::BrakeTimeout),
+        "{code:?}"
     );
     assert!(j.physics.snapshot().brake_holding, "fault locks the brake");
     assert!(!j.core.0.stepper_enabled(), "brake locked: stepper off");
-    assert_eq!(
-        fault_msg(&host, 2),
-        Some(navi_protocol::i2c::FaultCode::BrakeTimeout),
-        "inbox {:?}",
-        host.inbox
-    );
+    assert_eq!(fault_msg(&host, 2), Some(code), "inbox {:?}", host.inbox);
     // The healthy joints are active.
     assert_eq!(
         arm.joint(1).unwrap().core.0.joint_state(),
@@ -473,20 +471,32 @@ fn encoder_error_faults_the_joint() {
 
 #[test]
 fn same_seed_same_run_with_the_real_cores() {
-    let run = || {
-        let mut config = fast_config(3, 11);
+    let run = |seed: u64| {
+        let mut config = fast_config(3, seed);
         config.faults.bus.bit_error_rate = 1e-4;
         let mut arm = EmulatedArm::new(config).unwrap();
         let mut host = Host::new();
         host.handshake(&mut arm);
         host.run(&mut arm, 200);
+        let flips = arm.bus().stats().injected_bit_flips;
         (
             arm.bus().log().iter().cloned().collect::<Vec<_>>(),
             host.telemetry,
             host.inbox.clone(),
+            flips,
         )
     };
-    assert_eq!(run(), run());
+    let a = run(11);
+    // The seed matters at all: the run injected faults, so a seed that
+    // were ignored (or a stream not forked from it) would show here.
+    assert!(
+        a.3 > 0,
+        "no bit flips injected: nothing for the seed to decide"
+    );
+    assert_eq!(a, run(11), "same seed, same run");
+    // Control: another seed flips other bits, so the bus log differs.
+    let b = run(12);
+    assert_ne!(a.0, b.0, "seeds 11 and 12 gave the same bus log");
 }
 
 #[test]
@@ -631,4 +641,45 @@ fn move_arrives_despite_bus_bit_errors_and_naks() {
             "joint {i}: {got}"
         );
     }
+}
+
+#[test]
+fn a_master_configuration_for_another_arm_is_refused() {
+    let mut cfg = navi_master::config::MasterConfig::default_arm(EMULATOR_BUILD_ID);
+    cfg.joint_addrs.truncate(3);
+    assert!(matches!(
+        EmulatedArm::with_master_config(fast_config(6, 0), cfg.clone()),
+        Err(ArmError::Core(_))
+    ));
+    assert!(matches!(
+        EmulatedArm::new(fast_config(7, 0)),
+        Err(ArmError::JointCount { joints: 7, .. })
+    ));
+    // The bus follows the master's clock: a LATCH is shorter at 1 MHz.
+    let cycle_ns = |bus_hz: u32| {
+        let mut cfg = cfg.clone();
+        cfg.bus_hz = bus_hz;
+        let mut arm = EmulatedArm::with_master_config(fast_config(3, 0), cfg).unwrap();
+        arm.run_for(Duration::from_millis(30)).unwrap();
+        arm.bus()
+            .log()
+            .iter()
+            .rev()
+            .find(|t| t.address == 0x00)
+            .map(|t| t.end_ns - t.start_ns)
+            .expect("a LATCH")
+    };
+    assert!(cycle_ns(1_000_000) < cycle_ns(400_000));
+}
+
+#[test]
+fn the_estop_button_spec_reaches_the_master_board_input() {
+    let mut config = fast_config(6, 0);
+    config.apply_fault_spec("estop-button=0.5").unwrap();
+    let mut arm = EmulatedArm::new(config).unwrap();
+    assert!(!arm.master().estop_button_pressed(499_999_999));
+    assert!(arm.master().estop_button_pressed(500_000_000));
+    assert!(arm.master().estop_button_pressed(u64::MAX), "stays pressed");
+    arm.master_mut().set_estop_button(None);
+    assert!(!arm.master().estop_button_pressed(u64::MAX), "released");
 }
