@@ -482,6 +482,8 @@ mod tests {
         assert!(matches!(r, Err(_) | Ok(0)), "{r:?}");
         drop(port);
         run.finish();
-        assert!(!path.exists() || std::fs::File::open(&path).is_err());
+        // Not checked: that `path` is gone. The kernel reuses /dev/pts
+        // numbers at once, and the tests beside this one open ptys in
+        // parallel, so the name may already be another test's terminal.
     }
 }

@@ -419,14 +419,13 @@ fn a_clutch_that_never_reaches_its_threshold_faults_and_keeps_the_brake_locked()
     let err = arm
         .set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)
         .expect_err("clutch cannot lock");
-    // The joint branch names the unit (ClutchTimeout); before it the clutch
-    // shared BrakeTimeout. TODO(lead): after the merge, ClutchTimeout only.
+    // The fault names the unit that failed (issue 9 #6).
     assert!(
         matches!(
             err,
             ClientError::Fault {
                 joint: 2,
-                code: FaultCode::ClutchTimeout | FaultCode::BrakeTimeout
+                code: FaultCode::ClutchTimeout
             }
         ),
         "{err}"
@@ -670,16 +669,14 @@ fn a_reversed_motor_faults_on_its_first_move() {
     let err = arm
         .wait_move_done(12, Duration::from_secs(5))
         .expect_err("the reversed joint cannot follow");
-    // The joint branch adds FaultCode::WrongDirection (encoder moving
-    // against the commanded direction); until it is merged the same motion
-    // is caught as a following error. TODO(lead): after the merge, accept
-    // only WrongDirection here.
+    // The encoder moves against the commanded direction: WrongDirection,
+    // before the following error could trip.
     assert!(
         matches!(
             err,
             ClientError::Fault {
                 joint: 2,
-                code: FaultCode::WrongDirection | FaultCode::FollowingError
+                code: FaultCode::WrongDirection
             }
         ),
         "{err}"
@@ -922,7 +919,6 @@ fn max_sag_counts(o: &OverloadOutcome) -> i32 {
 }
 
 #[test]
-#[ignore = "needs joint branch: HoldError"]
 fn an_overloaded_joint_standing_still_faults_with_hold_error() {
     let o = overload_outcome(37, OverloadAt::Idle);
     assert_eq!(o.code, FaultCode::HoldError, "{o:?}");

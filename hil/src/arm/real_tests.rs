@@ -285,13 +285,9 @@ fn clutch_that_never_reaches_its_threshold_faults_and_the_host_is_told() {
     activate(&mut host, &mut arm);
     host.run(&mut arm, 500);
     let j = arm.joint(2).unwrap();
-    // The joint branch names the unit (ClutchTimeout); before it the clutch
-    // shared BrakeTimeout. TODO(lead): after the merge, ClutchTimeout only.
+    // The fault names the unit that failed (issue 9 #6).
     let code = j.core.0.fault();
-    assert!(
-        matches!(code, FaultCode::ClutchTimeout | FaultCode::BrakeTimeout),
-        "{code:?}"
-    );
+    assert_eq!(code, FaultCode::ClutchTimeout);
     assert!(j.physics.snapshot().brake_holding, "fault locks the brake");
     assert!(!j.core.0.stepper_enabled(), "brake locked: stepper off");
     assert_eq!(fault_msg(&host, 2), Some(code), "inbox {:?}", host.inbox);
