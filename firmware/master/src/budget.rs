@@ -54,7 +54,7 @@ pub fn command_us(cmd: &JointCommand, bus_hz: u32) -> u64 {
 }
 
 /// One command of every kind (payload values do not change frame lengths).
-const EVERY_COMMAND: [JointCommand; 9] = [
+const EVERY_COMMAND: [JointCommand; 11] = [
     JointCommand::PrepareMove {
         target_counts: 0,
         duration_ms: 0,
@@ -78,6 +78,10 @@ const EVERY_COMMAND: [JointCommand; 9] = [
     },
     JointCommand::Identify,
     JointCommand::ClearFault,
+    JointCommand::ReadConfig {
+        item: ConfigItem::MinCounts,
+    },
+    JointCommand::SaveConfig,
 ];
 
 /// The longest step the scheduler ever runs between two cycles: the

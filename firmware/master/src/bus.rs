@@ -2,7 +2,8 @@
 //! retries, generic over `embedded_hal::i2c::I2c`.
 //!
 //! Retry rule: a failed attempt (NAK, bus error, bad PEC, wrong length,
-//! reply to another opcode) is retried from the *write*, never by re-reading:
+//! reply to another opcode, a `Rejected { BadFrame }` reply: our write
+//! arrived corrupted) is retried from the *write*, never by re-reading:
 //! the joint hands out a reply once, and a second read would return the
 //! latched sample, whose 4 bytes carry a valid PEC and could pass for a
 //! `CommandReply`. Re-writing is safe for moves because PREPARE_MOVE and
@@ -13,8 +14,8 @@ use core::fmt;
 
 use embedded_hal::i2c::{ErrorKind, I2c};
 use navi_protocol::i2c::{
-    CommandReply, FrameError, GeneralCall, JointCommand, JointReply, LatchedReply, ReplyKind,
-    GENERAL_CALL_ADDR, MAX_FRAME_LEN,
+    CommandReply, CommandResult, FrameError, GeneralCall, JointCommand, JointReply, LatchedReply,
+    RejectReason, ReplyKind, GENERAL_CALL_ADDR, MAX_FRAME_LEN,
 };
 
 /// What went wrong in one bus attempt.
@@ -29,6 +30,12 @@ pub enum BusFault {
     Hal(ErrorKind),
     /// The reply failed to decode (bad PEC, length, field value).
     Frame(FrameError),
+    /// The joint received our write corrupted (its reply says
+    /// `Rejected { BadFrame }`) and did not execute it.
+    CorruptedWrite {
+        /// The joint's `FrameError::code`.
+        frame_error: u8,
+    },
     /// The reply answers another command (the joint lost our write).
     WrongReply {
         /// Opcode we wrote.
@@ -53,6 +60,10 @@ impl fmt::Display for BusFault {
             Self::Nak => write!(f, "no acknowledge (joint absent or not answering)"),
             Self::Hal(kind) => write!(f, "I2C error: {kind}"),
             Self::Frame(e) => write!(f, "bad reply: {e}"),
+            Self::CorruptedWrite { frame_error } => write!(
+                f,
+                "the joint received our write corrupted (frame error {frame_error})"
+            ),
             Self::WrongReply { expected, got } => write!(
                 f,
                 "reply answers command {got:#04x}, expected {expected:#04x} (write lost)"
@@ -149,6 +160,20 @@ pub fn read_latched<I: I2c>(
     })
 }
 
+/// A command that got a valid reply, and how.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Delivered {
+    /// The joint's reply.
+    pub reply: JointReply,
+    /// Attempts made (1 = the first write was answered).
+    pub attempts: u8,
+    /// An earlier attempt's write was acknowledged but its reply was lost
+    /// (bad PEC, NAK on the read, wrong opcode): the joint has probably
+    /// executed the command already, so the reply to the repeat may say
+    /// `Duplicate`, or `Busy` for a mode change the joint is now making.
+    pub repeated: bool,
+}
+
 /// Writes `cmd` to the joint at `addr` and reads its reply.
 pub fn command<I: I2c>(
     i2c: &mut I,
@@ -157,11 +182,31 @@ pub fn command<I: I2c>(
     retries: u8,
     stats: &mut BusStats,
 ) -> Result<JointReply, BusFailure> {
+    command_delivered(i2c, addr, cmd, retries, stats).map(|d| d.reply)
+}
+
+/// [`command`], also saying how many attempts it took and whether the
+/// joint may have seen the command before the attempt that was answered.
+pub fn command_delivered<I: I2c>(
+    i2c: &mut I,
+    addr: u8,
+    cmd: JointCommand,
+    retries: u8,
+    stats: &mut BusStats,
+) -> Result<Delivered, BusFailure> {
     let frame = cmd.encode(addr);
     let kind = cmd.reply_kind();
     let len = cmd.reply_len().min(MAX_FRAME_LEN);
-    with_retries(addr, retries, stats, || {
+    let mut attempts = 0u8;
+    let mut repeated = false;
+    let reply = with_retries(addr, retries, stats, || {
+        attempts = attempts.saturating_add(1);
+        // A write acknowledged by an earlier attempt counts from the next
+        // attempt on; this attempt's own write is not a repeat of itself.
+        let seen_before = repeated;
         i2c.write(addr, &frame).map_err(BusFault::from_hal)?;
+        // From here on a failure leaves a joint that received the command.
+        repeated = true;
         let mut buf = [0u8; MAX_FRAME_LEN];
         let reply = buf.get_mut(..len).ok_or(BusFault::Nak)?;
         i2c.read(addr, reply).map_err(BusFault::from_hal)?;
@@ -170,12 +215,34 @@ pub fn command<I: I2c>(
             (kind, decoded)
         {
             if opcode != cmd.opcode() {
+                // The joint answered an older command: it never saw ours.
+                repeated = seen_before;
                 return Err(BusFault::WrongReply {
                     expected: cmd.opcode(),
                     got: opcode,
                 });
             }
         }
+        if let JointReply::Command(CommandReply {
+            result:
+                CommandResult::Rejected {
+                    reason: RejectReason::BadFrame,
+                    detail,
+                },
+            ..
+        }) = decoded
+        {
+            // Our write arrived corrupted and was not executed: a bus
+            // error to retry, not a refusal of the command.
+            repeated = seen_before;
+            return Err(BusFault::CorruptedWrite { frame_error: detail });
+        }
+        repeated = seen_before;
         Ok(decoded)
+    })?;
+    Ok(Delivered {
+        reply,
+        attempts,
+        repeated,
     })
 }

@@ -64,6 +64,9 @@ impl JointPresence {
                         frame_error: e.code(),
                     },
                     BusFault::WrongReply { got, .. } => link::ProbeFault::WrongReply { got },
+                    BusFault::CorruptedWrite { frame_error } => {
+                        link::ProbeFault::BadReply { frame_error }
+                    }
                 },
             },
             Self::VersionMismatch { theirs, ours } => {

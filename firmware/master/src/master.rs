@@ -3,8 +3,8 @@
 use embedded_hal::i2c::I2c;
 use heapless::{Deque, Vec};
 use navi_protocol::i2c::{
-    CommandResult, ConfigItem, FaultCode, GeneralCall, JointCommand, JointReply, LatchedStatus,
-    StatusReply,
+    BrakeAction, CommandResult, ConfigItem, FaultCode, GeneralCall, JointCommand, JointMode,
+    JointReply, JointState, LatchedStatus, RejectReason, StatusReply,
 };
 use navi_protocol::link::{
     abort_cause, check_compatible, decode_body, decode_frame_raw, encode_frame, seq_age, ArmSample,
@@ -26,6 +26,25 @@ pub const TX_QUEUE_LEN: usize = 8;
 pub const TELEMETRY_QUEUE_LEN: usize = 4;
 /// Host requests that need the bus, queued behind the running one.
 pub const JOB_QUEUE_LEN: usize = 4;
+/// How long `SetMode { joint: All }` waits for a joint that answers `Busy`
+/// because it is still finishing an earlier transition, us. Short enough
+/// that the reply arrives inside the host's retransmission budget
+/// (PROTOCOL.md §3.8), long enough for a brake or clutch to finish moving.
+pub const MODE_BUSY_WAIT_US: u64 = 100_000;
+/// Pause between two tries of a joint that answered `Busy`, us.
+pub const MODE_BUSY_RETRY_US: u64 = 5_000;
+/// How long a joint may stay silent after accepting SAVE_CONFIG (a flash
+/// erase stalls its CPU for 0.25-2 s) before it counts as not answering, us.
+pub const SAVE_STALL_US: u64 = 2_500_000;
+/// Consecutive samples of the same raw level the E-stop input needs before
+/// the master believes it (see [`Master::set_estop_input`]).
+pub const ESTOP_DEBOUNCE_SAMPLES: u8 = 3;
+/// Least time the raw E-stop level must hold before the master believes
+/// it, us (together with [`ESTOP_DEBOUNCE_SAMPLES`]).
+pub const ESTOP_DEBOUNCE_US: u64 = 300;
+/// While the debounce of the E-stop input is undecided, `poll` asks to be
+/// called again within this time, us.
+pub const ESTOP_SAMPLE_US: u64 = 100;
 
 /// Host session state.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -74,6 +93,8 @@ pub struct MasterStats {
     pub tx_dropped: u32,
     /// Watchdog trips.
     pub watchdog_trips: u32,
+    /// Hardware E-stop presses (debounced).
+    pub estop_presses: u32,
     /// Bus counters.
     pub bus: BusStats,
 }
@@ -86,6 +107,8 @@ enum JobKind {
     Status,
     /// IDENTIFY one joint; answered by `Identity`.
     Identify { joint: u8 },
+    /// READ_CONFIG of one joint; answered by `Config`.
+    ReadConfig { joint: u8, item: ConfigItem },
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -94,6 +117,24 @@ struct Job {
     kind: JobKind,
     next: u8,
     reports: Vec<JointReport, MAX_JOINTS>,
+    /// Do not run the next step before this master time (a joint answered
+    /// `Busy` and is tried again), us.
+    not_before_us: u64,
+    /// Stop waiting for a `Busy` joint at this master time, us.
+    busy_deadline_us: u64,
+    /// An error kept until the job ends (`SetMode(All, Locked)` goes on
+    /// locking the joints it can reach).
+    deferred: Option<(ErrorCode, u8, i32)>,
+}
+
+/// What one step of a `Joints` job came to.
+enum Verdict {
+    /// The joint did it (or was already doing it).
+    Done,
+    /// The joint is busy with a transition: try it again shortly.
+    Retry,
+    /// The joint refused or failed.
+    Fail(ErrorCode, i32),
 }
 
 /// Who asked for the step being run.
@@ -140,7 +181,37 @@ pub struct Master {
     tx_seq: u16,
     /// When the watchdog tripped and how long the host had been silent.
     tripped_at_us: Option<(u64, u32)>,
+    /// Set by the first compatible `Hello` after power-up and never
+    /// cleared: from then on the watchdog guards the arm whatever the
+    /// session state (a session ended by a trip, a foreign `Hello`).
+    watchdog_armed: bool,
+    /// The watchdog counts silence from the later of this and the last host
+    /// frame (a trip restarts it, so a joint that stays unlocked after a
+    /// trip is STOPped and ESTOPed again one timeout later, not every poll).
+    watchdog_from_us: u64,
+    /// Fault code each joint reported when its fault bit rose (READ_STATUS
+    /// probe), `None` when no fault is latched.
+    fault_code: [FaultCode; MAX_JOINTS],
+    /// A joint that accepted SAVE_CONFIG may be silent until then, us.
+    saving_until_us: [u64; MAX_JOINTS],
+    estop: EstopInput,
     stats: MasterStats,
+}
+
+/// Debounce of the hardware E-stop input (normally-closed contact: an open
+/// circuit, including a broken wire, reads as pressed).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct EstopInput {
+    /// Last raw level sampled.
+    raw: bool,
+    /// When the raw level last changed, us.
+    raw_since_us: u64,
+    /// Consecutive samples of `raw`.
+    samples: u8,
+    /// The debounced level.
+    pressed: bool,
+    /// At least one sample came (an unwired core has no E-stop input).
+    sampled: bool,
 }
 
 impl Master {
@@ -181,6 +252,11 @@ impl Master {
             telemetry: Deque::new(),
             tx_seq: 0,
             tripped_at_us: None,
+            watchdog_armed: false,
+            watchdog_from_us: 0,
+            fault_code: [FaultCode::None; MAX_JOINTS],
+            saving_until_us: [0; MAX_JOINTS],
+            estop: EstopInput::default(),
             stats: MasterStats::default(),
             cfg,
         })
@@ -223,6 +299,69 @@ impl Master {
     /// Time of the next cycle on the grid, us.
     pub fn next_cycle_at_us(&self) -> u64 {
         self.next_cycle_at_us
+    }
+    /// Whether the hardware E-stop input is pressed (debounced).
+    pub fn estop_pressed(&self) -> bool {
+        self.estop.pressed
+    }
+    /// Whether the host watchdog is armed (from the first compatible
+    /// `Hello` after power-up on, whatever the session state).
+    pub fn watchdog_armed(&self) -> bool {
+        self.watchdog_armed
+    }
+
+    // ---- hardware E-stop input -------------------------------------------
+
+    /// Feeds one raw sample of the hardware E-stop input: `pressed` is the
+    /// contact *open* (normally-closed contact, so a broken wire or an
+    /// unplugged button reads as pressed). The board and the emulator call
+    /// it before every [`Master::poll`]; `poll` asks to be called again
+    /// within [`ESTOP_SAMPLE_US`] while a change is being debounced.
+    ///
+    /// The level counts once it held for [`ESTOP_DEBOUNCE_SAMPLES`]
+    /// consecutive samples and at least [`ESTOP_DEBOUNCE_US`]. A press
+    /// queues ESTOP for the very next `poll` (no host needed; a `Move` not
+    /// yet acknowledged is answered `Aborted`, detail `abort_cause::ESTOP`)
+    /// and emits `EstopInput { pressed: true }`; while pressed, requests
+    /// that could move or free a joint are refused. A release emits
+    /// `EstopInput { pressed: false }`; the joints stay latched in `Estop`
+    /// until the host's `ClearFault`.
+    pub fn set_estop_input(&mut self, pressed: bool, now_us: u64) {
+        let e = &mut self.estop;
+        if !e.sampled || pressed != e.raw {
+            e.raw = pressed;
+            e.raw_since_us = now_us;
+            e.samples = 1;
+            e.sampled = true;
+        } else {
+            e.samples = e.samples.saturating_add(1);
+        }
+        let settled = e.samples >= ESTOP_DEBOUNCE_SAMPLES
+            && now_us.saturating_sub(e.raw_since_us) >= ESTOP_DEBOUNCE_US;
+        if !settled || e.raw == e.pressed {
+            return;
+        }
+        e.pressed = e.raw;
+        let raw = e.raw;
+        if raw {
+            self.stats.estop_presses = self.stats.estop_presses.saturating_add(1);
+            self.urgent_estop = true;
+            self.abort_motion(ErrorCode::Aborted, None, abort_cause::ESTOP, now_us);
+        }
+        self.event(MasterToHost::EstopInput {
+            pressed: raw,
+            master_time_us: now_us,
+        });
+    }
+
+    /// The refusal for a request that could move or free a joint while the
+    /// E-stop input is pressed.
+    fn estop_refusal(&self) -> Option<(ErrorCode, Option<u8>, i32)> {
+        self.estop.pressed.then_some((
+            ErrorCode::Faulted,
+            None,
+            i32::from(FaultCode::EstopButton.code()),
+        ))
     }
 
     // ---- host side ------------------------------------------------------
@@ -420,22 +559,28 @@ impl Master {
     fn on_hello(&mut self, header: Header, host_version: u8, now_us: u64) {
         let compatible =
             check_compatible(header.version).is_ok() && check_compatible(host_version).is_ok();
-        // A Hello always runs and resets the window: a new host process
-        // starts again at seq 1.
-        self.last_seq = Some(header.seq);
-        self.cache = None;
-        self.reply(MasterToHost::HelloReply {
+        let reply = MasterToHost::HelloReply {
             reply_to: header.seq,
             protocol_version: PROTOCOL_VERSION,
             firmware_build_id: self.cfg.firmware_build_id,
             joint_count: self.discovery.usable_count(),
             bus_clock_hz: self.cfg.bus_hz,
-        });
+        };
         if !compatible {
-            self.session = Session::AwaitingHello;
-            return;
+            // A peer we cannot talk to learns our version and nothing else
+            // changes: the session (if any), its window and the watchdog
+            // stay as they were, and the frame does not feed the watchdog
+            // (issue 9 #4: a foreign Hello must not end an active arm's
+            // protection).
+            return self.push_tx(reply);
         }
+        // A compatible Hello always runs and resets the window: a new host
+        // process starts again at seq 1.
+        self.last_seq = Some(header.seq);
+        self.cache = None;
+        self.reply(reply);
         self.last_rx_us = now_us;
+        self.watchdog_armed = true;
         self.session = Session::Connected;
         self.telemetry_every = 1;
         self.telemetry_countdown = 1;
@@ -443,6 +588,14 @@ impl Master {
             self.push_tx(MasterToHost::WatchdogTripped {
                 master_time_us: at,
                 silent_ms,
+            });
+        }
+        if self.estop.pressed {
+            // The press may predate the session: say so before anything
+            // the host would try is refused.
+            self.push_tx(MasterToHost::EstopInput {
+                pressed: true,
+                master_time_us: now_us,
             });
         }
     }
@@ -458,11 +611,73 @@ impl Master {
         }
     }
 
+    /// Checks a `SetMode` against what the master knows before anything is
+    /// sent, so that a refusal changes nothing: no move may be under way
+    /// and no selected joint may be moving; going Active or Passive also
+    /// needs every selected joint present, answering and free of faults.
+    /// `Locked` is the safe direction: it goes to every joint the master
+    /// can reach (missing and lost joints are reported at the end, faulted
+    /// ones already hold their brake).
+    fn set_mode_check(
+        &self,
+        sel: JointSel,
+        mode: JointMode,
+    ) -> Result<(), (ErrorCode, Option<u8>, i32)> {
+        if self.motion.busy() {
+            return Err((ErrorCode::Busy, None, 0));
+        }
+        let joints = match sel {
+            JointSel::One(j) => j..j.saturating_add(1),
+            JointSel::All => 0..self.cfg.joint_count() as u8,
+        };
+        for j in joints {
+            let i = usize::from(j);
+            let status = self.last_sample.status.get(i).copied().unwrap_or_default();
+            if self.joint_ok(j).is_ok() && status.moving() {
+                return Err((ErrorCode::Busy, Some(j), 0));
+            }
+            if mode == JointMode::Locked {
+                continue;
+            }
+            if let Err((code, detail)) = self.joint_ok(j) {
+                return Err((code, Some(j), detail));
+            }
+            if self.joint_lost(j) {
+                return Err((ErrorCode::JointMissing, Some(j), 0));
+            }
+            if status.fault() || self.fault_seen.get(i).copied().unwrap_or(false) {
+                let code = self.fault_code.get(i).copied().unwrap_or(FaultCode::None);
+                return Err((ErrorCode::Faulted, Some(j), i32::from(code.code())));
+            }
+        }
+        Ok(())
+    }
+
     fn on_request(&mut self, seq: u16, msg: HostToMaster, now_us: u64) {
         let joint_job = |joint: u8, cmd: JointCommand| JobKind::Joints {
             cmd,
             sel: JointSel::One(joint),
         };
+        // The hardware E-stop input is pressed: nothing that could move a
+        // joint or free it (release a brake, clear the latched Estop) runs.
+        let frees = match msg {
+            HostToMaster::Move { .. }
+            | HostToMaster::CalibrateBrake { .. }
+            | HostToMaster::ClearFault { .. } => true,
+            HostToMaster::SetMode { mode, .. } => mode != JointMode::Locked,
+            HostToMaster::SetBrake { action, .. } => action == BrakeAction::Release,
+            _ => false,
+        };
+        if frees {
+            if let Some((code, joint, detail)) = self.estop_refusal() {
+                return self.error(seq, code, joint, detail);
+            }
+        }
+        if let HostToMaster::SetMode { joint, mode } = msg {
+            if let Err((code, j, detail)) = self.set_mode_check(joint, mode) {
+                return self.error(seq, code, j, detail);
+            }
+        }
         let kind = match msg {
             HostToMaster::Hello { .. } => return,
             HostToMaster::Heartbeat => return self.reply(MasterToHost::Ack { reply_to: seq }),
@@ -521,6 +736,11 @@ impl Master {
             HostToMaster::CalibrateBrake { joint, unit } => {
                 joint_job(joint, JointCommand::CalibrateBrake { unit })
             }
+            HostToMaster::ReadConfig { joint, item } => JobKind::ReadConfig { joint, item },
+            HostToMaster::SaveConfig { joint } => JobKind::Joints {
+                cmd: JointCommand::SaveConfig,
+                sel: joint,
+            },
             // Answered from memory: discovery ran at boot, no bus work.
             HostToMaster::GetDiscovery => {
                 let mut joints = Vec::new();
@@ -541,7 +761,8 @@ impl Master {
                 sel: JointSel::One(j),
                 ..
             }
-            | JobKind::Identify { joint: j } => Some(j),
+            | JobKind::Identify { joint: j }
+            | JobKind::ReadConfig { joint: j, .. } => Some(j),
             _ => None,
         };
         if let Some(j) = single {
@@ -554,7 +775,8 @@ impl Master {
                 sel: JointSel::One(j),
                 ..
             }
-            | JobKind::Identify { joint: j } => j,
+            | JobKind::Identify { joint: j }
+            | JobKind::ReadConfig { joint: j, .. } => j,
             _ => 0,
         };
         let job = Job {
@@ -562,6 +784,9 @@ impl Master {
             kind,
             next: first,
             reports: Vec::new(),
+            not_before_us: 0,
+            busy_deadline_us: now_us.saturating_add(MODE_BUSY_WAIT_US),
+            deferred: None,
         };
         if self.jobs.push_back(job).is_err() {
             self.error(seq, ErrorCode::Busy, None, JOB_QUEUE_LEN as i32);
@@ -583,6 +808,9 @@ impl Master {
         if self.motion.busy() {
             return self.error(seq, ErrorCode::Busy, None, 0);
         }
+        // Every joint is checked from memory first, so a move blocked by a
+        // missing, lost or faulted joint is refused at once, naming it and
+        // (for a fault) the code it reported.
         for j in 0..count as u8 {
             if let Err((code, detail)) = self.joint_ok(j) {
                 return self.error(seq, code, Some(j), detail);
@@ -596,7 +824,12 @@ impl Master {
                 .copied()
                 .unwrap_or(false)
             {
-                return self.error(seq, ErrorCode::Faulted, Some(j), 0);
+                let code = self
+                    .fault_code
+                    .get(usize::from(j))
+                    .copied()
+                    .unwrap_or(FaultCode::None);
+                return self.error(seq, ErrorCode::Faulted, Some(j), i32::from(code.code()));
             }
         }
         let mut targets_counts = [0u16; MAX_JOINTS];
@@ -704,7 +937,7 @@ impl Master {
             self.run_cycle(i2c, now_us);
             return now_us;
         }
-        if let Some((owner, step)) = self.next_step() {
+        if let Some((owner, step)) = self.next_step(now_us) {
             let cost = match step {
                 Step::Command { cmd, .. } => budget::command_us(&cmd, self.cfg.bus_hz),
                 Step::General(_) => budget::general_call_us(self.cfg.bus_hz),
@@ -718,6 +951,15 @@ impl Master {
         let mut next = self.next_cycle_at_us;
         if let Some(deadline) = self.watchdog_deadline() {
             next = next.min(deadline);
+        }
+        if let Some(at) = self.jobs.front().map(|j| j.not_before_us) {
+            if at > now_us {
+                next = next.min(at);
+            }
+        }
+        if self.estop.sampled && self.estop.raw != self.estop.pressed {
+            // A change is being debounced: sample again soon.
+            next = next.min(now_us.saturating_add(ESTOP_SAMPLE_US));
         }
         next
     }
@@ -758,9 +1000,17 @@ impl Master {
         })
     }
 
+    /// Runs whenever a joint is active or moving once a host has ever
+    /// connected, whatever the session state: a session closed by a trip
+    /// or left alone by a foreign `Hello` is still guarded. (Before the
+    /// first `Hello` after power-up nothing can have activated a joint,
+    /// and the joints' power-up lock cycle would look "unlocked".)
     fn watchdog_deadline(&self) -> Option<u64> {
-        (self.session == Session::Connected && self.arm_active())
-            .then(|| self.last_rx_us.saturating_add(self.cfg.watchdog_us()))
+        (self.watchdog_armed && self.arm_active()).then(|| {
+            self.last_rx_us
+                .max(self.watchdog_from_us)
+                .saturating_add(self.cfg.watchdog_us())
+        })
     }
 
     fn watchdog_due(&self, now_us: u64) -> bool {
@@ -788,8 +1038,13 @@ impl Master {
         self.urgent_acks.clear();
         self.session = Session::AwaitingHello;
         self.telemetry_every = 0;
+        self.watchdog_from_us = now_us;
         let silent_ms = (now_us.saturating_sub(self.last_rx_us) / 1000).min(u64::from(u32::MAX));
-        self.tripped_at_us = Some((now_us, silent_ms as u32));
+        // The first trip is the one to report; a later one (a joint still
+        // unlocked a timeout after the first) only repeats STOP/ESTOP.
+        if self.tripped_at_us.is_none() {
+            self.tripped_at_us = Some((now_us, silent_ms as u32));
+        }
         // A host that is merely slow still learns its Move was cancelled
         // (a reply, so it goes out without a session, like a Nak).
         if let Some((seq, code, joint, detail)) = out.error {
@@ -840,9 +1095,10 @@ impl Master {
                 continue;
             }
             let lost = self.lost.get(j).copied().unwrap_or(false);
-            // A lost joint gets one attempt per cycle, so a dead joint does
-            // not eat the budget of the others.
-            let tries = if lost { 0 } else { retries };
+            let saving = self.saving_until_us.get(j).is_some_and(|&t| now_us < t);
+            // A lost joint (or one stalled by a flash write) gets one
+            // attempt per cycle, so it does not eat the others' budget.
+            let tries = if lost || saving { 0 } else { retries };
             match bus::read_latched(i2c, addr, tries, &mut self.stats.bus) {
                 Ok(r) => {
                     if let (Some(a), Some(s)) =
@@ -852,7 +1108,14 @@ impl Master {
                         *s = r.status;
                     }
                     self.track_fault(j, r.status);
+                    if self.estop.pressed && !r.status.fault() && !lost {
+                        // Pressed, yet this joint is not latched (it missed
+                        // the ESTOP or rebooted): send it again.
+                        self.urgent_estop = true;
+                    }
                 }
+                // Silent while writing its flash (SAVE_CONFIG): expected.
+                Err(_) if saving => {}
                 Err(_) => self.mark_lost(j as u8, now_us),
             }
         }
@@ -893,7 +1156,7 @@ impl Master {
 
     /// Next step: fault probes first (safety information), then the move,
     /// then the oldest host job.
-    fn next_step(&mut self) -> Option<(Owner, Step)> {
+    fn next_step(&mut self, now_us: u64) -> Option<(Owner, Step)> {
         if self.probe_mask != 0 {
             let j = self.probe_mask.trailing_zeros() as u8;
             return Some((
@@ -910,6 +1173,10 @@ impl Master {
         loop {
             let count = self.cfg.joint_count() as u8;
             let job = self.jobs.front_mut()?;
+            if now_us < job.not_before_us {
+                // Waiting for a busy joint; later jobs wait behind it.
+                return None;
+            }
             let (cmd, last) = match job.kind {
                 JobKind::Joints {
                     cmd,
@@ -921,6 +1188,7 @@ impl Master {
                 } => (cmd, count.saturating_sub(1)),
                 JobKind::Status => (JointCommand::ReadStatus, count.saturating_sub(1)),
                 JobKind::Identify { joint } => (JointCommand::Identify, joint),
+                JobKind::ReadConfig { joint, item } => (JointCommand::ReadConfig { item }, joint),
             };
             if job.next > last {
                 // Finished (can only happen for an empty arm): answer now.
@@ -943,6 +1211,7 @@ impl Master {
     fn run_step<I: I2c>(&mut self, i2c: &mut I, owner: Owner, step: Step, now_us: u64) {
         self.stats.steps = self.stats.steps.saturating_add(1);
         let retries = self.cfg.retries;
+        let mut repeated = false;
         let outcome = match step {
             Step::General(call) => {
                 StepOutcome::General(bus::general_call(i2c, call, retries, &mut self.stats.bus))
@@ -954,13 +1223,11 @@ impl Master {
                     .get(usize::from(joint))
                     .is_some_and(|p| p.usable());
                 match self.cfg.joint_addrs.get(usize::from(joint)) {
-                    Some(&addr) if usable => StepOutcome::Command(bus::command(
-                        i2c,
-                        addr,
-                        cmd,
-                        retries,
-                        &mut self.stats.bus,
-                    )),
+                    Some(&addr) if usable => {
+                        let r = bus::command_delivered(i2c, addr, cmd, retries, &mut self.stats.bus);
+                        repeated = r.as_ref().is_ok_and(|d| d.repeated);
+                        StepOutcome::Command(r.map(|d| d.reply))
+                    }
                     // Not found at discovery: never addressed. Jobs report it.
                     _ => StepOutcome::Command(Err(bus::BusFailure {
                         addr: self
@@ -980,6 +1247,9 @@ impl Master {
                 self.probe_mask &= !(1u8 << j);
                 match outcome {
                     StepOutcome::Command(Ok(JointReply::Status(s))) => {
+                        if let Some(c) = self.fault_code.get_mut(usize::from(j)) {
+                            *c = s.fault;
+                        }
                         self.event(MasterToHost::Fault {
                             joint: j,
                             code: s.fault,
@@ -998,11 +1268,11 @@ impl Master {
                 let out = self.motion.on_event(MotionEvent::Step(outcome), now_us);
                 self.apply_motion(out, now_us);
             }
-            Owner::Job => self.job_outcome(outcome, now_us),
+            Owner::Job => self.job_outcome(outcome, repeated, now_us),
         }
     }
 
-    fn job_outcome(&mut self, outcome: StepOutcome, now_us: u64) {
+    fn job_outcome(&mut self, outcome: StepOutcome, repeated: bool, now_us: u64) {
         let count = self.cfg.joint_count() as u8;
         let Some(job) = self.jobs.front_mut() else {
             return;
@@ -1012,6 +1282,7 @@ impl Master {
             return;
         };
         let seq = job.seq;
+        let busy_deadline_us = job.busy_deadline_us;
         let (last, failure) = match (job.kind, result) {
             (JobKind::Status, r) => {
                 let status: Option<StatusReply> = match r {
@@ -1048,20 +1319,50 @@ impl Master {
                 let _ = self.jobs.pop_front();
                 return;
             }
-            (JobKind::Joints { cmd, sel }, Ok(JointReply::Command(reply))) => {
+            (JobKind::ReadConfig { joint: j, .. }, Ok(JointReply::Config(c))) => {
+                self.reply(MasterToHost::Config {
+                    reply_to: seq,
+                    joint: j,
+                    item: c.item,
+                    value: c.value,
+                });
+                let _ = self.jobs.pop_front();
+                return;
+            }
+            (JobKind::Joints { cmd, sel }, r) => {
                 let last = match sel {
                     JointSel::One(j) => j,
                     JointSel::All => count.saturating_sub(1),
                 };
-                match reply.result {
-                    CommandResult::Accepted | CommandResult::Duplicate => {
-                        self.on_command_accepted(joint, cmd);
+                let all = sel == JointSel::All;
+                match joints_verdict(cmd, all, repeated, now_us < busy_deadline_us, &r) {
+                    Verdict::Done => {
+                        self.on_command_accepted(joint, cmd, now_us);
                         (last, None)
                     }
-                    CommandResult::Rejected { reason, detail } => (
-                        last,
-                        Some((ErrorCode::JointRejected(reason), i32::from(detail))),
-                    ),
+                    Verdict::Retry => {
+                        job.not_before_us = now_us.saturating_add(MODE_BUSY_RETRY_US);
+                        return;
+                    }
+                    Verdict::Fail(code, detail) => {
+                        if matches!(r, Err(f) if f.attempts > 0) {
+                            self.mark_lost(joint, now_us);
+                        }
+                        let locking = cmd
+                            == JointCommand::SetMode {
+                                mode: JointMode::Locked,
+                            };
+                        if all && locking {
+                            // Locking is the safe direction: go on with the
+                            // joints that can be reached, report at the end.
+                            if let Some(job) = self.jobs.front_mut() {
+                                job.deferred = job.deferred.or(Some((code, joint, detail)));
+                            }
+                            (last, None)
+                        } else {
+                            (last, Some((code, detail)))
+                        }
+                    }
                 }
             }
             (_, Err(f)) if f.attempts == 0 => (0, Some((ErrorCode::JointMissing, 0))),
@@ -1073,20 +1374,24 @@ impl Master {
         };
         if let Some((code, detail)) = failure {
             let job = self.jobs.pop_front();
-            if job.is_some_and(|j| {
+            let split = job.as_ref().is_some_and(|j| {
                 matches!(
                     j.kind,
                     JobKind::Joints {
                         cmd: JointCommand::SetMode { .. },
                         sel: JointSel::All,
                     }
-                )
-            }) {
-                // The joints before this one already took the new mode, the
-                // rest did not: a split arm (some released, some not) is
-                // never left standing. STOP then ESTOP every joint (brakes
-                // locked, faults latched); the host learns which joint and
-                // why from the error below and clears the faults.
+                ) && joint > 0
+            });
+            if split {
+                // The joints before this one already took the new mode
+                // (Active or Passive: brakes released) and this one cannot
+                // follow (lost, faulted, still busy after the wait): a real
+                // fault, and a split arm is never left standing. STOP then
+                // ESTOP every joint (brakes locked, faults latched); the host
+                // learns which joint and why from the error below and clears
+                // the faults. A refusal by the first joint changed nothing
+                // and stops nothing.
                 self.urgent_stop = true;
                 self.urgent_estop = true;
                 self.abort_motion(ErrorCode::Aborted, Some(joint), abort_cause::ESTOP, now_us);
@@ -1105,7 +1410,7 @@ impl Master {
         }
     }
 
-    fn on_command_accepted(&mut self, joint: u8, cmd: JointCommand) {
+    fn on_command_accepted(&mut self, joint: u8, cmd: JointCommand, now_us: u64) {
         let j = usize::from(joint);
         match cmd {
             JointCommand::ClearFault => {
@@ -1114,6 +1419,14 @@ impl Master {
                 }
                 if let Some(f) = self.fault_seen.get_mut(j) {
                     *f = false;
+                }
+                if let Some(c) = self.fault_code.get_mut(j) {
+                    *c = FaultCode::None;
+                }
+            }
+            JointCommand::SaveConfig => {
+                if let Some(t) = self.saving_until_us.get_mut(j) {
+                    *t = now_us.saturating_add(SAVE_STALL_US);
                 }
             }
             // The joint answers from its new address from now on.
@@ -1137,10 +1450,78 @@ impl Master {
                 reply_to: job.seq,
                 joints: job.reports,
             }),
-            JobKind::Joints { .. } => self.reply(MasterToHost::Ack { reply_to: job.seq }),
-            JobKind::Identify { joint } => {
+            JobKind::Joints { .. } => match job.deferred {
+                Some((code, joint, detail)) => self.error(job.seq, code, Some(joint), detail),
+                None => self.reply(MasterToHost::Ack { reply_to: job.seq }),
+            },
+            JobKind::Identify { joint } | JobKind::ReadConfig { joint, .. } => {
                 self.error(job.seq, ErrorCode::JointMissing, Some(joint), 0)
             }
+        }
+    }
+}
+
+/// Judges one joint's answer to a `Joints` job step.
+///
+/// - `Accepted`, `Duplicate`: done (a `Duplicate` SET_MODE is the mode the
+///   joint is already going to).
+/// - `Busy` with the joint in `Transition` after a repeated write (the
+///   first write arrived, its reply was lost, the joint is now making the
+///   transition we asked for): done. A joint that answers `Duplicate` for
+///   this never gets here; this keeps older joint firmware safe.
+/// - `Faulted` to `SetMode(Locked)`: done (a faulted joint holds its brake).
+/// - `Busy` in `Transition` to `SetMode(All)` (an earlier transition is
+///   finishing): try again shortly, until the wait ends.
+/// - anything else: the joint refused or failed.
+fn joints_verdict(
+    cmd: JointCommand,
+    all: bool,
+    repeated: bool,
+    may_wait: bool,
+    r: &Result<JointReply, bus::BusFailure>,
+) -> Verdict {
+    let reply = match r {
+        Ok(JointReply::Command(reply)) => reply,
+        Ok(_) => return Verdict::Fail(ErrorCode::BusError, 0),
+        Err(f) if f.attempts == 0 => return Verdict::Fail(ErrorCode::JointMissing, 0),
+        Err(f) => return Verdict::Fail(ErrorCode::BusError, i32::from(f.attempts)),
+    };
+    let starts_transition = matches!(
+        cmd,
+        JointCommand::SetMode { .. }
+            | JointCommand::SetBrake { .. }
+            | JointCommand::CalibrateBrake { .. }
+    );
+    match reply.result {
+        CommandResult::Accepted | CommandResult::Duplicate => Verdict::Done,
+        CommandResult::Rejected {
+            reason: RejectReason::Busy,
+            detail,
+        } if detail == JointState::Transition.code() && starts_transition && repeated => {
+            Verdict::Done
+        }
+        CommandResult::Rejected {
+            reason: RejectReason::Faulted,
+            ..
+        } if cmd
+            == JointCommand::SetMode {
+                mode: JointMode::Locked,
+            } =>
+        {
+            Verdict::Done
+        }
+        CommandResult::Rejected {
+            reason: RejectReason::Busy,
+            detail,
+        } if detail == JointState::Transition.code()
+            && all
+            && may_wait
+            && matches!(cmd, JointCommand::SetMode { .. }) =>
+        {
+            Verdict::Retry
+        }
+        CommandResult::Rejected { reason, detail } => {
+            Verdict::Fail(ErrorCode::JointRejected(reason), i32::from(detail))
         }
     }
 }

@@ -261,8 +261,11 @@ impl Motion {
                                 }
                             }
                         }
-                        // A refusal: nothing starts (START is never sent);
-                        // the host learns which joint and why.
+                        // A refusal changes nothing: START is never sent,
+                        // and the joints that already accepted drop their
+                        // prepared move on STOP (Prepared -> Active, no
+                        // fault latched, nothing moves; no ESTOP). The host
+                        // learns which joint and why.
                         CommandResult::Rejected { reason, detail } => {
                             out.error = Some((
                                 plan.seq,
@@ -270,11 +273,13 @@ impl Motion {
                                 Some(next),
                                 i32::from(detail),
                             ));
+                            out.stop = next > 0;
                             MotionState::Idle
                         }
                     },
                     Ok(_) => {
                         out.error = Some((plan.seq, ErrorCode::BusError, Some(next), 0));
+                        out.stop = next > 0;
                         MotionState::Idle
                     }
                     Err(f) => {
