@@ -35,6 +35,10 @@ pub enum Inject {
     MissGeneral { addr: u8, opcode: u8 },
     /// NAK the next general call with `opcode` (no joint acknowledged).
     NakGeneral { opcode: u8 },
+    /// The next command reply read from `addr` echoes another opcode (as if
+    /// the joint lost our write and answered an older command), with a
+    /// valid PEC.
+    WrongOpcode { addr: u8 },
 }
 
 #[derive(Clone, Debug)]
@@ -63,6 +67,16 @@ pub struct FakeJoint {
     pub stops: u32,
     pub estops: u32,
     pub prepares_received: u32,
+    /// SET_MODE takes this long (Transition, like a brake moving); 0 = at once.
+    pub mode_transition_ms: u64,
+    /// Mode being entered and when the transition ends.
+    pub transition: Option<(JointMode, u64)>,
+    /// A SET_MODE to the mode already under way answers `Duplicate` (the
+    /// fixed joint firmware); `false`: `Busy` like the old firmware.
+    pub duplicate_same_mode: bool,
+    pub set_modes_received: u32,
+    pub configs: std::collections::HashMap<u8, u16>,
+    pub saves_received: u32,
 }
 
 impl FakeJoint {
@@ -88,10 +102,32 @@ impl FakeJoint {
             stops: 0,
             estops: 0,
             prepares_received: 0,
+            mode_transition_ms: 0,
+            transition: None,
+            duplicate_same_mode: false,
+            set_modes_received: 0,
+            configs: std::collections::HashMap::new(),
+            saves_received: 0,
         }
     }
 
+    fn enter_mode(&mut self, mode: JointMode) {
+        self.state = match mode {
+            JointMode::Locked => JointState::Locked,
+            JointMode::Active => JointState::Active,
+            JointMode::Passive => JointState::Passive,
+        };
+        self.brake_locked = mode == JointMode::Locked;
+        self.clutch_locked = mode == JointMode::Active;
+    }
+
     fn update(&mut self, now_ns: u64) {
+        if let Some((mode, until)) = self.transition {
+            if now_ns >= until {
+                self.transition = None;
+                self.enter_mode(mode);
+            }
+        }
         if let Some(until) = self.moving_until_ns {
             if now_ns >= until {
                 self.moving_until_ns = None;
@@ -125,7 +161,7 @@ impl FakeJoint {
         }
     }
 
-    fn command(&mut self, bytes: &[u8]) {
+    fn command(&mut self, bytes: &[u8], now_ns: u64) {
         let opcode = bytes.first().copied().unwrap_or(0);
         let cmd = match JointCommand::decode(self.addr, bytes) {
             Ok(c) => c,
@@ -169,14 +205,56 @@ impl FakeJoint {
                 }
             }
             JointCommand::SetMode { mode } => {
-                self.state = match mode {
-                    JointMode::Locked => JointState::Locked,
-                    JointMode::Active => JointState::Active,
-                    JointMode::Passive => JointState::Passive,
-                };
-                self.brake_locked = mode == JointMode::Locked;
-                self.clutch_locked = mode == JointMode::Active;
+                self.set_modes_received += 1;
+                match (self.transition, self.state) {
+                    (Some((m, _)), _) if m == mode && self.duplicate_same_mode => {
+                        CommandResult::Duplicate
+                    }
+                    (Some(_), _) | (None, JointState::Moving | JointState::Stopping) => {
+                        CommandResult::Rejected {
+                            reason: RejectReason::Busy,
+                            detail: self.state.code(),
+                        }
+                    }
+                    (None, JointState::Faulted) => CommandResult::Rejected {
+                        reason: RejectReason::Faulted,
+                        detail: self.fault.code(),
+                    },
+                    _ if self.mode_transition_ms > 0 => {
+                        self.prepared = None;
+                        self.transition =
+                            Some((mode, now_ns + self.mode_transition_ms * 1_000_000));
+                        self.state = JointState::Transition;
+                        CommandResult::Accepted
+                    }
+                    _ => {
+                        self.prepared = None;
+                        self.enter_mode(mode);
+                        CommandResult::Accepted
+                    }
+                }
+            }
+            JointCommand::ReadConfig { item } => {
+                self.pending = Some(JointReply::Config(navi_protocol::i2c::ConfigReply {
+                    item,
+                    value: self.configs.get(&item.code()).copied().unwrap_or(0),
+                }));
+                return;
+            }
+            JointCommand::Configure { item, value } => {
+                self.configs.insert(item.code(), value);
                 CommandResult::Accepted
+            }
+            JointCommand::SaveConfig => {
+                self.saves_received += 1;
+                if self.state == JointState::Locked {
+                    CommandResult::Accepted
+                } else {
+                    CommandResult::Rejected {
+                        reason: RejectReason::WrongMode,
+                        detail: self.state.code(),
+                    }
+                }
             }
             JointCommand::ClearFault => {
                 self.fault = FaultCode::None;
@@ -242,6 +320,7 @@ impl FakeJoint {
             GeneralCall::Estop => {
                 self.estops += 1;
                 self.prepared = None;
+                self.transition = None;
                 self.moving_until_ns = None;
                 self.state = JointState::Faulted;
                 self.fault = FaultCode::Estop;
@@ -266,6 +345,13 @@ pub struct FakeBus {
     pub now_ns: u64,
     pub log: Vec<LogEntry>,
     pub inject: VecDeque<Inject>,
+    /// Corrupts this many per mille of command replies (the joint executed
+    /// the command, its reply is lost), drawn from a seeded xorshift.
+    pub reply_loss_per_mille: u32,
+    pub rng: u64,
+    pub replies_lost: u32,
+    /// Bus time of the first ESTOP general call, ns.
+    pub first_estop_ns: Option<u64>,
 }
 
 impl FakeBus {
@@ -276,6 +362,10 @@ impl FakeBus {
             now_ns: 0,
             log: Vec::new(),
             inject: VecDeque::new(),
+            reply_loss_per_mille: 0,
+            rng: 0x9E37_79B9_7F4A_7C15,
+            replies_lost: 0,
+            first_estop_ns: None,
         }
     }
 
@@ -341,6 +431,9 @@ impl FakeBus {
                 return Err(ErrorKind::Other);
             };
             self.log.push(LogEntry::General(call));
+            if call == GeneralCall::Estop && self.first_estop_ns.is_none() {
+                self.first_estop_ns = Some(now);
+            }
             let mut any = false;
             for i in 0..self.joints.len() {
                 if self.joints[i].dead {
@@ -367,7 +460,7 @@ impl FakeBus {
             addr,
             bytes: bytes.to_vec(),
         });
-        j.command(bytes);
+        j.command(bytes, now);
         Ok(())
     }
 
@@ -383,17 +476,34 @@ impl FakeBus {
             self.log.push(LogEntry::Nak { addr });
             return Err(Self::nak());
         };
-        let corrupt = if self.joints[pos].pending.is_some() {
+        let has_reply = self.joints[pos].pending.is_some();
+        let mut corrupt = if has_reply {
             self.take_inject(|i| *i == Inject::CorruptReply { addr })
         } else {
             self.take_inject(|i| *i == Inject::CorruptSample { addr })
         };
+        if has_reply && self.reply_loss_per_mille > 0 {
+            // xorshift64
+            self.rng ^= self.rng << 13;
+            self.rng ^= self.rng >> 7;
+            self.rng ^= self.rng << 17;
+            if (self.rng % 1000) < u64::from(self.reply_loss_per_mille) {
+                corrupt = true;
+                self.replies_lost += 1;
+            }
+        }
+        let wrong_opcode = has_reply && self.take_inject(|i| *i == Inject::WrongOpcode { addr });
         let j = &mut self.joints[pos];
         self.log.push(LogEntry::Read {
             addr,
             len: buf.len(),
         });
         let frame = match j.pending.take() {
+            Some(JointReply::Command(c)) if wrong_opcode => JointReply::Command(CommandReply {
+                opcode: c.opcode ^ 0x07,
+                ..c
+            })
+            .encode(addr),
             Some(r) => r.encode(addr),
             None => j.latched.encode(addr),
         };
@@ -521,6 +631,9 @@ pub struct Rig {
     pub master: Master,
     pub bus: FakeBus,
     pub host: Host,
+    /// Raw level of the hardware E-stop input fed before every poll
+    /// (`None`: the input is not sampled, as in a core without one).
+    pub estop_input: Option<bool>,
 }
 
 impl Rig {
@@ -533,6 +646,7 @@ impl Rig {
             master: Master::new(cfg).expect("valid config"),
             bus: FakeBus::new(joints),
             host: Host::new(),
+            estop_input: None,
         }
     }
 
@@ -546,6 +660,9 @@ impl Rig {
         while self.bus.now_us() < until_us {
             let before = self.bus.now_ns;
             let now = self.bus.now_us();
+            if let Some(level) = self.estop_input {
+                self.master.set_estop_input(level, now);
+            }
             let next = self.master.poll(&mut self.bus, now);
             self.host.drain(&mut self.master);
             if self.bus.now_ns == before {
