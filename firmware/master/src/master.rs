@@ -41,7 +41,7 @@ pub const SAVE_STALL_US: u64 = 2_500_000;
 pub const ESTOP_DEBOUNCE_SAMPLES: u8 = 3;
 /// Least time the raw E-stop level must hold before the master believes
 /// it, us (together with [`ESTOP_DEBOUNCE_SAMPLES`]).
-pub const ESTOP_DEBOUNCE_US: u64 = 300;
+pub const ESTOP_DEBOUNCE_US: u64 = 200;
 /// While the debounce of the E-stop input is undecided, `poll` asks to be
 /// called again within this time, us.
 pub const ESTOP_SAMPLE_US: u64 = 100;
@@ -928,6 +928,12 @@ impl Master {
         }
         if self.run_urgent(i2c) {
             return now_us;
+        }
+        if self.estop.sampled && self.estop.raw && !self.estop.pressed {
+            // A press is being debounced: no bus work that would block the
+            // next samples (a cycle takes 0.78 ms); ESTOP goes out at the
+            // first poll after the press is believed.
+            return now_us.saturating_add(ESTOP_SAMPLE_US);
         }
         if self.watchdog_due(now_us) {
             self.trip_watchdog(i2c, now_us);

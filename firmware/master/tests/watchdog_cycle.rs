@@ -290,3 +290,134 @@ fn a_slow_caller_skips_slots_instead_of_bursting() {
     assert_eq!(rig.master.stats().cycles - cycles, 1);
     assert!(rig.master.stats().missed_cycles >= 9);
 }
+
+/// The Hello of issue 9 #4: header v1, seq 7, body `protocol_version: 2`.
+const FOREIGN_HELLO: [u8; 11] = [
+    0x03, 0x01, 0x07, 0x02, 0x02, 0x05, 0x96, 0x84, 0xA3, 0x54, 0x00,
+];
+
+#[test]
+fn a_foreign_hello_while_active_neither_ends_the_session_nor_disarms_the_watchdog() {
+    let mut rig = active_rig();
+    rig.send(HostToMaster::Heartbeat);
+    let silent_from = rig.now_us();
+    rig.run_for(50_000);
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&FOREIGN_HELLO, now);
+    rig.run_for(1_000);
+    // It learns our version ...
+    assert!(matches!(
+        rig.host.replies_to(7).as_slice(),
+        [MasterToHost::HelloReply {
+            protocol_version: navi_protocol::PROTOCOL_VERSION,
+            ..
+        }]
+    ));
+    // ... and nothing else changes: the session goes on ...
+    assert_eq!(rig.master.session(), Session::Connected);
+    let hb = rig.send(HostToMaster::Heartbeat);
+    rig.run_for(1_000);
+    assert_eq!(
+        rig.host.replies_to(hb),
+        vec![MasterToHost::Ack { reply_to: hb }]
+    );
+    let silent_from = silent_from.max(rig.now_us() - 1_000);
+    // ... and the watchdog still trips 200 ms after the last host frame
+    // (the foreign Hello does not feed it).
+    rig.run_for(190_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 0);
+    rig.run_for(20_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+    let at = rig.bus.first_estop_ns.expect("ESTOP sent") / 1_000;
+    assert!(
+        (200_000..=201_500).contains(&(at - silent_from)),
+        "trip {} us after the last frame",
+        at - silent_from
+    );
+    assert!(rig.bus.joints.iter().all(|j| j.brake_locked));
+}
+
+#[test]
+fn a_foreign_hello_then_silence_trips_even_without_a_later_frame() {
+    let mut rig = active_rig();
+    rig.send(HostToMaster::Heartbeat);
+    let now = rig.now_us();
+    rig.master.on_host_bytes(&FOREIGN_HELLO, now);
+    rig.run_for(250_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+    assert!(rig.bus.joints.iter().all(|j| j.brake_locked));
+}
+
+#[test]
+fn the_watchdog_keeps_guarding_after_a_trip_closed_the_session() {
+    let mut rig = active_rig();
+    rig.send(HostToMaster::Heartbeat);
+    // Joint 3 misses the trip's ESTOP and STOP and stays active.
+    rig.bus.inject.push_back(common::Inject::MissGeneral {
+        addr: navi_protocol::i2c::JOINT_BASE_ADDR + 3,
+        opcode: navi_protocol::i2c::opcode::ESTOP,
+    });
+    rig.run_for(210_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+    assert_eq!(rig.master.session(), Session::AwaitingHello);
+    assert_eq!(rig.bus.joints[3].state, JointState::Active);
+    // No session, yet the arm is still unlocked: ESTOP again one timeout
+    // after the trip, not at every poll.
+    rig.run_for(150_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1, "not at every poll");
+    rig.run_for(60_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 2);
+    assert!(rig.bus.joints[3].brake_locked);
+    assert_eq!(rig.bus.joints[3].fault, navi_protocol::i2c::FaultCode::Estop);
+    // The report after the next Hello is the first trip, with its silence.
+    let before = rig.host.rx.len();
+    let now = rig.now_us();
+    rig.host.hello(&mut rig.master, now);
+    rig.run_for(2_000);
+    let tripped: Vec<_> = rig.host.rx[before..]
+        .iter()
+        .filter_map(|m| match m {
+            MasterToHost::WatchdogTripped { silent_ms, .. } => Some(*silent_ms),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(tripped, vec![200]);
+}
+
+#[test]
+fn watchdog_tripped_carries_how_long_the_host_was_silent() {
+    let mut rig = active_rig();
+    rig.send(HostToMaster::Heartbeat);
+    rig.run_for(400_000);
+    let now = rig.now_us();
+    rig.host.hello(&mut rig.master, now);
+    rig.run_for(2_000);
+    let silent: Vec<_> = rig
+        .host
+        .replies()
+        .into_iter()
+        .filter_map(|m| match m {
+            MasterToHost::WatchdogTripped { silent_ms, .. } => Some(silent_ms),
+            _ => None,
+        })
+        .collect();
+    // Trips at the first poll at or after 200 ms of silence.
+    assert_eq!(silent, vec![200]);
+}
+
+#[test]
+fn two_lost_host_frames_at_the_documented_period_do_not_trip() {
+    // PROTOCOL.md §3.8: the host sends a frame at least every 50 ms
+    // (heartbeat, or a retransmission after a 50 ms reply timeout); two
+    // frames lost in a row leave a 150 ms gap, 50 ms inside the 200 ms.
+    let mut rig = active_rig();
+    for _ in 0..10 {
+        rig.send(HostToMaster::Heartbeat);
+        rig.run_for(150_000); // the next two frames were lost
+    }
+    assert_eq!(rig.master.stats().watchdog_trips, 0);
+    // Three lost (200 ms) is where it trips.
+    rig.send(HostToMaster::Heartbeat);
+    rig.run_for(201_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+}
