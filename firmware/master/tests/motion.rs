@@ -253,6 +253,8 @@ fn joint_dead_during_prepare_reports_and_never_starts() {
             [MasterToHost::Error {
                 code: ErrorCode::BusError,
                 joint: Some(5),
+                // 1 + DEFAULT_RETRIES attempts, all NAKed.
+                detail: 4,
                 ..
             }]
         ),
@@ -687,4 +689,117 @@ fn set_mode_for_one_lost_joint_does_not_estop_the_arm() {
         [MasterToHost::Error { joint: Some(3), .. }]
     ));
     assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Estop), 0);
+}
+
+#[test]
+fn a_joint_that_misses_start_on_every_retry_is_reported_start_lost_and_stopped() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    let retries = rig.master.config().retries;
+    // Joint 4 misses the first START and every re-send.
+    for _ in 0..=retries {
+        rig.bus.inject.push_back(Inject::MissGeneral {
+            addr: JOINT_BASE_ADDR + 4,
+            opcode: opcode::START,
+        });
+    }
+    let stops_before = rig.bus.count_general(|g| *g == GeneralCall::Stop);
+    let seq = rig.send(move_msg(40, 300));
+    rig.run_with_heartbeat(50_000, 20_000);
+    assert!(rig.bus.inject.is_empty(), "every START was missed");
+    assert_eq!(starts(&rig, 40), usize::from(retries) + 1);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Error {
+            reply_to: seq,
+            code: ErrorCode::BusError,
+            joint: Some(4),
+            detail: i32::from(retries) + 1,
+        }]
+    );
+    assert!(rig.host.replies().iter().any(|m| matches!(
+        m,
+        MasterToHost::Fault {
+            joint: 4,
+            code: FaultCode::StartLost,
+            ..
+        }
+    )));
+    assert_eq!(
+        rig.bus.count_general(|g| *g == GeneralCall::Stop),
+        stops_before + 1,
+        "one STOP for the joints that did start"
+    );
+    assert!(rig.bus.joints[4].started.is_empty());
+    for j in &rig.bus.joints {
+        assert_ne!(j.state, JointState::Moving, "joint {} stopped", j.index);
+        assert!(j.started.len() <= 1);
+    }
+    assert_eq!(*rig.master.motion_state(), MotionState::Idle);
+    assert!(!rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 40 }));
+}
+
+#[test]
+fn a_reply_to_another_opcode_is_retried_from_the_write() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.inject.push_back(Inject::WrongOpcode {
+        addr: JOINT_BASE_ADDR + 1,
+    });
+    let failed = rig.master.stats().bus.failed_attempts;
+    let seq = rig.send(move_msg(41, 20));
+    rig.run_with_heartbeat(60_000, 20_000);
+    assert!(rig.bus.inject.is_empty());
+    assert_eq!(rig.master.stats().bus.failed_attempts, failed + 1);
+    // The joint saw PREPARE_MOVE twice (the retry answered Duplicate).
+    assert_eq!(rig.bus.joints[1].prepares_received, 2);
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    for j in &rig.bus.joints {
+        assert_eq!(j.started, vec![41], "joint {}", j.index);
+    }
+}
+
+#[test]
+fn wrong_reply_on_every_attempt_fails_with_the_attempt_count_and_both_opcodes() {
+    use navi_master::bus::{self, BusFailure, BusFault, BusStats};
+    use navi_protocol::i2c::{JointCommand, JointMode};
+    let mut fake = common::FakeBus::new(2);
+    let addr = JOINT_BASE_ADDR + 1;
+    for _ in 0..4 {
+        fake.inject.push_back(Inject::WrongOpcode { addr });
+    }
+    let mut stats = BusStats::default();
+    let cmd = JointCommand::SetMode {
+        mode: JointMode::Locked,
+    };
+    let r = bus::command(&mut fake, addr, cmd, 3, &mut stats);
+    assert_eq!(
+        r,
+        Err(BusFailure {
+            addr,
+            attempts: 4,
+            last: BusFault::WrongReply {
+                expected: opcode::SET_MODE,
+                got: opcode::SET_MODE ^ 0x07,
+            },
+        })
+    );
+    assert_eq!(stats.failed_attempts, 4);
+    assert_eq!(stats.failures, 1);
+    // One wrong reply, then the right one: answered, after 2 attempts.
+    fake.inject.push_back(Inject::WrongOpcode { addr });
+    let d = bus::command_delivered(&mut fake, addr, cmd, 3, &mut stats).expect("answered");
+    assert_eq!(d.attempts, 2);
+    // A reply to another command means the joint never saw the write.
+    assert!(!d.repeated);
+    // A lost reply (bad PEC) means it did: the repeat is flagged.
+    fake.inject.push_back(Inject::CorruptReply { addr });
+    let d = bus::command_delivered(&mut fake, addr, cmd, 3, &mut stats).expect("answered");
+    assert_eq!((d.attempts, d.repeated), (2, true));
 }

@@ -108,6 +108,25 @@ fn set_mode_retried_after_a_lost_reply_and_answered_duplicate_is_done() {
 }
 
 #[test]
+fn a_set_mode_write_that_arrives_corrupted_is_re_sent_not_taken_for_a_refusal() {
+    let mut rig = Rig::new(6);
+    rig.connect();
+    rig.bus.inject.push_back(Inject::CorruptWrite {
+        addr: JOINT_BASE_ADDR + 3,
+    });
+    let seq = rig.send(set_mode_all(JointMode::Active));
+    rig.run_with_heartbeat(20_000, 20_000);
+    assert!(rig.bus.inject.is_empty());
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert_eq!(estops(&rig), 0);
+    assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Active));
+    assert_eq!(rig.master.stats().bus.failed_attempts, 1);
+}
+
+#[test]
 fn lost_replies_never_stop_the_arm() {
     // Issue 9 #3 asks for 1 %; 5 % makes the test hit many repeats.
     for duplicate_same_mode in [false, true] {

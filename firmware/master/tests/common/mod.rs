@@ -39,6 +39,9 @@ pub enum Inject {
     /// the joint lost our write and answered an older command), with a
     /// valid PEC.
     WrongOpcode { addr: u8 },
+    /// The next write to `addr` arrives with its PEC corrupted (the joint
+    /// answers `Rejected { BadFrame }` and executes nothing).
+    CorruptWrite { addr: u8 },
 }
 
 #[derive(Clone, Debug)]
@@ -452,15 +455,25 @@ impl FakeBus {
             self.log.push(LogEntry::Nak { addr });
             return Err(Self::nak());
         }
-        let Some(j) = self.joints.iter_mut().find(|j| j.addr == addr && !j.dead) else {
+        if !self.joints.iter().any(|j| j.addr == addr && !j.dead) {
             self.log.push(LogEntry::Nak { addr });
             return Err(Self::nak());
-        };
+        }
         self.log.push(LogEntry::Write {
             addr,
             bytes: bytes.to_vec(),
         });
-        j.command(bytes, now);
+        let mut received = bytes.to_vec();
+        if self.inject.contains(&Inject::CorruptWrite { addr }) {
+            self.take_inject(|i| *i == Inject::CorruptWrite { addr });
+            if let Some(last) = received.last_mut() {
+                *last ^= 0x01;
+            }
+        }
+        let Some(j) = self.joints.iter_mut().find(|j| j.addr == addr && !j.dead) else {
+            return Err(Self::nak());
+        };
+        j.command(&received, now);
         Ok(())
     }
 
