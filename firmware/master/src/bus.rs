@@ -235,7 +235,9 @@ pub fn command_delivered<I: I2c>(
             // Our write arrived corrupted and was not executed: a bus
             // error to retry, not a refusal of the command.
             repeated = seen_before;
-            return Err(BusFault::CorruptedWrite { frame_error: detail });
+            return Err(BusFault::CorruptedWrite {
+                frame_error: detail,
+            });
         }
         repeated = seen_before;
         Ok(decoded)

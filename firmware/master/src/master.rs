@@ -1230,7 +1230,8 @@ impl Master {
                     .is_some_and(|p| p.usable());
                 match self.cfg.joint_addrs.get(usize::from(joint)) {
                     Some(&addr) if usable => {
-                        let r = bus::command_delivered(i2c, addr, cmd, retries, &mut self.stats.bus);
+                        let r =
+                            bus::command_delivered(i2c, addr, cmd, retries, &mut self.stats.bus);
                         repeated = r.as_ref().is_ok_and(|d| d.repeated);
                         StepOutcome::Command(r.map(|d| d.reply))
                     }

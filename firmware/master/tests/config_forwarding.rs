@@ -6,7 +6,7 @@
 mod common;
 
 use common::{LogEntry, Rig};
-use navi_protocol::i2c::{opcode, ConfigItem, FaultCode, JointMode, RejectReason, JointState};
+use navi_protocol::i2c::{opcode, ConfigItem, FaultCode, JointMode, JointState, RejectReason};
 use navi_protocol::link::{ErrorCode, HostToMaster, JointSel, MasterToHost};
 
 #[test]

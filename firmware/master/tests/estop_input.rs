@@ -165,7 +165,11 @@ fn while_pressed_motion_and_freeing_requests_are_refused_locking_is_not() {
     for msg in refused {
         let seq = rig.send(msg.clone());
         rig.run_for(2_000);
-        assert_eq!(rig.host.replies_to(seq), vec![button_refusal(seq)], "{msg:?}");
+        assert_eq!(
+            rig.host.replies_to(seq),
+            vec![button_refusal(seq)],
+            "{msg:?}"
+        );
     }
     // None of them reached a joint (the master's own READ_STATUS probes of
     // the joints' Estop faults do).
@@ -281,7 +285,10 @@ fn a_press_without_a_host_is_obeyed_and_reported_after_hello() {
         .filter(|m| !matches!(m, MasterToHost::Telemetry(_)))
         .cloned()
         .collect();
-    assert!(matches!(after.first(), Some(MasterToHost::HelloReply { .. })), "{after:?}");
+    assert!(
+        matches!(after.first(), Some(MasterToHost::HelloReply { .. })),
+        "{after:?}"
+    );
     assert!(
         after
             .iter()

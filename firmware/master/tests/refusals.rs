@@ -148,8 +148,11 @@ fn lost_replies_never_stop_the_arm() {
         }
         assert!(rig.bus.replies_lost >= 3, "{} lost", rig.bus.replies_lost);
         assert_eq!(estops(&rig), 0);
-        assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Locked
-            && j.fault == FaultCode::None));
+        assert!(rig
+            .bus
+            .joints
+            .iter()
+            .all(|j| j.state == JointState::Locked && j.fault == FaultCode::None));
     }
 }
 
@@ -176,7 +179,11 @@ fn rejected_prepare_leaves_every_joint_in_the_mode_it_had() {
             }]
         );
         assert_eq!(estops(&rig), 0, "{reason:?}: no ESTOP");
-        assert_eq!(rig.bus.count_general(|g| *g == GeneralCall::Start { move_id: 7 }), 0);
+        assert_eq!(
+            rig.bus
+                .count_general(|g| *g == GeneralCall::Start { move_id: 7 }),
+            0
+        );
         for j in &rig.bus.joints {
             // Joints 0..2 had accepted: they dropped the prepared move.
             assert_eq!(j.state, JointState::Active, "{reason:?}: joint {}", j.index);
@@ -308,11 +315,7 @@ fn set_mode_all_with_a_joint_already_lost_is_refused_and_changes_nothing() {
     );
     assert_eq!(set_mode_writes(&rig, log), 0);
     assert_eq!(estops(&rig), 0);
-    assert!(rig
-        .bus
-        .joints
-        .iter()
-        .all(|j| j.state == JointState::Locked));
+    assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Locked));
 }
 
 #[test]
@@ -424,9 +427,5 @@ fn a_joint_missing_at_boot_is_named_by_discovery_and_by_a_move() {
         }]
     );
     assert_eq!(estops(&rig), 0);
-    assert!(rig
-        .bus
-        .joints
-        .iter()
-        .all(|j| j.state == JointState::Locked));
+    assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Locked));
 }

@@ -368,7 +368,10 @@ fn the_watchdog_keeps_guarding_after_a_trip_closed_the_session() {
     rig.run_for(60_000);
     assert_eq!(rig.master.stats().watchdog_trips, 2);
     assert!(rig.bus.joints[3].brake_locked);
-    assert_eq!(rig.bus.joints[3].fault, navi_protocol::i2c::FaultCode::Estop);
+    assert_eq!(
+        rig.bus.joints[3].fault,
+        navi_protocol::i2c::FaultCode::Estop
+    );
     // The report after the next Hello is the first trip, with its silence.
     let before = rig.host.rx.len();
     let now = rig.now_us();
