@@ -1478,7 +1478,8 @@ impl Master {
 ///   this never gets here; this keeps older joint firmware safe.
 /// - `Faulted` to `SetMode(Locked)`: done (a faulted joint holds its brake).
 /// - `Busy` in `Transition` to `SetMode(All)` (an earlier transition is
-///   finishing): try again shortly, until the wait ends.
+///   finishing), `Busy` to CLEAR_FAULT (a brake still locking): try again
+///   every [`MODE_BUSY_RETRY_US`], for at most [`MODE_BUSY_WAIT_US`].
 /// - anything else: the joint refused or failed.
 fn joints_verdict(
     cmd: JointCommand,
@@ -1527,6 +1528,12 @@ fn joints_verdict(
         {
             Verdict::Retry
         }
+        // CLEAR_FAULT is refused while a brake unit is still moving (e.g.
+        // locking after an ESTOP): it soon will not be.
+        CommandResult::Rejected {
+            reason: RejectReason::Busy,
+            ..
+        } if may_wait && cmd == JointCommand::ClearFault => Verdict::Retry,
         CommandResult::Rejected { reason, detail } => {
             Verdict::Fail(ErrorCode::JointRejected(reason), i32::from(detail))
         }

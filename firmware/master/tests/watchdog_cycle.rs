@@ -424,3 +424,54 @@ fn two_lost_host_frames_at_the_documented_period_do_not_trip() {
     rig.run_for(201_000);
     assert_eq!(rig.master.stats().watchdog_trips, 1);
 }
+
+#[test]
+fn after_a_trip_clear_fault_waits_for_a_locking_brake_and_the_arm_moves_again() {
+    let mut rig = active_rig();
+    rig.send(HostToMaster::Heartbeat);
+    rig.run_for(210_000);
+    assert_eq!(rig.master.stats().watchdog_trips, 1);
+    assert!(rig
+        .bus
+        .joints
+        .iter()
+        .all(|j| j.state == JointState::Faulted));
+    // Joint 2's brake is still locking for 30 ms: CLEAR_FAULT answers Busy.
+    let busy_until = rig.bus.now_ns + 30_000_000;
+    rig.bus.joint(2).clear_busy_until_ns = busy_until;
+    let now = rig.now_us();
+    rig.host.hello(&mut rig.master, now);
+    rig.run_for(1_000);
+    let clear = rig.send(HostToMaster::ClearFault {
+        joint: JointSel::All,
+    });
+    rig.run_with_heartbeat(60_000, 20_000);
+    assert_eq!(
+        rig.host.replies_to(clear),
+        vec![MasterToHost::Ack { reply_to: clear }]
+    );
+    assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Locked));
+    let active = rig.send(HostToMaster::SetMode {
+        joint: JointSel::All,
+        mode: JointMode::Active,
+    });
+    rig.run_with_heartbeat(20_000, 20_000);
+    assert_eq!(
+        rig.host.replies_to(active),
+        vec![MasterToHost::Ack { reply_to: active }]
+    );
+    let mv = rig.send(HostToMaster::Move {
+        move_id: 50,
+        duration_ms: 20,
+        targets_counts: heapless::Vec::from_slice(&[5; 6]).expect("fits"),
+    });
+    rig.run_with_heartbeat(60_000, 20_000);
+    assert_eq!(
+        rig.host.replies_to(mv),
+        vec![MasterToHost::Ack { reply_to: mv }]
+    );
+    assert!(rig
+        .host
+        .replies()
+        .contains(&MasterToHost::MoveDone { move_id: 50 }));
+}

@@ -80,6 +80,9 @@ pub struct FakeJoint {
     pub set_modes_received: u32,
     pub configs: std::collections::HashMap<u8, u16>,
     pub saves_received: u32,
+    /// CLEAR_FAULT answers Busy until this bus time (a brake still
+    /// locking after an ESTOP), ns.
+    pub clear_busy_until_ns: u64,
 }
 
 impl FakeJoint {
@@ -111,6 +114,7 @@ impl FakeJoint {
             set_modes_received: 0,
             configs: std::collections::HashMap::new(),
             saves_received: 0,
+            clear_busy_until_ns: 0,
         }
     }
 
@@ -257,6 +261,12 @@ impl FakeJoint {
                         reason: RejectReason::WrongMode,
                         detail: self.state.code(),
                     }
+                }
+            }
+            JointCommand::ClearFault if now_ns < self.clear_busy_until_ns => {
+                CommandResult::Rejected {
+                    reason: RejectReason::Busy,
+                    detail: JointState::Faulted.code(),
                 }
             }
             JointCommand::ClearFault => {
