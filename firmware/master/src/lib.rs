@@ -16,15 +16,20 @@
 //!   returns when it wants to be called again (`<= now_us`: at once).
 //! - [`Master::poll_tx`]`(out) -> Option<len>`: the next encoded frame for
 //!   the host (replies and events first, then telemetry).
+//! - [`Master::set_estop_input`]`(pressed, now_us)`: one raw sample of the
+//!   hardware E-stop input (normally-closed contact: open = pressed), before
+//!   every `poll`; the core debounces it.
 //!
 //! # Behaviour (choices where the issue left room)
 //! - Handshake: every request before a compatible `Hello` gets
 //!   `Error { code: NotHandshaken }`, except `Stop` and `Estop`, which are
 //!   always obeyed (safety beats protocol). A `Hello` of another version
 //!   (header or body) gets our `HelloReply` (layout frozen across versions,
-//!   so the host reads our version and refuses with both numbers) and the
-//!   session stays closed. Unsolicited messages (telemetry, `Fault`,
-//!   `MoveDone`) are only sent within a session.
+//!   so the host reads our version and refuses with both numbers) and
+//!   changes nothing else: a running session, its window and the watchdog
+//!   go on, and the frame does not feed the watchdog. Unsolicited messages
+//!   (telemetry, `Fault`, `MoveDone`, `EstopInput`) are only sent within a
+//!   session.
 //! - Retransmission (PROTOCOL.md §3.6): a request with the seq of the last
 //!   executed request gets the cached reply and is not executed again; a
 //!   request still running is ignored (its reply will come); a request
@@ -33,17 +38,23 @@
 //!   last seq }`. A `Hello` resets the window. `Stop`/`Estop` stand outside
 //!   it: always obeyed, never cached, the window unchanged.
 //! - Watchdog: any valid host frame of our version counts as a heartbeat.
-//!   Armed from the first `Hello`; trips when no frame came for
-//!   `watchdog_ms` while the arm is active (a move under way, a brake
-//!   released, a joint moving or not answering): STOP, then ESTOP (joints
+//!   Armed by the first compatible `Hello` after power-up and never
+//!   disarmed: it trips whenever no frame came for `watchdog_ms` while the
+//!   arm is active (a move under way, a brake released, a joint moving or
+//!   not answering), whatever the session state: STOP, then ESTOP (joints
 //!   lock their brakes), the session closes, and the next `Hello` is
-//!   followed by `WatchdogTripped` with the trip time.
+//!   followed by `WatchdogTripped` with the trip time and the silence. An
+//!   arm still active one timeout after a trip gets STOP and ESTOP again.
 //! - Moves: PREPARE_MOVE to every joint (Accepted or Duplicate = prepared),
 //!   then one START, then READ_STATUS of every joint: a joint still
 //!   `Prepared` missed START and START is re-sent (joints that started
 //!   ignore a repeat), at most `retries` times. `Ack` once all started,
 //!   `MoveDone` when no joint reports moving. A rejection answers `Error
-//!   { JointRejected(reason), joint, detail }` and START is never sent.
+//!   { JointRejected(reason), joint, detail }`, START is never sent, and
+//!   STOP makes the joints that had accepted drop the prepared move (they
+//!   stay in their mode, nothing latched). A missing, lost or faulted joint
+//!   refuses the move before the bus (`JointMissing`, or `Faulted` with the
+//!   code the joint reported).
 //!   `Stop`, `Estop` or a watchdog trip before the `Ack` answers the `Move`
 //!   with `Error { Aborted, detail: abort_cause::{STOP, ESTOP, WATCHDOG} }`.
 //!   A move still running after twice its duration + 1 s
@@ -54,11 +65,34 @@
 //! - A joint that fails every retry is marked lost (latched until a
 //!   successful `ClearFault`), reported once as `Fault` with
 //!   `FaultCode::JointNotAnswering`, and STOP is sent to every joint.
-//! - `SetMode { joint: All }` that fails on any joint (lost, not
-//!   answering, rejected) would leave a split arm (the joints before it in
-//!   the new mode, e.g. brakes released): STOP then ESTOP go to every joint
-//!   (brakes locked, faults latched) and the host gets the `Error` naming
-//!   the joint and the reason. A single-joint `SetMode` failure does not.
+//! - A refused command changes nothing. `SetMode` is checked first from
+//!   memory (no move under way, no selected joint moving; going Active or
+//!   Passive also needs every selected joint present, answering, not
+//!   faulted, and the E-stop input released) and refused before the bus.
+//!   A joint answering `Duplicate` (the mode already under way), or `Busy`
+//!   in Transition to a SET_MODE re-sent after a lost reply, has done it.
+//!   `SetMode(All)` waits up to [`MODE_BUSY_WAIT_US`] for a joint still
+//!   finishing an earlier transition. `SetMode(All, Locked)` locks every
+//!   joint it can reach (a faulted joint holds its brake already) and
+//!   names a missing or lost one at the end. Only a real fault in the
+//!   middle of `SetMode(All)` to Active/Passive (a joint that stops
+//!   answering, faults, or stays busy), with joints before it already
+//!   switched, sends STOP then ESTOP to every joint, so that a split arm is
+//!   never left standing; the `Error` names the joint and the reason.
+//! - A write the joint received corrupted (`Rejected { BadFrame }`) is a
+//!   bus error and is re-sent, never taken for a refusal.
+//! - `ReadConfig` is answered by `Config` (READ_CONFIG), `SaveConfig` by
+//!   `Ack` or the first refusal (SAVE_CONFIG, one or every joint); a joint
+//!   that accepted SAVE_CONFIG may be silent for [`SAVE_STALL_US`] (flash
+//!   erase) without counting as lost.
+//! - Hardware E-stop input (debounced: [`ESTOP_DEBOUNCE_SAMPLES`] samples
+//!   and [`ESTOP_DEBOUNCE_US`]): a press sends ESTOP at the next poll (no
+//!   host needed), answers a pending `Move` `Aborted`, emits `EstopInput
+//!   { pressed: true }` and, while pressed, refuses `Move`, `SetMode`
+//!   Active/Passive, `SetBrake` release, `CalibrateBrake` and `ClearFault`
+//!   with `Error { Faulted, detail: FaultCode::EstopButton }`; a joint that
+//!   is not latched is sent ESTOP again. A release emits `EstopInput
+//!   { pressed: false }`; the host then clears the joints' `Estop` faults.
 //! - `GetDiscovery` is answered at once from the start-up discovery
 //!   ([`Discovery`]), one `link::JointPresence` per configured position.
 //! - Telemetry: after `Hello`, one `Telemetry` per cycle (change with
