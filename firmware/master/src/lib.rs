@@ -40,8 +40,8 @@
 //! - Watchdog: any valid host frame of our version counts as a heartbeat.
 //!   Armed by the first compatible `Hello` after power-up and never
 //!   disarmed: it trips whenever no frame came for `watchdog_ms` while the
-//!   arm is active (a move under way, a brake released, a joint moving or
-//!   not answering), whatever the session state: STOP, then ESTOP (joints
+//!   arm is active (a move under way, a joint not faulted with its brake
+//!   released, a joint moving or not answering), whatever the session state: STOP, then ESTOP (joints
 //!   lock their brakes), the session closes, and the next `Hello` is
 //!   followed by `WatchdogTripped` with the trip time and the silence. An
 //!   arm still active one timeout after a trip gets STOP and ESTOP again.

@@ -992,7 +992,10 @@ impl Master {
 
     /// Whether any joint may move or be moved: a move is under way, a
     /// brake is released (active or passive), a joint reports moving, or a
-    /// joint's state is unknown because it stopped answering.
+    /// joint's state is unknown because it stopped answering. A joint with
+    /// a latched fault is in its own safe state (outputs off, brake locked
+    /// or, if the brake failed, held by the stepper: the joint decides) and
+    /// obeys nothing but CLEAR_FAULT, so a repeated ESTOP would add nothing.
     fn arm_active(&self) -> bool {
         if self.motion.busy() {
             return true;
@@ -1002,7 +1005,8 @@ impl Master {
             let usable = self.discovery.joints.get(j).is_some_and(|p| p.usable());
             let status = self.last_sample.status.get(j).copied().unwrap_or_default();
             let lost = self.lost.get(j).copied().unwrap_or(false);
-            usable && (lost || !status.brake_locked() || status.moving())
+            let unlocked = !status.fault() && !status.brake_locked();
+            usable && (lost || unlocked || status.moving())
         })
     }
 
