@@ -42,6 +42,9 @@ pub const ESTOP_DEBOUNCE_SAMPLES: u8 = 3;
 /// Least time the raw E-stop level must hold before the master believes
 /// it, us (together with [`ESTOP_DEBOUNCE_SAMPLES`]).
 pub const ESTOP_DEBOUNCE_US: u64 = 200;
+/// A raw E-stop level that held this long with no sample saying otherwise
+/// is believed whatever the sample count, us.
+pub const ESTOP_HOLD_US: u64 = 1_000;
 /// While the debounce of the E-stop input is undecided, `poll` asks to be
 /// called again within this time, us.
 pub const ESTOP_SAMPLE_US: u64 = 100;
@@ -319,7 +322,8 @@ impl Master {
     /// within [`ESTOP_SAMPLE_US`] while a change is being debounced.
     ///
     /// The level counts once it held for [`ESTOP_DEBOUNCE_SAMPLES`]
-    /// consecutive samples and at least [`ESTOP_DEBOUNCE_US`]. A press
+    /// consecutive samples and at least [`ESTOP_DEBOUNCE_US`] (or for
+    /// [`ESTOP_HOLD_US`] with no sample saying otherwise). A press
     /// queues ESTOP for the very next `poll` (no host needed; a `Move` not
     /// yet acknowledged is answered `Aborted`, detail `abort_cause::ESTOP`)
     /// and emits `EstopInput { pressed: true }`; while pressed, requests
@@ -336,9 +340,18 @@ impl Master {
         } else {
             e.samples = e.samples.saturating_add(1);
         }
-        let settled = e.samples >= ESTOP_DEBOUNCE_SAMPLES
-            && now_us.saturating_sub(e.raw_since_us) >= ESTOP_DEBOUNCE_US;
-        if !settled || e.raw == e.pressed {
+        self.debounce_estop(now_us);
+    }
+
+    /// Believes the raw E-stop level once it held for enough samples and
+    /// time, or for [`ESTOP_HOLD_US`] with no sample saying otherwise (a
+    /// caller that stopped sampling must not leave a press undecided).
+    fn debounce_estop(&mut self, now_us: u64) {
+        let e = &mut self.estop;
+        let held_us = now_us.saturating_sub(e.raw_since_us);
+        let settled = (e.samples >= ESTOP_DEBOUNCE_SAMPLES && held_us >= ESTOP_DEBOUNCE_US)
+            || held_us >= ESTOP_HOLD_US;
+        if !e.sampled || !settled || e.raw == e.pressed {
             return;
         }
         e.pressed = e.raw;
@@ -926,6 +939,7 @@ impl Master {
             self.phase = Phase::Running;
             self.next_cycle_at_us = now_us;
         }
+        self.debounce_estop(now_us);
         if self.run_urgent(i2c) {
             return now_us;
         }

@@ -115,9 +115,10 @@ fn a_press_aborts_a_move_not_yet_acknowledged() {
 #[test]
 fn a_glitch_shorter_than_the_debounce_is_ignored() {
     let mut rig = active_rig();
-    // Two samples open (one short of the count), then closed again.
+    // Two samples open (one short of the count, 400 us apart: less than
+    // ESTOP_HOLD_US), then closed again.
     for _ in 1..ESTOP_DEBOUNCE_SAMPLES {
-        let now = rig.now_us() + 1_000;
+        let now = rig.now_us() + 400;
         rig.bus.advance_to_us(now);
         rig.master.set_estop_input(true, now);
     }
@@ -295,4 +296,22 @@ fn a_press_without_a_host_is_obeyed_and_reported_after_hello() {
             .any(|m| matches!(m, MasterToHost::EstopInput { pressed: true, .. })),
         "{after:?}"
     );
+}
+
+#[test]
+fn a_press_seen_once_is_believed_after_1_ms_even_if_sampling_stops() {
+    let mut rig = active_rig();
+    // One open sample, then the caller stops sampling: the press must not
+    // stay undecided (and hold up the bus) forever.
+    rig.estop_input = None;
+    let now = rig.now_us();
+    rig.master.set_estop_input(true, now);
+    rig.run_with_heartbeat(5_000, 5_000);
+    let estop_us = rig.bus.first_estop_ns.expect("ESTOP sent") / 1_000;
+    assert!(estop_us - now <= navi_master::ESTOP_HOLD_US + 200);
+    assert!(rig.master.estop_pressed());
+    // The bus works on: cycles continue.
+    let cycles = rig.master.stats().cycles;
+    rig.run_with_heartbeat(5_000, 5_000);
+    assert!(rig.master.stats().cycles >= cycles + 4);
 }
