@@ -167,10 +167,13 @@ pub struct Delivered {
     pub reply: JointReply,
     /// Attempts made (1 = the first write was answered).
     pub attempts: u8,
-    /// An earlier attempt's write was acknowledged but its reply was lost
-    /// (bad PEC, NAK on the read, wrong opcode): the joint has probably
-    /// executed the command already, so the reply to the repeat may say
-    /// `Duplicate`, or `Busy` for a mode change the joint is now making.
+    /// An earlier attempt may have reached the joint: its write failed
+    /// after the address was acknowledged (a data byte NAKed, a bus error),
+    /// or it was acknowledged and its reply was lost (bad PEC, NAK on the
+    /// read). The joint may have executed the command already, so the reply
+    /// to the repeat may say `Duplicate`, or `Busy` for a mode change the
+    /// joint is now making. Not set after an address NAK or a reply to
+    /// another opcode (the joint never saw the write).
     pub repeated: bool,
 }
 
@@ -204,7 +207,19 @@ pub fn command_delivered<I: I2c>(
         // A write acknowledged by an earlier attempt counts from the next
         // attempt on; this attempt's own write is not a repeat of itself.
         let seen_before = repeated;
-        i2c.write(addr, &frame).map_err(BusFault::from_hal)?;
+        if let Err(e) = i2c.write(addr, &frame) {
+            // Only a NAK of the address byte proves the joint saw nothing:
+            // a NAK of a data byte (the PEC, say) or a bus error may come
+            // after the joint received the whole frame, and it may act on
+            // it.
+            let kind = embedded_hal::i2c::Error::kind(&e);
+            repeated = seen_before
+                || !matches!(
+                    kind,
+                    ErrorKind::NoAcknowledge(embedded_hal::i2c::NoAcknowledgeSource::Address)
+                );
+            return Err(BusFault::from_hal(e));
+        }
         // From here on a failure leaves a joint that received the command.
         repeated = true;
         let mut buf = [0u8; MAX_FRAME_LEN];

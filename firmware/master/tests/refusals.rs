@@ -86,6 +86,26 @@ fn set_mode_retried_after_a_lost_reply_and_answered_busy_is_done_not_estop() {
 }
 
 #[test]
+fn set_mode_whose_last_byte_was_naked_after_the_joint_took_it_is_done() {
+    // `--fault bus-nak`: the PEC byte is NAKed on the wire, the joint has
+    // the whole frame and starts the transition (longer than the master's
+    // busy wait); the repeat answers Busy (old firmware).
+    let mut rig = slow_rig(150, false);
+    rig.bus.inject.push_back(Inject::NakAfterWrite {
+        addr: JOINT_BASE_ADDR,
+    });
+    let seq = rig.send(set_mode_all(JointMode::Active));
+    rig.run_with_heartbeat(200_000, 20_000);
+    assert!(rig.bus.inject.is_empty());
+    assert_eq!(
+        rig.host.replies_to(seq),
+        vec![MasterToHost::Ack { reply_to: seq }]
+    );
+    assert_eq!(estops(&rig), 0);
+    assert!(rig.bus.joints.iter().all(|j| j.state == JointState::Active));
+}
+
+#[test]
 fn set_mode_retried_after_a_lost_reply_and_answered_duplicate_is_done() {
     // Fixed joint firmware: the mode already under way answers Duplicate.
     let mut rig = slow_rig(40, true);

@@ -42,6 +42,9 @@ pub enum Inject {
     /// The next write to `addr` arrives with its PEC corrupted (the joint
     /// answers `Rejected { BadFrame }` and executes nothing).
     CorruptWrite { addr: u8 },
+    /// The next write to `addr` reaches the joint whole (it executes it),
+    /// but its last byte is NAKed on the wire: the master sees a data NAK.
+    NakAfterWrite { addr: u8 },
 }
 
 #[derive(Clone, Debug)]
@@ -480,10 +483,14 @@ impl FakeBus {
                 *last ^= 0x01;
             }
         }
+        let nak_after = self.take_inject(|i| *i == Inject::NakAfterWrite { addr });
         let Some(j) = self.joints.iter_mut().find(|j| j.addr == addr && !j.dead) else {
             return Err(Self::nak());
         };
         j.command(&received, now);
+        if nak_after {
+            return Err(ErrorKind::NoAcknowledge(NoAcknowledgeSource::Data));
+        }
         Ok(())
     }
 
