@@ -70,7 +70,8 @@
 //!   Passive also needs every selected joint present, answering, not
 //!   faulted, and the E-stop input released) and refused before the bus.
 //!   A joint answering `Duplicate` (the mode already under way), or `Busy`
-//!   in Transition to a SET_MODE re-sent after a lost reply, has done it.
+//!   in Transition to a SET_MODE re-sent after a lost reply (or after a
+//!   write NAKed past its address byte), has done it.
 //!   `SetMode(All)` waits up to [`MODE_BUSY_WAIT_US`] for a joint still
 //!   finishing an earlier transition. `SetMode(All, Locked)` locks every
 //!   joint it can reach (a faulted joint holds its brake already) and
