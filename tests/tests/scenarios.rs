@@ -706,7 +706,6 @@ fn a_reversed_motor_faults_on_its_first_move() {
 }
 
 #[test]
-#[ignore = "needs master branch: Master::set_estop_input (switch on drive_estop_input in hil/src/arm/real.rs)"]
 fn the_estop_button_during_a_move_stops_and_locks_every_joint() {
     let mut arm = active_arm(fast_config(6, 36));
     // Keep the whole bus log: the ESTOP is looked up after 1.5 s.

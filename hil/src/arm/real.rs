@@ -117,13 +117,8 @@ pub struct RealMaster {
 
 /// The master board's E-stop input as its GPIO read would give it, every
 /// master poll (the core debounces and reacts to the level).
-///
-/// Not yet connected: the master branch adds `Master::set_estop_input`;
-/// once it is merged, switch the one commented line on (and un-ignore the
-/// scenario test `the_estop_button_during_a_move_stops_and_locks_every_joint`).
 fn drive_estop_input(master: &mut Master, pressed: bool, now_us: u64) {
-    // master.set_estop_input(pressed, now_us);
-    let _ = (master, pressed, now_us);
+    master.set_estop_input(pressed, now_us);
 }
 
 impl RealMaster {

@@ -269,7 +269,6 @@ async fn bridge(
     let mut frame = [0u8; MAX_LINK_FRAME];
     let mut next_us = now_us();
     let mut estop_was_pressed = false;
-    let mut estop_input = EstopInput { last_sent_us: None };
     let mut recoveries_logged = 0;
     loop {
         watchdog.pet();
@@ -294,7 +293,10 @@ async fn bridge(
             );
             estop_was_pressed = pressed;
         }
-        estop_input.sample(&mut master, &mut i2c, pressed, now);
+        // The raw level, every sample: the core debounces it, sends ESTOP
+        // on a press without the host, reports EstopInput and refuses
+        // motion while it stays pressed.
+        master.set_estop_input(pressed, now);
         if let Either::Second(n) = wake {
             master.on_host_bytes(rx.get(..n).unwrap_or(&[]), now);
         }
@@ -318,66 +320,6 @@ async fn bridge(
         // The USB loops share this task: let them run even when the core
         // wants to be called again at once.
         yield_now().await;
-    }
-}
-
-/// Hands the raw E-stop level to the master core, every sample.
-struct EstopInput {
-    /// When the fallback last sent ESTOP itself (without `core-estop`).
-    #[cfg_attr(feature = "core-estop", allow(dead_code))]
-    last_sent_us: Option<u64>,
-}
-
-/// While the input stays pressed, the fallback repeats ESTOP this often
-/// (a joint that missed it, or one cleared by the host meanwhile, latches
-/// it again) without taking the bus from the cycles.
-#[cfg(not(feature = "core-estop"))]
-const ESTOP_REPEAT_US: u64 = 10_000;
-
-impl EstopInput {
-    /// The core's `set_estop_input` (the master branch) sends ESTOP on the
-    /// press, reports `MasterToHost::EstopInput` and refuses motion while
-    /// it is pressed.
-    #[cfg(feature = "core-estop")]
-    fn sample(
-        &mut self,
-        master: &mut Master,
-        _i2c: &mut RecoveringI2c<'_>,
-        pressed: bool,
-        now_us: u64,
-    ) {
-        master.set_estop_input(pressed, now_us);
-    }
-
-    /// Until the core has `set_estop_input`: send the ESTOP general call
-    /// directly on the press and every `ESTOP_REPEAT_US` while pressed (the
-    /// joints stop, lock and latch the E-stop fault), so the button works,
-    /// though the host is not told why.
-    #[cfg(not(feature = "core-estop"))]
-    fn sample(
-        &mut self,
-        _master: &mut Master,
-        i2c: &mut RecoveringI2c<'_>,
-        pressed: bool,
-        now_us: u64,
-    ) {
-        if !pressed {
-            self.last_sent_us = None;
-            return;
-        }
-        let due = self
-            .last_sent_us
-            .is_none_or(|t| now_us.saturating_sub(t) >= ESTOP_REPEAT_US);
-        if due {
-            self.last_sent_us = Some(now_us);
-            let mut stats = navi_master::bus::BusStats::default();
-            let _ = navi_master::bus::general_call(
-                i2c,
-                navi_protocol::i2c::GeneralCall::Estop,
-                navi_master::config::DEFAULT_RETRIES,
-                &mut stats,
-            );
-        }
     }
 }
 
