@@ -293,31 +293,6 @@ fn ack(seq: u16) -> MasterToHost {
     MasterToHost::Ack { reply_to: seq }
 }
 
-/// Until the master branch forwards READ_CONFIG / SAVE_CONFIG, the master
-/// answers `Unsupported` and puts nothing on the bus. TODO(lead): after the
-/// merge, drop this and require the forwarded outcome.
-fn unsupported_until_master_merge(
-    v: &golden::LinkVector<HostToMaster>,
-    reply: &MasterToHost,
-    cmds: &[(u8, JointCommand)],
-) -> bool {
-    let unsupported = matches!(
-        reply,
-        MasterToHost::Error {
-            code: ErrorCode::Unsupported,
-            ..
-        }
-    );
-    if unsupported {
-        assert!(cmds.is_empty(), "{}: refused but sent {cmds:?}", v.name);
-        eprintln!(
-            "{}: master answers Unsupported (master branch not merged)",
-            v.name
-        );
-    }
-    unsupported
-}
-
 #[test]
 fn the_master_decodes_every_golden_host_frame() {
     let mut checked = 0;
@@ -492,7 +467,7 @@ fn the_master_decodes_every_golden_host_frame() {
             ("read_config", HostToMaster::ReadConfig { joint, item }) => {
                 let mut arm = settled_arm(|_, _| {});
                 let (reply, cmds) = golden_request(&mut arm, v);
-                if !unsupported_until_master_merge(v, &reply, &cmds) {
+                {
                     let value = arm
                         .joint(usize::from(*joint))
                         .expect("joint")
@@ -520,7 +495,7 @@ fn the_master_decodes_every_golden_host_frame() {
             ("save_config_all" | "save_config_one", HostToMaster::SaveConfig { joint }) => {
                 let mut arm = settled_arm(|_, _| {});
                 let (reply, cmds) = golden_request(&mut arm, v);
-                if !unsupported_until_master_merge(v, &reply, &cmds) {
+                {
                     assert_eq!(reply, ack(seq), "{}", v.name);
                     let want: Vec<_> = (0..6u8)
                         .filter(|j| match joint {

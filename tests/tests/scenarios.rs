@@ -282,33 +282,18 @@ fn a_joint_that_stops_answering_stops_the_arm_and_is_reported() {
         "{err}"
     );
     hold(&mut arm, Duration::from_millis(1500)).expect("alive");
-    let estopped = healthy
-        .iter()
-        .all(|&i| link(&arm).arm.joint(i).expect("joint").core.0.fault() == FaultCode::Estop);
-    if estopped {
-        // ... and, since the joints before it already took it, the master
-        // ends the split arm itself: STOP then ESTOP, every brake locked.
-        // (Before the master branch's SET_MODE pre-check. TODO(lead): after
-        // the merge only the branch below, "a refusal changes nothing".)
-        for i in healthy {
-            let j = &link(&arm).arm.joint(i).expect("joint").core.0;
-            assert!(brake_holding(&arm, i), "joint {i} locked");
-            assert!(!j.stepper_enabled(), "joint {i} stepper off");
-        }
-    } else {
-        // ... and no healthy joint is left half-way or faulted: each is as
-        // it was, or (the master branch locks whatever answers, locking
-        // being the safe direction) locked with its stepper off.
-        for (k, &i) in healthy.iter().enumerate() {
-            let j = &link(&arm).arm.joint(i).expect("joint").core.0;
-            assert_eq!(j.fault(), FaultCode::None, "joint {i}");
-            let now = state_of(&arm, i);
-            assert!(
-                now == before[k] || (now == (JointState::Locked, true) && !j.stepper_enabled()),
-                "joint {i}: {:?} -> {now:?}",
-                before[k]
-            );
-        }
+    // ... and no healthy joint is left half-way, faulted or E-stopped: each
+    // is as it was, or locked with its stepper off (the master locks
+    // whatever answers, locking being the safe direction).
+    for (k, &i) in healthy.iter().enumerate() {
+        let j = &link(&arm).arm.joint(i).expect("joint").core.0;
+        assert_eq!(j.fault(), FaultCode::None, "joint {i}");
+        let now = state_of(&arm, i);
+        assert!(
+            now == before[k] || (now == (JointState::Locked, true) && !j.stepper_enabled()),
+            "joint {i}: {:?} -> {now:?}",
+            before[k]
+        );
     }
 }
 
