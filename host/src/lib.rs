@@ -5,11 +5,17 @@
 //! - [`kinematics`]: the robot model, Jacobians, IK, calibration, targeting;
 //! - [`link`]: the USB link client (handshake, retransmission, heartbeats);
 //! - [`arm_config`]: the arm configuration file (per-joint limits, thresholds);
+//! - [`arm`]: the arm logic (session, checked moves, modes, recovery) shared
+//!   by the server, `navi demo` and the CLI;
+//! - [`server`]: `navi serve`, the one process that owns the link, and its
+//!   socket API (`host/docs/API.md`) with the client the CLI uses;
 //! - `cli`: the `navi` command-line tool, one module per command group.
 
 pub use navi_protocol as protocol;
 
+pub mod arm;
 pub mod arm_config;
 pub mod cli;
 pub mod kinematics;
 pub mod link;
+pub mod server;

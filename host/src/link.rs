@@ -56,9 +56,56 @@ pub fn wall_clock() -> Duration {
 }
 
 /// A serial port (the real master's CDC-ACM device or the emulator's pty).
+///
+/// Writes go through a shared, locked handle so an [`EstopHandle`] on
+/// another thread can put an ESTOP frame on the wire between two of the
+/// client's frames, never inside one.
 pub struct SerialTransport {
     port: Box<dyn serialport::SerialPort>,
+    writer: SharedWriter,
 }
+
+/// The write side of a link, shared between the client and E-stop handles.
+pub type SharedWriter = std::sync::Arc<std::sync::Mutex<Box<dyn io::Write + Send>>>;
+
+/// Sends ESTOP on a link from any thread, at once, ahead of whatever the
+/// client is waiting for. The master obeys ESTOP with or without a session
+/// and whatever its seq; the handle uses seq 0, which the client never
+/// uses, so its Ack can never be taken for the reply to a client request.
+#[derive(Clone)]
+pub struct EstopHandle {
+    writer: SharedWriter,
+}
+
+impl EstopHandle {
+    /// A handle writing to `writer`.
+    pub fn new(writer: SharedWriter) -> Self {
+        Self { writer }
+    }
+
+    /// Writes the ESTOP frame twice (a delimiter first, so a damaged
+    /// partial frame on the wire cannot swallow it; twice, so one damaged
+    /// copy on a noisy link still leaves one). Does not wait for the Ack:
+    /// the client's own `estop()` confirms it.
+    pub fn send(&self) -> io::Result<()> {
+        let mut frame = [0u8; MAX_LINK_FRAME];
+        let len = encode_frame(&Header::new(ESTOP_HANDLE_SEQ), &HostToMaster::Estop, &mut frame)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{e:?}")))?;
+        let mut bytes = Vec::with_capacity(2 * len + 1);
+        bytes.push(navi_protocol::link::DELIMITER);
+        bytes.extend_from_slice(&frame[..len]);
+        bytes.extend_from_slice(&frame[..len]);
+        let mut w = self
+            .writer
+            .lock()
+            .map_err(|_| io::Error::other("link writer poisoned"))?;
+        w.write_all(&bytes)?;
+        w.flush()
+    }
+}
+
+/// Seq of the frames an [`EstopHandle`] sends (the client skips 0).
+pub const ESTOP_HANDLE_SEQ: u16 = 0;
 
 /// Baud rate set on the port; CDC-ACM and ptys ignore it, but a USB-UART
 /// adapter in between would not.
@@ -72,17 +119,34 @@ impl SerialTransport {
             .timeout(Duration::from_millis(10))
             .open()
             .map_err(|e| ClientError::Open {
-                path: name,
+                path: name.clone(),
                 reason: e.to_string(),
             })?;
-        Ok(Self { port })
+        let writer: Box<dyn io::Write + Send> =
+            Box::new(port.try_clone().map_err(|e| ClientError::Open {
+                path: name,
+                reason: format!("cannot share the port for E-stop: {e}"),
+            })?);
+        Ok(Self {
+            port,
+            writer: std::sync::Arc::new(std::sync::Mutex::new(writer)),
+        })
+    }
+
+    /// A handle that sends ESTOP on this port from another thread.
+    pub fn estop_handle(&self) -> EstopHandle {
+        EstopHandle::new(self.writer.clone())
     }
 }
 
 impl Transport for SerialTransport {
     fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
-        io::Write::write_all(&mut self.port, bytes)?;
-        io::Write::flush(&mut self.port)
+        let mut w = self
+            .writer
+            .lock()
+            .map_err(|_| io::Error::other("link writer poisoned"))?;
+        w.write_all(bytes)?;
+        w.flush()
     }
 
     fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
@@ -136,8 +200,16 @@ pub enum ClientError {
     },
     /// A joint latched a fault while we waited.
     Fault { joint: u8, code: FaultCode },
-    /// The master's watchdog stopped the arm (no heartbeat in time).
-    WatchdogTripped { master_time_us: u64 },
+    /// The master's watchdog stopped the arm (no host frame in time).
+    WatchdogTripped {
+        /// Master clock at the trip, us.
+        master_time_us: u64,
+        /// How long the master had heard nothing, ms (`None`: not reported).
+        silent_ms: Option<u32>,
+    },
+    /// The master ended our session (a watchdog trip it did not report, or
+    /// another host's Hello) and a new handshake failed.
+    SessionLost { request: &'static str },
     /// Our own frame could not be encoded (message too large).
     Encode(LinkError),
     /// No chain master found and no `--port` given.
@@ -183,10 +255,23 @@ impl fmt::Display for ClientError {
                 write!(f, "unexpected reply to {request}: {reply}")
             }
             Self::Fault { joint, code } => write!(f, "joint {} faulted: {code:?}", joint + 1),
-            Self::WatchdogTripped { master_time_us } => write!(
+            Self::WatchdogTripped {
+                master_time_us,
+                silent_ms,
+            } => {
+                write!(
+                    f,
+                    "watchdog tripped at master time {:.3} s",
+                    *master_time_us as f64 / 1e6
+                )?;
+                if let Some(ms) = silent_ms {
+                    write!(f, " after {ms} ms without host frames")?;
+                }
+                write!(f, "; arm stopped and locked; run navi clear-fault")
+            }
+            Self::SessionLost { request } => write!(
                 f,
-                "master watchdog tripped at {:.3} s (no heartbeat): arm stopped, brakes locked",
-                *master_time_us as f64 / 1e6
+                "the master ended the session before {request} (watchdog or another host) and did not answer a new handshake"
             ),
             Self::Encode(e) => write!(f, "cannot encode request: {e}"),
             Self::NoArm => write!(
@@ -238,6 +323,10 @@ pub struct ClientOptions {
     pub reply_timeout: Duration,
     /// Transmissions of one request (first one included).
     pub attempts: u32,
+    /// Transmissions of GetStatus: a read-only request whose reply is the
+    /// longest frame (123 bytes), so the one most often damaged on a noisy
+    /// link; retrying it more never executes anything twice.
+    pub status_attempts: u32,
     /// Heartbeat period while waiting for motion (well under the master's
     /// 200 ms watchdog).
     pub heartbeat_period: Duration,
@@ -248,18 +337,28 @@ pub struct ClientOptions {
 impl Default for ClientOptions {
     fn default() -> Self {
         Self {
-            // Half the master's heartbeat watchdog: while we wait for a
-            // lost reply nothing else is sent, and the retransmission must
-            // come before the watchdog trips (it counts as a heartbeat).
-            reply_timeout: Duration::from_millis(
-                navi_protocol::link::DEFAULT_HEARTBEAT_TIMEOUT_MS as u64 / 2,
-            ),
+            // While we wait for a lost reply nothing else is sent, and each
+            // retransmission feeds the master's 200 ms watchdog. Worst case
+            // the last frame the master heard was a heartbeat sent one
+            // period (50 ms) before this request: with two frames lost in a
+            // row the third goes out at 50 + 2 x 40 = 130 ms, leaving 70 ms
+            // of margin. (The master answers every request within a few
+            // ms; a retransmission of one still running is ignored.)
+            reply_timeout: REPLY_TIMEOUT,
             attempts: 4,
+            status_attempts: 12,
             heartbeat_period: Duration::from_millis(50),
             host_build: 1,
         }
     }
 }
+
+/// Default wait for one reply before retransmitting (see [`ClientOptions`]).
+pub const REPLY_TIMEOUT: Duration = Duration::from_millis(40);
+
+/// Called with every message the client decodes (replies, telemetry,
+/// events), e.g. to publish the arm's state to other threads.
+pub type Observer = Box<dyn FnMut(&MasterToHost) + Send>;
 
 /// Link counters, for diagnostics and tests.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -285,6 +384,10 @@ pub struct ArmClient<T: Transport> {
     info: MasterInfo,
     stats: LinkStats,
     last_heartbeat: Duration,
+    observer: Option<Observer>,
+    /// Master clock of the newest telemetry sample and the wall time it
+    /// arrived, to turn master times into dates.
+    master_clock: Option<(u64, std::time::SystemTime)>,
 }
 
 /// Upper bound on queued unsolicited messages; telemetry is not queued (only
@@ -309,7 +412,17 @@ impl<T: Transport> ArmClient<T> {
             },
             stats: LinkStats::default(),
             last_heartbeat: Duration::ZERO,
+            observer: None,
+            master_clock: None,
         };
+        client.hello()?;
+        Ok(client)
+    }
+
+    /// (Re)does the handshake on the open link.
+    fn hello(&mut self) -> Result<(), ClientError> {
+        let opts = self.opts;
+        let client = self;
         client.last_heartbeat = client.io.now();
         // A leading delimiter flushes whatever partial frame the master holds.
         client.io.send(&[navi_protocol::link::DELIMITER])?;
@@ -337,12 +450,28 @@ impl<T: Transport> ArmClient<T> {
                     joint_count,
                     bus_clock_hz,
                 };
-                Ok(client)
+                Ok(())
             }
             other => Err(ClientError::UnexpectedReply {
                 request: "Hello",
                 reply: format!("{other:?}"),
             }),
+        }
+    }
+
+    /// Installs `f`, called with every decoded message.
+    pub fn set_observer(&mut self, f: Observer) {
+        self.observer = Some(f);
+    }
+
+    /// The wall time of master clock `master_time_us`, when telemetry has
+    /// told us how the two relate.
+    pub fn master_time_to_wall(&self, master_time_us: u64) -> Option<std::time::SystemTime> {
+        let (at_us, wall) = self.master_clock?;
+        if master_time_us <= at_us {
+            wall.checked_sub(Duration::from_micros(at_us - master_time_us))
+        } else {
+            wall.checked_add(Duration::from_micros(master_time_us - at_us))
         }
     }
 
@@ -389,12 +518,42 @@ impl<T: Transport> ArmClient<T> {
     /// Sends `msg` and returns its reply; retransmits the same frame on
     /// silence or on a NAK of a damaged frame. `Error` replies become
     /// [`ClientError::Refused`].
+    ///
+    /// A `NotHandshaken` refusal means the master ended the session (its
+    /// watchdog tripped, or another host said Hello): the client does a new
+    /// handshake, and reports the watchdog trip the master then sends as
+    /// what it was ([`ClientError::WatchdogTripped`]); the request itself is
+    /// not repeated (the arm was stopped meanwhile).
     pub fn request(
         &mut self,
         name: &'static str,
         msg: &HostToMaster,
     ) -> Result<MasterToHost, ClientError> {
-        match self.exchange(name, msg)? {
+        let reply = self.exchange(name, msg)?;
+        if let MasterToHost::Error {
+            code: ErrorCode::NotHandshaken,
+            ..
+        } = reply
+        {
+            self.hello().map_err(|_| ClientError::SessionLost { request: name })?;
+            // The master queues its trip report right after the HelloReply.
+            self.pump(Duration::from_millis(20))?;
+            let trip = self.events.iter().find_map(|m| match m {
+                MasterToHost::WatchdogTripped {
+                    master_time_us,
+                    silent_ms,
+                } => Some((*master_time_us, *silent_ms)),
+                _ => None,
+            });
+            return Err(match trip {
+                Some((master_time_us, silent_ms)) => ClientError::WatchdogTripped {
+                    master_time_us,
+                    silent_ms: Some(silent_ms),
+                },
+                None => ClientError::SessionLost { request: name },
+            });
+        }
+        match reply {
             MasterToHost::Error {
                 code,
                 joint,
@@ -440,13 +599,29 @@ impl<T: Transport> ArmClient<T> {
                 capacity: len,
             }))?;
         let mut last_nak = None;
-        for attempt in 0..self.opts.attempts.max(1) {
+        let attempts = if matches!(msg, HostToMaster::GetStatus) {
+            self.opts.status_attempts.max(self.opts.attempts)
+        } else {
+            self.opts.attempts
+        }
+        .max(1);
+        for attempt in 0..attempts {
             if attempt > 0 {
                 self.stats.retransmits += 1;
             }
             self.io.send(frame)?;
             let deadline = self.io.now() + self.opts.reply_timeout;
             while let Some(reply) = self.next_message_until(deadline)? {
+                // The master could not read a frame's header (damaged on
+                // the way): that was ours, send it again now.
+                if let MasterToHost::Nak {
+                    reply_to: 0,
+                    reason: reason @ (NakReason::Crc | NakReason::Framing | NakReason::Decode),
+                } = reply
+                {
+                    last_nak = Some(reason);
+                    break;
+                }
                 if reply.reply_to() != Some(seq) {
                     // A late answer to an earlier, already-settled request.
                     continue;
@@ -476,7 +651,7 @@ impl<T: Transport> ArmClient<T> {
             }),
             None => Err(ClientError::Timeout {
                 request: name,
-                attempts: self.opts.attempts.max(1),
+                attempts,
             }),
         }
     }
@@ -534,6 +709,13 @@ impl<T: Transport> ArmClient<T> {
                 FeedEvent::Frame(frame) => match decode_frame::<MasterToHost>(frame) {
                     Ok((_header, msg)) => {
                         self.stats.frames += 1;
+                        if let MasterToHost::Telemetry(s) = &msg {
+                            self.master_clock =
+                                Some((s.master_time_us, std::time::SystemTime::now()));
+                        }
+                        if let Some(f) = self.observer.as_mut() {
+                            f(&msg);
+                        }
                         return Ok(Some(msg));
                     }
                     Err(_) => self.stats.bad_frames += 1,
@@ -612,6 +794,7 @@ impl<T: Transport> ArmClient<T> {
     /// watchdog trip ends the wait with an error.
     pub fn wait_move_done(&mut self, move_id: u8, timeout: Duration) -> Result<(), ClientError> {
         let deadline = self.io.now() + timeout;
+        let mut last_poll = self.io.now();
         loop {
             for event in self.take_events() {
                 match event {
@@ -619,8 +802,14 @@ impl<T: Transport> ArmClient<T> {
                     MasterToHost::Fault { joint, code, .. } => {
                         return Err(ClientError::Fault { joint, code })
                     }
-                    MasterToHost::WatchdogTripped { master_time_us, .. } => {
-                        return Err(ClientError::WatchdogTripped { master_time_us })
+                    MasterToHost::WatchdogTripped {
+                        master_time_us,
+                        silent_ms,
+                    } => {
+                        return Err(ClientError::WatchdogTripped {
+                            master_time_us,
+                            silent_ms: Some(silent_ms),
+                        })
                     }
                     _ => {}
                 }
@@ -631,11 +820,32 @@ impl<T: Transport> ArmClient<T> {
                     attempts: 1,
                 });
             }
+            // A status now and then: a joint that faulted without a Fault
+            // message reaching us (a damaged frame) still ends the wait,
+            // and observers see the joints' states during the move.
+            if self.io.now().saturating_sub(last_poll) >= MOVE_STATUS_PERIOD {
+                last_poll = self.io.now();
+                let reports = self.status()?;
+                if let Some((joint, s)) = reports
+                    .iter()
+                    .filter_map(|r| r.status.map(|s| (r.joint, s)))
+                    .find(|(_, s)| s.state == JointState::Faulted)
+                {
+                    return Err(ClientError::Fault {
+                        joint,
+                        code: s.fault,
+                    });
+                }
+                self.last_heartbeat = self.io.now();
+            }
             self.keep_alive()?;
-            self.pump(Duration::from_millis(10))?;
+            self.pump(Duration::from_millis(5))?;
         }
     }
 }
+
+/// How often [`ArmClient::wait_move_done`] reads every joint's status.
+pub const MOVE_STATUS_PERIOD: Duration = Duration::from_millis(200);
 
 impl<T: Transport> ArmClient<T> {
     /// Removes the first queued `Fault` or `WatchdogTripped` and returns it
@@ -651,9 +861,13 @@ impl<T: Transport> ArmClient<T> {
             Some(MasterToHost::Fault { joint, code, .. }) => {
                 Err(ClientError::Fault { joint, code })
             }
-            Some(MasterToHost::WatchdogTripped { master_time_us, .. }) => {
-                Err(ClientError::WatchdogTripped { master_time_us })
-            }
+            Some(MasterToHost::WatchdogTripped {
+                master_time_us,
+                silent_ms,
+            }) => Err(ClientError::WatchdogTripped {
+                master_time_us,
+                silent_ms: Some(silent_ms),
+            }),
             _ => Ok(()),
         }
     }
@@ -799,6 +1013,8 @@ mod tests {
         acc: FrameAccumulator<MAX_LINK_FRAME>,
         drop_first: usize,
         executed: Executed,
+        /// Seq of every frame received, dropped ones included.
+        seen: Arc<Mutex<Vec<u16>>>,
         answer: fn(u16, &HostToMaster) -> Vec<MasterToHost>,
     }
 
@@ -809,6 +1025,7 @@ mod tests {
                     let Ok((h, msg)) = decode_frame::<HostToMaster>(f) else {
                         continue;
                     };
+                    self.seen.lock().expect("lock").push(h.seq);
                     if self.drop_first > 0 {
                         self.drop_first -= 1;
                         continue;
@@ -874,15 +1091,22 @@ mod tests {
     type Executed = Arc<Mutex<Vec<(u16, HostToMaster)>>>;
 
     fn scripted(drop_first: usize) -> (Scripted, Executed) {
+        let (s, executed, _) = scripted_seen(drop_first);
+        (s, executed)
+    }
+
+    fn scripted_seen(drop_first: usize) -> (Scripted, Executed, Arc<Mutex<Vec<u16>>>) {
         let executed = Arc::new(Mutex::new(Vec::new()));
+        let seen = Arc::new(Mutex::new(Vec::new()));
         let s = Scripted {
             rx: VecDeque::new(),
             acc: FrameAccumulator::new(),
             drop_first,
             executed: executed.clone(),
+            seen: seen.clone(),
             answer,
         };
-        (s, executed)
+        (s, executed, seen)
     }
 
     fn fast() -> ClientOptions {
@@ -916,11 +1140,17 @@ mod tests {
 
     #[test]
     fn lost_request_is_retransmitted_with_the_same_seq() {
-        let (io, executed) = scripted(1); // the first Hello vanishes
+        let (io, executed, seen) = scripted_seen(1); // the first Hello vanishes
         let arm = ArmClient::connect(io, fast()).expect("connect after retransmission");
         assert_eq!(arm.stats().retransmits, 1);
         let log = executed.lock().expect("lock");
         assert_eq!(log.len(), 1, "executed once: {log:?}");
+        // Both transmissions carried the same seq, and it is the one executed.
+        let seen = seen.lock().expect("lock");
+        assert_eq!(seen.len(), 2, "sent twice: {seen:?}");
+        assert_eq!(seen[0], seen[1], "retransmission keeps the seq: {seen:?}");
+        assert_eq!(log[0].0, seen[0]);
+        assert_ne!(seen[0], ESTOP_HANDLE_SEQ);
     }
 
     #[test]
@@ -942,6 +1172,18 @@ mod tests {
             "{err}"
         );
         assert!(err.to_string().contains("joint 3"), "{err}");
+    }
+
+    #[test]
+    fn two_lost_frames_fit_inside_the_master_watchdog() {
+        let o = ClientOptions::default();
+        let watchdog = Duration::from_millis(u64::from(
+            navi_protocol::link::DEFAULT_HEARTBEAT_TIMEOUT_MS,
+        ));
+        // Last frame heard: a heartbeat one period ago; then two lost
+        // transmissions; the third must arrive with margin (>= 25 %).
+        let third = o.heartbeat_period + 2 * o.reply_timeout;
+        assert!(third * 4 <= watchdog * 3, "{third:?} vs {watchdog:?}");
     }
 
     #[test]

@@ -1,14 +1,27 @@
-//! Arm commands: `navi status`, `navi move`, `navi mode`, `navi estop`.
+//! Arm commands: `navi status | move | mode | estop | clear-fault |
+//! configure | calibrate-brake | zero`, a thin shell over [`crate::arm`]:
+//! each parses and checks its numbers, then goes to a running server or
+//! straight to the port ([`crate::arm::Route`]) and prints the result.
 
 use std::time::Duration;
 
 use anyhow::Context as _;
-use navi_protocol::i2c::{BrakeState, JointMode, JointState};
-use navi_protocol::link::{JointReport, MasterToHost};
+use navi_protocol::i2c::JointMode;
 use serde::Serialize;
+use serde_json::json;
 
 use super::Context;
-use crate::link::{counts_to_rad, rad_to_counts, ArmClient, ClientOptions, SerialTransport};
+use crate::arm::route::Target;
+use crate::arm::{
+    hold_duration, mode_name, moves, open_port, parse_config_item, Arm, ConfigWrite, MoveReport,
+    StatusOut,
+};
+use crate::link::{ArmClient, ClientOptions, SerialTransport};
+use crate::server::client::ServerClient;
+
+pub use crate::arm::{
+    joint_views, next_move_id, MODE_TIMEOUT, MOVE_DONE_SLACK,
+};
 
 /// A comma-separated list of numbers on the command line (`-0.2,0.1,...`).
 #[derive(Debug, Clone, PartialEq)]
@@ -28,11 +41,13 @@ pub struct MoveArgs {
     /// Target joint angles, rad, one per joint: q1,q2,...,q6 (may start with '-').
     #[arg(long, allow_hyphen_values = true, value_parser = parse_list)]
     pub q_rad: NumberList,
-    /// Move duration, s: every joint arrives at this time.
+    /// Move duration, s: every joint arrives at this time. Default: the
+    /// shortest duration every joint can meet within its limits.
     #[arg(long)]
-    pub time_s: f64,
+    pub time_s: Option<f64>,
     /// Mode to leave the arm in after the move ("locked" is the safe default;
-    /// "active" only lasts while a host sends heartbeats).
+    /// "active" lasts while a host sends heartbeats: with `navi serve`, as
+    /// long as it runs).
     #[arg(long, value_enum, default_value_t = ModeArg::Locked)]
     pub then: ModeArg,
 }
@@ -43,11 +58,61 @@ pub struct ModeArgs {
     /// locked | active | passive
     #[arg(value_enum)]
     pub mode: ModeArg,
-    /// Keep the link (and so the mode) alive this long, s. Active mode ends
-    /// when the host stops sending heartbeats: the master's watchdog then
-    /// stops the arm and locks the brakes.
+    /// Without a server: keep the link (and so the mode) alive this long, s.
+    /// Active mode ends when the host stops sending heartbeats: the
+    /// master's watchdog then stops the arm and locks the brakes. With
+    /// `navi serve` the mode lasts as long as the server runs.
     #[arg(long, default_value_t = 0.0)]
     pub hold_s: f64,
+}
+
+/// Arguments of `navi clear-fault`.
+#[derive(Debug, clap::Args)]
+pub struct ClearFaultArgs {
+    /// Only this joint (1..=6); default every joint.
+    #[arg(long)]
+    pub joint: Option<u8>,
+}
+
+/// Arguments of `navi configure`.
+#[derive(Debug, clap::Args)]
+pub struct ConfigureArgs {
+    /// Joint (1..=6).
+    #[arg(long)]
+    pub joint: u8,
+    /// Item: a protocol name such as max_speed_counts_per_s, min_counts,
+    /// brake_threshold_ma, zero_offset_counts (any case, `_` optional).
+    #[arg(long)]
+    pub item: String,
+    /// Value in the item's wire unit (counts, ms, mA); signed items take
+    /// negative values.
+    #[arg(long, allow_hyphen_values = true)]
+    pub value: i64,
+    /// Persist the joint's configuration to its flash (joint locked).
+    #[arg(long)]
+    pub save: bool,
+}
+
+/// Arguments of `navi calibrate-brake`.
+#[derive(Debug, clap::Args)]
+pub struct CalibrateBrakeArgs {
+    /// Joint (1..=6).
+    #[arg(long)]
+    pub joint: u8,
+    /// brake | clutch
+    #[arg(long, value_parser = ["brake", "clutch"])]
+    pub unit: String,
+}
+
+/// Arguments of `navi zero`.
+#[derive(Debug, clap::Args)]
+pub struct ZeroArgs {
+    /// Joint (1..=6), locked, at the pose that should read 0.
+    #[arg(long)]
+    pub joint: u8,
+    /// Persist the new zero to the joint's flash.
+    #[arg(long)]
+    pub save: bool,
 }
 
 /// Joint mode as typed on the command line.
@@ -68,7 +133,11 @@ impl From<ModeArg> for JointMode {
     }
 }
 
-/// Opens the master: `--port`, else the first USB device with the master's id.
+/// Longest move the protocol's millisecond field (u16) can carry, s.
+pub const MAX_MOVE_TIME_S: f64 = moves::MAX_MOVE_MS as f64 / 1000.0;
+
+/// Opens the master's port directly (`--port`, else the first USB device
+/// with the master's id) and handshakes; no configuration is written.
 pub fn open(ctx: &Context) -> anyhow::Result<ArmClient<SerialTransport>> {
     let path = match &ctx.port {
         Some(p) => p.clone(),
@@ -84,87 +153,83 @@ pub fn connect(path: &std::path::Path) -> anyhow::Result<ArmClient<SerialTranspo
         .with_context(|| format!("handshake with the chain master on {}", path.display()))
 }
 
-/// One joint as `navi status` prints it.
-#[derive(Debug, Clone, Serialize)]
-pub struct JointView {
-    /// 1-based joint number (q1..q6).
-    pub joint: u8,
-    pub angle_rad: Option<f64>,
-    pub angle_counts: Option<u16>,
-    pub mode: Option<String>,
-    pub state: Option<String>,
-    pub brake: Option<String>,
-    pub clutch: Option<String>,
-    pub fault: Option<String>,
-    pub move_id: Option<u8>,
-    pub answering: bool,
+/// `--time-s` as the move duration the protocol carries (u16 ms), or why not.
+pub fn move_duration_ms(time_s: f64) -> anyhow::Result<u16> {
+    Ok(moves::duration_ms_of(time_s)?)
 }
 
-fn mode_of(state: JointState, brake: BrakeState, clutch: BrakeState) -> &'static str {
-    match state {
-        JointState::Faulted => "faulted",
-        JointState::Passive => "passive",
-        JointState::Locked => "locked",
-        JointState::Active | JointState::Prepared | JointState::Moving | JointState::Stopping => {
-            "active"
-        }
-        _ if brake == BrakeState::Locked => "locked",
-        _ if clutch == BrakeState::Released && brake == BrakeState::Released => "passive",
-        _ => "transition",
+/// `--q-rad` as one target per joint of an arm with `joints` joints, in
+/// encoder counts, or why not (numbers only; limits are checked by
+/// [`crate::arm::Arm::plan`]).
+pub fn joint_targets_counts(q_rad: &[f64], joints: usize) -> anyhow::Result<Vec<u16>> {
+    if q_rad.len() != joints {
+        anyhow::bail!(
+            "--q-rad has {} values; the arm has {} joints",
+            q_rad.len(),
+            joints
+        );
     }
-}
-
-/// Turns the master's per-joint reports into the printed view.
-pub fn joint_views(reports: &[JointReport]) -> Vec<JointView> {
-    reports
+    if let Some(q) = q_rad
         .iter()
-        .map(|r| JointView {
-            joint: r.joint + 1,
-            angle_rad: r.latched.map(|l| counts_to_rad(l.angle_counts)),
-            angle_counts: r.latched.map(|l| l.angle_counts),
-            mode: r
-                .status
-                .map(|s| mode_of(s.state, s.brake, s.clutch).to_string()),
-            state: r.status.map(|s| format!("{:?}", s.state)),
-            brake: r.status.map(|s| format!("{:?}", s.brake)),
-            clutch: r.status.map(|s| format!("{:?}", s.clutch)),
-            fault: r.status.map(|s| format!("{:?}", s.fault)),
-            move_id: r.status.map(|s| s.move_id),
-            answering: r.status.is_some() || r.latched.is_some(),
-        })
-        .collect()
-}
-
-/// What `navi status` (and the other arm commands) print.
-#[derive(Debug, Serialize)]
-pub struct StatusOut {
-    pub joint_count: u8,
-    pub firmware_build_id: u32,
-    pub bus_clock_hz: u32,
-    pub joints: Vec<JointView>,
-    /// Unsolicited reports seen during this session (a watchdog trip of an
-    /// earlier session, joint faults), so a reconnecting host is told.
-    pub events: Vec<String>,
-}
-
-/// One unsolicited message as text, `None` for the routine ones.
-pub fn event_text(msg: &MasterToHost) -> Option<String> {
-    match msg {
-        MasterToHost::WatchdogTripped { master_time_us, .. } => Some(format!(
-            "watchdog tripped at {:.3} s (no heartbeat): arm stopped, brakes locked",
-            *master_time_us as f64 / 1e6
-        )),
-        MasterToHost::Fault {
-            joint,
-            code,
-            master_time_us,
-        } => Some(format!(
-            "joint {} fault {code:?} at {:.3} s",
-            joint + 1,
-            *master_time_us as f64 / 1e6
-        )),
-        _ => None,
+        .find(|q| !q.is_finite() || q.abs() > std::f64::consts::PI)
+    {
+        anyhow::bail!("joint angle {q} rad is outside [-pi, pi]");
     }
+    Ok(q_rad.iter().map(|&q| crate::link::rad_to_counts(q)).collect())
+}
+
+/// Puts every joint in ACTIVE mode, starts move `move_id` and waits for its
+/// `MoveDone`. Leaves the mode as it is: the caller locks or ESTOPs.
+/// (Unchecked: prefer [`crate::arm::Arm::execute`].)
+pub fn active_move<T: crate::link::Transport>(
+    arm: &mut ArmClient<T>,
+    move_id: u8,
+    duration_ms: u16,
+    targets: &[u16],
+) -> anyhow::Result<()> {
+    arm.set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)?;
+    arm.start_move(move_id, duration_ms, targets)?;
+    let timeout = Duration::from_millis(u64::from(duration_ms)) + MOVE_DONE_SLACK;
+    arm.wait_move_done(move_id, timeout)?;
+    Ok(())
+}
+
+/// The route of this command line.
+pub fn route(ctx: &Context) -> crate::arm::Route {
+    crate::arm::Route {
+        server: ctx.server.clone(),
+        port: ctx.port.clone(),
+        arm_config: ctx.arm_config.clone(),
+    }
+}
+
+/// A server connection or a direct session.
+enum Conn {
+    Server(Box<ServerClient>),
+    Port(Box<Arm<SerialTransport>>),
+}
+
+fn conn(ctx: &Context, name: &str, write: ConfigWrite) -> anyhow::Result<Conn> {
+    Ok(match route(ctx).resolve()? {
+        Target::Server(p) => Conn::Server(Box::new(ServerClient::connect(&p, name)?)),
+        Target::Port(p) => Conn::Port(Box::new(
+            open_port(&p, ctx.arm_config.as_deref(), write)
+                .with_context(|| format!("chain master on {}", p.display()))?,
+        )),
+    })
+}
+
+/// Moves the arm through a running server or the port (the call `navi
+/// target --execute` uses): checked, `time_s` optional, locked after.
+// Called by `kin.rs` (`target --execute`) once the kinematics branch lands.
+#[allow(dead_code)]
+pub fn execute(ctx: &Context, q_rad: &[f64], time_s: Option<f64>) -> anyhow::Result<MoveReport> {
+    Ok(crate::arm::execute(
+        &route(ctx),
+        q_rad,
+        time_s,
+        JointMode::Locked,
+    )?)
 }
 
 pub fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
@@ -198,131 +263,228 @@ pub fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn status_out<T: crate::link::Transport>(arm: &mut ArmClient<T>) -> anyhow::Result<StatusOut> {
-    let info = arm.info();
-    let joints = joint_views(&arm.status()?);
-    let events = arm.take_events().iter().filter_map(event_text).collect();
-    Ok(StatusOut {
-        joint_count: info.joint_count,
-        firmware_build_id: info.firmware_build_id,
-        bus_clock_hz: info.bus_clock_hz,
-        joints,
-        events,
-    })
+/// Server hello notes and incidents, for the status text.
+fn server_events(c: &ServerClient) -> Vec<String> {
+    c.hello["notes"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|v| v.as_str().map(str::to_string))
+        .collect()
 }
 
 pub fn status(ctx: &Context) -> anyhow::Result<()> {
-    let mut arm = open(ctx)?;
-    let out = status_out(&mut arm)?;
+    let out = match conn(ctx, "navi status", ConfigWrite::Skip)? {
+        Conn::Server(mut c) => {
+            let mut out = c.status()?;
+            let mut notes = server_events(&c);
+            notes.append(&mut out.events);
+            out.events = notes;
+            out
+        }
+        Conn::Port(mut a) => a.status()?,
+    };
     print_joints(ctx, &out)
 }
 
-/// Next move id after every joint's last one (ids 1..=255; 0 means none),
-/// so a new host process never reuses the id a joint would treat as a retry.
-pub fn next_move_id(reports: &[JointReport]) -> u8 {
-    let last = reports
-        .iter()
-        .filter_map(|r| r.status.map(|s| s.move_id))
-        .max()
-        .unwrap_or(0);
-    match last.wrapping_add(1) {
-        0 => 1,
-        id => id,
-    }
-}
-
-/// Longest move the protocol's millisecond field (u16) can carry, s.
-pub const MAX_MOVE_TIME_S: f64 = u16::MAX as f64 / 1000.0;
-
-/// Wait for `MoveDone` beyond the move's own duration (mode changes of the
-/// joints, a loaded emulator).
-pub const MOVE_DONE_SLACK: Duration = Duration::from_secs(5);
-
-/// `--time-s` as the move duration the protocol carries (u16 ms), or why not.
-pub fn move_duration_ms(time_s: f64) -> anyhow::Result<u16> {
-    if !(time_s.is_finite() && time_s > 0.0 && time_s <= MAX_MOVE_TIME_S) {
-        anyhow::bail!("--time-s must be in (0, {MAX_MOVE_TIME_S}] s, got {time_s}");
-    }
-    Ok((time_s * 1000.0).round() as u16)
-}
-
-/// `--q-rad` as one target per joint of an arm with `joints` joints, in
-/// encoder counts, or why not.
-pub fn joint_targets_counts(q_rad: &[f64], joints: usize) -> anyhow::Result<Vec<u16>> {
-    if q_rad.len() != joints {
-        anyhow::bail!(
-            "--q-rad has {} values; the arm has {} joints",
-            q_rad.len(),
-            joints
-        );
-    }
-    if let Some(q) = q_rad
-        .iter()
-        .find(|q| !q.is_finite() || q.abs() > std::f64::consts::PI)
-    {
-        anyhow::bail!("joint angle {q} rad is outside [-pi, pi]");
-    }
-    Ok(q_rad.iter().map(|&q| rad_to_counts(q)).collect())
+/// What `navi move --json` prints: the final status and the move.
+#[derive(Serialize)]
+struct MoveOut {
+    #[serde(flatten)]
+    status: StatusOut,
+    #[serde(rename = "move")]
+    report: MoveReport,
 }
 
 pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
-    let duration_ms = move_duration_ms(args.time_s)?;
-    let mut arm = open(ctx)?;
-    let targets = joint_targets_counts(&args.q_rad.0, usize::from(arm.info().joint_count))?;
-    let reports = arm.status()?;
-    let move_id = next_move_id(&reports);
-    let moved = active_move(&mut arm, move_id, duration_ms, &targets);
-    // Done: leave the arm in the requested (default: locked) mode. Failed
-    // (a fault, a lost joint, a timeout): ESTOP and wait for every brake.
-    let settle = match &moved {
-        Ok(()) => arm.set_mode_and_wait(args.then.into(), MODE_TIMEOUT),
-        Err(_) => arm.estop_and_wait(MODE_TIMEOUT),
+    // Every number before anything is opened.
+    moves::check_finite(&args.q_rad.0, args.time_s)?;
+    let (report, status) = match conn(ctx, "navi move", ConfigWrite::Write)? {
+        Conn::Server(mut c) => {
+            let r = c.execute(&args.q_rad.0, args.time_s, args.then.into())?;
+            (r, c.status()?)
+        }
+        Conn::Port(mut a) => {
+            let r = a.execute(&args.q_rad.0, args.time_s, args.then.into())?;
+            (r, a.status()?)
+        }
     };
-    moved?;
-    settle?;
-    let out = status_out(&mut arm)?;
-    if !ctx.json {
-        println!("move {move_id} done in {:.3} s", args.time_s);
+    if ctx.json {
+        println!(
+            "{}",
+            serde_json::to_string(&MoveOut {
+                status,
+                report
+            })?
+        );
+        return Ok(());
     }
-    print_joints(ctx, &out)
+    println!(
+        "move {} done in {:.3} s (shortest possible {:.3} s); arm {}",
+        report.move_id,
+        f64::from(report.duration_ms) / 1000.0,
+        f64::from(report.min_duration_ms) / 1000.0,
+        report.then
+    );
+    for j in &report.joints {
+        println!(
+            "arrival: q{} target {:+.5} rad, measured {:+.5} rad, error {:+} counts",
+            j.joint, j.target_rad, j.measured_rad, j.error_counts
+        );
+    }
+    print_joints(ctx, &status)
 }
-
-/// Puts every joint in ACTIVE mode (a joint takes a move only then: brake
-/// released, clutch locked), starts move `move_id` and waits for its
-/// `MoveDone`. Leaves the mode as it is: the caller locks or ESTOPs.
-pub fn active_move<T: crate::link::Transport>(
-    arm: &mut ArmClient<T>,
-    move_id: u8,
-    duration_ms: u16,
-    targets: &[u16],
-) -> anyhow::Result<()> {
-    arm.set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)?;
-    arm.start_move(move_id, duration_ms, targets)?;
-    let timeout = Duration::from_millis(u64::from(duration_ms)) + MOVE_DONE_SLACK;
-    arm.wait_move_done(move_id, timeout)?;
-    Ok(())
-}
-
-/// Longest wait for a mode change (brake and clutch take about 1 s each;
-/// slack for an emulator on a loaded machine).
-pub const MODE_TIMEOUT: Duration = Duration::from_secs(10);
 
 pub fn mode(args: &ModeArgs, ctx: &Context) -> anyhow::Result<()> {
-    let mut arm = open(ctx)?;
-    arm.set_mode_and_wait(args.mode.into(), MODE_TIMEOUT)?;
-    let hold = Duration::from_secs_f64(args.hold_s.max(0.0));
-    let until = std::time::Instant::now() + hold;
-    while std::time::Instant::now() < until {
-        arm.keep_alive()?;
-        arm.pump(Duration::from_millis(20))?;
-    }
-    let out = status_out(&mut arm)?;
+    let hold = hold_duration(args.hold_s)?;
+    let mode: JointMode = args.mode.into();
+    let out = match conn(ctx, "navi mode", ConfigWrite::Write)? {
+        Conn::Server(mut c) => {
+            let mut out = c.status_call(json!({"cmd": "mode", "mode": mode_name(mode)}))?;
+            if !hold.is_zero() {
+                out.events.push(
+                    "--hold-s ignored: navi serve keeps the mode as long as it runs".into(),
+                );
+            }
+            out
+        }
+        Conn::Port(mut a) => {
+            a.set_mode(mode)?;
+            a.hold(hold)?;
+            a.status()?
+        }
+    };
     print_joints(ctx, &out)
 }
 
 pub fn estop(ctx: &Context) -> anyhow::Result<()> {
-    let mut arm = open(ctx)?;
-    arm.estop()?;
-    let out = status_out(&mut arm)?;
+    let out = match route(ctx).resolve()? {
+        Target::Server(p) => {
+            let mut c = ServerClient::connect(&p, "navi estop")?;
+            let v = c.call(json!({"cmd": "estop"}));
+            let v = v?;
+            serde_json::from_value::<StatusOut>(v).map_err(|e| anyhow::anyhow!("{e}"))?
+        }
+        Target::Port(p) => {
+            // ESTOP first, before the handshake: the master obeys it
+            // without a session.
+            let io = SerialTransport::open(&p)?;
+            io.estop_handle().send().context("writing ESTOP")?;
+            let client = ArmClient::connect(io, ClientOptions::default())?;
+            let config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
+            let mut a = Arm::start(client, &config, ConfigWrite::Skip)?;
+            let mut notes = std::mem::take(&mut a.notes);
+            let mut out = a.estop()?;
+            notes.append(&mut out.events);
+            out.events = notes;
+            out
+        }
+    };
     print_joints(ctx, &out)
+}
+
+fn joint_index(joint: u8) -> anyhow::Result<u8> {
+    if !(1..=navi_protocol::MAX_JOINTS as u8).contains(&joint) {
+        anyhow::bail!(
+            "--joint {joint} does not exist: joints are numbered 1..={}",
+            navi_protocol::MAX_JOINTS
+        );
+    }
+    Ok(joint - 1)
+}
+
+pub fn clear_fault(args: &ClearFaultArgs, ctx: &Context) -> anyhow::Result<()> {
+    let joint = args.joint.map(joint_index).transpose()?;
+    let out = match conn(ctx, "navi clear-fault", ConfigWrite::Skip)? {
+        Conn::Server(mut c) => {
+            c.status_call(json!({"cmd": "clear_fault", "joint": args.joint}))?
+        }
+        Conn::Port(mut a) => {
+            let mut notes = std::mem::take(&mut a.notes);
+            let mut out = a.clear_fault(joint)?;
+            notes.append(&mut out.events);
+            out.events = notes;
+            out
+        }
+    };
+    print_joints(ctx, &out)
+}
+
+pub fn configure(args: &ConfigureArgs, ctx: &Context) -> anyhow::Result<()> {
+    let joint = joint_index(args.joint)?;
+    let item = parse_config_item(&args.item).ok_or_else(|| {
+        anyhow::anyhow!(
+            "`{}` is not a configuration item; one of: {}",
+            args.item,
+            crate::server::config_item_names()
+        )
+    })?;
+    if !(i64::from(i16::MIN)..=i64::from(u16::MAX)).contains(&args.value) {
+        anyhow::bail!(
+            "--value {} does not fit the item's 16 bits: give -32768..=65535",
+            args.value
+        );
+    }
+    let value = args.value as u16; // negative values as their i16 pattern
+    let read = match conn(ctx, "navi configure", ConfigWrite::Skip)? {
+        Conn::Server(mut c) => {
+            let v = c.call(json!({"cmd": "configure", "joint": args.joint,
+                "item": format!("{item:?}"), "value": value, "save": args.save}))?;
+            v["read_back"].as_u64().map(|r| r as u16)
+        }
+        Conn::Port(mut a) => a.configure(joint, item, value, args.save)?,
+    };
+    let out = json!({"joint": args.joint, "item": format!("{item:?}"), "value": value,
+        "read_back": read, "saved": args.save});
+    if ctx.json {
+        println!("{out}");
+    } else {
+        println!(
+            "joint {}: {item:?} = {value}{}{}",
+            args.joint,
+            match read {
+                Some(r) => format!(" (read back {r})"),
+                None => " (not read back: the master does not forward READ_CONFIG yet)".into(),
+            },
+            if args.save { ", saved to flash" } else { "" }
+        );
+    }
+    Ok(())
+}
+
+pub fn calibrate_brake(args: &CalibrateBrakeArgs, ctx: &Context) -> anyhow::Result<()> {
+    let joint = joint_index(args.joint)?;
+    let unit = crate::arm::parse_unit(&args.unit)
+        .ok_or_else(|| anyhow::anyhow!("--unit must be brake or clutch"))?;
+    let out = match conn(ctx, "navi calibrate-brake", ConfigWrite::Skip)? {
+        Conn::Server(mut c) => c.status_call(
+            json!({"cmd": "calibrate_brake", "joint": args.joint, "unit": args.unit}),
+        )?,
+        Conn::Port(mut a) => a.calibrate_brake(joint, unit)?,
+    };
+    print_joints(ctx, &out)
+}
+
+pub fn zero(args: &ZeroArgs, ctx: &Context) -> anyhow::Result<()> {
+    let joint = joint_index(args.joint)?;
+    let offset = match conn(ctx, "navi zero", ConfigWrite::Skip)? {
+        Conn::Server(mut c) => {
+            let v = c.call(json!({"cmd": "zero", "joint": args.joint, "save": args.save}))?;
+            v["zero_offset_counts"].as_u64().unwrap_or(0) as u16
+        }
+        Conn::Port(mut a) => a.zero(joint, args.save)?,
+    };
+    if ctx.json {
+        println!(
+            "{}",
+            json!({"joint": args.joint, "zero_offset_counts": offset, "saved": args.save})
+        );
+    } else {
+        println!(
+            "joint {}: ZeroOffsetCounts = {offset}: its current angle now reads 0{}",
+            args.joint,
+            if args.save { " (saved to flash)" } else { " (until reset; --save keeps it)" }
+        );
+    }
+    Ok(())
 }

@@ -18,8 +18,17 @@ mod sim;
 )]
 pub struct Cli {
     /// Serial port of the chain master (e.g. /dev/ttyACM0, or the pty printed by `navi sim`).
+    /// Arm commands then open the port themselves, even when a server runs.
     #[arg(long, global = true)]
     pub port: Option<PathBuf>,
+    /// Socket of a running `navi serve` (default: $XDG_RUNTIME_DIR/navi.sock,
+    /// else /tmp/navi-$UID.sock; used automatically when a server answers there).
+    #[arg(long, global = true)]
+    pub server: Option<PathBuf>,
+    /// Arm configuration file (TOML; default navi.toml in the working
+    /// directory if present, else the built-in limits).
+    #[arg(long, global = true)]
+    pub arm_config: Option<PathBuf>,
     /// Print one JSON object on stdout instead of text.
     #[arg(long, global = true)]
     pub json: bool,
@@ -33,15 +42,29 @@ pub enum Command {
     /// Wire time of one full-state bus cycle (LATCH + read every joint) from the timing model.
     BusBudget(bus::BusBudgetArgs),
 
-    // Arm commands: talk to the chain master on --port (or auto-detected).
+    // Arm commands: through a running `navi serve`, else the chain master
+    // on --port (or auto-detected).
     /// Every joint's angle, mode, brake/clutch state and faults.
     Status,
-    /// Synchronised move of every joint to --q-rad in --time-s, then lock.
+    /// Synchronised move of every joint to --q-rad (in --time-s, or the
+    /// shortest time every joint can meet), checked against the limits, then lock.
     Move(arm::MoveArgs),
     /// Set every joint's mode (locked, active, passive).
     Mode(arm::ModeArgs),
     /// Emergency stop: every joint stops at once and locks its brake.
     Estop,
+    /// Clear latched faults (E-stop, watchdog trip, joint faults): the arm
+    /// is then locked and usable.
+    ClearFault(arm::ClearFaultArgs),
+    /// Write one configuration item of one joint (CONFIGURE), read it back.
+    Configure(arm::ConfigureArgs),
+    /// Calibrate a joint's brake or clutch current threshold.
+    CalibrateBrake(arm::CalibrateBrakeArgs),
+    /// Encoder zeroing: the joint's current angle becomes 0.
+    Zero(arm::ZeroArgs),
+    /// The arm server: owns the link (or an emulated arm), keeps the
+    /// heartbeat, serves the API on a Unix socket; prints `socket <path>` first.
+    Serve(sim::ServeArgs),
 
     // Emulator (issue 5): the arm without hardware.
     /// Serve the emulated arm on a pseudo-terminal; prints `port <path>` first.
@@ -68,6 +91,10 @@ pub enum Command {
 pub struct Context {
     pub port: Option<PathBuf>,
     pub json: bool,
+    /// `--server`.
+    pub server: Option<PathBuf>,
+    /// `--arm-config`.
+    pub arm_config: Option<PathBuf>,
 }
 
 /// Runs one parsed command line.
@@ -75,6 +102,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     let ctx = Context {
         port: cli.port,
         json: cli.json,
+        server: cli.server,
+        arm_config: cli.arm_config,
     };
     match cli.command {
         Command::BusBudget(args) => bus::run(&args, &ctx),
@@ -82,6 +111,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Move(args) => arm::run_move(&args, &ctx),
         Command::Mode(args) => arm::mode(&args, &ctx),
         Command::Estop => arm::estop(&ctx),
+        Command::ClearFault(args) => arm::clear_fault(&args, &ctx),
+        Command::Configure(args) => arm::configure(&args, &ctx),
+        Command::CalibrateBrake(args) => arm::calibrate_brake(&args, &ctx),
+        Command::Zero(args) => arm::zero(&args, &ctx),
+        Command::Serve(args) => sim::run_serve(&args, &ctx),
         Command::Sim(args) => sim::run_sim(&args, &ctx),
         Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),

@@ -18,6 +18,7 @@ use super::arm::{
     connect, joint_targets_counts, joint_views, move_duration_ms, next_move_id, parse_list,
     NumberList, MODE_TIMEOUT, MOVE_DONE_SLACK,
 };
+use crate::arm::event_text;
 use super::Context;
 use crate::kinematics::{JointVector, NaviModel, JOINTS};
 use crate::link::{counts_to_rad, ArmClient, ClientError, Transport};
@@ -137,37 +138,7 @@ pub fn sim_config(args: &SimArgs) -> anyhow::Result<ArmConfig> {
     Ok(config)
 }
 
-/// Powers the arm up before a client may connect: runs emulated time until
-/// the master has discovered its joints (its first ~2 ms of bus work) and
-/// every joint has finished its power-up lock cycle (brake, then clutch:
-/// 60 ms from locked units, up to ~600 ms from released ones), so the first
-/// `status` sees a settled, locked arm. Bounded by [`POWER_UP_LIMIT`]; a
-/// joint still in transition then (a faulty brake) is served as it is.
-pub fn settle_discovery(arm: &mut EmulatedArm) -> anyhow::Result<()> {
-    arm.run_for(DISCOVERY_TIME)
-        .context("emulator loop during discovery")?;
-    let mut waited = DISCOVERY_TIME;
-    while waited < POWER_UP_LIMIT && joints_in_transition(arm) {
-        arm.run_for(POWER_UP_STEP)
-            .context("emulator loop during power-up")?;
-        waited += POWER_UP_STEP;
-    }
-    Ok(())
-}
-
-fn joints_in_transition(arm: &EmulatedArm) -> bool {
-    (0..arm.joint_count()).any(|i| {
-        arm.joint(i)
-            .is_some_and(|j| j.core.0.joint_state() == navi_protocol::i2c::JointState::Transition)
-    })
-}
-
-/// Emulated time before the pty is offered (discovery takes about 2 ms).
-pub const DISCOVERY_TIME: Duration = Duration::from_millis(20);
-/// Longest emulated power-up before the pty is offered anyway.
-pub const POWER_UP_LIMIT: Duration = Duration::from_secs(3);
-/// Granularity of the power-up wait.
-const POWER_UP_STEP: Duration = Duration::from_millis(10);
+pub use crate::arm::emulated::settle_discovery;
 
 /// Why `navi sim` stopped serving.
 #[derive(Debug)]
@@ -286,7 +257,81 @@ pub fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
         arm.bus().stats(),
         arm.pty().map(|p| p.stats()),
     );
+    // The arm's final state, so whoever ran it sees where the host left it.
+    for line in crate::arm::emulated::joint_summary(&arm) {
+        eprintln!("navi sim: {line}");
+    }
     result.context("emulator loop")?;
+    Ok(())
+}
+
+/// Arguments of `navi serve`.
+#[derive(Debug, clap::Args)]
+#[command(after_help = SIM_FAULT_HELP)]
+pub struct ServeArgs {
+    /// Socket path (default: $XDG_RUNTIME_DIR/navi.sock, else /tmp/navi-$UID.sock).
+    #[arg(long)]
+    pub socket: Option<PathBuf>,
+    /// Serve an emulated arm even when a chain master is attached (the
+    /// default when --port is not given and none is found).
+    #[arg(long)]
+    pub emulated: bool,
+    /// Seed of the emulated arm.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Joints of the emulated arm.
+    #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u8).range(1..=6))]
+    pub joints: u8,
+    /// Fault of the emulated arm (repeatable), as for `navi sim`.
+    #[arg(long = "fault", value_name = "SPEC")]
+    pub faults: Vec<String>,
+}
+
+pub fn run_serve(args: &ServeArgs, ctx: &Context) -> anyhow::Result<()> {
+    use crate::server::{serve, ArmSource, ServeOptions};
+    use nix::sys::signal::{SigSet, Signal};
+    let arm_config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
+    let port = if args.emulated {
+        None
+    } else {
+        ctx.port.clone().or_else(crate::link::find_master)
+    };
+    let source = match port {
+        Some(p) => ArmSource::Port(p),
+        None => {
+            let config = sim_config(&SimArgs {
+                seed: args.seed,
+                joints: args.joints,
+                fast: false,
+                faults: args.faults.clone(),
+            })?;
+            ArmSource::Emulated(Box::new(config))
+        }
+    };
+    let mut signals = SigSet::empty();
+    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
+        signals.add(s);
+    }
+    signals
+        .thread_block()
+        .context("cannot block SIGINT/SIGTERM")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("navi-serve-signals".into())
+            .spawn(move || {
+                if signals.wait().is_ok() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            })?;
+    }
+    serve(ServeOptions {
+        socket: args.socket.clone(),
+        source,
+        arm_config,
+        stop,
+    })?;
     Ok(())
 }
 
@@ -435,7 +480,7 @@ fn demo_job<T: Transport>(
         ));
     }
     for e in arm.take_events() {
-        if let Some(text) = super::arm::event_text(&e) {
+        if let Some(text) = event_text(&e, |us| arm.master_time_to_wall(us)) {
             progress.say(&format!("note: {text}"));
         }
     }

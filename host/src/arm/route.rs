@@ -1,0 +1,77 @@
+//! Where an arm command goes: a running `navi serve` (the one process that
+//! owns the link) or the serial port itself.
+//!
+//! Order: `--port` (the port, even when a server runs: the port is then
+//! busy and the command says so), `--server` (that socket, which must
+//! answer), the default socket when a server answers on it, else the first
+//! chain master found on USB.
+
+use std::path::{Path, PathBuf};
+
+use navi_protocol::i2c::JointMode;
+
+use super::{open_port, ArmError, ConfigWrite, MoveReport};
+use crate::server::client::ServerClient;
+
+/// The command line's choice of arm.
+#[derive(Clone, Debug, Default)]
+pub struct Route {
+    /// `--server PATH`.
+    pub server: Option<PathBuf>,
+    /// `--port PATH`.
+    pub port: Option<PathBuf>,
+    /// `--arm-config PATH` (used when the command opens the port itself).
+    pub arm_config: Option<PathBuf>,
+}
+
+/// Where a command goes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Target {
+    /// A running server's socket.
+    Server(PathBuf),
+    /// The chain master's serial port.
+    Port(PathBuf),
+}
+
+impl Route {
+    /// Picks the target (see the module doc).
+    pub fn resolve(&self) -> Result<Target, ArmError> {
+        if let Some(p) = &self.port {
+            return Ok(Target::Port(p.clone()));
+        }
+        if let Some(s) = &self.server {
+            return Ok(Target::Server(s.clone()));
+        }
+        let s = crate::server::default_socket_path();
+        if crate::server::is_live(&s) {
+            return Ok(Target::Server(s));
+        }
+        crate::link::find_master()
+            .map(Target::Port)
+            .ok_or(ArmError::Link(crate::link::ClientError::NoArm))
+    }
+
+    /// The arm configuration path.
+    pub fn arm_config(&self) -> Option<&Path> {
+        self.arm_config.as_deref()
+    }
+}
+
+/// Moves the arm to `q_rad` (in `time_s`, or the shortest time every joint
+/// can meet) and leaves it in `then`, through a running server or the port
+/// (see [`Route`]). The call `navi target --execute` and other tools use.
+pub fn execute(
+    route: &Route,
+    q_rad: &[f64],
+    time_s: Option<f64>,
+    then: JointMode,
+) -> Result<MoveReport, ArmError> {
+    match route.resolve()? {
+        Target::Server(path) => {
+            ServerClient::connect(&path, "execute")?.execute(q_rad, time_s, then)
+        }
+        Target::Port(path) => {
+            open_port(&path, route.arm_config(), ConfigWrite::Write)?.execute(q_rad, time_s, then)
+        }
+    }
+}
