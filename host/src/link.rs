@@ -254,7 +254,19 @@ impl fmt::Display for ClientError {
             Self::UnexpectedReply { request, reply } => {
                 write!(f, "unexpected reply to {request}: {reply}")
             }
-            Self::Fault { joint, code } => write!(f, "joint {} faulted: {code:?}", joint + 1),
+            Self::Fault {
+                joint,
+                code: FaultCode::Estop,
+            } => write!(
+                f,
+                "joint {} stopped by an E-stop: the arm is stopped and locked; run navi clear-fault",
+                joint + 1
+            ),
+            Self::Fault { joint, code } => write!(
+                f,
+                "joint {} faulted: {code:?}; the arm is stopped and locked; fix the cause, then run navi clear-fault",
+                joint + 1
+            ),
             Self::WatchdogTripped {
                 master_time_us,
                 silent_ms,
@@ -332,6 +344,9 @@ pub struct ClientOptions {
     pub heartbeat_period: Duration,
     /// Build id sent in `Hello`.
     pub host_build: u32,
+    /// Telemetry rate asked for after each handshake, Hz (`None`: the
+    /// master's default, every bus cycle).
+    pub telemetry_hz: Option<u16>,
 }
 
 impl Default for ClientOptions {
@@ -349,9 +364,15 @@ impl Default for ClientOptions {
             status_attempts: 12,
             heartbeat_period: Duration::from_millis(50),
             host_build: 1,
+            // Enough to follow a move; full rate (every cycle) costs the
+            // host a frame per millisecond for nothing.
+            telemetry_hz: Some(DEFAULT_TELEMETRY_HZ),
         }
     }
 }
+
+/// Telemetry rate the client asks for by default, Hz.
+pub const DEFAULT_TELEMETRY_HZ: u16 = 100;
 
 /// Default wait for one reply before retransmitting (see [`ClientOptions`]).
 pub const REPLY_TIMEOUT: Duration = Duration::from_millis(40);
@@ -388,7 +409,14 @@ pub struct ArmClient<T: Transport> {
     /// Master clock of the newest telemetry sample and the wall time it
     /// arrived, to turn master times into dates.
     master_clock: Option<(u64, std::time::SystemTime)>,
+    /// Bytes read from the transport and not yet fed to the accumulator.
+    rx_buf: Box<[u8; RX_CHUNK]>,
+    rx_pos: usize,
+    rx_len: usize,
 }
+
+/// Bytes read from the transport at once.
+const RX_CHUNK: usize = 1024;
 
 /// Upper bound on queued unsolicited messages; telemetry is not queued (only
 /// the latest sample is kept), so this only fills if faults flood.
@@ -414,6 +442,9 @@ impl<T: Transport> ArmClient<T> {
             last_heartbeat: Duration::ZERO,
             observer: None,
             master_clock: None,
+            rx_buf: Box::new([0; RX_CHUNK]),
+            rx_pos: 0,
+            rx_len: 0,
         };
         client.hello()?;
         Ok(client)
@@ -450,6 +481,11 @@ impl<T: Transport> ArmClient<T> {
                     joint_count,
                     bus_clock_hz,
                 };
+                if let Some(rate_hz) = opts.telemetry_hz {
+                    // `exchange`, not `request`: a refusal here must not
+                    // start another handshake.
+                    client.exchange("SetTelemetry", &HostToMaster::SetTelemetry { rate_hz })?;
+                }
                 Ok(())
             }
             other => Err(ClientError::UnexpectedReply {
@@ -691,19 +727,25 @@ impl<T: Transport> ArmClient<T> {
 
     /// Reads bytes until one frame decodes or `deadline` passes.
     fn read_one(&mut self, deadline: Duration) -> Result<Option<MasterToHost>, ClientError> {
-        let mut byte = [0u8; 1];
         loop {
-            let now = self.io.now();
-            if now >= deadline {
-                return Ok(None);
+            if self.rx_pos >= self.rx_len {
+                let now = self.io.now();
+                if now >= deadline {
+                    return Ok(None);
+                }
+                // Whole chunks: a byte per read cannot keep up with
+                // full-rate telemetry on a loaded machine, and a backlog
+                // delays every reply.
+                let n = self.io.recv(&mut self.rx_buf[..], deadline - now)?;
+                self.rx_pos = 0;
+                self.rx_len = n.min(self.rx_buf.len());
+                if n == 0 {
+                    continue;
+                }
             }
-            // One byte at a time keeps the accumulator simple; the link is
-            // a few hundred kB/s at most.
-            let n = self.io.recv(&mut byte, deadline - now)?;
-            if n == 0 {
-                continue;
-            }
-            match self.acc.push(byte[0]) {
+            let byte = self.rx_buf[self.rx_pos];
+            self.rx_pos += 1;
+            match self.acc.push(byte) {
                 FeedEvent::Pending => {}
                 FeedEvent::Overflow => self.stats.bad_frames += 1,
                 FeedEvent::Frame(frame) => match decode_frame::<MasterToHost>(frame) {

@@ -53,6 +53,8 @@ pub const IDLE_STATUS_PERIOD: Duration = Duration::from_millis(100);
 pub const MAX_LINE: usize = 64 * 1024;
 /// Incidents kept for new clients.
 const MAX_INCIDENTS: usize = 32;
+/// Telemetry rate the server asks the master for, Hz (its bus cycle rate).
+pub const SERVER_TELEMETRY_HZ: u16 = 1000;
 /// Default telemetry rate of a subscription, Hz.
 pub const DEFAULT_TELEMETRY_HZ: f64 = 50.0;
 
@@ -424,7 +426,15 @@ pub fn serve(opts: ServeOptions) -> Result<(), ServeError> {
     };
     let io = SerialTransport::open(&port)?;
     let estop = io.estop_handle();
-    let client = ArmClient::connect(io, ClientOptions::default())?;
+    // Every bus cycle: subscribers choose their own rate, and the snapshot
+    // (and an E-stop's timing) is at most one cycle old.
+    let client = ArmClient::connect(
+        io,
+        ClientOptions {
+            telemetry_hz: Some(SERVER_TELEMETRY_HZ),
+            ..ClientOptions::default()
+        },
+    )?;
     let mut arm = Arm::start(client, &opts.arm_config, ConfigWrite::Write)?;
     let reports = arm.client.status()?;
     let start_notes = std::mem::take(&mut arm.notes);
@@ -661,6 +671,9 @@ fn handle_line(
             let t = Instant::now();
             let sent = shared.estop.send();
             let write_us = t.elapsed().as_micros() as u64;
+            // Master time of the newest sample when ESTOP went out (at
+            // most one bus cycle old), so a client can time the stop.
+            let at_us = lock(&shared.snapshot).sample.map(|s| s.master_time_us);
             if let Err(e) = sent {
                 let _ = tx.send(err_line(&id, "link", &format!("E-stop could not be written: {e}")));
                 return;
@@ -682,6 +695,7 @@ fn handle_line(
                 .and_then(|l| serde_json::from_str::<Value>(&l).ok())
                 .unwrap_or_else(|| json!({"ok": false}));
             result["write_us"] = json!(write_us);
+            result["master_time_us_at_write"] = json!(at_us);
             result["id"] = id;
             let _ = tx.send(result.to_string());
         }
@@ -817,8 +831,14 @@ fn run_job(
             ArmError::Refused(format!("mode `{m}` is not one of locked, active, passive"))
         })
     };
+    let with_incidents = |mut out: StatusOut| {
+        let mut events: Vec<String> = lock(&shared.incidents).iter().cloned().collect();
+        events.append(&mut out.events);
+        out.events = events;
+        json!(out)
+    };
     Ok(match req {
-        Request::Estop => json!(arm.estop()?),
+        Request::Estop => with_incidents(arm.estop()?),
         Request::Plan { q_rad, time_s } => json!(arm.plan(&q_rad, time_s)?.duration_ms),
         Request::Move {
             q_rad,
@@ -828,7 +848,7 @@ fn run_job(
             let then = mode_of(&then)?;
             json!(arm.execute(&q_rad, time_s, then)?)
         }
-        Request::Mode { mode } => json!(arm.set_mode(mode_of(&mode)?)?),
+        Request::Mode { mode } => with_incidents(arm.set_mode(mode_of(&mode)?)?),
         Request::ClearFault { joint } => {
             let joint = joint.map(joint_index).transpose()?;
             let out = arm.clear_fault(joint)?;
@@ -855,7 +875,7 @@ fn run_job(
         Request::CalibrateBrake { joint, unit } => {
             let u = parse_unit(&unit)
                 .ok_or_else(|| ArmError::Refused(format!("unit `{unit}` is not brake or clutch")))?;
-            json!(arm.calibrate_brake(joint_index(joint)?, u)?)
+            with_incidents(arm.calibrate_brake(joint_index(joint)?, u)?)
         }
         Request::Zero { joint, save } => {
             let offset = arm.zero(joint_index(joint)?, save)?;
