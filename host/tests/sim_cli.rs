@@ -23,12 +23,16 @@ impl Drop for Sim {
 }
 
 fn sim(args: &[&str]) -> Sim {
+    sim_with_stderr(args, Stdio::null())
+}
+
+fn sim_with_stderr(args: &[&str], stderr: Stdio) -> Sim {
     let mut child = Command::new(NAVI)
         .arg("sim")
         .args(args)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(stderr)
         .spawn()
         .expect("navi sim starts");
     let stdin = child.stdin.take();
@@ -131,7 +135,7 @@ fn negative_angles_parse_and_bad_input_is_refused_with_a_reason() {
     let out = navi(&sim.port, &["move", "--q-rad", "-0.1,0.1", "--time-s", "1"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("2 values; the arm has 3 joints"), "{err}");
+    assert!(err.contains("--q-rad has 2 values; give one per joint (3)"), "{err}");
     let out = navi(
         &sim.port,
         &["move", "--q-rad", "-0.1,0.1,0", "--time-s", "0"],
@@ -184,9 +188,9 @@ fn sim_help_documents_every_fault_and_sim_stops_at_end_of_stdin() {
 #[test]
 fn a_vanishing_link_fails_the_command_with_a_reason() {
     // The link vanishes 3 s (emulated, real-time clock) after the sim starts:
-    // late enough that a loaded machine has connected, early enough to land
-    // inside the 8 s hold.
-    let sim = sim(&["--seed", "5", "--fault", "link-vanish-s=3"]);
+    // late enough that a loaded machine has connected and made the arm
+    // active, early enough to land inside the 8 s hold.
+    let mut sim = sim_with_stderr(&["--seed", "5", "--fault", "link-vanish-s=3"], Stdio::piped());
     let out = navi(&sim.port, &["mode", "active", "--hold-s", "8"]);
     assert!(
         !out.status.success(),
@@ -194,13 +198,36 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
         String::from_utf8_lossy(&out.stdout)
     );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("serial link failed")
-            || err.contains("closed")
-            || err.contains("no reply")
-            || err.contains("cannot open"),
-        "{err}"
-    );
+    // In order: the handshake, every joint active, then the link error.
+    let handshake = err.find("navi: handshake: master build").unwrap_or_else(|| panic!("{err}"));
+    let active = err
+        .find("navi: mode active: every joint there")
+        .unwrap_or_else(|| panic!("{err}"));
+    let failed = err
+        .find("serial link failed")
+        .or_else(|| err.find("the master closed the link"))
+        .or_else(|| err.find("no reply to"))
+        .unwrap_or_else(|| panic!("no link error: {err}"));
+    assert!(handshake < active && active < failed, "{err}");
+    // With no host frames the master's watchdog stopped the arm: the
+    // emulator's final state has every brake locked.
+    std::thread::sleep(Duration::from_millis(500));
+    drop(sim.stdin.take());
+    let mut final_state = String::new();
+    use std::io::Read;
+    sim.child
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut final_state)
+        .expect("sim stderr");
+    for j in 1..=6 {
+        let line = final_state
+            .lines()
+            .find(|l| l.starts_with(&format!("navi sim: joint {j}:")))
+            .unwrap_or_else(|| panic!("no joint {j} line: {final_state}"));
+        assert!(line.contains("brake Locked"), "{line}");
+    }
 }
 
 #[test]

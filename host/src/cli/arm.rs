@@ -263,6 +263,18 @@ pub fn print_joints(ctx: &Context, out: &StatusOut) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `e` with the notes the session gathered at connect (an earlier
+/// watchdog trip, a joint reset), so a refusal also says what happened.
+fn with_notes(e: crate::arm::ArmError, a: &mut Arm<SerialTransport>) -> anyhow::Error {
+    a.collect_notes();
+    let mut text = e.to_string();
+    for n in a.notes.drain(..) {
+        text.push_str("\nnote: ");
+        text.push_str(&n);
+    }
+    anyhow::Error::msg(text)
+}
+
 /// Server hello notes and incidents, for the status text.
 fn server_events(c: &ServerClient) -> Vec<String> {
     c.hello["notes"]
@@ -305,7 +317,9 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
             (r, c.status()?)
         }
         Conn::Port(mut a) => {
-            let r = a.execute(&args.q_rad.0, args.time_s, args.then.into())?;
+            let r = a
+                .execute(&args.q_rad.0, args.time_s, args.then.into())
+                .map_err(|e| with_notes(e, &mut a))?;
             (r, a.status()?)
         }
     };
@@ -349,7 +363,17 @@ pub fn mode(args: &ModeArgs, ctx: &Context) -> anyhow::Result<()> {
             out
         }
         Conn::Port(mut a) => {
-            a.set_mode(mode)?;
+            let info = a.client.info();
+            eprintln!(
+                "navi: handshake: master build {:#010x}, {} joints",
+                info.firmware_build_id, info.joint_count
+            );
+            a.set_mode(mode).map_err(|e| with_notes(e, &mut a))?;
+            eprintln!(
+                "navi: mode {}: every joint there; holding {:.1} s",
+                mode_name(mode),
+                hold.as_secs_f64()
+            );
             a.hold(hold)?;
             a.status()?
         }
@@ -401,7 +425,7 @@ pub fn clear_fault(args: &ClearFaultArgs, ctx: &Context) -> anyhow::Result<()> {
         }
         Conn::Port(mut a) => {
             let mut notes = std::mem::take(&mut a.notes);
-            let mut out = a.clear_fault(joint)?;
+            let mut out = a.clear_fault(joint).map_err(|e| with_notes(e, &mut a))?;
             notes.append(&mut out.events);
             out.events = notes;
             out

@@ -690,14 +690,24 @@ fn handle_line(
                 req: Request::Estop,
                 reply: rtx,
             });
-            let confirmed = queued.ok().and_then(|()| rrx.recv().ok());
-            let mut result = confirmed
-                .and_then(|l| serde_json::from_str::<Value>(&l).ok())
-                .unwrap_or_else(|| json!({"ok": false}));
-            result["write_us"] = json!(write_us);
-            result["master_time_us_at_write"] = json!(at_us);
-            result["id"] = id;
-            let _ = tx.send(result.to_string());
+            if queued.is_err() {
+                let _ = tx.send(err_line(&id, "server", "the server is stopping"));
+                return;
+            }
+            let tx = tx.clone();
+            let _ = std::thread::Builder::new()
+                .name("navi-serve-estop".into())
+                .spawn(move || {
+                    let mut result = rrx
+                        .recv()
+                        .ok()
+                        .and_then(|l| serde_json::from_str::<Value>(&l).ok())
+                        .unwrap_or_else(|| json!({"v": API_VERSION, "ok": false, "error": "E-stop sent; the server could not confirm it"}));
+                    result["write_us"] = json!(write_us);
+                    result["master_time_us_at_write"] = json!(at_us);
+                    result["id"] = id;
+                    let _ = tx.send(result.to_string());
+                });
         }
         Request::Release => {
             let mut lease = lock(&shared.lease);
@@ -725,21 +735,19 @@ fn handle_line(
                 let _ = tx.send(ok_line(&id, json!({"lease": true})));
                 return;
             }
-            let (rtx, rrx) = mpsc::channel();
+            // The arm thread answers straight to this client's writer, so
+            // this reader keeps reading: a client that goes away mid-move
+            // is seen at once.
             if jobs
                 .send(Job::Run {
                     client,
                     id: id.clone(),
                     req,
-                    reply: rtx,
+                    reply: tx.clone(),
                 })
                 .is_err()
             {
                 let _ = tx.send(err_line(&id, "server", "the server is stopping"));
-                return;
-            }
-            if let Ok(l) = rrx.recv() {
-                let _ = tx.send(l);
             }
         }
     }

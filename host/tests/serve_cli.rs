@@ -1,0 +1,482 @@
+//! Issue 9 on the emulated arm, as a user runs it: `navi serve` (the arm
+//! server) or `navi sim` plus the one-shot commands, each its own process.
+//! Every test gets its own socket path and its own emulated arm.
+
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const NAVI: &str = env!("CARGO_BIN_EXE_navi");
+
+/// One emulated arm at a time: each runs in real time against the master's
+/// 200 ms watchdog, and a dozen of them on a two-core machine starve each
+/// other's emulator threads (an emulator that falls behind sees the host's
+/// frames late and trips the watchdog, which is not what these tests are about).
+static ONE_ARM: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_arm() -> std::sync::MutexGuard<'static, ()> {
+    ONE_ARM.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A child process killed and reaped on drop.
+struct Proc {
+    child: Child,
+    stdin: Option<ChildStdin>,
+    first_line: String,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_first_line(args: &[&str], prefix: &str, stderr: Stdio) -> Proc {
+    let mut child = Command::new(NAVI)
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .expect("navi starts");
+    let stdin = child.stdin.take();
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("first line");
+    let first_line = line
+        .strip_prefix(prefix)
+        .unwrap_or_else(|| panic!("first line is `{prefix}<path>`, got {line:?}"))
+        .trim()
+        .to_string();
+    Proc {
+        child,
+        stdin,
+        first_line,
+    }
+}
+
+fn sim(args: &[&str]) -> Proc {
+    let mut a = vec!["sim"];
+    a.extend_from_slice(args);
+    spawn_first_line(&a, "port ", Stdio::null())
+}
+
+/// A fresh directory for one test's socket.
+fn socket_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("navi-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// `navi serve` on an emulated arm (or `--port`), socket in its own dir.
+fn serve(name: &str, extra: &[&str]) -> (Proc, String) {
+    let sock = socket_dir(name).join("navi.sock");
+    let sock_s = sock.display().to_string();
+    let mut args = vec!["serve", "--socket", &sock_s];
+    args.extend_from_slice(extra);
+    if !extra.contains(&"--port") {
+        args.push("--emulated");
+    }
+    let p = spawn_first_line(&args, "socket ", Stdio::null());
+    assert_eq!(p.first_line, sock_s);
+    (p, sock_s)
+}
+
+fn navi_server(sock: &str, args: &[&str]) -> Output {
+    Command::new(NAVI)
+        .args(["--server", sock])
+        .args(args)
+        .output()
+        .expect("navi runs")
+}
+
+fn navi_port(port: &str, args: &[&str]) -> Output {
+    Command::new(NAVI)
+        .args(["--port", port])
+        .args(args)
+        .output()
+        .expect("navi runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "navi failed: {}\n{}",
+        stderr(out),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.lines().last().unwrap_or("");
+    serde_json::from_str(last).unwrap_or_else(|e| panic!("{e}: {text}"))
+}
+
+fn strs(v: &serde_json::Value, key: &str) -> Vec<String> {
+    v["joints"]
+        .as_array()
+        .expect("joints")
+        .iter()
+        .map(|j| j[key].as_str().unwrap_or("-").to_string())
+        .collect()
+}
+
+/// Refused cleanly: exit status 1 (not a panic's 101), with `needle`.
+fn refused(out: &Output, needle: &str) {
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(out));
+    let e = stderr(out);
+    assert!(e.contains(needle), "expected `{needle}` in: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+const ISSUE_Q: &str = "0.2,-0.3,0.4,0.1,-0.2,0.3";
+
+#[test]
+fn refused_moves_change_nothing_on_the_port_and_through_the_server() {
+    let _arm = one_arm();
+    let sim = sim(&["--seed", "11"]);
+    let port = sim.first_line.clone();
+    // Issue 9 #1: too fast from the locked arm.
+    let out = navi_port(&port, &["move", "--q-rad", ISSUE_Q, "--time-s", "1"]);
+    refused(&out, "joint 3 needs at least 1.26");
+    refused(&out, "use --time-s 1.26");
+    // #5: beyond q1's +-60 deg and q5's +-120 deg.
+    let out = navi_port(&port, &["move", "--q-rad", "1.5,0,0,0,0,0", "--time-s", "10"]);
+    refused(&out, "joint 1 target 1.5000 rad");
+    let out = navi_port(&port, &["move", "--q-rad", "0,0,0,0,2.2,0", "--time-s", "15"]);
+    refused(&out, "joint 5 target 2.2000 rad");
+    let status = json(&navi_port(&port, &["status", "--json"]));
+    assert!(strs(&status, "mode").iter().all(|m| m == "locked"), "{status}");
+    assert!(strs(&status, "fault").iter().all(|f| f == "None"), "{status}");
+
+    // After `mode passive` a refused move leaves the arm passive.
+    let passive = json(&navi_port(&port, &["mode", "passive", "--json"]));
+    assert!(strs(&passive, "mode").iter().all(|m| m == "passive"), "{passive}");
+    drop(sim);
+
+    let (_server, sock) = serve("refused", &[]);
+    json(&navi_server(&sock, &["mode", "passive", "--json"]));
+    let out = navi_server(&sock, &["move", "--q-rad", ISSUE_Q, "--time-s", "1"]);
+    refused(&out, "joint 3 needs at least");
+    let status = json(&navi_server(&sock, &["status", "--json"]));
+    assert!(strs(&status, "mode").iter().all(|m| m == "passive"), "{status}");
+    assert!(strs(&status, "fault").iter().all(|f| f == "None"), "{status}");
+}
+
+#[test]
+fn bad_numbers_are_refused_before_anything_is_opened() {
+    // A port that does not exist: the number must be refused first.
+    let port = "/nonexistent/navi-port";
+    for hold in ["inf", "1e20", "NaN", "-1"] {
+        let arg = format!("--hold-s={hold}");
+        let out = navi_port(port, &["mode", "locked", &arg]);
+        refused(&out, "--hold-s");
+    }
+    for t in ["0.0001", "NaN", "inf", "-1", "1e20", "65.536"] {
+        let arg = format!("--time-s={t}");
+        let out = navi_port(port, &["move", "--q-rad", "0,0,0,0,0,0", &arg]);
+        refused(&out, "--time-s");
+    }
+    let out = navi_port(port, &["move", "--q-rad", "0,NaN,0,0,0,0"]);
+    refused(&out, "joint 2 target NaN is not a number");
+    let out = navi_port(port, &["configure", "--joint", "2", "--item", "hold_time_ms", "--value", "70000"]);
+    refused(&out, "--value 70000 does not fit");
+    let out = navi_port(port, &["configure", "--joint", "7", "--item", "hold_time_ms", "--value", "1"]);
+    refused(&out, "--joint 7 does not exist");
+    let out = navi_port(port, &["configure", "--joint", "1", "--item", "speed", "--value", "1"]);
+    refused(&out, "`speed` is not a configuration item");
+}
+
+#[test]
+fn serve_owns_the_socket_refuses_a_second_server_and_replaces_a_stale_one() {
+    let _arm = one_arm();
+    use std::os::unix::fs::PermissionsExt;
+    let (mut first, sock) = serve("socket", &[]);
+    let mode = std::fs::metadata(&sock).expect("socket").permissions().mode();
+    assert_eq!(mode & 0o777, 0o600, "{mode:o}");
+    let out = Command::new(NAVI)
+        .args(["serve", "--emulated", "--socket", &sock])
+        .stdin(Stdio::null())
+        .output()
+        .expect("runs");
+    refused(&out, "another navi serve answers on");
+    // A crash leaves the socket file behind: the next server replaces it.
+    first.child.kill().expect("kill");
+    first.child.wait().expect("reaped");
+    assert!(Path::new(&sock).exists(), "stale socket left");
+    let (_second, sock2) = {
+        let dir = Path::new(&sock).parent().expect("dir").to_path_buf();
+        let s = sock.clone();
+        let p = spawn_first_line(
+            &["serve", "--emulated", "--socket", &s],
+            "socket ",
+            Stdio::null(),
+        );
+        drop(dir);
+        (p, s)
+    };
+    let status = json(&navi_server(&sock2, &["status", "--json"]));
+    assert_eq!(status["joint_count"], 6, "{status}");
+}
+
+#[test]
+fn with_the_server_active_mode_lasts_and_a_move_without_time_arrives() {
+    let _arm = one_arm();
+    let (_server, sock) = serve("active", &[]);
+    let active = json(&navi_server(&sock, &["mode", "active", "--json"]));
+    assert!(strs(&active, "mode").iter().all(|m| m == "active"), "{active}");
+    // Far beyond the master's 200 ms watchdog: the server heartbeats.
+    std::thread::sleep(Duration::from_secs(5));
+    let status = json(&navi_server(&sock, &["status", "--json"]));
+    assert!(strs(&status, "mode").iter().all(|m| m == "active"), "{status}");
+    assert!(strs(&status, "fault").iter().all(|f| f == "None"), "{status}");
+    let moved = json(&navi_server(&sock, &["move", "--q-rad", ISSUE_Q, "--json"]));
+    let report = &moved["move"];
+    for j in report["joints"].as_array().expect("joints") {
+        let e = j["error_counts"].as_i64().expect("error");
+        assert!(e.abs() <= 4, "arrived within 4 counts: {j}");
+    }
+    // The shortest duration the slowest joint (q3, 0.4 rad) can meet.
+    let ms = report["duration_ms"].as_u64().expect("ms");
+    assert!((1264..=1270).contains(&ms), "{report}");
+    assert!(strs(&moved, "mode").iter().all(|m| m == "locked"), "{moved}");
+}
+
+/// Reads lines from the socket until one satisfies `f`.
+fn read_until(r: &mut BufReader<UnixStream>, mut f: impl FnMut(&serde_json::Value) -> bool) -> serde_json::Value {
+    let t0 = Instant::now();
+    loop {
+        assert!(t0.elapsed() < Duration::from_secs(20), "no such line");
+        let mut line = String::new();
+        r.read_line(&mut line).expect("line");
+        let v: serde_json::Value = serde_json::from_str(&line).expect("json");
+        if f(&v) {
+            return v;
+        }
+    }
+}
+
+#[test]
+fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
+    let _arm = one_arm();
+    let (_server, sock) = serve("estop", &[]);
+    let mover = Command::new(NAVI)
+        .args(["--server", &sock, "move", "--q-rad", "0.5,0.5,0.5,0.5,0.5,0.5", "--time-s", "10"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("move starts");
+    // A watcher: telemetry every cycle.
+    let stream = UnixStream::connect(&sock).expect("connect");
+    let mut w = stream.try_clone().expect("clone");
+    let mut r = BufReader::new(stream);
+    read_until(&mut r, |v| v["event"] == "hello");
+    writeln!(w, r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#).expect("w");
+    read_until(&mut r, |v| v["id"] == 1);
+    // Mid-move (the mode change takes about 1 s, then 10 s of motion).
+    let t0 = Instant::now();
+    read_until(&mut r, |v| {
+        v["event"] == "telemetry"
+            && v["moving"].as_array().is_some_and(|m| m.iter().all(|b| b == true))
+    });
+    let _ = t0;
+    std::thread::sleep(Duration::from_secs(2));
+    // The E-stop comes from another process, as a user would send it.
+    let estop = Command::new(NAVI)
+        .args(["--server", &sock, "estop", "--json"])
+        .output()
+        .expect("estop runs");
+    let stopped = json(&estop);
+    assert!(strs(&stopped, "fault").iter().all(|f| f == "Estop"), "{stopped}");
+    assert!(strs(&stopped, "brake").iter().all(|b| b == "Locked"), "{stopped}");
+    let events = stopped["events"].to_string();
+    assert!(events.contains("E-stop from navi estop"), "{stopped}");
+    // The watcher saw the joints stop: find the last moving sample and the
+    // first one after it with every joint still.
+    let moving_until = {
+        let mut last_moving = 0u64;
+        let stop = read_until(&mut r, |v| {
+            if v["event"] != "telemetry" {
+                return false;
+            }
+            let t = v["master_time_us"].as_u64().unwrap_or(0);
+            let any = v["moving"].as_array().is_some_and(|m| m.iter().any(|b| b == true));
+            if any {
+                last_moving = t;
+            }
+            !any && last_moving > 0
+        });
+        (last_moving, stop["master_time_us"].as_u64().unwrap_or(0))
+    };
+    let mover = mover.wait_with_output().expect("mover ends");
+    refused(&mover, "stopped by an E-stop");
+    let q = stopped["joints"][0]["angle_rad"].as_f64().expect("angle");
+    assert!(q > 0.01 && q < 0.45, "stopped mid-way, not at 0.5: {q}");
+    eprintln!(
+        "E-stop: last moving sample at master {} us, first still sample at {} us",
+        moving_until.0, moving_until.1
+    );
+    // Recoverable without restarting anything.
+    let cleared = json(&navi_server(&sock, &["clear-fault", "--json"]));
+    assert!(strs(&cleared, "fault").iter().all(|f| f == "None"), "{cleared}");
+    assert!(strs(&cleared, "mode").iter().all(|m| m == "locked"), "{cleared}");
+    let moved = json(&navi_server(&sock, &["move", "--q-rad", "0,0,0,0,0,0", "--json"]));
+    assert!(strs(&moved, "fault").iter().all(|f| f == "None"), "{moved}");
+}
+
+#[test]
+fn estop_timing_on_the_emulated_clock() {
+    let _arm = one_arm();
+    // E-stop over the socket while every joint moves; the reply carries the
+    // master time of the newest sample when ESTOP was written (at most one
+    // 1 ms bus cycle old); telemetry shows when the joints stopped.
+    let (_server, sock) = serve("estop-timing", &[]);
+    let stream = UnixStream::connect(&sock).expect("connect");
+    let mut w = stream.try_clone().expect("clone");
+    let mut r = BufReader::new(stream);
+    read_until(&mut r, |v| v["event"] == "hello");
+    writeln!(w, r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#).expect("w");
+    read_until(&mut r, |v| v["id"] == 1);
+    let mover = Command::new(NAVI)
+        .args(["--server", &sock, "move", "--q-rad", "0.5,0.5,0.5,0.5,0.5,0.5", "--time-s", "10"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("move starts");
+    let mut seen_moving = 0;
+    read_until(&mut r, |v| {
+        let all = v["event"] == "telemetry"
+            && v["moving"].as_array().is_some_and(|m| m.iter().all(|b| b == true));
+        if all {
+            seen_moving += 1;
+        }
+        seen_moving > 500
+    });
+    writeln!(w, r#"{{"v":1,"id":2,"cmd":"estop"}}"#).expect("w");
+    let mut first_still = None;
+    let reply = read_until(&mut r, |v| {
+        if v["event"] == "telemetry"
+            && first_still.is_none()
+            && v["moving"].as_array().is_some_and(|m| m.iter().all(|b| b == false))
+        {
+            first_still = v["master_time_us"].as_u64();
+        }
+        v["id"] == 2
+    });
+    let at_write = reply["master_time_us_at_write"].as_u64().expect("time at write");
+    let still = first_still.expect("a still sample before the confirmation");
+    let stop_ms = (still.saturating_sub(at_write)) as f64 / 1000.0;
+    eprintln!("E-stop: every joint still {stop_ms:.1} ms of emulated time after ESTOP was written (write took {} us)", reply["write_us"]);
+    assert!(stop_ms <= 10.0, "stopped {stop_ms} ms after ESTOP");
+    drop(mover);
+}
+
+#[test]
+fn a_watchdog_trip_is_reported_as_what_it_was_and_cleared_without_restarting() {
+    let _arm = one_arm();
+    let sim = sim(&["--seed", "12"]);
+    let port = sim.first_line.clone();
+    json(&navi_port(&port, &["mode", "active", "--hold-s", "0.2", "--json"]));
+    // The host went away with the arm active: the master's watchdog trips.
+    std::thread::sleep(Duration::from_millis(500));
+    let out = navi_port(&port, &["move", "--q-rad", "0.1,0,0,0,0,0"]);
+    let e = stderr(&out);
+    assert!(!out.status.success());
+    assert!(!e.contains("NotHandshaken"), "{e}");
+    assert!(e.contains("faulted (Estop)") && e.contains("run navi clear-fault"), "{e}");
+    // The trip is named as what it was, on this next connection.
+    assert!(e.contains("watchdog tripped at 20") && e.contains("ms without host frames"), "{e}");
+    let status = json(&navi_port(&port, &["status", "--json"]));
+    let events = status["events"].to_string();
+    // Reported once, by the session that met it: the move above.
+    assert!(!events.contains("NotHandshaken"), "{status}");
+    let cleared = json(&navi_port(&port, &["clear-fault", "--json"]));
+    assert!(strs(&cleared, "fault").iter().all(|f| f == "None"), "{cleared}");
+    assert!(strs(&cleared, "mode").iter().all(|m| m == "locked"), "{cleared}");
+    let moved = json(&navi_port(&port, &["move", "--q-rad", "0.1,0,0,0,0,0", "--json"]));
+    let err = moved["move"]["joints"][0]["error_counts"].as_i64().expect("e");
+    assert!(err.abs() <= 4, "{moved}");
+}
+
+#[test]
+fn the_trip_text_names_the_watchdog_and_its_silence() {
+    let _arm = one_arm();
+    let sim = sim(&["--seed", "13"]);
+    let port = sim.first_line.clone();
+    json(&navi_port(&port, &["mode", "active", "--json"]));
+    std::thread::sleep(Duration::from_millis(500));
+    let status = json(&navi_port(&port, &["status", "--json"]));
+    let events = status["events"].to_string();
+    assert!(events.contains("watchdog tripped at 20"), "a date: {status}");
+    assert!(events.contains("ms without host frames; arm stopped and locked; run navi clear-fault"), "{status}");
+}
+
+#[test]
+fn a_killed_client_is_reported_and_recoverable() {
+    let _arm = one_arm();
+    let (_server, sock) = serve("killed", &[]);
+    let mut mover = Command::new(NAVI)
+        .args(["--server", &sock, "move", "--q-rad", "0.5,0,0,0,0,0", "--time-s", "10"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("move starts");
+    std::thread::sleep(Duration::from_secs(3));
+    mover.kill().expect("kill");
+    mover.wait().expect("reaped");
+    std::thread::sleep(Duration::from_millis(1500));
+    let status = json(&navi_server(&sock, &["status", "--json"]));
+    let events = status["events"].to_string();
+    assert!(events.contains("navi move (client") && events.contains("went away"), "{status}");
+    assert!(strs(&status, "fault").iter().all(|f| f == "Estop"), "{status}");
+    json(&navi_server(&sock, &["clear-fault", "--json"]));
+    let moved = json(&navi_server(&sock, &["move", "--q-rad", "0,0,0,0,0,0", "--json"]));
+    assert!(moved["events"].as_array().is_some_and(|e| e.is_empty()), "incidents cleared: {moved}");
+}
+
+#[test]
+fn a_missing_joint_is_named() {
+    let _arm = one_arm();
+    let sim = sim(&["--seed", "14", "--fault", "silent=3@0"]);
+    let port = sim.first_line.clone();
+    let out = navi_port(&port, &["move", "--q-rad", ISSUE_Q]);
+    refused(&out, "joint 3 is not answering");
+    let status = json(&navi_port(&port, &["status", "--json"]));
+    let j3 = &status["joints"][2];
+    assert_eq!(j3["joint"], 3, "{status}");
+    assert_eq!(j3["answering"], false, "{status}");
+}
+
+#[test]
+fn a_faulted_joint_blocks_the_next_move_at_once_naming_it() {
+    let _arm = one_arm();
+    let sim = sim(&["--seed", "6", "--fault", "stall-joint=2"]);
+    let port = sim.first_line.clone();
+    let out = navi_port(&port, &["move", "--q-rad", "0.1,0.1,0.1,0.1,0.1,0.1", "--time-s", "1"]);
+    refused(&out, "joint 2 faulted: FollowingError");
+    let t = Instant::now();
+    let out = navi_port(&port, &["move", "--q-rad", "0,0,0,0,0,0"]);
+    refused(&out, "joint 1 is faulted (Estop)");
+    eprintln!("refused after {:.2} s", t.elapsed().as_secs_f64());
+    let out = navi_port(&port, &["mode", "active"]);
+    refused(&out, "is faulted");
+}
+
+#[test]
+fn link_garbage_does_not_turn_an_executed_move_into_a_failure() {
+    let _arm = one_arm();
+    let sim = sim(&["--seed", "15", "--fault", "link-garbage=0.01"]);
+    let port = sim.first_line.clone();
+    for q in ["0.1,-0.1,0.1,0,0,0", "0,0,0,0,0,0"] {
+        let moved = json(&navi_port(&port, &["move", "--q-rad", q, "--json"]));
+        assert!(strs(&moved, "mode").iter().all(|m| m == "locked"), "{moved}");
+    }
+}
