@@ -89,8 +89,12 @@ impl EstopHandle {
     /// the client's own `estop()` confirms it.
     pub fn send(&self) -> io::Result<()> {
         let mut frame = [0u8; MAX_LINK_FRAME];
-        let len = encode_frame(&Header::new(ESTOP_HANDLE_SEQ), &HostToMaster::Estop, &mut frame)
-            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{e:?}")))?;
+        let len = encode_frame(
+            &Header::new(ESTOP_HANDLE_SEQ),
+            &HostToMaster::Estop,
+            &mut frame,
+        )
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{e:?}")))?;
         let mut bytes = Vec::with_capacity(2 * len + 1);
         bytes.push(navi_protocol::link::DELIMITER);
         bytes.extend_from_slice(&frame[..len]);
@@ -571,7 +575,8 @@ impl<T: Transport> ArmClient<T> {
             ..
         } = reply
         {
-            self.hello().map_err(|_| ClientError::SessionLost { request: name })?;
+            self.hello()
+                .map_err(|_| ClientError::SessionLost { request: name })?;
             // The master queues its trip report right after the HelloReply.
             self.pump(Duration::from_millis(20))?;
             let trip = self.events.iter().find_map(|m| match m {
@@ -1154,6 +1159,7 @@ mod tests {
     fn fast() -> ClientOptions {
         ClientOptions {
             reply_timeout: Duration::from_millis(5),
+            telemetry_hz: None,
             ..ClientOptions::default()
         }
     }
@@ -1219,9 +1225,8 @@ mod tests {
     #[test]
     fn two_lost_frames_fit_inside_the_master_watchdog() {
         let o = ClientOptions::default();
-        let watchdog = Duration::from_millis(u64::from(
-            navi_protocol::link::DEFAULT_HEARTBEAT_TIMEOUT_MS,
-        ));
+        let watchdog =
+            Duration::from_millis(u64::from(navi_protocol::link::DEFAULT_HEARTBEAT_TIMEOUT_MS));
         // Last frame heard: a heartbeat one period ago; then two lost
         // transmissions; the third must arrive with margin (>= 25 %).
         let third = o.heartbeat_period + 2 * o.reply_timeout;

@@ -23,7 +23,8 @@ fn one_arm() -> std::sync::MutexGuard<'static, ()> {
 /// A child process killed and reaped on drop.
 struct Proc {
     child: Child,
-    stdin: Option<ChildStdin>,
+    /// Held open: `navi sim` stops at the end of its stdin.
+    _stdin: Option<ChildStdin>,
     first_line: String,
 }
 
@@ -55,7 +56,7 @@ fn spawn_first_line(args: &[&str], prefix: &str, stderr: Stdio) -> Proc {
         .to_string();
     Proc {
         child,
-        stdin,
+        _stdin: stdin,
         first_line,
     }
 }
@@ -149,17 +150,32 @@ fn refused_moves_change_nothing_on_the_port_and_through_the_server() {
     refused(&out, "joint 3 needs at least 1.26");
     refused(&out, "use --time-s 1.26");
     // #5: beyond q1's +-60 deg and q5's +-120 deg.
-    let out = navi_port(&port, &["move", "--q-rad", "1.5,0,0,0,0,0", "--time-s", "10"]);
+    let out = navi_port(
+        &port,
+        &["move", "--q-rad", "1.5,0,0,0,0,0", "--time-s", "10"],
+    );
     refused(&out, "joint 1 target 1.5000 rad");
-    let out = navi_port(&port, &["move", "--q-rad", "0,0,0,0,2.2,0", "--time-s", "15"]);
+    let out = navi_port(
+        &port,
+        &["move", "--q-rad", "0,0,0,0,2.2,0", "--time-s", "15"],
+    );
     refused(&out, "joint 5 target 2.2000 rad");
     let status = json(&navi_port(&port, &["status", "--json"]));
-    assert!(strs(&status, "mode").iter().all(|m| m == "locked"), "{status}");
-    assert!(strs(&status, "fault").iter().all(|f| f == "None"), "{status}");
+    assert!(
+        strs(&status, "mode").iter().all(|m| m == "locked"),
+        "{status}"
+    );
+    assert!(
+        strs(&status, "fault").iter().all(|f| f == "None"),
+        "{status}"
+    );
 
     // After `mode passive` a refused move leaves the arm passive.
     let passive = json(&navi_port(&port, &["mode", "passive", "--json"]));
-    assert!(strs(&passive, "mode").iter().all(|m| m == "passive"), "{passive}");
+    assert!(
+        strs(&passive, "mode").iter().all(|m| m == "passive"),
+        "{passive}"
+    );
     drop(sim);
 
     let (_server, sock) = serve("refused", &[]);
@@ -167,8 +183,14 @@ fn refused_moves_change_nothing_on_the_port_and_through_the_server() {
     let out = navi_server(&sock, &["move", "--q-rad", ISSUE_Q, "--time-s", "1"]);
     refused(&out, "joint 3 needs at least");
     let status = json(&navi_server(&sock, &["status", "--json"]));
-    assert!(strs(&status, "mode").iter().all(|m| m == "passive"), "{status}");
-    assert!(strs(&status, "fault").iter().all(|f| f == "None"), "{status}");
+    assert!(
+        strs(&status, "mode").iter().all(|m| m == "passive"),
+        "{status}"
+    );
+    assert!(
+        strs(&status, "fault").iter().all(|f| f == "None"),
+        "{status}"
+    );
 }
 
 #[test]
@@ -187,11 +209,44 @@ fn bad_numbers_are_refused_before_anything_is_opened() {
     }
     let out = navi_port(port, &["move", "--q-rad", "0,NaN,0,0,0,0"]);
     refused(&out, "joint 2 target NaN is not a number");
-    let out = navi_port(port, &["configure", "--joint", "2", "--item", "hold_time_ms", "--value", "70000"]);
+    let out = navi_port(
+        port,
+        &[
+            "configure",
+            "--joint",
+            "2",
+            "--item",
+            "hold_time_ms",
+            "--value",
+            "70000",
+        ],
+    );
     refused(&out, "--value 70000 does not fit");
-    let out = navi_port(port, &["configure", "--joint", "7", "--item", "hold_time_ms", "--value", "1"]);
+    let out = navi_port(
+        port,
+        &[
+            "configure",
+            "--joint",
+            "7",
+            "--item",
+            "hold_time_ms",
+            "--value",
+            "1",
+        ],
+    );
     refused(&out, "--joint 7 does not exist");
-    let out = navi_port(port, &["configure", "--joint", "1", "--item", "speed", "--value", "1"]);
+    let out = navi_port(
+        port,
+        &[
+            "configure",
+            "--joint",
+            "1",
+            "--item",
+            "speed",
+            "--value",
+            "1",
+        ],
+    );
     refused(&out, "`speed` is not a configuration item");
 }
 
@@ -200,7 +255,10 @@ fn serve_owns_the_socket_refuses_a_second_server_and_replaces_a_stale_one() {
     let _arm = one_arm();
     use std::os::unix::fs::PermissionsExt;
     let (mut first, sock) = serve("socket", &[]);
-    let mode = std::fs::metadata(&sock).expect("socket").permissions().mode();
+    let mode = std::fs::metadata(&sock)
+        .expect("socket")
+        .permissions()
+        .mode();
     assert_eq!(mode & 0o777, 0o600, "{mode:o}");
     let out = Command::new(NAVI)
         .args(["serve", "--emulated", "--socket", &sock])
@@ -232,12 +290,21 @@ fn with_the_server_active_mode_lasts_and_a_move_without_time_arrives() {
     let _arm = one_arm();
     let (_server, sock) = serve("active", &[]);
     let active = json(&navi_server(&sock, &["mode", "active", "--json"]));
-    assert!(strs(&active, "mode").iter().all(|m| m == "active"), "{active}");
+    assert!(
+        strs(&active, "mode").iter().all(|m| m == "active"),
+        "{active}"
+    );
     // Far beyond the master's 200 ms watchdog: the server heartbeats.
     std::thread::sleep(Duration::from_secs(5));
     let status = json(&navi_server(&sock, &["status", "--json"]));
-    assert!(strs(&status, "mode").iter().all(|m| m == "active"), "{status}");
-    assert!(strs(&status, "fault").iter().all(|f| f == "None"), "{status}");
+    assert!(
+        strs(&status, "mode").iter().all(|m| m == "active"),
+        "{status}"
+    );
+    assert!(
+        strs(&status, "fault").iter().all(|f| f == "None"),
+        "{status}"
+    );
     let moved = json(&navi_server(&sock, &["move", "--q-rad", ISSUE_Q, "--json"]));
     let report = &moved["move"];
     for j in report["joints"].as_array().expect("joints") {
@@ -247,11 +314,17 @@ fn with_the_server_active_mode_lasts_and_a_move_without_time_arrives() {
     // The shortest duration the slowest joint (q3, 0.4 rad) can meet.
     let ms = report["duration_ms"].as_u64().expect("ms");
     assert!((1264..=1270).contains(&ms), "{report}");
-    assert!(strs(&moved, "mode").iter().all(|m| m == "locked"), "{moved}");
+    assert!(
+        strs(&moved, "mode").iter().all(|m| m == "locked"),
+        "{moved}"
+    );
 }
 
 /// Reads lines from the socket until one satisfies `f`.
-fn read_until(r: &mut BufReader<UnixStream>, mut f: impl FnMut(&serde_json::Value) -> bool) -> serde_json::Value {
+fn read_until(
+    r: &mut BufReader<UnixStream>,
+    mut f: impl FnMut(&serde_json::Value) -> bool,
+) -> serde_json::Value {
     let t0 = Instant::now();
     loop {
         assert!(t0.elapsed() < Duration::from_secs(20), "no such line");
@@ -269,7 +342,15 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
     let _arm = one_arm();
     let (_server, sock) = serve("estop", &[]);
     let mover = Command::new(NAVI)
-        .args(["--server", &sock, "move", "--q-rad", "0.5,0.5,0.5,0.5,0.5,0.5", "--time-s", "10"])
+        .args([
+            "--server",
+            &sock,
+            "move",
+            "--q-rad",
+            "0.5,0.5,0.5,0.5,0.5,0.5",
+            "--time-s",
+            "10",
+        ])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -279,13 +360,19 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
     let mut w = stream.try_clone().expect("clone");
     let mut r = BufReader::new(stream);
     read_until(&mut r, |v| v["event"] == "hello");
-    writeln!(w, r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#).expect("w");
+    writeln!(
+        w,
+        r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#
+    )
+    .expect("w");
     read_until(&mut r, |v| v["id"] == 1);
     // Mid-move (the mode change takes about 1 s, then 10 s of motion).
     let t0 = Instant::now();
     read_until(&mut r, |v| {
         v["event"] == "telemetry"
-            && v["moving"].as_array().is_some_and(|m| m.iter().all(|b| b == true))
+            && v["moving"]
+                .as_array()
+                .is_some_and(|m| m.iter().all(|b| b == true))
     });
     let _ = t0;
     std::thread::sleep(Duration::from_secs(2));
@@ -295,8 +382,14 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
         .output()
         .expect("estop runs");
     let stopped = json(&estop);
-    assert!(strs(&stopped, "fault").iter().all(|f| f == "Estop"), "{stopped}");
-    assert!(strs(&stopped, "brake").iter().all(|b| b == "Locked"), "{stopped}");
+    assert!(
+        strs(&stopped, "fault").iter().all(|f| f == "Estop"),
+        "{stopped}"
+    );
+    assert!(
+        strs(&stopped, "brake").iter().all(|b| b == "Locked"),
+        "{stopped}"
+    );
     let events = stopped["events"].to_string();
     assert!(events.contains("E-stop from navi estop"), "{stopped}");
     // The watcher saw the joints stop: find the last moving sample and the
@@ -308,7 +401,9 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
                 return false;
             }
             let t = v["master_time_us"].as_u64().unwrap_or(0);
-            let any = v["moving"].as_array().is_some_and(|m| m.iter().any(|b| b == true));
+            let any = v["moving"]
+                .as_array()
+                .is_some_and(|m| m.iter().any(|b| b == true));
             if any {
                 last_moving = t;
             }
@@ -326,9 +421,18 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
     );
     // Recoverable without restarting anything.
     let cleared = json(&navi_server(&sock, &["clear-fault", "--json"]));
-    assert!(strs(&cleared, "fault").iter().all(|f| f == "None"), "{cleared}");
-    assert!(strs(&cleared, "mode").iter().all(|m| m == "locked"), "{cleared}");
-    let moved = json(&navi_server(&sock, &["move", "--q-rad", "0,0,0,0,0,0", "--json"]));
+    assert!(
+        strs(&cleared, "fault").iter().all(|f| f == "None"),
+        "{cleared}"
+    );
+    assert!(
+        strs(&cleared, "mode").iter().all(|m| m == "locked"),
+        "{cleared}"
+    );
+    let moved = json(&navi_server(
+        &sock,
+        &["move", "--q-rad", "0,0,0,0,0,0", "--json"],
+    ));
     assert!(strs(&moved, "fault").iter().all(|f| f == "None"), "{moved}");
 }
 
@@ -343,10 +447,22 @@ fn estop_timing_on_the_emulated_clock() {
     let mut w = stream.try_clone().expect("clone");
     let mut r = BufReader::new(stream);
     read_until(&mut r, |v| v["event"] == "hello");
-    writeln!(w, r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#).expect("w");
+    writeln!(
+        w,
+        r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#
+    )
+    .expect("w");
     read_until(&mut r, |v| v["id"] == 1);
     let mover = Command::new(NAVI)
-        .args(["--server", &sock, "move", "--q-rad", "0.5,0.5,0.5,0.5,0.5,0.5", "--time-s", "10"])
+        .args([
+            "--server",
+            &sock,
+            "move",
+            "--q-rad",
+            "0.5,0.5,0.5,0.5,0.5,0.5",
+            "--time-s",
+            "10",
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -354,7 +470,9 @@ fn estop_timing_on_the_emulated_clock() {
     let mut seen_moving = 0;
     read_until(&mut r, |v| {
         let all = v["event"] == "telemetry"
-            && v["moving"].as_array().is_some_and(|m| m.iter().all(|b| b == true));
+            && v["moving"]
+                .as_array()
+                .is_some_and(|m| m.iter().all(|b| b == true));
         if all {
             seen_moving += 1;
         }
@@ -365,13 +483,17 @@ fn estop_timing_on_the_emulated_clock() {
     let reply = read_until(&mut r, |v| {
         if v["event"] == "telemetry"
             && first_still.is_none()
-            && v["moving"].as_array().is_some_and(|m| m.iter().all(|b| b == false))
+            && v["moving"]
+                .as_array()
+                .is_some_and(|m| m.iter().all(|b| b == false))
         {
             first_still = v["master_time_us"].as_u64();
         }
         v["id"] == 2
     });
-    let at_write = reply["master_time_us_at_write"].as_u64().expect("time at write");
+    let at_write = reply["master_time_us_at_write"]
+        .as_u64()
+        .expect("time at write");
     let still = first_still.expect("a still sample before the confirmation");
     let stop_ms = (still.saturating_sub(at_write)) as f64 / 1000.0;
     eprintln!("E-stop: every joint still {stop_ms:.1} ms of emulated time after ESTOP was written (write took {} us)", reply["write_us"]);
@@ -384,25 +506,45 @@ fn a_watchdog_trip_is_reported_as_what_it_was_and_cleared_without_restarting() {
     let _arm = one_arm();
     let sim = sim(&["--seed", "12"]);
     let port = sim.first_line.clone();
-    json(&navi_port(&port, &["mode", "active", "--hold-s", "0.2", "--json"]));
+    json(&navi_port(
+        &port,
+        &["mode", "active", "--hold-s", "0.2", "--json"],
+    ));
     // The host went away with the arm active: the master's watchdog trips.
     std::thread::sleep(Duration::from_millis(500));
     let out = navi_port(&port, &["move", "--q-rad", "0.1,0,0,0,0,0"]);
     let e = stderr(&out);
     assert!(!out.status.success());
     assert!(!e.contains("NotHandshaken"), "{e}");
-    assert!(e.contains("faulted (Estop)") && e.contains("run navi clear-fault"), "{e}");
+    assert!(
+        e.contains("faulted (Estop)") && e.contains("run navi clear-fault"),
+        "{e}"
+    );
     // The trip is named as what it was, on this next connection.
-    assert!(e.contains("watchdog tripped at 20") && e.contains("ms without host frames"), "{e}");
+    assert!(
+        e.contains("watchdog tripped at 20") && e.contains("ms without host frames"),
+        "{e}"
+    );
     let status = json(&navi_port(&port, &["status", "--json"]));
     let events = status["events"].to_string();
     // Reported once, by the session that met it: the move above.
     assert!(!events.contains("NotHandshaken"), "{status}");
     let cleared = json(&navi_port(&port, &["clear-fault", "--json"]));
-    assert!(strs(&cleared, "fault").iter().all(|f| f == "None"), "{cleared}");
-    assert!(strs(&cleared, "mode").iter().all(|m| m == "locked"), "{cleared}");
-    let moved = json(&navi_port(&port, &["move", "--q-rad", "0.1,0,0,0,0,0", "--json"]));
-    let err = moved["move"]["joints"][0]["error_counts"].as_i64().expect("e");
+    assert!(
+        strs(&cleared, "fault").iter().all(|f| f == "None"),
+        "{cleared}"
+    );
+    assert!(
+        strs(&cleared, "mode").iter().all(|m| m == "locked"),
+        "{cleared}"
+    );
+    let moved = json(&navi_port(
+        &port,
+        &["move", "--q-rad", "0.1,0,0,0,0,0", "--json"],
+    ));
+    let err = moved["move"]["joints"][0]["error_counts"]
+        .as_i64()
+        .expect("e");
     assert!(err.abs() <= 4, "{moved}");
 }
 
@@ -415,8 +557,14 @@ fn the_trip_text_names_the_watchdog_and_its_silence() {
     std::thread::sleep(Duration::from_millis(500));
     let status = json(&navi_port(&port, &["status", "--json"]));
     let events = status["events"].to_string();
-    assert!(events.contains("watchdog tripped at 20"), "a date: {status}");
-    assert!(events.contains("ms without host frames; arm stopped and locked; run navi clear-fault"), "{status}");
+    assert!(
+        events.contains("watchdog tripped at 20"),
+        "a date: {status}"
+    );
+    assert!(
+        events.contains("ms without host frames; arm stopped and locked; run navi clear-fault"),
+        "{status}"
+    );
 }
 
 #[test]
@@ -424,7 +572,15 @@ fn a_killed_client_is_reported_and_recoverable() {
     let _arm = one_arm();
     let (_server, sock) = serve("killed", &[]);
     let mut mover = Command::new(NAVI)
-        .args(["--server", &sock, "move", "--q-rad", "0.5,0,0,0,0,0", "--time-s", "10"])
+        .args([
+            "--server",
+            &sock,
+            "move",
+            "--q-rad",
+            "0.5,0,0,0,0,0",
+            "--time-s",
+            "10",
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -435,11 +591,23 @@ fn a_killed_client_is_reported_and_recoverable() {
     std::thread::sleep(Duration::from_millis(1500));
     let status = json(&navi_server(&sock, &["status", "--json"]));
     let events = status["events"].to_string();
-    assert!(events.contains("navi move (client") && events.contains("went away"), "{status}");
-    assert!(strs(&status, "fault").iter().all(|f| f == "Estop"), "{status}");
+    assert!(
+        events.contains("navi move (client") && events.contains("went away"),
+        "{status}"
+    );
+    assert!(
+        strs(&status, "fault").iter().all(|f| f == "Estop"),
+        "{status}"
+    );
     json(&navi_server(&sock, &["clear-fault", "--json"]));
-    let moved = json(&navi_server(&sock, &["move", "--q-rad", "0,0,0,0,0,0", "--json"]));
-    assert!(moved["events"].as_array().is_some_and(|e| e.is_empty()), "incidents cleared: {moved}");
+    let moved = json(&navi_server(
+        &sock,
+        &["move", "--q-rad", "0,0,0,0,0,0", "--json"],
+    ));
+    assert!(
+        moved["events"].as_array().is_some_and(|e| e.is_empty()),
+        "incidents cleared: {moved}"
+    );
 }
 
 #[test]
@@ -460,7 +628,16 @@ fn a_faulted_joint_blocks_the_next_move_at_once_naming_it() {
     let _arm = one_arm();
     let sim = sim(&["--seed", "6", "--fault", "stall-joint=2"]);
     let port = sim.first_line.clone();
-    let out = navi_port(&port, &["move", "--q-rad", "0.1,0.1,0.1,0.1,0.1,0.1", "--time-s", "1"]);
+    let out = navi_port(
+        &port,
+        &[
+            "move",
+            "--q-rad",
+            "0.1,0.1,0.1,0.1,0.1,0.1",
+            "--time-s",
+            "1",
+        ],
+    );
     refused(&out, "joint 2 faulted: FollowingError");
     let t = Instant::now();
     let out = navi_port(&port, &["move", "--q-rad", "0,0,0,0,0,0"]);
@@ -477,6 +654,9 @@ fn link_garbage_does_not_turn_an_executed_move_into_a_failure() {
     let port = sim.first_line.clone();
     for q in ["0.1,-0.1,0.1,0,0,0", "0,0,0,0,0,0"] {
         let moved = json(&navi_port(&port, &["move", "--q-rad", q, "--json"]));
-        assert!(strs(&moved, "mode").iter().all(|m| m == "locked"), "{moved}");
+        assert!(
+            strs(&moved, "mode").iter().all(|m| m == "locked"),
+            "{moved}"
+        );
     }
 }

@@ -135,7 +135,10 @@ fn negative_angles_parse_and_bad_input_is_refused_with_a_reason() {
     let out = navi(&sim.port, &["move", "--q-rad", "-0.1,0.1", "--time-s", "1"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--q-rad has 2 values; give one per joint (3)"), "{err}");
+    assert!(
+        err.contains("--q-rad has 2 values; give one per joint (3)"),
+        "{err}"
+    );
     let out = navi(
         &sim.port,
         &["move", "--q-rad", "-0.1,0.1,0", "--time-s", "0"],
@@ -190,7 +193,10 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
     // The link vanishes 3 s (emulated, real-time clock) after the sim starts:
     // late enough that a loaded machine has connected and made the arm
     // active, early enough to land inside the 8 s hold.
-    let mut sim = sim_with_stderr(&["--seed", "5", "--fault", "link-vanish-s=3"], Stdio::piped());
+    let mut sim = sim_with_stderr(
+        &["--seed", "5", "--fault", "link-vanish-s=3"],
+        Stdio::piped(),
+    );
     let out = navi(&sim.port, &["mode", "active", "--hold-s", "8"]);
     assert!(
         !out.status.success(),
@@ -199,7 +205,9 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
     );
     let err = String::from_utf8_lossy(&out.stderr);
     // In order: the handshake, every joint active, then the link error.
-    let handshake = err.find("navi: handshake: master build").unwrap_or_else(|| panic!("{err}"));
+    let handshake = err
+        .find("navi: handshake: master build")
+        .unwrap_or_else(|| panic!("{err}"));
     let active = err
         .find("navi: mode active: every joint there")
         .unwrap_or_else(|| panic!("{err}"));

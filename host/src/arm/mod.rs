@@ -342,7 +342,10 @@ impl<T: Transport> Arm<T> {
             notes: Vec::new(),
             read_config_supported: false,
         };
-        match arm.client.request("GetDiscovery", &HostToMaster::GetDiscovery) {
+        match arm
+            .client
+            .request("GetDiscovery", &HostToMaster::GetDiscovery)
+        {
             Ok(MasterToHost::Discovery { joints, .. }) => {
                 arm.discovery = joints.into_iter().collect();
             }
@@ -392,7 +395,11 @@ impl<T: Transport> Arm<T> {
     }
 
     /// Writes every joint's configuration items and reads them back.
-    fn apply_config(&mut self, config: &ArmConfig, reports: &[JointReport]) -> Result<(), ArmError> {
+    fn apply_config(
+        &mut self,
+        config: &ArmConfig,
+        reports: &[JointReport],
+    ) -> Result<(), ArmError> {
         let mut unsupported = false;
         let mut all_read = true;
         for r in reports {
@@ -403,7 +410,12 @@ impl<T: Transport> Arm<T> {
             let state = r.status.map(|s| s.state);
             if matches!(
                 state,
-                None | Some(JointState::Transition | JointState::Moving | JointState::Stopping | JointState::Prepared)
+                None | Some(
+                    JointState::Transition
+                        | JointState::Moving
+                        | JointState::Stopping
+                        | JointState::Prepared
+                )
             ) {
                 self.notes.push(format!(
                     "joint {} configuration not written: it is {}",
@@ -569,7 +581,10 @@ impl<T: Transport> Arm<T> {
             .iter()
             .all(|r| r.status.is_some_and(|s| s.state == JointState::Active));
         if !was_active {
-            if let Err(e) = self.client.set_mode_and_wait(JointMode::Active, MODE_TIMEOUT) {
+            if let Err(e) = self
+                .client
+                .set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)
+            {
                 let _ = self.client.estop_and_wait(MODE_TIMEOUT);
                 return Err(e.into());
             }
@@ -584,7 +599,9 @@ impl<T: Transport> Arm<T> {
             // in the mode it had (locked, if we activated it).
             Err(e @ ClientError::Refused { .. }) => {
                 if !was_active {
-                    let _ = self.client.set_mode_and_wait(JointMode::Locked, MODE_TIMEOUT);
+                    let _ = self
+                        .client
+                        .set_mode_and_wait(JointMode::Locked, MODE_TIMEOUT);
                 }
                 return Err(e.into());
             }
@@ -727,10 +744,8 @@ impl<T: Transport> Arm<T> {
         save: bool,
     ) -> Result<Option<u16>, ArmError> {
         self.check_joint(joint)?;
-        self.client.request_ack(
-            "Configure",
-            &HostToMaster::Configure { joint, item, value },
-        )?;
+        self.client
+            .request_ack("Configure", &HostToMaster::Configure { joint, item, value })?;
         let read = match self.read_config(joint, item) {
             Ok(v) if v == value => Some(v),
             Ok(read) => {
@@ -780,7 +795,11 @@ impl<T: Transport> Arm<T> {
                 u16::from(joint) + 1
             )));
         }
-        if let Some(p) = self.discovery.get(usize::from(joint)).filter(|p| !p.usable()) {
+        if let Some(p) = self
+            .discovery
+            .get(usize::from(joint))
+            .filter(|p| !p.usable())
+        {
             return Err(MoveRefused::NotAnswering {
                 joint: usize::from(joint) + 1,
             })

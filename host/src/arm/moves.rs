@@ -210,9 +210,8 @@ pub fn plan_move(
         }
         // Checked in counts, exactly as the joint checks it.
         let target = rad_to_counts(q) as i16;
-        let outside = q.abs() > std::f64::consts::PI
-            || target < lim.min_counts
-            || target > lim.max_counts;
+        let outside =
+            q.abs() > std::f64::consts::PI || target < lim.min_counts || target > lim.max_counts;
         if outside {
             return Err(MoveRefused::OutsideLimits {
                 joint,
@@ -297,7 +296,12 @@ mod tests {
         assert!(text.contains("limit 0.52 rad/s, 1.05 rad/s^2"), "{text}");
         assert!(text.contains("use --time-s 1.26"), "{text}");
         // The suggested time is accepted.
-        let ok = plan_move(&q, Some(f64::from(plan.min_duration_ms) / 1000.0), &[0; 6], &limits());
+        let ok = plan_move(
+            &q,
+            Some(f64::from(plan.min_duration_ms) / 1000.0),
+            &[0; 6],
+            &limits(),
+        );
         assert!(ok.is_ok(), "{ok:?}");
     }
 
@@ -314,20 +318,49 @@ mod tests {
 
     #[test]
     fn joint_limits_are_enforced_by_the_host() {
-        let e = plan_move(&[1.5, 0.0, 0.0, 0.0, 0.0, 0.0], Some(10.0), &[0; 6], &limits())
-            .expect_err("q1 beyond 60 deg");
-        assert!(matches!(e, MoveRefused::OutsideLimits { joint: 1, .. }), "{e}");
-        let e = plan_move(&[0.0, 0.0, 0.0, 0.0, 2.2, 0.0], Some(15.0), &[0; 6], &limits())
-            .expect_err("q5 beyond 120 deg");
-        assert!(e.to_string().starts_with("joint 5 target 2.2000 rad"), "{e}");
         let e = plan_move(
+            &[1.5, 0.0, 0.0, 0.0, 0.0, 0.0],
+            Some(10.0),
+            &[0; 6],
+            &limits(),
+        )
+        .expect_err("q1 beyond 60 deg");
+        assert!(
+            matches!(e, MoveRefused::OutsideLimits { joint: 1, .. }),
+            "{e}"
+        );
+        let e = plan_move(
+            &[0.0, 0.0, 0.0, 0.0, 2.2, 0.0],
+            Some(15.0),
+            &[0; 6],
+            &limits(),
+        )
+        .expect_err("q5 beyond 120 deg");
+        assert!(
+            e.to_string().starts_with("joint 5 target 2.2000 rad"),
+            "{e}"
+        );
+        // +pi is one count past the wire's +180 deg (32767): it is sent as
+        // 32767, the joint's own limit, exactly what the joint accepts.
+        let p = plan_move(
             &[0.0, 0.0, 0.0, 0.0, 0.0, std::f64::consts::PI],
             Some(15.0),
             &[0; 6],
             &limits(),
         )
-        .expect_err("pi is one count past +180 deg");
-        assert!(matches!(e, MoveRefused::OutsideLimits { joint: 6, .. }), "{e}");
+        .expect("pi saturates to the +180 deg limit");
+        assert_eq!(p.targets_counts[5], i16::MAX as u16);
+        let e = plan_move(
+            &[0.0, 0.0, 0.0, 0.0, 0.0, 3.2],
+            Some(15.0),
+            &[0; 6],
+            &limits(),
+        )
+        .expect_err("beyond pi");
+        assert!(
+            matches!(e, MoveRefused::OutsideLimits { joint: 6, .. }),
+            "{e}"
+        );
     }
 
     #[test]
@@ -342,7 +375,13 @@ mod tests {
         let e = plan_move(&[f64::NAN; 6], Some(1.0), &[0; 6], &limits()).expect_err("nan");
         assert!(matches!(e, MoveRefused::NotFinite { joint: 1, .. }));
         let e = plan_move(&[0.0; 5], None, &[0; 6], &limits()).expect_err("count");
-        assert!(matches!(e, MoveRefused::TargetCount { given: 5, joints: 6 }));
+        assert!(matches!(
+            e,
+            MoveRefused::TargetCount {
+                given: 5,
+                joints: 6
+            }
+        ));
     }
 
     #[test]

@@ -8,9 +8,7 @@ use navi_protocol::link::MasterToHost;
 
 /// `t` as `2026-12-15 15:04:05.123 UTC`.
 pub fn format_wall_time(t: SystemTime) -> String {
-    let d = t
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .unwrap_or_default();
+    let d = t.duration_since(SystemTime::UNIX_EPOCH).unwrap_or_default();
     let secs = d.as_secs();
     let (h, m, s) = ((secs / 3600) % 24, (secs / 60) % 60, secs % 60);
     // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
@@ -40,7 +38,10 @@ fn when(us: u64, to_wall: &impl Fn(u64) -> Option<SystemTime>) -> String {
 
 /// One unsolicited message as text, `None` for the routine ones.
 /// `to_wall` turns master microseconds into wall time when it can.
-pub fn event_text(msg: &MasterToHost, to_wall: impl Fn(u64) -> Option<SystemTime>) -> Option<String> {
+pub fn event_text(
+    msg: &MasterToHost,
+    to_wall: impl Fn(u64) -> Option<SystemTime>,
+) -> Option<String> {
     match msg {
         MasterToHost::WatchdogTripped {
             master_time_us,
@@ -87,7 +88,7 @@ mod tests {
     #[test]
     fn dates_are_utc_calendar_dates() {
         let t = SystemTime::UNIX_EPOCH + Duration::from_millis(1_797_346_245_123);
-        assert_eq!(format_wall_time(t), "2026-12-15 14:10:45.123 UTC");
+        assert_eq!(format_wall_time(t), "2026-12-15 14:50:45.123 UTC");
         assert_eq!(
             format_wall_time(SystemTime::UNIX_EPOCH + Duration::from_secs(951_782_400)),
             "2000-02-29 00:00:00.000 UTC"

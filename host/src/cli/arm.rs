@@ -19,9 +19,7 @@ use crate::arm::{
 use crate::link::{ArmClient, ClientOptions, SerialTransport};
 use crate::server::client::ServerClient;
 
-pub use crate::arm::{
-    joint_views, next_move_id, MODE_TIMEOUT, MOVE_DONE_SLACK,
-};
+pub use crate::arm::{joint_views, next_move_id, MODE_TIMEOUT, MOVE_DONE_SLACK};
 
 /// A comma-separated list of numbers on the command line (`-0.2,0.1,...`).
 #[derive(Debug, Clone, PartialEq)]
@@ -175,7 +173,10 @@ pub fn joint_targets_counts(q_rad: &[f64], joints: usize) -> anyhow::Result<Vec<
     {
         anyhow::bail!("joint angle {q} rad is outside [-pi, pi]");
     }
-    Ok(q_rad.iter().map(|&q| crate::link::rad_to_counts(q)).collect())
+    Ok(q_rad
+        .iter()
+        .map(|&q| crate::link::rad_to_counts(q))
+        .collect())
 }
 
 /// Puts every joint in ACTIVE mode, starts move `move_id` and waits for its
@@ -324,13 +325,7 @@ pub fn run_move(args: &MoveArgs, ctx: &Context) -> anyhow::Result<()> {
         }
     };
     if ctx.json {
-        println!(
-            "{}",
-            serde_json::to_string(&MoveOut {
-                status,
-                report
-            })?
-        );
+        println!("{}", serde_json::to_string(&MoveOut { status, report })?);
         return Ok(());
     }
     println!(
@@ -356,9 +351,8 @@ pub fn mode(args: &ModeArgs, ctx: &Context) -> anyhow::Result<()> {
         Conn::Server(mut c) => {
             let mut out = c.status_call(json!({"cmd": "mode", "mode": mode_name(mode)}))?;
             if !hold.is_zero() {
-                out.events.push(
-                    "--hold-s ignored: navi serve keeps the mode as long as it runs".into(),
-                );
+                out.events
+                    .push("--hold-s ignored: navi serve keeps the mode as long as it runs".into());
             }
             out
         }
@@ -420,9 +414,7 @@ fn joint_index(joint: u8) -> anyhow::Result<u8> {
 pub fn clear_fault(args: &ClearFaultArgs, ctx: &Context) -> anyhow::Result<()> {
     let joint = args.joint.map(joint_index).transpose()?;
     let out = match conn(ctx, "navi clear-fault", ConfigWrite::Skip)? {
-        Conn::Server(mut c) => {
-            c.status_call(json!({"cmd": "clear_fault", "joint": args.joint}))?
-        }
+        Conn::Server(mut c) => c.status_call(json!({"cmd": "clear_fault", "joint": args.joint}))?,
         Conn::Port(mut a) => {
             let mut notes = std::mem::take(&mut a.notes);
             let mut out = a.clear_fault(joint).map_err(|e| with_notes(e, &mut a))?;
@@ -507,7 +499,11 @@ pub fn zero(args: &ZeroArgs, ctx: &Context) -> anyhow::Result<()> {
         println!(
             "joint {}: ZeroOffsetCounts = {offset}: its current angle now reads 0{}",
             args.joint,
-            if args.save { " (saved to flash)" } else { " (until reset; --save keeps it)" }
+            if args.save {
+                " (saved to flash)"
+            } else {
+                " (until reset; --save keeps it)"
+            }
         );
     }
     Ok(())

@@ -18,8 +18,8 @@ use super::arm::{
     connect, joint_targets_counts, joint_views, move_duration_ms, next_move_id, parse_list,
     NumberList, MODE_TIMEOUT, MOVE_DONE_SLACK,
 };
-use crate::arm::event_text;
 use super::Context;
+use crate::arm::event_text;
 use crate::kinematics::{JointVector, NaviModel, JOINTS};
 use crate::link::{counts_to_rad, ArmClient, ClientError, Transport};
 

@@ -94,7 +94,10 @@ impl ServerClient {
                 return Ok(v["result"].clone());
             }
             return Err(server_err(
-                v["error"].as_str().unwrap_or("the server refused").to_string(),
+                v["error"]
+                    .as_str()
+                    .unwrap_or("the server refused")
+                    .to_string(),
             ));
         }
     }

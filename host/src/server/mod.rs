@@ -39,8 +39,8 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 
 use crate::arm::{
-    event_text, parse_config_item, parse_mode, parse_unit, status_view, Arm, ArmError,
-    ConfigWrite, StatusOut,
+    event_text, parse_config_item, parse_mode, parse_unit, status_view, Arm, ArmError, ConfigWrite,
+    StatusOut,
 };
 use crate::arm_config::ArmConfig;
 use crate::link::{ArmClient, ClientError, ClientOptions, EstopHandle, SerialTransport};
@@ -65,7 +65,9 @@ pub fn default_socket_path() -> PathBuf {
         Some(d) if !d.is_empty() => PathBuf::from(d).join("navi.sock"),
         _ => {
             use std::os::unix::fs::MetadataExt;
-            let uid = std::fs::metadata("/proc/self").map(|m| m.uid()).unwrap_or(0);
+            let uid = std::fs::metadata("/proc/self")
+                .map(|m| m.uid())
+                .unwrap_or(0);
             PathBuf::from(format!("/tmp/navi-{uid}.sock"))
         }
     }
@@ -189,7 +191,10 @@ impl Shared {
             }
             i.push_back(text.clone());
         }
-        self.broadcast(&json!({"v": API_VERSION, "event": "incident", "text": text}), None);
+        self.broadcast(
+            &json!({"v": API_VERSION, "event": "incident", "text": text}),
+            None,
+        );
     }
 
     fn broadcast(&self, msg: &Value, telemetry: Option<Instant>) {
@@ -293,7 +298,10 @@ pub enum Request {
     /// Emergency stop (any client, any time).
     Estop,
     /// Check a move without sending it.
-    Plan { q_rad: Vec<f64>, time_s: Option<f64> },
+    Plan {
+        q_rad: Vec<f64>,
+        time_s: Option<f64>,
+    },
     /// Synchronised move.
     Move {
         q_rad: Vec<f64>,
@@ -369,7 +377,8 @@ fn bind(path: &Path) -> Result<UnixListener, ServeError> {
         if !meta.file_type().is_socket() {
             return Err(ServeError::Socket {
                 path: path.to_path_buf(),
-                reason: "a file that is not a socket is in the way; remove it or pass --socket".into(),
+                reason: "a file that is not a socket is in the way; remove it or pass --socket"
+                    .into(),
             });
         }
         // Nobody answers: a server that crashed left it.
@@ -543,7 +552,9 @@ fn accept_loop(
 fn client_loop(stream: UnixStream, shared: Arc<Shared>, jobs: Sender<Job>) {
     let id = shared.next_client.fetch_add(1, Ordering::Relaxed);
     let (tx, rx) = mpsc::channel::<String>();
-    let Ok(mut w) = stream.try_clone() else { return };
+    let Ok(mut w) = stream.try_clone() else {
+        return;
+    };
     let writer = std::thread::Builder::new()
         .name("navi-serve-writer".into())
         .spawn(move || {
@@ -559,7 +570,9 @@ fn client_loop(stream: UnixStream, shared: Arc<Shared>, jobs: Sender<Job>) {
     let mut hello = shared.hello.clone();
     hello["client_id"] = json!(id);
     hello["incidents"] = json!(lock(&shared.incidents).iter().cloned().collect::<Vec<_>>());
-    hello["lease"] = json!(lock(&shared.lease).as_ref().map(|(c, n)| json!({"client": c, "name": n})));
+    hello["lease"] = json!(lock(&shared.lease)
+        .as_ref()
+        .map(|(c, n)| json!({"client": c, "name": n})));
     let _ = tx.send(hello.to_string());
     let mut name = format!("client {id}");
     let mut reader = BufReader::new(stream);
@@ -569,7 +582,11 @@ fn client_loop(stream: UnixStream, shared: Arc<Shared>, jobs: Sender<Job>) {
         match std::io::Read::take(&mut reader, MAX_LINE as u64).read_line(&mut line) {
             Ok(0) | Err(_) => break,
             Ok(_) if !line.ends_with('\n') && line.len() >= MAX_LINE => {
-                let _ = tx.send(err_line(&Value::Null, "bad_request", "request line too long"));
+                let _ = tx.send(err_line(
+                    &Value::Null,
+                    "bad_request",
+                    "request line too long",
+                ));
                 break;
             }
             Ok(_) => {}
@@ -611,11 +628,19 @@ fn handle_line(
     let mut value: Value = match serde_json::from_str(line) {
         Ok(v @ Value::Object(_)) => v,
         Ok(_) => {
-            let _ = tx.send(err_line(&Value::Null, "bad_request", "a request is one JSON object per line"));
+            let _ = tx.send(err_line(
+                &Value::Null,
+                "bad_request",
+                "a request is one JSON object per line",
+            ));
             return;
         }
         Err(e) => {
-            let _ = tx.send(err_line(&Value::Null, "bad_request", &format!("not JSON: {e}")));
+            let _ = tx.send(err_line(
+                &Value::Null,
+                "bad_request",
+                &format!("not JSON: {e}"),
+            ));
             return;
         }
     };
@@ -627,7 +652,10 @@ fn handle_line(
             let _ = tx.send(err_line(
                 &id,
                 "version",
-                &format!("request has \"v\": {}; this server speaks API v{API_VERSION}", other.unwrap_or(Value::Null)),
+                &format!(
+                    "request has \"v\": {}; this server speaks API v{API_VERSION}",
+                    other.unwrap_or(Value::Null)
+                ),
             ));
             return;
         }
@@ -650,7 +678,11 @@ fn handle_line(
         Request::Subscribe { telemetry, rate_hz } => {
             let rate = rate_hz.unwrap_or(DEFAULT_TELEMETRY_HZ);
             if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
-                let _ = tx.send(err_line(&id, "bad_request", "rate_hz must be in (0, 10000]"));
+                let _ = tx.send(err_line(
+                    &id,
+                    "bad_request",
+                    "rate_hz must be in (0, 10000]",
+                ));
                 return;
             }
             let period = if telemetry {
@@ -664,7 +696,10 @@ fn handle_line(
                 period,
                 last: None,
             });
-            let _ = tx.send(ok_line(&id, json!({"telemetry": telemetry, "rate_hz": rate})));
+            let _ = tx.send(ok_line(
+                &id,
+                json!({"telemetry": telemetry, "rate_hz": rate}),
+            ));
         }
         Request::Estop => {
             // Straight onto the wire, ahead of any queued or running job.
@@ -675,7 +710,11 @@ fn handle_line(
             // most one bus cycle old), so a client can time the stop.
             let at_us = lock(&shared.snapshot).sample.map(|s| s.master_time_us);
             if let Err(e) = sent {
-                let _ = tx.send(err_line(&id, "link", &format!("E-stop could not be written: {e}")));
+                let _ = tx.send(err_line(
+                    &id,
+                    "link",
+                    &format!("E-stop could not be written: {e}"),
+                ));
                 return;
             }
             shared.incident(format!(
@@ -816,7 +855,10 @@ fn arm_loop(
 }
 
 fn link_gone(e: &ClientError) -> bool {
-    matches!(e, ClientError::Io(_) | ClientError::Closed | ClientError::SessionLost { .. })
+    matches!(
+        e,
+        ClientError::Io(_) | ClientError::Closed | ClientError::SessionLost { .. }
+    )
 }
 
 fn is_fatal(e: &ArmError) -> bool {
@@ -881,8 +923,9 @@ fn run_job(
             json!({"joint": joint, "item": format!("{it:?}"), "value": value, "read_back": read, "saved": save})
         }
         Request::CalibrateBrake { joint, unit } => {
-            let u = parse_unit(&unit)
-                .ok_or_else(|| ArmError::Refused(format!("unit `{unit}` is not brake or clutch")))?;
+            let u = parse_unit(&unit).ok_or_else(|| {
+                ArmError::Refused(format!("unit `{unit}` is not brake or clutch"))
+            })?;
             with_incidents(arm.calibrate_brake(joint_index(joint)?, u)?)
         }
         Request::Zero { joint, save } => {
