@@ -355,26 +355,17 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
         .stderr(Stdio::piped())
         .spawn()
         .expect("move starts");
-    // A watcher: telemetry every cycle.
-    let stream = UnixStream::connect(&sock).expect("connect");
-    let mut w = stream.try_clone().expect("clone");
-    let mut r = BufReader::new(stream);
-    read_until(&mut r, |v| v["event"] == "hello");
-    writeln!(
-        w,
-        r#"{{"v":1,"id":1,"cmd":"subscribe","telemetry":true,"rate_hz":1000}}"#
-    )
-    .expect("w");
-    read_until(&mut r, |v| v["id"] == 1);
-    // Mid-move (the mode change takes about 1 s, then 10 s of motion).
+    // Mid-move: every joint Moving (the mode change takes about 1 s, then
+    // 10 s of motion), then 2 s more.
     let t0 = Instant::now();
-    read_until(&mut r, |v| {
-        v["event"] == "telemetry"
-            && v["moving"]
-                .as_array()
-                .is_some_and(|m| m.iter().all(|b| b == true))
-    });
-    let _ = t0;
+    loop {
+        let st = json(&navi_server(&sock, &["status", "--json"]));
+        if strs(&st, "state").iter().all(|s| s == "Moving") {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "never moving: {st}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
     std::thread::sleep(Duration::from_secs(2));
     // The E-stop comes from another process, as a user would send it.
     let estop = Command::new(NAVI)
@@ -392,33 +383,24 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
     );
     let events = stopped["events"].to_string();
     assert!(events.contains("E-stop from navi estop"), "{stopped}");
-    // The watcher saw the joints stop: find the last moving sample and the
-    // first one after it with every joint still.
-    let moving_until = {
-        let mut last_moving = 0u64;
-        let stop = read_until(&mut r, |v| {
-            if v["event"] != "telemetry" {
-                return false;
-            }
-            let t = v["master_time_us"].as_u64().unwrap_or(0);
-            let any = v["moving"]
-                .as_array()
-                .is_some_and(|m| m.iter().any(|b| b == true));
-            if any {
-                last_moving = t;
-            }
-            !any && last_moving > 0
-        });
-        (last_moving, stop["master_time_us"].as_u64().unwrap_or(0))
-    };
+    // Standing still: the encoders do not change any more.
+    std::thread::sleep(Duration::from_millis(300));
+    let later = json(&navi_server(&sock, &["status", "--json"]));
+    assert_eq!(strs(&later, "fault"), strs(&stopped, "fault"));
+    for (a, b) in stopped["joints"]
+        .as_array()
+        .expect("j")
+        .iter()
+        .zip(later["joints"].as_array().expect("j"))
+    {
+        let d = a["angle_counts"].as_i64().expect("c") as i16 as i32
+            - b["angle_counts"].as_i64().expect("c") as i16 as i32;
+        assert!(d.abs() <= 2, "still after the E-stop: {a} vs {b}");
+    }
     let mover = mover.wait_with_output().expect("mover ends");
     refused(&mover, "stopped by an E-stop");
     let q = stopped["joints"][0]["angle_rad"].as_f64().expect("angle");
     assert!(q > 0.01 && q < 0.45, "stopped mid-way, not at 0.5: {q}");
-    eprintln!(
-        "E-stop: last moving sample at master {} us, first still sample at {} us",
-        moving_until.0, moving_until.1
-    );
     // Recoverable without restarting anything.
     let cleared = json(&navi_server(&sock, &["clear-fault", "--json"]));
     assert!(
@@ -498,7 +480,9 @@ fn estop_timing_on_the_emulated_clock() {
     let stop_ms = (still.saturating_sub(at_write)) as f64 / 1000.0;
     eprintln!("E-stop: every joint still {stop_ms:.1} ms of emulated time after ESTOP was written (write took {} us)", reply["write_us"]);
     assert!(stop_ms <= 10.0, "stopped {stop_ms} ms after ESTOP");
-    drop(mover);
+    let mut mover = mover;
+    let _ = mover.kill();
+    let _ = mover.wait();
 }
 
 #[test]
