@@ -8,6 +8,16 @@ use std::time::{Duration, Instant};
 
 const NAVI: &str = env!("CARGO_BIN_EXE_navi");
 
+/// One emulated arm at a time: each runs in real time against the master's
+/// 200 ms watchdog, and several on a loaded two-core machine starve each
+/// other's emulator threads (an emulator that falls behind reads the host's
+/// frames late and trips the watchdog).
+static ONE_ARM: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_arm() -> std::sync::MutexGuard<'static, ()> {
+    ONE_ARM.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A running `navi sim`, killed and reaped on drop (also when a test fails).
 struct Sim {
     child: Child,
@@ -85,6 +95,7 @@ fn modes(v: &serde_json::Value) -> Vec<String> {
 
 #[test]
 fn status_move_mode_estop_against_navi_sim() {
+    let _arm = one_arm();
     let sim = sim(&["--seed", "3"]);
     let status = json(&navi(&sim.port, &["status", "--json"]));
     assert_eq!(status["joint_count"], 6, "{status}");
@@ -131,6 +142,7 @@ fn status_move_mode_estop_against_navi_sim() {
 
 #[test]
 fn negative_angles_parse_and_bad_input_is_refused_with_a_reason() {
+    let _arm = one_arm();
     let sim = sim(&["--seed", "4", "--joints", "3"]);
     let out = navi(&sim.port, &["move", "--q-rad", "-0.1,0.1", "--time-s", "1"]);
     assert!(!out.status.success());
@@ -155,6 +167,7 @@ fn negative_angles_parse_and_bad_input_is_refused_with_a_reason() {
 
 #[test]
 fn sim_help_documents_every_fault_and_sim_stops_at_end_of_stdin() {
+    let _arm = one_arm();
     let help = Command::new(NAVI)
         .args(["sim", "--help"])
         .output()
@@ -190,6 +203,7 @@ fn sim_help_documents_every_fault_and_sim_stops_at_end_of_stdin() {
 
 #[test]
 fn a_vanishing_link_fails_the_command_with_a_reason() {
+    let _arm = one_arm();
     // The link vanishes 3 s (emulated, real-time clock) after the sim starts:
     // late enough that a loaded machine has connected and made the arm
     // active, early enough to land inside the 8 s hold.
@@ -219,7 +233,9 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
     assert!(handshake < active && active < failed, "{err}");
     // With no host frames the master's watchdog stopped the arm: the
     // emulator's final state has every brake locked.
-    std::thread::sleep(Duration::from_millis(500));
+    // (The trip comes 200 ms after the last frame; a brake takes up to
+    // about 1 s to lock.)
+    std::thread::sleep(Duration::from_millis(2000));
     drop(sim.stdin.take());
     let mut final_state = String::new();
     use std::io::Read;
@@ -240,6 +256,7 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
 
 #[test]
 fn demo_runs_end_to_end_on_the_emulator() {
+    let _arm = one_arm();
     let out = Command::new(NAVI)
         .args(["demo", "--emulated", "--json"])
         .output()
@@ -273,6 +290,7 @@ fn demo_runs_end_to_end_on_the_emulator() {
 
 #[test]
 fn a_stalled_joint_fails_the_move_naming_the_joint_and_status_shows_it() {
+    let _arm = one_arm();
     let sim = sim(&["--seed", "6", "--fault", "stall-joint=2"]);
     let out = navi(
         &sim.port,
