@@ -644,3 +644,17 @@ fn link_garbage_does_not_turn_an_executed_move_into_a_failure() {
         );
     }
 }
+
+#[test]
+#[ignore = "needs master branch (SET_MODE to the mode under way is a duplicate, not Busy)"]
+fn a_one_percent_nak_rate_does_not_stop_the_arm() {
+    let _arm = one_arm();
+    // Issue 9 #3: a lost SET_MODE reply, the master re-sends, the joint is
+    // still in its transition: that must not E-stop the arm.
+    let sim = sim(&["--seed", "4", "--fault", "bus-nak=0.01"]);
+    let port = sim.first_line.clone();
+    for q in ["0.1,-0.1,0.1,0,0,0", "0,0,0,0,0,0", "0.1,-0.1,0.1,0,0,0"] {
+        let moved = json(&navi_port(&port, &["move", "--q-rad", q, "--json"]));
+        assert!(strs(&moved, "fault").iter().all(|f| f == "None"), "{moved}");
+    }
+}

@@ -402,7 +402,8 @@ pub fn run_demo(args: &DemoArgs, ctx: &Context) -> anyhow::Result<()> {
         json: ctx.json,
         t0: Instant::now(),
     };
-    let duration_ms = move_duration_ms(args.time_s)?;
+    // The number first, before any arm is opened or started.
+    move_duration_ms(args.time_s)?;
     // A real master: --port, else a detected one, unless --emulated.
     let attached = if args.emulated {
         None
@@ -437,9 +438,27 @@ pub fn run_demo(args: &DemoArgs, ctx: &Context) -> anyhow::Result<()> {
             p
         }
     };
-    let arm = connect(&path)?;
     let emulated = emulator.is_some();
-    let result = demo_job(arm, args, duration_ms, &progress, &path, emulated);
+    // The library session: the arm configuration written to the joints,
+    // then the move checked against every joint's limits before anything
+    // moves (a refusal changes nothing).
+    let result = (|| {
+        let config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
+        let mut session =
+            crate::arm::Arm::start(connect(&path)?, &config, crate::arm::ConfigWrite::Write)?;
+        for n in session.notes.drain(..) {
+            progress.say(&format!("note: {n}"));
+        }
+        let plan = session.plan(&args.q_rad.0, Some(args.time_s))?;
+        demo_job(
+            session.client,
+            args,
+            plan.duration_ms,
+            &progress,
+            &path,
+            emulated,
+        )
+    })();
     if let Some(running) = emulator {
         if let Some((_arm, loop_result)) = running.stop() {
             loop_result.context("emulator loop")?;
