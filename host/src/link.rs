@@ -375,6 +375,11 @@ impl Default for ClientOptions {
     }
 }
 
+/// After a NAK naming no request (an unreadable header), how long the
+/// client still waits for its reply before sending the request again: the
+/// master answers within a few ms, so a reply that is coming comes by then.
+pub const NAK_GRACE: Duration = Duration::from_millis(10);
+
 /// Telemetry rate the client asks for by default, Hz.
 pub const DEFAULT_TELEMETRY_HZ: u16 = 100;
 
@@ -651,17 +656,19 @@ impl<T: Transport> ArmClient<T> {
                 self.stats.retransmits += 1;
             }
             self.io.send(frame)?;
-            let deadline = self.io.now() + self.opts.reply_timeout;
+            let mut deadline = self.io.now() + self.opts.reply_timeout;
             while let Some(reply) = self.next_message_until(deadline)? {
-                // The master could not read a frame's header (damaged on
-                // the way): that was ours, send it again now.
+                // The master could not read some frame's header: ours,
+                // damaged on the way, or line noise between frames. Wait a
+                // little for our reply (noise), then send it again (ours).
                 if let MasterToHost::Nak {
                     reply_to: 0,
                     reason: reason @ (NakReason::Crc | NakReason::Framing | NakReason::Decode),
                 } = reply
                 {
                     last_nak = Some(reason);
-                    break;
+                    deadline = deadline.min(self.io.now() + NAK_GRACE);
+                    continue;
                 }
                 if reply.reply_to() != Some(seq) {
                     // A late answer to an earlier, already-settled request.

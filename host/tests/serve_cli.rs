@@ -658,3 +658,75 @@ fn a_one_percent_nak_rate_does_not_stop_the_arm() {
         assert!(strs(&moved, "fault").iter().all(|f| f == "None"), "{moved}");
     }
 }
+
+/// A raw API client: the hello line read, requests by id.
+struct Api {
+    w: UnixStream,
+    r: BufReader<UnixStream>,
+    hello: serde_json::Value,
+}
+
+impl Api {
+    fn connect(sock: &str) -> Self {
+        let stream = UnixStream::connect(sock).expect("connect");
+        let w = stream.try_clone().expect("clone");
+        let mut r = BufReader::new(stream);
+        let hello = read_until(&mut r, |v| v["event"] == "hello");
+        Self { w, r, hello }
+    }
+
+    fn call(&mut self, id: u64, req: &str) -> serde_json::Value {
+        writeln!(self.w, "{req}").expect("write");
+        read_until(&mut self.r, |v| v["id"] == id)
+    }
+}
+
+#[test]
+fn one_client_holds_the_motion_lease_while_every_client_watches_and_may_estop() {
+    let _arm = one_arm();
+    let (_server, sock) = serve("lease", &[]);
+    let mut a = Api::connect(&sock);
+    let mut b = Api::connect(&sock);
+    assert_eq!(a.hello["api"], 1, "{}", a.hello);
+    assert_eq!(a.hello["joint_count"], 6, "{}", a.hello);
+    let r = a.call(1, r#"{"v":1,"id":1,"cmd":"hello","name":"bridge"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+    let r = a.call(2, r#"{"v":1,"id":2,"cmd":"lease"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+    // B may watch, not command motion.
+    let r = b.call(3, r#"{"v":1,"id":3,"cmd":"status"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(
+        r["result"]["joints"].as_array().map(Vec::len),
+        Some(6),
+        "{r}"
+    );
+    let r = b.call(4, r#"{"v":1,"id":4,"cmd":"mode","mode":"active"}"#);
+    assert_eq!(r["ok"], false, "{r}");
+    assert_eq!(r["kind"], "lease", "{r}");
+    assert!(
+        r["error"].as_str().unwrap_or("").contains("bridge (client"),
+        "{r}"
+    );
+    // The CLI as a third client is refused the same way, and changes nothing.
+    let out = navi_server(&sock, &["mode", "active"]);
+    refused(&out, "holds the motion lease");
+    // B may always E-stop.
+    let r = b.call(5, r#"{"v":1,"id":5,"cmd":"estop"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+    // Versioned and checked: another version, unknown commands, bad JSON.
+    let r = b.call(6, r#"{"v":2,"id":6,"cmd":"status"}"#);
+    assert_eq!(r["kind"], "version", "{r}");
+    let r = b.call(7, r#"{"v":1,"id":7,"cmd":"dance"}"#);
+    assert_eq!(r["kind"], "bad_request", "{r}");
+    let r = b.call(
+        8,
+        r#"{"v":1,"id":8,"cmd":"move","q_rad":[0,0,0,0,0,0],"time_s":"soon"}"#,
+    );
+    assert_eq!(r["kind"], "bad_request", "{r}");
+    // A gives the lease back: B may clear the fault.
+    let r = a.call(9, r#"{"v":1,"id":9,"cmd":"release"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+    let r = b.call(10, r#"{"v":1,"id":10,"cmd":"clear_fault"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+}

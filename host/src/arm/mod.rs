@@ -932,3 +932,269 @@ pub fn open_port(
     let client = ArmClient::connect(io, crate::link::ClientOptions::default())?;
     Arm::start(client, &config, write)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use navi_protocol::i2c::{IdentifyReply, LatchedReply, LatchedStatus, ResetCause, StatusReply};
+    use navi_protocol::link::MAX_LINK_FRAME;
+    use navi_protocol::link::{decode_frame, encode_frame, FeedEvent, FrameAccumulator, Header};
+    use std::collections::{HashMap, VecDeque};
+
+    /// A scripted two-joint master: stores CONFIGURE values; READ_CONFIG
+    /// answers them (`forward`), a wrong value for `lie` or Unsupported.
+    struct Master {
+        rx: VecDeque<u8>,
+        acc: FrameAccumulator<MAX_LINK_FRAME>,
+        stored: HashMap<(u8, u8), u16>,
+        forward: bool,
+        lie: Option<ConfigItem>,
+        reset: ResetCause,
+        sent: Vec<HostToMaster>,
+    }
+
+    impl Master {
+        fn new(forward: bool) -> Self {
+            Self {
+                rx: VecDeque::new(),
+                acc: FrameAccumulator::new(),
+                stored: HashMap::new(),
+                forward,
+                lie: None,
+                reset: ResetCause::PowerOn,
+                sent: Vec::new(),
+            }
+        }
+
+        fn answer(&mut self, seq: u16, msg: &HostToMaster) -> MasterToHost {
+            let ack = MasterToHost::Ack { reply_to: seq };
+            match *msg {
+                HostToMaster::Hello { .. } => MasterToHost::HelloReply {
+                    reply_to: seq,
+                    protocol_version: navi_protocol::PROTOCOL_VERSION,
+                    firmware_build_id: 1,
+                    joint_count: 2,
+                    bus_clock_hz: 400_000,
+                },
+                HostToMaster::GetDiscovery => {
+                    let id = IdentifyReply {
+                        protocol_version: navi_protocol::PROTOCOL_VERSION,
+                        firmware_version: [0, 1],
+                        joint_index: 0,
+                        reset_cause: self.reset,
+                    };
+                    MasterToHost::Discovery {
+                        reply_to: seq,
+                        joints: heapless::Vec::from_slice(&[
+                            JointPresence::Found(id),
+                            JointPresence::Found(IdentifyReply {
+                                joint_index: 1,
+                                reset_cause: ResetCause::PowerOn,
+                                ..id
+                            }),
+                        ])
+                        .expect("fits"),
+                    }
+                }
+                HostToMaster::GetStatus => {
+                    let report = |joint| JointReport {
+                        joint,
+                        status: Some(StatusReply {
+                            state: JointState::Locked,
+                            fault: FaultCode::None,
+                            brake: BrakeState::Locked,
+                            clutch: BrakeState::Locked,
+                            move_id: 0,
+                            step_position: 0,
+                            rejected_frames: 0,
+                        }),
+                        latched: Some(LatchedReply {
+                            angle_counts: 0,
+                            status: LatchedStatus::new(0).with_encoder_ok(true),
+                        }),
+                    };
+                    MasterToHost::Status {
+                        reply_to: seq,
+                        joints: heapless::Vec::from_slice(&[report(0), report(1)]).expect("fits"),
+                    }
+                }
+                HostToMaster::Configure { joint, item, value } => {
+                    self.stored.insert((joint, item.code()), value);
+                    ack
+                }
+                HostToMaster::ReadConfig { joint, item } if self.forward => {
+                    let v = self.stored.get(&(joint, item.code())).copied().unwrap_or(0);
+                    let value = if self.lie == Some(item) {
+                        v.wrapping_add(1)
+                    } else {
+                        v
+                    };
+                    MasterToHost::Config {
+                        reply_to: seq,
+                        joint,
+                        item,
+                        value,
+                    }
+                }
+                HostToMaster::ReadConfig { .. } => MasterToHost::Error {
+                    reply_to: seq,
+                    code: ErrorCode::Unsupported,
+                    joint: None,
+                    detail: 0,
+                },
+                _ => ack,
+            }
+        }
+    }
+
+    impl Transport for Master {
+        fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+            for &b in bytes {
+                if let FeedEvent::Frame(f) = self.acc.push(b) {
+                    let Ok((h, msg)) = decode_frame::<HostToMaster>(f) else {
+                        continue;
+                    };
+                    let reply = self.answer(h.seq, &msg);
+                    self.sent.push(msg);
+                    let mut out = [0u8; MAX_LINK_FRAME];
+                    let n = encode_frame(&Header::new(0), &reply, &mut out).expect("encode");
+                    self.rx.extend(&out[..n]);
+                }
+            }
+            Ok(())
+        }
+        fn recv(&mut self, buf: &mut [u8], _timeout: Duration) -> std::io::Result<usize> {
+            let n = buf.len().min(self.rx.len());
+            for b in buf.iter_mut().take(n) {
+                *b = self.rx.pop_front().unwrap_or(0);
+            }
+            Ok(n)
+        }
+    }
+
+    fn client(m: Master) -> ArmClient<Master> {
+        let opts = crate::link::ClientOptions {
+            reply_timeout: Duration::from_millis(5),
+            telemetry_hz: None,
+            ..Default::default()
+        };
+        ArmClient::connect(m, opts).expect("connect")
+    }
+
+    #[test]
+    fn connect_writes_every_item_and_reads_it_back() {
+        let arm = Arm::start(
+            client(Master::new(true)),
+            &ArmConfig::default(),
+            ConfigWrite::Write,
+        )
+        .expect("start");
+        assert!(arm.read_config_supported);
+        let sent = &arm.client.transport().sent;
+        let writes = sent
+            .iter()
+            .filter(|m| matches!(m, HostToMaster::Configure { .. }))
+            .count();
+        let reads = sent
+            .iter()
+            .filter(|m| matches!(m, HostToMaster::ReadConfig { .. }))
+            .count();
+        assert_eq!((writes, reads), (16, 16), "8 items x 2 joints each way");
+        assert!(
+            arm.notes
+                .iter()
+                .any(|n| n.contains("read back from every joint")),
+            "{:?}",
+            arm.notes
+        );
+    }
+
+    #[test]
+    fn a_joint_that_keeps_another_value_is_named() {
+        let mut m = Master::new(true);
+        m.lie = Some(ConfigItem::MaxSpeedCountsPerS);
+        let err = Arm::start(client(m), &ArmConfig::default(), ConfigWrite::Write)
+            .err()
+            .expect("mismatch");
+        assert!(
+            matches!(
+                err,
+                ArmError::ConfigMismatch {
+                    joint: 1,
+                    item: ConfigItem::MaxSpeedCountsPerS,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(
+            err.to_string()
+                .starts_with("joint 1 kept MaxSpeedCountsPerS"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_master_without_read_config_is_said_so_and_unexpected_resets_are_shown() {
+        let mut m = Master::new(false);
+        m.reset = ResetCause::Watchdog;
+        let arm = Arm::start(client(m), &ArmConfig::default(), ConfigWrite::Write).expect("start");
+        assert!(!arm.read_config_supported);
+        let notes = arm.notes.join("\n");
+        assert!(
+            notes.contains("does not forward READ_CONFIG yet (Unsupported)"),
+            "{notes}"
+        );
+        assert!(
+            notes.contains("joint 1 came out of an unexpected reset (Watchdog)"),
+            "{notes}"
+        );
+        // Not read back after the first Unsupported: one ReadConfig only.
+        let reads = arm
+            .client
+            .transport()
+            .sent
+            .iter()
+            .filter(|m| matches!(m, HostToMaster::ReadConfig { .. }))
+            .count();
+        assert_eq!(reads, 1);
+    }
+
+    #[test]
+    fn status_and_estop_sessions_write_nothing() {
+        let arm = Arm::start(
+            client(Master::new(true)),
+            &ArmConfig::default(),
+            ConfigWrite::Skip,
+        )
+        .expect("start");
+        assert!(!arm
+            .client
+            .transport()
+            .sent
+            .iter()
+            .any(|m| matches!(m, HostToMaster::Configure { .. })));
+    }
+
+    #[test]
+    fn parsers_take_what_people_type() {
+        assert_eq!(
+            parse_config_item("max_speed_counts_per_s"),
+            Some(ConfigItem::MaxSpeedCountsPerS)
+        );
+        assert_eq!(
+            parse_config_item("HoldTimeMs"),
+            Some(ConfigItem::HoldTimeMs)
+        );
+        assert_eq!(
+            parse_config_item("0x09"),
+            Some(ConfigItem::ZeroOffsetCounts)
+        );
+        assert_eq!(parse_config_item("speed"), None);
+        assert!(hold_duration(f64::INFINITY).is_err());
+        assert!(hold_duration(1e20).is_err());
+        assert!(hold_duration(f64::NAN).is_err());
+        assert!(hold_duration(-0.5).is_err());
+        assert_eq!(hold_duration(1.5).ok(), Some(Duration::from_millis(1500)));
+    }
+}
