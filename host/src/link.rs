@@ -364,8 +364,13 @@ impl Default for ClientOptions {
             // of margin. (The master answers every request within a few
             // ms; a retransmission of one still running is ignored.)
             reply_timeout: REPLY_TIMEOUT,
-            attempts: 4,
-            status_attempts: 12,
+            // Every request is safe to repeat (the master answers a
+            // repeated seq from its reply cache), so retrying costs only
+            // time: 8 x 40 ms before "no reply". On a link that damages 1 %
+            // of its bytes a round trip fails about one time in five; eight
+            // attempts make a lost request rarer than one in 10^5.
+            attempts: 8,
+            status_attempts: 16,
             heartbeat_period: Duration::from_millis(50),
             host_build: 1,
             // Enough to follow a move; full rate (every cycle) costs the
@@ -890,6 +895,16 @@ impl<T: Transport> ArmClient<T> {
                         code: s.fault,
                     });
                 }
+                // Every joint done with this move (idle, its id): the move
+                // is over even if the `MoveDone` frame was damaged on the way.
+                let all_done = !reports.is_empty()
+                    && reports.iter().all(|r| {
+                        r.status
+                            .is_some_and(|s| s.move_id == move_id && s.state == JointState::Active)
+                    });
+                if all_done {
+                    return Ok(());
+                }
                 self.last_heartbeat = self.io.now();
             }
             self.keep_alive()?;
@@ -1249,7 +1264,7 @@ mod tests {
                 err,
                 ClientError::Timeout {
                     request: "Hello",
-                    attempts: 4
+                    attempts: 8
                 }
             ),
             "{err}"
