@@ -364,7 +364,8 @@ fn estop_from_a_second_client_stops_a_running_move_then_clear_fault_recovers() {
             break;
         }
         assert!(t0.elapsed() < Duration::from_secs(20), "never moving: {st}");
-        std::thread::sleep(Duration::from_millis(100));
+        // Not faster: each poll is a process start on a busy machine.
+        std::thread::sleep(Duration::from_millis(300));
     }
     std::thread::sleep(Duration::from_secs(2));
     // The E-stop comes from another process, as a user would send it.
