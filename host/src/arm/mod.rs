@@ -777,12 +777,24 @@ impl<T: Transport> Arm<T> {
             }
         }
         if save {
-            self.client.request_ack(
+            match self.client.request_ack(
                 "SaveConfig",
                 &HostToMaster::SaveConfig {
                     joint: JointSel::One(joint),
                 },
-            )?;
+            ) {
+                Ok(()) => {}
+                Err(ClientError::Refused {
+                    code: ErrorCode::Unsupported,
+                    ..
+                }) => {
+                    return Err(ArmError::Refused(format!(
+                        "joint {}: {item:?} = {value} written but not saved: this master does not forward SAVE_CONFIG yet (Unsupported); put the value in the arm configuration file instead",
+                        joint + 1
+                    )))
+                }
+                Err(e) => return Err(e.into()),
+            }
         }
         Ok(read)
     }
