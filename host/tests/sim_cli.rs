@@ -8,6 +8,16 @@ use std::time::{Duration, Instant};
 
 const NAVI: &str = env!("CARGO_BIN_EXE_navi");
 
+/// One emulated arm at a time: each runs in real time against the master's
+/// 200 ms watchdog, and several on a loaded two-core machine starve each
+/// other's emulator threads (an emulator that falls behind reads the host's
+/// frames late and trips the watchdog).
+static ONE_ARM: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_arm() -> std::sync::MutexGuard<'static, ()> {
+    ONE_ARM.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A running `navi sim`, killed and reaped on drop (also when a test fails).
 struct Sim {
     child: Child,
@@ -23,12 +33,16 @@ impl Drop for Sim {
 }
 
 fn sim(args: &[&str]) -> Sim {
+    sim_with_stderr(args, Stdio::null())
+}
+
+fn sim_with_stderr(args: &[&str], stderr: Stdio) -> Sim {
     let mut child = Command::new(NAVI)
         .arg("sim")
         .args(args)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(stderr)
         .spawn()
         .expect("navi sim starts");
     let stdin = child.stdin.take();
@@ -81,6 +95,7 @@ fn modes(v: &serde_json::Value) -> Vec<String> {
 
 #[test]
 fn status_move_mode_estop_against_navi_sim() {
+    let _arm = one_arm();
     let sim = sim(&["--seed", "3"]);
     let status = json(&navi(&sim.port, &["status", "--json"]));
     assert_eq!(status["joint_count"], 6, "{status}");
@@ -127,11 +142,15 @@ fn status_move_mode_estop_against_navi_sim() {
 
 #[test]
 fn negative_angles_parse_and_bad_input_is_refused_with_a_reason() {
+    let _arm = one_arm();
     let sim = sim(&["--seed", "4", "--joints", "3"]);
     let out = navi(&sim.port, &["move", "--q-rad", "-0.1,0.1", "--time-s", "1"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("2 values; the arm has 3 joints"), "{err}");
+    assert!(
+        err.contains("--q-rad has 2 values; give one per joint (3)"),
+        "{err}"
+    );
     let out = navi(
         &sim.port,
         &["move", "--q-rad", "-0.1,0.1,0", "--time-s", "0"],
@@ -148,6 +167,7 @@ fn negative_angles_parse_and_bad_input_is_refused_with_a_reason() {
 
 #[test]
 fn sim_help_documents_every_fault_and_sim_stops_at_end_of_stdin() {
+    let _arm = one_arm();
     let help = Command::new(NAVI)
         .args(["sim", "--help"])
         .output()
@@ -183,10 +203,14 @@ fn sim_help_documents_every_fault_and_sim_stops_at_end_of_stdin() {
 
 #[test]
 fn a_vanishing_link_fails_the_command_with_a_reason() {
+    let _arm = one_arm();
     // The link vanishes 3 s (emulated, real-time clock) after the sim starts:
-    // late enough that a loaded machine has connected, early enough to land
-    // inside the 8 s hold.
-    let sim = sim(&["--seed", "5", "--fault", "link-vanish-s=3"]);
+    // late enough that a loaded machine has connected and made the arm
+    // active, early enough to land inside the 8 s hold.
+    let mut sim = sim_with_stderr(
+        &["--seed", "5", "--fault", "link-vanish-s=3"],
+        Stdio::piped(),
+    );
     let out = navi(&sim.port, &["mode", "active", "--hold-s", "8"]);
     assert!(
         !out.status.success(),
@@ -194,17 +218,45 @@ fn a_vanishing_link_fails_the_command_with_a_reason() {
         String::from_utf8_lossy(&out.stdout)
     );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("serial link failed")
-            || err.contains("closed")
-            || err.contains("no reply")
-            || err.contains("cannot open"),
-        "{err}"
-    );
+    // In order: the handshake, every joint active, then the link error.
+    let handshake = err
+        .find("navi: handshake: master build")
+        .unwrap_or_else(|| panic!("{err}"));
+    let active = err
+        .find("navi: mode active: every joint there")
+        .unwrap_or_else(|| panic!("{err}"));
+    let failed = err
+        .find("serial link failed")
+        .or_else(|| err.find("the master closed the link"))
+        .or_else(|| err.find("no reply to"))
+        .unwrap_or_else(|| panic!("no link error: {err}"));
+    assert!(handshake < active && active < failed, "{err}");
+    // With no host frames the master's watchdog stopped the arm: the
+    // emulator's final state has every brake locked.
+    // (The trip comes 200 ms after the last frame; a brake takes up to
+    // about 1 s to lock.)
+    std::thread::sleep(Duration::from_millis(2000));
+    drop(sim.stdin.take());
+    let mut final_state = String::new();
+    use std::io::Read;
+    sim.child
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut final_state)
+        .expect("sim stderr");
+    for j in 1..=6 {
+        let line = final_state
+            .lines()
+            .find(|l| l.starts_with(&format!("navi sim: joint {j}:")))
+            .unwrap_or_else(|| panic!("no joint {j} line: {final_state}"));
+        assert!(line.contains("brake Locked"), "{line}");
+    }
 }
 
 #[test]
 fn demo_runs_end_to_end_on_the_emulator() {
+    let _arm = one_arm();
     let out = Command::new(NAVI)
         .args(["demo", "--emulated", "--json"])
         .output()
@@ -238,6 +290,7 @@ fn demo_runs_end_to_end_on_the_emulator() {
 
 #[test]
 fn a_stalled_joint_fails_the_move_naming_the_joint_and_status_shows_it() {
+    let _arm = one_arm();
     let sim = sim(&["--seed", "6", "--fault", "stall-joint=2"]);
     let out = navi(
         &sim.port,
