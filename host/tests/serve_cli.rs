@@ -647,7 +647,6 @@ fn link_garbage_does_not_turn_an_executed_move_into_a_failure() {
 }
 
 #[test]
-#[ignore = "needs master branch (SET_MODE to the mode under way is a duplicate, not Busy)"]
 fn a_one_percent_nak_rate_does_not_stop_the_arm() {
     let _arm = one_arm();
     // Issue 9 #3: a lost SET_MODE reply, the master re-sends, the joint is

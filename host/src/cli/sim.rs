@@ -39,6 +39,10 @@ Faults (--fault SPEC, repeatable; J = joint 1..N, TIME = emulated time like
   weak-clutch=J[:MA]   (alias clutch-weak) the same for the clutch
   encoder-error=J[@TIME]                   encoder reports its error flag
   encoder-glitch=J[:RATE]                  random encoder readings (default RATE 0.01 per read)
+  reversed-motor=J                         motor wired reversed: turns against DIR, the encoder
+                                           moves the wrong way (the joint faults WrongDirection)
+  estop-button=TIME                        the master board's E-stop button is pressed at TIME
+                                           and stays pressed
   link-garbage=RATE                        random byte before a link byte (both ways)
   link-drop=RATE                           drop each link byte (both ways)
   link-disappear=TIME  (alias link-vanish-s) the pty closes at TIME
@@ -55,6 +59,7 @@ const JOINT_FAULTS: &[&str] = &[
     "weak-clutch",
     "encoder-error",
     "encoder-glitch",
+    "reversed-motor",
 ];
 
 /// Glitch probability per encoder read when `encoder-glitch=J` names none:
