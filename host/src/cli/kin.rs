@@ -1,11 +1,11 @@
 //! `navi fk | ik | target | calibrate`: the kinematics of issue 6 on the
 //! command line. Angles in rad, lengths in mm; `--json` prints one object.
 
-use super::arm::MAX_MOVE_TIME_S;
 use super::Context;
 use crate::kinematics::calibration::{calibrate, CalibrationOptions, Measurement, ResidualStats};
 use crate::kinematics::ik::{self, IkOptions};
 use crate::kinematics::targeting;
+use crate::arm_config::ArmConfig;
 use crate::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, Pose, ERROR_PARAMS};
 use anyhow::{bail, Context as _};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
@@ -88,12 +88,32 @@ pub fn read_params(path: &Path) -> anyhow::Result<ErrorParams> {
     Ok(ErrorParams(dk))
 }
 
+/// `--arm-config FILE` of fk/ik/target: the joint limits IK and targeting
+/// plan with (the same file the arm is configured from).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ArmConfigArg {
+    /// Arm configuration (TOML, see `navi::arm_config`); default `navi.toml`
+    /// in the working directory if present, else the project defaults.
+    #[arg(long, value_name = "FILE.toml")]
+    pub arm_config: Option<PathBuf>,
+}
+
+impl ArmConfigArg {
+    /// The joint limits of the chosen arm configuration.
+    pub fn limits(&self) -> anyhow::Result<JointLimits> {
+        let cfg = ArmConfig::load_or_default(self.arm_config.as_deref())?;
+        Ok(JointLimits::from_arm_config(&cfg))
+    }
+}
+
 /// Arguments of `navi fk`.
 #[derive(Debug, clap::Args)]
 pub struct FkArgs {
     /// Joint angles q1..q6 (rad), comma-separated.
     #[arg(long, value_parser = parse_q, allow_hyphen_values = true)]
     pub q_rad: [f64; 6],
+    #[command(flatten)]
+    pub arm_config: ArmConfigArg,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -107,6 +127,8 @@ pub struct IkArgs {
     /// Tool rotation r11,r12,r13,r21,...,r33 (row-major) in the base frame.
     #[arg(long, value_parser = parse_mat3, allow_hyphen_values = true)]
     pub rotation: [f64; 9],
+    #[command(flatten)]
+    pub arm_config: ArmConfigArg,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -127,6 +149,8 @@ pub struct TargetArgs {
     /// master), lock it and report the pose reached according to the encoders.
     #[arg(long)]
     pub execute: bool,
+    #[command(flatten)]
+    pub arm_config: ArmConfigArg,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -161,14 +185,32 @@ fn q_text(q: &JointVector) -> String {
 
 pub fn fk(args: &FkArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
-    let tool_in_base = model.tool_in_base(&JointVector(args.q_rad))?;
+    let limits = args.arm_config.limits()?;
+    let q = JointVector(args.q_rad);
+    let tool_in_base = model.tool_in_base(&q)?;
     let p = tool_in_base.translation_mm;
+    // FK is defined everywhere; say when the arm could not take these angles.
+    let outside = limits.violation_beyond(&q, 0.0).map(|(j, v)| {
+        format!(
+            "q{} = {v:.6} rad is outside its limits [{:.6}, {:.6}] rad",
+            j + 1,
+            limits.lower_rad[j],
+            limits.upper_rad[j]
+        )
+    });
     if ctx.json {
         println!(
             "{}",
-            json!({"position_mm": [p.x, p.y, p.z], "rotation": rows(&tool_in_base.rotation)})
+            json!({
+                "position_mm": [p.x, p.y, p.z],
+                "rotation": rows(&tool_in_base.rotation),
+                "outside_limits": outside,
+            })
         );
     } else {
+        if let Some(o) = &outside {
+            println!("warning:     {o}");
+        }
         println!("position_mm: {:.4} {:.4} {:.4}", p.x, p.y, p.z);
         for r in rows(&tool_in_base.rotation) {
             println!("rotation:    {:9.6} {:9.6} {:9.6}", r[0], r[1], r[2]);
@@ -199,12 +241,15 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
         rotation_from_rows(&args.rotation)?,
         Vector3::from(args.position_mm),
     );
-    let solutions = ik::solve(
-        &model,
-        &tool_in_base,
-        &JointLimits::default(),
-        &IkOptions::default(),
-    )?;
+    let limits = args.arm_config.limits()?;
+    let reach_mm = model.reach_mm();
+    let distance_mm = tool_in_base.translation_mm.norm();
+    if !(distance_mm <= reach_mm) {
+        bail!(
+            "--position-mm is {distance_mm:.1} mm from the base origin, beyond the arm's reach of {reach_mm:.1} mm"
+        );
+    }
+    let solutions = ik::solve(&model, &tool_in_base, &limits, &IkOptions::default())?;
     if ctx.json {
         let list: Vec<_> = solutions
             .iter()
@@ -233,17 +278,18 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
 
 pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
+    let limits = args.arm_config.limits()?;
     let plan = targeting::plan(
         &model,
         &Vector3::from(args.entry_mm),
         &Vector3::from(args.target_mm),
         &JointVector(args.from_q_rad.unwrap_or([0.0; 6])),
-        &JointLimits::default(),
+        &limits,
         &IkOptions::default(),
     )
     .context("target refused")?;
     let reached = if args.execute {
-        Some(execute(&model, &plan, ctx)?)
+        Some(execute(&model, &plan, &limits, ctx)?)
     } else {
         None
     };
@@ -302,12 +348,6 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Joint speed of the slowest-arriving joint in `target --execute`: slow,
-/// because a person stands next to the needle guide.
-pub const EXECUTE_SPEED_RAD_S: f64 = 0.2;
-/// Shortest synchronised move of `target --execute`.
-pub const EXECUTE_MIN_TIME_S: f64 = 1.0;
-
 /// What the encoders say after `target --execute`.
 struct Reached {
     q_rad: JointVector,
@@ -339,41 +379,31 @@ fn encoder_angles(reports: &[navi_protocol::link::JointReport]) -> anyhow::Resul
 fn execute(
     model: &NaviModel,
     plan: &targeting::NeedlePlan,
+    limits: &JointLimits,
     ctx: &Context,
 ) -> anyhow::Result<Reached> {
     let mut arm = super::arm::open(ctx)?;
-    execute_on(&mut arm, model, plan)
+    execute_on(&mut arm, model, plan, limits)
 }
 
 /// Moves the arm to the plan through one synchronised move, locks it and
 /// reads back the encoders. Generic over the transport so an emulated arm
-/// can drive it in tests.
+/// can drive it in tests. The move itself is planned by
+/// [`targeting::joint_move`] (the library); this only sends it.
 fn execute_on<T: crate::link::Transport>(
     arm: &mut crate::link::ArmClient<T>,
     model: &NaviModel,
     plan: &targeting::NeedlePlan,
+    limits: &JointLimits,
 ) -> anyhow::Result<Reached> {
     use navi_protocol::i2c::JointMode;
     let reports = arm.status()?;
     let from = encoder_angles(&reports)?;
-    let travel_rad = from
-        .0
-        .iter()
-        .zip(plan.q_rad.0.iter())
-        .map(|(a, b)| crate::kinematics::types::wrap_angle_rad(b - a).abs())
-        .fold(0.0, f64::max);
-    let move_time_s = (travel_rad / EXECUTE_SPEED_RAD_S).max(EXECUTE_MIN_TIME_S);
-    if move_time_s > MAX_MOVE_TIME_S {
-        bail!("move of {travel_rad:.3} rad would take {move_time_s:.1} s, more than one move allows ({MAX_MOVE_TIME_S} s)");
-    }
+    let joint_move = targeting::joint_move(&from, plan, limits).context("target refused")?;
+    let move_time_s = joint_move.time_s();
     let move_id = super::arm::next_move_id(&reports);
-    let targets: Vec<u16> = plan
-        .q_rad
-        .0
-        .iter()
-        .map(|&q| crate::link::rad_to_counts(q))
-        .collect();
-    let duration_ms = (move_time_s * 1000.0).round() as u16;
+    let targets: Vec<u16> = joint_move.target_counts.iter().map(|&c| c as u16).collect();
+    let duration_ms = joint_move.duration_ms;
     let moved = super::arm::active_move(arm, move_id, duration_ms, &targets);
     // Whatever happened, lock the arm: the needle guide must not drift.
     let locked = arm.set_mode_and_wait(JointMode::Locked, super::arm::MODE_TIMEOUT);

@@ -226,8 +226,9 @@ pub fn closed_form_nominal(
     );
     c[..n]
         .iter()
+        .map(|q| limits.wrap_into(q))
         .filter(|q| limits.violation(q).is_none())
-        .copied()
+        .map(|q| limits.clamp(&q))
         .collect()
 }
 
@@ -349,15 +350,19 @@ impl Collector {
         // The error parameters move a solution by far less than this, so a
         // seed this far outside the limits cannot refine into them (a
         // clamped seed says nothing about the limits: the pose is out of reach).
+        let seed = &limits.wrap_into(seed);
         if let Some(v) = limits.violation_beyond(seed, SEED_LIMIT_SLACK_RAD) {
             if seed_exact {
                 self.limit_violation.get_or_insert(v);
             }
             return;
         }
-        let Ok(s) = refine(model, tool_in_base, seed, opts) else {
+        let Ok(mut s) = refine(model, tool_in_base, seed, opts) else {
             return;
         };
+        // The refinement wraps to (-pi, pi]; bring each angle by a whole
+        // turn into its range where the joint has one (q6 = pi is -pi).
+        s.q_rad = limits.wrap_into(&s.q_rad);
         if !accepted(&s, opts) {
             if self
                 .best_residual
@@ -371,6 +376,8 @@ impl Collector {
             self.limit_violation.get_or_insert(v);
             return;
         }
+        // Within the rounding slack of a limit: put it exactly inside.
+        s.q_rad = limits.clamp(&s.q_rad);
         let duplicate = self.found.iter().any(|f| {
             f.q_rad
                 .0

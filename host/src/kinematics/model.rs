@@ -277,6 +277,21 @@ impl NaviModel {
         &self.params
     }
 
+    /// The farthest any tool position can lie from the base origin, mm: the
+    /// sum of the chain's translations (triangle inequality, every joint
+    /// angle allowed), 3050 mm nominally. A point beyond it is out of reach
+    /// for every configuration; inputs are bounded against it.
+    pub fn reach_mm(&self) -> f64 {
+        self.frame0_in_base.translation_mm.norm()
+            + self.l1p.abs()
+            + self.frame1_in_coupler.translation_mm.norm()
+            + self
+                .after_q
+                .iter()
+                .map(|p| p.translation_mm.norm())
+                .sum::<f64>()
+    }
+
     pub fn geometry(&self) -> &NominalGeometry {
         &self.geometry
     }

@@ -1,7 +1,9 @@
 //! Typed values shared by every kinematics module: rigid poses, joint
 //! vectors, the 36 error parameters and the joint limits.
 
+use crate::arm_config::{ArmConfig, RAD_PER_COUNT};
 use nalgebra::{Matrix3, Vector3};
+use navi_protocol::limits::{deg_to_counts, DEFAULT_ANGLE_RANGES_DEG};
 
 /// Number of joints of the Navi-Robot (and of the generic chains we test).
 pub const JOINTS: usize = 6;
@@ -225,28 +227,71 @@ impl Default for JointLimits {
     }
 }
 
-const DEG: f64 = core::f64::consts::PI / 180.0;
+/// The default limits, rad, computed exactly as the joints compute theirs:
+/// `navi_protocol::limits` degrees -> wire counts -> rad (so +180 deg is
+/// 32767 counts, 0.0055 deg short of pi, and -180 deg is -32768 counts = -pi).
+const fn default_limits_rad() -> JointLimits {
+    let mut lower_rad = [0.0; JOINTS];
+    let mut upper_rad = [0.0; JOINTS];
+    let mut i = 0;
+    while i < JOINTS {
+        let r = DEFAULT_ANGLE_RANGES_DEG[i];
+        lower_rad[i] = deg_to_counts(r.min_deg) as f64 * RAD_PER_COUNT;
+        upper_rad[i] = deg_to_counts(r.max_deg) as f64 * RAD_PER_COUNT;
+        i += 1;
+    }
+    JointLimits {
+        lower_rad,
+        upper_rad,
+    }
+}
 
 impl JointLimits {
-    /// The assumed defaults of kinematics.md ("Joint limits").
-    pub const NAVI_DEFAULT: JointLimits = JointLimits {
-        lower_rad: [
-            -60.0 * DEG,
-            -150.0 * DEG,
-            -150.0 * DEG,
-            -180.0 * DEG,
-            -120.0 * DEG,
-            -180.0 * DEG,
-        ],
-        upper_rad: [
-            60.0 * DEG,
-            150.0 * DEG,
-            150.0 * DEG,
-            180.0 * DEG,
-            120.0 * DEG,
-            180.0 * DEG,
-        ],
-    };
+    /// The project defaults (kinematics.md "Joint limits"), from the same
+    /// table and the same degree-to-count rounding as the joint firmware, so
+    /// the planner never picks an angle a joint refuses. Equal to
+    /// `JointLimits::from_arm_config(&ArmConfig::default())`.
+    pub const NAVI_DEFAULT: JointLimits = default_limits_rad();
+
+    /// The limits of an arm configuration (exactly its count limits, in rad).
+    pub fn from_arm_config(config: &ArmConfig) -> JointLimits {
+        let (lower_rad, upper_rad) = config.limits_rad();
+        JointLimits {
+            lower_rad,
+            upper_rad,
+        }
+    }
+
+    /// `q` with each revolute angle moved by a whole turn when that brings it
+    /// into (or closer to) its joint's range: the closed form and the
+    /// refinement return angles in (-pi, pi], but a joint whose range ends
+    /// one count short of +pi reaches the same orientation at -pi.
+    pub fn wrap_into(&self, q: &JointVector) -> JointVector {
+        let tau = core::f64::consts::TAU;
+        let mut out = *q;
+        for (i, v) in out.0.iter_mut().enumerate() {
+            let outside = |x: f64| (self.lower_rad[i] - x).max(x - self.upper_rad[i]).max(0.0);
+            let mut best = *v;
+            for cand in [*v - tau, *v + tau] {
+                if outside(cand) < outside(best) {
+                    best = cand;
+                }
+            }
+            *v = best;
+        }
+        out
+    }
+
+    /// `q` clamped into the limits: for solutions within the rounding slack
+    /// of [`JointLimits::violation`] so what is sent is inside, not on the
+    /// wrong side of a limit by 1e-12 rad.
+    pub fn clamp(&self, q: &JointVector) -> JointVector {
+        let mut out = *q;
+        for (i, v) in out.0.iter_mut().enumerate() {
+            *v = v.clamp(self.lower_rad[i], self.upper_rad[i]);
+        }
+        out
+    }
 
     /// First joint outside its limits, as `(joint index 0-based, value)`.
     pub fn violation(&self, q: &JointVector) -> Option<(usize, f64)> {
