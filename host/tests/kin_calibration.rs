@@ -139,3 +139,119 @@ fn calibrating_exact_data_recovers_the_positions() {
     let mean = fit.iter().sum::<f64>() / fit.len() as f64;
     assert!(mean < 5e-4, "mean {mean}");
 }
+
+fn full_pose_dataset(seed: u64) -> navi::kinematics::dataset::Dataset {
+    generate(
+        &DatasetSpec {
+            seed,
+            ..Default::default()
+        },
+        &JointLimits::default(),
+    )
+}
+
+#[test]
+fn identical_poses_are_refused_as_rank_deficient() {
+    // Issue 9 #7: 180 copies of one pose gave rank 6 of 36 and a "calibration".
+    let d = full_pose_dataset(4);
+    let same = vec![d.measurements[0]; 180];
+    let e = calibrate(&same, &ErrorParams::NOMINAL, &CalibrationOptions::default()).unwrap_err();
+    match e {
+        CalibrationError::RankDeficient {
+            rank,
+            expected_rank,
+            distinct_poses,
+            needed_poses,
+            ..
+        } => {
+            assert_eq!(rank, 6);
+            assert!(expected_rank > 20, "{expected_rank}");
+            assert_eq!(distinct_poses, 1);
+            assert!(needed_poses >= expected_rank / 6 && needed_poses > 1);
+            assert_eq!(e.unidentified().len(), expected_rank - rank);
+        }
+        other => panic!("{other:?}"),
+    }
+    let text = e.to_string();
+    assert!(text.contains("rank 6 of 36"), "{text}");
+    assert!(text.contains("1 distinct"), "{text}");
+    assert!(text.contains("dk"), "{text}");
+    // The well-spread data of the same kind reaches the expected rank.
+    let CalibrationError::RankDeficient { expected_rank, .. } = e else {
+        unreachable!()
+    };
+    let report = calibrate(
+        &d.measurements,
+        &ErrorParams::NOMINAL,
+        &CalibrationOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(report.rank, expected_rank);
+    // Opting in still identifies what the data allows.
+    let opts = CalibrationOptions {
+        allow_rank_deficient: true,
+        ..Default::default()
+    };
+    assert_eq!(calibrate(&same, &ErrorParams::NOMINAL, &opts).unwrap().rank, 6);
+}
+
+#[test]
+fn a_few_distinct_poses_are_refused_position_only_too() {
+    let d = generate(
+        &DatasetSpec {
+            seed: 8,
+            with_rotation: false,
+            ..Default::default()
+        },
+        &JointLimits::default(),
+    );
+    // Three poses repeated: enough rows, too few directions.
+    let few: Vec<_> = d.measurements[..3].iter().cycle().take(180).copied().collect();
+    let e = calibrate(&few, &ErrorParams::NOMINAL, &CalibrationOptions::default()).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            CalibrationError::RankDeficient {
+                distinct_poses: 3,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+}
+
+#[test]
+fn positions_in_metres_are_refused() {
+    let d = full_pose_dataset(5);
+    let metres: Vec<_> = d
+        .measurements
+        .iter()
+        .map(|m| navi::kinematics::calibration::Measurement {
+            position_mm: m.position_mm / 1000.0,
+            ..*m
+        })
+        .collect();
+    let e = calibrate(&metres, &ErrorParams::NOMINAL, &CalibrationOptions::default()).unwrap_err();
+    assert!(
+        matches!(e, CalibrationError::PositionsLookLikeMetres { max_mm, .. } if max_mm < 5.0),
+        "{e:?}"
+    );
+    assert!(
+        e.to_string()
+            .contains("positions look like metres; give millimetres"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_non_orthonormal_rotation_is_refused_naming_the_measurement() {
+    let d = full_pose_dataset(6);
+    let mut m = d.measurements.clone();
+    m[41].rotation = m[41].rotation.map(|r| r * 5.0);
+    let e = calibrate(&m, &ErrorParams::NOMINAL, &CalibrationOptions::default()).unwrap_err();
+    assert!(
+        matches!(e, CalibrationError::NotARotation { index: 41, .. }),
+        "{e:?}"
+    );
+    assert!(e.to_string().starts_with("measurement 42:"), "{e}");
+}

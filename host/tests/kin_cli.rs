@@ -395,3 +395,146 @@ fn target_execute_moves_the_emulated_arm_and_reports_the_encoders() {
     assert!((f(&reached["entry_error_mm"]) - (tip - entry).norm()).abs() < 1e-9);
     assert!(f(&reached["axis_error_deg"]) < 0.5);
 }
+
+fn calibrate_refusal(name: &str, csv_text: &str) -> String {
+    let csv = tmp(&format!("{name}.csv"));
+    let out = tmp(&format!("{name}.json"));
+    std::fs::write(&csv, csv_text).unwrap();
+    let _ = std::fs::remove_file(&out);
+    let r = navi(&[
+        "calibrate",
+        "--poses",
+        csv.to_str().unwrap(),
+        "--params-out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!r.status.success(), "{name}: accepted");
+    assert!(!out.exists(), "{name}: parameters written anyway");
+    String::from_utf8_lossy(&r.stderr).into_owned()
+}
+
+#[test]
+fn calibrate_refuses_identical_poses_metres_and_non_unit_quaternions() {
+    let d = generate(
+        &DatasetSpec {
+            seed: 9,
+            ..Default::default()
+        },
+        &JointLimits::default(),
+    );
+    let same = vec![d.measurements[0]; 180];
+    let e = calibrate_refusal("same", &to_csv(&same));
+    assert!(e.contains("rank 6 of 36") && e.contains("distinct"), "{e}");
+
+    let metres: Vec<_> = d
+        .measurements
+        .iter()
+        .map(|m| navi::kinematics::calibration::Measurement {
+            position_mm: m.position_mm / 1000.0,
+            ..*m
+        })
+        .collect();
+    let e = calibrate_refusal("metres", &to_csv(&metres));
+    assert!(e.contains("positions look like metres; give millimetres"), "{e}");
+
+    // qw = 5 on the third data row (line 4 of the file).
+    let text = to_csv(&d.measurements);
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let mut fields: Vec<String> = lines[3].split(',').map(str::to_string).collect();
+    fields[9] = "5".to_string();
+    lines[3] = fields.join(",");
+    let e = calibrate_refusal("quaternion", &(lines.join("\n") + "\n"));
+    assert!(e.contains("line 4") && e.contains("unit quaternion"), "{e}");
+}
+
+#[test]
+fn target_refuses_absurd_coordinates_and_never_executes_them() {
+    for execute in [false, true] {
+        let mut args = vec![
+            "--port",
+            "/nonexistent/navi-master",
+            "target",
+            "--entry-mm",
+            "1700,-50,150",
+            "--target-mm",
+            "1e308,-1e308,1e308",
+            "--json",
+        ];
+        if execute {
+            args.push("--execute");
+        }
+        let out = navi(&args);
+        assert!(!out.status.success());
+        assert!(out.stdout.is_empty());
+        let e = String::from_utf8_lossy(&out.stderr);
+        // Refused by the plan, before any attempt to reach the arm.
+        assert!(e.contains("reach of 2807") && e.contains("mm"), "{e}");
+        assert!(!e.contains("nonexistent"), "{e}");
+    }
+    let out = navi(&[
+        "target",
+        "--entry-mm=1e308,-1e308,1e308",
+        "--target-mm=1700,-50,150",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("out of reach"));
+    let out = navi(&[
+        "target",
+        "--entry-mm=1700,-50,150",
+        "--target-mm=1700,-50,100",
+        "--from-q-rad=0,0,0,0,2.5,0",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("q5"));
+}
+
+#[test]
+fn target_plans_inside_the_arm_configuration_limits() {
+    // Issue 9 #5: a needle straight down used to plan q6 = pi, one count
+    // beyond the joint's +180 deg (32767 counts).
+    let v = json_of(&navi(&[
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1700,-50,100",
+        "--json",
+    ]));
+    let q6 = f(&v["q_rad"][5]);
+    let cfg = navi::arm_config::ArmConfig::default();
+    assert!(q6 >= cfg.joints[5].min_rad() && q6 <= cfg.joints[5].max_rad(), "{q6}");
+    // A file that narrows q6 makes the same needle impossible, with the reason.
+    let toml = tmp("narrow.toml");
+    std::fs::write(
+        &toml,
+        "[[joint]]\n[[joint]]\n[[joint]]\n[[joint]]\n[[joint]]\n[[joint]]\nmin_deg = -90\nmax_deg = 90\n",
+    )
+    .unwrap();
+    let out = navi(&[
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1700,-50,100",
+        "--arm-config",
+        toml.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("q6"), "{e}");
+    // fk says when angles are outside the file's limits; ik honours them.
+    let v = json_of(&navi(&[
+        "fk",
+        "--q-rad",
+        "0,0,0,0,0,2",
+        "--arm-config",
+        toml.to_str().unwrap(),
+        "--json",
+    ]));
+    assert!(v["outside_limits"].as_str().unwrap().contains("q6"), "{v}");
+    let v = json_of(&navi(&["fk", "--q-rad", "0,0,0,0,0,2", "--json"]));
+    assert!(v["outside_limits"].is_null());
+    let bad = navi(&["fk", "--q-rad", "0,0,0,0,0,0", "--arm-config", "/nonexistent.toml"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent.toml"));
+}

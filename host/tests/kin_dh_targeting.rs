@@ -5,7 +5,10 @@ use nalgebra::Vector3;
 use navi::kinematics::dataset::{random_params, SplitMix64};
 use navi::kinematics::dh::UR5;
 use navi::kinematics::ik::IkOptions;
-use navi::kinematics::targeting::{phi_theta, plan, TargetError, MIN_PATH_LENGTH_MM};
+use navi::kinematics::targeting::{
+    joint_move, phi_theta, plan, TargetError, EXECUTE_MIN_TIME_S, EXECUTE_SPEED_RAD_S,
+    MIN_PATH_LENGTH_MM,
+};
 use navi::kinematics::types::rotation_log;
 use navi::kinematics::{JointLimits, JointVector, NaviModel};
 use proptest::prelude::*;
@@ -317,7 +320,7 @@ fn short_far_and_bad_paths_are_refused() {
             &limits,
             &opts
         ),
-        Err(TargetError::Unreachable { .. })
+        Err(TargetError::EntryOutOfReach { .. })
     ));
     let nan = Vector3::new(f64::NAN, 0.0, 0.0);
     assert_eq!(
@@ -349,4 +352,155 @@ fn target_beyond_joint_limits_is_refused() {
         ),
         "{r:?}"
     );
+}
+
+/// The limits the joints enforce: the arm configuration's count limits.
+fn count_exact_limits() -> JointLimits {
+    JointLimits::from_arm_config(&navi::arm_config::ArmConfig::default())
+}
+
+#[test]
+fn default_limits_are_the_joints_count_limits() {
+    let limits = count_exact_limits();
+    assert_eq!(JointLimits::NAVI_DEFAULT, limits);
+    assert_eq!(JointLimits::default(), limits);
+    let rad_per_count = navi::arm_config::RAD_PER_COUNT;
+    // +180 deg is 32767 counts, one count short of pi; -180 deg is -pi.
+    assert_eq!(limits.upper_rad[5], 32767.0 * rad_per_count);
+    assert!(limits.upper_rad[5] < std::f64::consts::PI);
+    assert_eq!(limits.lower_rad[5], -std::f64::consts::PI);
+    assert_eq!(limits.upper_rad[0], 10_923.0 * rad_per_count);
+}
+
+#[test]
+fn a_vertical_needle_is_planned_inside_the_count_limits() {
+    // Issue 9 #5: a needle straight down forces q6 = +-pi; +pi is one count
+    // beyond the joint's range, -pi is its lower limit.
+    let model = NaviModel::nominal();
+    let limits = count_exact_limits();
+    let entry = Vector3::new(1700.0, -50.0, 150.0);
+    let target = Vector3::new(1700.0, -50.0, 100.0);
+    // The default limits (what `navi target` plans with without a file).
+    let p = plan(
+        &model,
+        &entry,
+        &target,
+        &JointVector::ZERO,
+        &JointLimits::default(),
+        &IkOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(limits.violation_beyond(&p.q_rad, 0.0), None, "{:?}", p.q_rad);
+    assert!((p.q_rad.0[5].abs() - std::f64::consts::PI).abs() < 1e-6);
+    let tool = model.tool_in_base(&p.q_rad).unwrap();
+    assert!((tool.translation_mm - entry).norm() < 1e-6);
+    // The counts sent are inside what each joint accepts.
+    let cfg = navi::arm_config::ArmConfig::default();
+    let m = joint_move(&JointVector::ZERO, &p, &limits).unwrap();
+    for (c, j) in m.target_counts.iter().zip(cfg.joints.iter()) {
+        assert!((j.min_counts..=j.max_counts).contains(c), "{c} {j:?}");
+    }
+    assert_eq!(m.target_counts[5], i16::MIN);
+    // A joint range that cannot reach +-pi: refused with the joint named.
+    let mut narrow = limits;
+    narrow.lower_rad[5] = -1.5;
+    narrow.upper_rad[5] = 1.5;
+    let r = plan(
+        &model,
+        &entry,
+        &target,
+        &JointVector::ZERO,
+        &narrow,
+        &IkOptions::default(),
+    );
+    assert!(
+        matches!(r, Err(TargetError::OutsideJointLimits { joint: 6, .. })),
+        "{r:?}"
+    );
+}
+
+#[test]
+fn wrap_into_moves_angles_by_whole_turns_only_when_that_helps() {
+    let limits = count_exact_limits();
+    let pi = std::f64::consts::PI;
+    let q = JointVector([0.1, 0.0, 0.0, pi, 0.0, pi]);
+    let w = limits.wrap_into(&q);
+    assert_eq!(w.0[5], -pi);
+    assert_eq!(w.0[3], -pi);
+    assert_eq!(w.0[0], 0.1);
+    // q1 beyond its +-60 deg stays where it is (a turn does not help).
+    let q = JointVector([1.5, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(limits.wrap_into(&q), q);
+}
+
+#[test]
+fn absurd_coordinates_are_refused_with_the_reach() {
+    // Issue 9 #7: `--target-mm 1e308,-1e308,1e308` planned with depth NaN.
+    let model = NaviModel::nominal();
+    let limits = count_exact_limits();
+    let opts = IkOptions::default();
+    let entry = Vector3::new(1700.0, -50.0, 150.0);
+    let huge = Vector3::new(1e308, -1e308, 1e308);
+    let r = plan(&model, &entry, &huge, &JointVector::ZERO, &limits, &opts);
+    match r {
+        Err(TargetError::DepthBeyondReach { depth_mm, reach_mm }) => {
+            assert!(!(depth_mm <= reach_mm));
+            assert!(reach_mm > 1000.0 && reach_mm < 3100.0, "{reach_mm}");
+        }
+        other => panic!("{other:?}"),
+    }
+    let text = r.unwrap_err().to_string();
+    assert!(text.contains("reach of 2807"), "{text}");
+    let r = plan(&model, &huge, &entry, &JointVector::ZERO, &limits, &opts);
+    assert!(matches!(r, Err(TargetError::EntryOutOfReach { .. })), "{r:?}");
+    // A depth of 5 m from a reachable entry: refused, not planned.
+    let deep = entry + Vector3::new(0.0, 0.0, -5000.0);
+    let r = plan(&model, &entry, &deep, &JointVector::ZERO, &limits, &opts);
+    assert!(matches!(r, Err(TargetError::DepthBeyondReach { .. })), "{r:?}");
+}
+
+#[test]
+fn every_tool_position_is_within_the_reach() {
+    let mut rng = SplitMix64::new(3);
+    let model = NaviModel::new(&random_params(&mut rng, 1.0, 0.01));
+    let reach = model.reach_mm();
+    for _ in 0..2000 {
+        let q = JointVector(std::array::from_fn(|_| (rng.uniform() - 0.5) * 6.2));
+        if let Ok(t) = model.tool_in_base(&q) {
+            assert!(t.translation_mm.norm() <= reach);
+        }
+    }
+}
+
+#[test]
+fn joint_move_travels_through_the_counts_not_the_short_way_round() {
+    let model = NaviModel::nominal();
+    let limits = count_exact_limits();
+    let p = plan(
+        &model,
+        &Vector3::new(1700.0, -50.0, 150.0),
+        &Vector3::new(1700.0, -50.0, 100.0),
+        &JointVector::ZERO,
+        &limits,
+        &IkOptions::default(),
+    )
+    .unwrap();
+    let mut from = p.q_rad;
+    from.0[5] = 3.0;
+    let m = joint_move(&from, &p, &limits).unwrap();
+    assert!((m.travel_rad - (3.0 + std::f64::consts::PI)).abs() < 1e-9);
+    assert_eq!(
+        m.duration_ms,
+        ((3.0 + std::f64::consts::PI) / EXECUTE_SPEED_RAD_S * 1000.0).round() as u16
+    );
+    // Already there: the shortest move.
+    let m = joint_move(&p.q_rad, &p, &limits).unwrap();
+    assert_eq!(m.duration_ms, (EXECUTE_MIN_TIME_S * 1000.0) as u16);
+    // A plan outside the limits is never turned into a move.
+    let mut bad = p;
+    bad.q_rad.0[4] = 2.5;
+    assert!(matches!(
+        joint_move(&p.q_rad, &bad, &limits),
+        Err(TargetError::OutsideJointLimits { joint: 5, .. })
+    ));
 }

@@ -279,6 +279,17 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
 pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
     let limits = args.arm_config.limits()?;
+    if let Some((j, v)) = args
+        .from_q_rad
+        .and_then(|q| limits.violation(&JointVector(q)))
+    {
+        bail!(
+            "--from-q-rad: q{} = {v:.4} rad is outside its limits [{:.4}, {:.4}] rad",
+            j + 1,
+            limits.lower_rad[j],
+            limits.upper_rad[j]
+        );
+    }
     let plan = targeting::plan(
         &model,
         &Vector3::from(args.entry_mm),
@@ -481,8 +492,15 @@ pub fn read_poses_csv(text: &str) -> anyhow::Result<Vec<Measurement>> {
         q.copy_from_slice(&v[..6]);
         let rotation = if with_rotation {
             let quat = Quaternion::new(v[9], v[10], v[11], v[12]);
-            if quat.norm() < 1e-6 {
-                bail!("line {}: zero quaternion", i + 1);
+            // A measured orientation is a unit quaternion; anything else is
+            // a unit mix-up or a wrong column, not something to normalise away.
+            const UNIT_TOLERANCE: f64 = 1e-3;
+            if (quat.norm() - 1.0).abs() > UNIT_TOLERANCE {
+                bail!(
+                    "line {}: quaternion (qw,qx,qy,qz) has norm {:.6}, not 1 +- {UNIT_TOLERANCE}; give a unit quaternion",
+                    i + 1,
+                    quat.norm()
+                );
             }
             Some(
                 UnitQuaternion::from_quaternion(quat)

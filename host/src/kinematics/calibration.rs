@@ -32,6 +32,9 @@ pub struct CalibrationOptions {
     /// A singular value of the column-scaled Jacobian below this fraction of
     /// the largest counts as zero (the parameter direction is not identifiable).
     pub rank_tolerance: f64,
+    /// Identify what the data allows even when it is rank deficient against
+    /// a well-spread pose set (default: refuse with the reason).
+    pub allow_rank_deficient: bool,
 }
 
 impl Default for CalibrationOptions {
@@ -40,6 +43,7 @@ impl Default for CalibrationOptions {
             max_iterations: 30,
             rotation_weight_mm_per_rad: DEFAULT_ROTATION_WEIGHT_MM_PER_RAD,
             rank_tolerance: 1e-6,
+            allow_rank_deficient: false,
         }
     }
 }
@@ -100,6 +104,41 @@ pub enum CalibrationError {
     NonFinite { index: usize },
     /// The SVD did not converge.
     Svd,
+    /// Measurement `index` (0-based) has a rotation that is not orthonormal
+    /// (`error` = max |R^T R - I|), e.g. from a non-unit quaternion.
+    NotARotation { index: usize, error: f64 },
+    /// Every position is within `max_mm` of the base origin, far inside an
+    /// arm that reaches `reach_mm`: the positions are almost surely metres.
+    PositionsLookLikeMetres { max_mm: f64, reach_mm: f64 },
+    /// The poses cannot identify what a well-spread pose set identifies:
+    /// the identification Jacobian has rank `rank` where `expected_rank`
+    /// is reached with poses spread over the joint ranges.
+    RankDeficient {
+        rank: usize,
+        expected_rank: usize,
+        /// Bit `n - 1` set for each dk`n` that well-spread poses identify
+        /// but these do not separate (see [`CalibrationError::unidentified`]).
+        unidentified_mask: u64,
+        /// Distinct joint configurations in the data (to the encoder count).
+        distinct_poses: usize,
+        /// Fewest distinct poses that can reach `expected_rank`.
+        needed_poses: usize,
+    },
+}
+
+impl CalibrationError {
+    /// The dk numbers (1-based) of [`CalibrationError::RankDeficient`]'s mask.
+    pub fn unidentified(&self) -> Vec<usize> {
+        match self {
+            Self::RankDeficient {
+                unidentified_mask, ..
+            } => (0..ERROR_PARAMS)
+                .filter(|i| unidentified_mask & (1 << i) != 0)
+                .map(|i| i + 1)
+                .collect(),
+            _ => Vec::new(),
+        }
+    }
 }
 
 impl fmt::Display for CalibrationError {
@@ -116,6 +155,35 @@ impl fmt::Display for CalibrationError {
                 write!(f, "measurement {} contains a non-finite value", index + 1)
             }
             Self::Svd => write!(f, "SVD of the identification Jacobian did not converge"),
+            Self::NotARotation { index, error } => write!(
+                f,
+                "measurement {}: the rotation is not orthonormal (|R^T R - I| = {error:.2e}); give a unit quaternion",
+                index + 1
+            ),
+            Self::PositionsLookLikeMetres { max_mm, reach_mm } => write!(
+                f,
+                "positions look like metres; give millimetres (every position is within {max_mm:.3} mm of the base origin, the arm reaches {reach_mm:.0} mm)"
+            ),
+            Self::RankDeficient {
+                rank,
+                expected_rank,
+                distinct_poses,
+                needed_poses,
+                ..
+            } => {
+                let names: Vec<String> =
+                    self.unidentified().iter().map(|n| format!("dk{n}")).collect();
+                write!(
+                    f,
+                    "the poses cannot identify the error parameters: rank {rank} of {ERROR_PARAMS} \
+                     where well-spread poses give {expected_rank}, so {} parameter combinations \
+                     are not identifiable (among {}); the data has {distinct_poses} distinct \
+                     pose(s): give at least {needed_poses} distinct poses spread over every \
+                     joint's range (the thesis uses 180)",
+                    expected_rank - rank,
+                    names.join(", ")
+                )
+            }
         }
     }
 }
@@ -224,6 +292,81 @@ fn select_columns(scaled: &DMatrix<f64>, candidates: &[usize], tol: f64) -> Vec<
     chosen
 }
 
+/// Largest |R^T R - I| accepted for a measured rotation (a quaternion of
+/// norm 1 +- 1e-3 normalised by the reader gives far less).
+pub const ROTATION_TOLERANCE: f64 = 1e-3;
+
+/// Every position closer to the base origin than this fraction of the
+/// reach means metres: no tool position of the Navi arm is within 30 mm of
+/// its base origin, and 2.5 m in metres reads as 2.5 mm.
+pub const METRES_FRACTION_OF_REACH: f64 = 0.01;
+
+/// Poses of the reference set the data's rank is compared with.
+const REFERENCE_POSES: usize = 60;
+
+/// Refuses data whose identifiable set is smaller than that of a
+/// well-spread pose set of the same kind (positions only, or full poses).
+fn check_rank(
+    measurements: &[Measurement],
+    initial: &ErrorParams,
+    w: f64,
+    tol: f64,
+    identified_cols: &[usize],
+) -> Result<(), CalibrationError> {
+    use super::dataset::SplitMix64;
+    use super::types::JointLimits;
+    let full_pose = measurements.iter().all(|m| m.rotation.is_some());
+    let model = NaviModel::new(initial);
+    let limits = JointLimits::NAVI_DEFAULT;
+    let mut rng = SplitMix64::new(0x5EED);
+    let mut reference = Vec::with_capacity(REFERENCE_POSES);
+    while reference.len() < REFERENCE_POSES {
+        let mut q = [0.0; super::types::JOINTS];
+        for (i, v) in q.iter_mut().enumerate() {
+            *v = limits.lower_rad[i] + (limits.upper_rad[i] - limits.lower_rad[i]) * rng.uniform();
+        }
+        let q = JointVector(q);
+        if let Ok(t) = model.tool_in_base(&q) {
+            reference.push(Measurement {
+                q_rad: q,
+                position_mm: t.translation_mm,
+                rotation: full_pose.then_some(t.rotation),
+            });
+        }
+    }
+    let (_, jac) = linearise(initial, &reference, w, true)?;
+    let norms: Vec<f64> = (0..ERROR_PARAMS).map(|c| jac.column(c).norm()).collect();
+    let max_norm = norms.iter().copied().fold(0.0, f64::max);
+    let moving: Vec<usize> = (0..ERROR_PARAMS)
+        .filter(|&c| norms[c] > 1e-12 * max_norm.max(1e-300))
+        .collect();
+    let mut scaled = jac;
+    for &c in &moving {
+        scaled.column_mut(c).scale_mut(1.0 / norms[c]);
+    }
+    let expected = select_columns(&scaled, &moving, tol.sqrt());
+    if identified_cols.len() >= expected.len() {
+        return Ok(());
+    }
+    let unidentified_mask = expected
+        .iter()
+        .filter(|c| !identified_cols.contains(c))
+        .fold(0u64, |m, &c| m | (1 << c));
+    let distinct_poses = measurements
+        .iter()
+        .map(|m| m.q_rad.0.map(|v| (v / crate::arm_config::RAD_PER_COUNT).round() as i64))
+        .collect::<std::collections::HashSet<_>>()
+        .len();
+    let rows_per_pose = if full_pose { 6 } else { 3 };
+    Err(CalibrationError::RankDeficient {
+        rank: identified_cols.len(),
+        expected_rank: expected.len(),
+        unidentified_mask,
+        distinct_poses,
+        needed_poses: expected.len().div_ceil(rows_per_pose),
+    })
+}
+
 /// Identifies the error parameters from `measurements`, starting at `initial`.
 pub fn calibrate(
     measurements: &[Measurement],
@@ -237,6 +380,22 @@ pub fn calibrate(
         if !finite {
             return Err(CalibrationError::NonFinite { index });
         }
+    }
+    for (index, m) in measurements.iter().enumerate() {
+        if let Some(r) = m.rotation {
+            let error = (r.transpose() * r - Matrix3::identity()).abs().max();
+            if error > ROTATION_TOLERANCE || r.determinant() <= 0.0 {
+                return Err(CalibrationError::NotARotation { index, error });
+            }
+        }
+    }
+    let reach_mm = NaviModel::new(initial).reach_mm();
+    let max_mm = measurements
+        .iter()
+        .map(|m| m.position_mm.norm())
+        .fold(0.0, f64::max);
+    if !measurements.is_empty() && max_mm < METRES_FRACTION_OF_REACH * reach_mm {
+        return Err(CalibrationError::PositionsLookLikeMetres { max_mm, reach_mm });
     }
     let w = opts.rotation_weight_mm_per_rad;
     let before = ResidualStats::of(&position_errors_mm(initial, measurements)?);
@@ -268,6 +427,10 @@ pub fn calibrate(
             rows,
             needed: ERROR_PARAMS,
         });
+    }
+
+    if !opts.allow_rank_deficient {
+        check_rank(measurements, initial, w, opts.rank_tolerance, &identified_cols)?;
     }
 
     let sub = |full: &DMatrix<f64>| {

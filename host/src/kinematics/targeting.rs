@@ -73,14 +73,6 @@ pub enum TargetError {
     EntryOutOfReach { distance_mm: f64, reach_mm: f64 },
     /// The insertion depth |ET| is longer than the arm's reach.
     DepthBeyondReach { depth_mm: f64, reach_mm: f64 },
-    /// The initial configuration (`--from-q-rad`) has joint `joint` (1-based)
-    /// outside its limits.
-    InitialOutsideJointLimits {
-        joint: usize,
-        value_rad: f64,
-        lower_rad: f64,
-        upper_rad: f64,
-    },
     /// A computed quantity of the plan is not finite or too large (`what`
     /// names it): the plan must not be executed.
     BadPlan {
@@ -127,20 +119,11 @@ impl fmt::Display for TargetError {
                 reach_mm,
             } => write!(
                 f,
-                "entry point is {distance_mm:.1} mm from the base origin, beyond the arm's reach of {reach_mm:.1} mm; give coordinates in mm in the robot frame"
+                "entry point out of reach: {distance_mm:.1} mm from the base origin, beyond the arm's reach of {reach_mm:.1} mm; give coordinates in mm in the robot frame"
             ),
             Self::DepthBeyondReach { depth_mm, reach_mm } => write!(
                 f,
                 "insertion depth {depth_mm:.1} mm is beyond the arm's reach of {reach_mm:.1} mm; check the target coordinates (mm, robot frame)"
-            ),
-            Self::InitialOutsideJointLimits {
-                joint,
-                value_rad,
-                lower_rad,
-                upper_rad,
-            } => write!(
-                f,
-                "initial q{joint} = {value_rad:.4} rad is outside its limits [{lower_rad:.4}, {upper_rad:.4}] rad"
             ),
             Self::BadPlan { what, value, max } => write!(
                 f,
@@ -218,14 +201,6 @@ pub fn plan(
         .all(|v| v.is_finite()))
     {
         return Err(TargetError::NonFinite);
-    }
-    if let Some((j, v)) = limits.violation(initial_q) {
-        return Err(TargetError::InitialOutsideJointLimits {
-            joint: j + 1,
-            value_rad: v,
-            lower_rad: limits.lower_rad[j],
-            upper_rad: limits.upper_rad[j],
-        });
     }
     // Bound the inputs before any arithmetic on them: 1e308 - (-1e308)
     // overflows to infinity and every later number becomes meaningless.
