@@ -192,7 +192,10 @@ fn identical_poses_are_refused_as_rank_deficient() {
         allow_rank_deficient: true,
         ..Default::default()
     };
-    assert_eq!(calibrate(&same, &ErrorParams::NOMINAL, &opts).unwrap().rank, 6);
+    assert_eq!(
+        calibrate(&same, &ErrorParams::NOMINAL, &opts).unwrap().rank,
+        6
+    );
 }
 
 #[test]
@@ -206,7 +209,12 @@ fn a_few_distinct_poses_are_refused_position_only_too() {
         &JointLimits::default(),
     );
     // Three poses repeated: enough rows, too few directions.
-    let few: Vec<_> = d.measurements[..3].iter().cycle().take(180).copied().collect();
+    let few: Vec<_> = d.measurements[..3]
+        .iter()
+        .cycle()
+        .take(180)
+        .copied()
+        .collect();
     let e = calibrate(&few, &ErrorParams::NOMINAL, &CalibrationOptions::default()).unwrap_err();
     assert!(
         matches!(
@@ -231,7 +239,12 @@ fn positions_in_metres_are_refused() {
             ..*m
         })
         .collect();
-    let e = calibrate(&metres, &ErrorParams::NOMINAL, &CalibrationOptions::default()).unwrap_err();
+    let e = calibrate(
+        &metres,
+        &ErrorParams::NOMINAL,
+        &CalibrationOptions::default(),
+    )
+    .unwrap_err();
     assert!(
         matches!(e, CalibrationError::PositionsLookLikeMetres { max_mm, .. } if max_mm < 5.0),
         "{e:?}"

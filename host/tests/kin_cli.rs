@@ -435,7 +435,10 @@ fn calibrate_refuses_identical_poses_metres_and_non_unit_quaternions() {
         })
         .collect();
     let e = calibrate_refusal("metres", &to_csv(&metres));
-    assert!(e.contains("positions look like metres; give millimetres"), "{e}");
+    assert!(
+        e.contains("positions look like metres; give millimetres"),
+        "{e}"
+    );
 
     // qw = 5 on the third data row (line 4 of the file).
     let text = to_csv(&d.measurements);
@@ -502,7 +505,10 @@ fn target_plans_inside_the_arm_configuration_limits() {
     ]));
     let q6 = f(&v["q_rad"][5]);
     let cfg = navi::arm_config::ArmConfig::default();
-    assert!(q6 >= cfg.joints[5].min_rad() && q6 <= cfg.joints[5].max_rad(), "{q6}");
+    assert!(
+        q6 >= cfg.joints[5].min_rad() && q6 <= cfg.joints[5].max_rad(),
+        "{q6}"
+    );
     // A file that narrows q6 makes the same needle impossible, with the reason.
     let toml = tmp("narrow.toml");
     std::fs::write(
@@ -534,7 +540,13 @@ fn target_plans_inside_the_arm_configuration_limits() {
     assert!(v["outside_limits"].as_str().unwrap().contains("q6"), "{v}");
     let v = json_of(&navi(&["fk", "--q-rad", "0,0,0,0,0,2", "--json"]));
     assert!(v["outside_limits"].is_null());
-    let bad = navi(&["fk", "--q-rad", "0,0,0,0,0,0", "--arm-config", "/nonexistent.toml"]);
+    let bad = navi(&[
+        "fk",
+        "--q-rad",
+        "0,0,0,0,0,0",
+        "--arm-config",
+        "/nonexistent.toml",
+    ]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent.toml"));
 }

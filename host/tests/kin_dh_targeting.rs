@@ -390,7 +390,12 @@ fn a_vertical_needle_is_planned_inside_the_count_limits() {
         &IkOptions::default(),
     )
     .unwrap();
-    assert_eq!(limits.violation_beyond(&p.q_rad, 0.0), None, "{:?}", p.q_rad);
+    assert_eq!(
+        limits.violation_beyond(&p.q_rad, 0.0),
+        None,
+        "{:?}",
+        p.q_rad
+    );
     assert!((p.q_rad.0[5].abs() - std::f64::consts::PI).abs() < 1e-6);
     let tool = model.tool_in_base(&p.q_rad).unwrap();
     assert!((tool.translation_mm - entry).norm() < 1e-6);
@@ -452,11 +457,17 @@ fn absurd_coordinates_are_refused_with_the_reach() {
     let text = r.unwrap_err().to_string();
     assert!(text.contains("reach of 2807"), "{text}");
     let r = plan(&model, &huge, &entry, &JointVector::ZERO, &limits, &opts);
-    assert!(matches!(r, Err(TargetError::EntryOutOfReach { .. })), "{r:?}");
+    assert!(
+        matches!(r, Err(TargetError::EntryOutOfReach { .. })),
+        "{r:?}"
+    );
     // A depth of 5 m from a reachable entry: refused, not planned.
     let deep = entry + Vector3::new(0.0, 0.0, -5000.0);
     let r = plan(&model, &entry, &deep, &JointVector::ZERO, &limits, &opts);
-    assert!(matches!(r, Err(TargetError::DepthBeyondReach { .. })), "{r:?}");
+    assert!(
+        matches!(r, Err(TargetError::DepthBeyondReach { .. })),
+        "{r:?}"
+    );
 }
 
 #[test]

@@ -2,10 +2,10 @@
 //! command line. Angles in rad, lengths in mm; `--json` prints one object.
 
 use super::Context;
+use crate::arm_config::ArmConfig;
 use crate::kinematics::calibration::{calibrate, CalibrationOptions, Measurement, ResidualStats};
 use crate::kinematics::ik::{self, IkOptions};
 use crate::kinematics::targeting;
-use crate::arm_config::ArmConfig;
 use crate::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, Pose, ERROR_PARAMS};
 use anyhow::{bail, Context as _};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
@@ -246,7 +246,7 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
     let distance_mm = tool_in_base.translation_mm.norm();
     if !(distance_mm <= reach_mm) {
         bail!(
-            "--position-mm is {distance_mm:.1} mm from the base origin, beyond the arm's reach of {reach_mm:.1} mm"
+            "pose unreachable: --position-mm is {distance_mm:.1} mm from the base origin, beyond the arm's reach of {reach_mm:.1} mm"
         );
     }
     let solutions = ik::solve(&model, &tool_in_base, &limits, &IkOptions::default())?;

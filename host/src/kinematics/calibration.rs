@@ -354,7 +354,11 @@ fn check_rank(
         .fold(0u64, |m, &c| m | (1 << c));
     let distinct_poses = measurements
         .iter()
-        .map(|m| m.q_rad.0.map(|v| (v / crate::arm_config::RAD_PER_COUNT).round() as i64))
+        .map(|m| {
+            m.q_rad
+                .0
+                .map(|v| (v / crate::arm_config::RAD_PER_COUNT).round() as i64)
+        })
         .collect::<std::collections::HashSet<_>>()
         .len();
     let rows_per_pose = if full_pose { 6 } else { 3 };
@@ -430,7 +434,13 @@ pub fn calibrate(
     }
 
     if !opts.allow_rank_deficient {
-        check_rank(measurements, initial, w, opts.rank_tolerance, &identified_cols)?;
+        check_rank(
+            measurements,
+            initial,
+            w,
+            opts.rank_tolerance,
+            &identified_cols,
+        )?;
     }
 
     let sub = |full: &DMatrix<f64>| {

@@ -243,9 +243,21 @@ pub fn plan(
     // Last line of defence before anything can be executed: every number of
     // the plan finite, the predicted errors small, every joint inside.
     for (what, value, max) in [
-        ("the predicted axis error (deg)", axis_error_deg, MAX_AXIS_ERROR_DEG),
-        ("the predicted entry error (mm)", entry_error_mm, MAX_POSITION_ERROR_MM),
-        ("the predicted target error (mm)", target_error_mm, MAX_POSITION_ERROR_MM),
+        (
+            "the predicted axis error (deg)",
+            axis_error_deg,
+            MAX_AXIS_ERROR_DEG,
+        ),
+        (
+            "the predicted entry error (mm)",
+            entry_error_mm,
+            MAX_POSITION_ERROR_MM,
+        ),
+        (
+            "the predicted target error (mm)",
+            target_error_mm,
+            MAX_POSITION_ERROR_MM,
+        ),
     ] {
         if !(value.is_finite() && value <= max) {
             return Err(TargetError::BadPlan { what, value, max });
@@ -304,7 +316,12 @@ pub fn joint_move(
     plan: &NeedlePlan,
     limits: &JointLimits,
 ) -> Result<JointMove, TargetError> {
-    if !from_q_rad.0.iter().chain(plan.q_rad.0.iter()).all(|v| v.is_finite()) {
+    if !from_q_rad
+        .0
+        .iter()
+        .chain(plan.q_rad.0.iter())
+        .all(|v| v.is_finite())
+    {
         return Err(TargetError::NonFinite);
     }
     if let Some((j, v)) = limits.violation_beyond(&plan.q_rad, 0.0) {
@@ -332,7 +349,11 @@ pub fn joint_move(
         });
     }
     let mut target_counts = [0i16; JOINTS];
-    for (i, (c, &q)) in target_counts.iter_mut().zip(plan.q_rad.0.iter()).enumerate() {
+    for (i, (c, &q)) in target_counts
+        .iter_mut()
+        .zip(plan.q_rad.0.iter())
+        .enumerate()
+    {
         // Inside [lower, upper] = [min_counts, max_counts] * RAD_PER_COUNT,
         // so the rounded count is inside the joint's count limits too.
         let counts = (q / RAD_PER_COUNT).round();
@@ -340,7 +361,9 @@ pub fn joint_move(
             (limits.lower_rad[i] / RAD_PER_COUNT).round(),
             (limits.upper_rad[i] / RAD_PER_COUNT).round(),
         );
-        *c = counts.clamp(lo, hi).clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16;
+        *c = counts
+            .clamp(lo, hi)
+            .clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16;
     }
     Ok(JointMove {
         q_rad: plan.q_rad,
