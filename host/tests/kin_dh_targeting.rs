@@ -449,7 +449,7 @@ fn absurd_coordinates_are_refused_with_the_reach() {
     let r = plan(&model, &entry, &huge, &JointVector::ZERO, &limits, &opts);
     match r {
         Err(TargetError::DepthBeyondReach { depth_mm, reach_mm }) => {
-            assert!(!(depth_mm <= reach_mm));
+            assert!(depth_mm > reach_mm);
             assert!(reach_mm > 1000.0 && reach_mm < 3100.0, "{reach_mm}");
         }
         other => panic!("{other:?}"),

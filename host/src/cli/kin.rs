@@ -244,7 +244,7 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
     let limits = args.arm_config.limits()?;
     let reach_mm = model.reach_mm();
     let distance_mm = tool_in_base.translation_mm.norm();
-    if !(distance_mm <= reach_mm) {
+    if !distance_mm.is_finite() || distance_mm > reach_mm {
         bail!(
             "pose unreachable: --position-mm is {distance_mm:.1} mm from the base origin, beyond the arm's reach of {reach_mm:.1} mm"
         );

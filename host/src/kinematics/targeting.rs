@@ -206,7 +206,7 @@ pub fn plan(
     // overflows to infinity and every later number becomes meaningless.
     let reach_mm = model.reach_mm();
     let entry_distance_mm = entry_mm.norm();
-    if !(entry_distance_mm <= reach_mm) {
+    if !entry_distance_mm.is_finite() || entry_distance_mm > reach_mm {
         return Err(TargetError::EntryOutOfReach {
             distance_mm: entry_distance_mm,
             reach_mm,
@@ -214,7 +214,7 @@ pub fn plan(
     }
     let path = target_mm - entry_mm;
     let depth_mm = path.norm();
-    if !(depth_mm <= reach_mm) {
+    if !depth_mm.is_finite() || depth_mm > reach_mm {
         return Err(TargetError::DepthBeyondReach { depth_mm, reach_mm });
     }
     if depth_mm < MIN_PATH_LENGTH_MM {
