@@ -1,53 +1,160 @@
-//! Criterion benchmarks of issue 6's performance targets: FK <= 0.5 us,
-//! Jacobian <= 2 us, calibrated IK median <= 50 us, calibration of 36
-//! parameters from 180 poses <= 200 ms.
+//! Benchmarks of the kinematics (issues 6 and 17): FK, Jacobians, the
+//! calibrated IK and calibration, over varied inputs.
+//!
+//! Besides criterion's estimates (means of batches), the `ik_per_call`
+//! report times every single call of `solve` / `solve_best` over 10 000
+//! random poses and prints the per-call distribution (median, p99, p99.9,
+//! max) and how many converged to 1e-6 mm: a tail hides in batch means.
+//! Issue 17's goals: `solve` median <= 5 us, p99.9 <= 20 us, 10 000 of
+//! 10 000 converged; `solve_best` median <= 3 us.
 //!
 //! `cargo bench -p navi --bench kinematics -- --quick`
+//! (only the per-call report: `... -- ik_per_call`)
 
 use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
 use navi::kinematics::calibration::{calibrate, CalibrationOptions};
 use navi::kinematics::dataset::{generate, random_params, DatasetSpec, SplitMix64};
 use navi::kinematics::ik::{self, IkOptions};
 use navi::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, Pose};
+use std::time::Instant;
 
 fn calibrated_model() -> NaviModel {
     let mut rng = SplitMix64::new(7);
     NaviModel::new(&random_params(&mut rng, 0.5, 0.2f64.to_radians()))
 }
 
-/// Random reachable poses (FK of random joints within the limits).
-fn random_poses(model: &NaviModel, n: usize) -> Vec<Pose> {
+/// Random joint vectors within 97 % of the limits.
+fn random_qs(n: usize, seed: u64) -> Vec<JointVector> {
     let limits = JointLimits::default();
-    let mut rng = SplitMix64::new(99);
+    let mut rng = SplitMix64::new(seed);
     (0..n)
-        .filter_map(|_| {
+        .map(|_| {
             let mut q = [0.0; 6];
             for (i, v) in q.iter_mut().enumerate() {
                 let (lo, hi) = (limits.lower_rad[i] * 0.97, limits.upper_rad[i] * 0.97);
                 *v = lo + (hi - lo) * rng.uniform();
             }
-            model.tool_in_base(&JointVector(q)).ok()
+            JointVector(q)
         })
         .collect()
 }
 
+/// Random reachable poses (FK of random joints within the limits).
+fn random_poses(model: &NaviModel, n: usize, seed: u64) -> Vec<Pose> {
+    random_qs(n, seed)
+        .iter()
+        .filter_map(|q| model.tool_in_base(q).ok())
+        .collect()
+}
+
+/// Per-call distribution of `ns` (sorted in place), us.
+fn distribution(ns: &mut [u64]) -> String {
+    ns.sort_unstable();
+    let at = |p: f64| ns[((ns.len() as f64 * p) as usize).min(ns.len() - 1)] as f64 / 1000.0;
+    let mean = ns.iter().sum::<u64>() as f64 / ns.len() as f64 / 1000.0;
+    format!(
+        "median {:6.2} us  mean {:6.2}  p99 {:6.2}  p99.9 {:6.2}  max {:7.2}",
+        at(0.5),
+        mean,
+        at(0.99),
+        at(0.999),
+        ns[ns.len() - 1] as f64 / 1000.0
+    )
+}
+
+/// Converged: some solution within this of the pose (issue 17's criterion).
+const CONVERGED_MM: f64 = 1e-6;
+
+fn ik_per_call(c: &mut Criterion) {
+    // criterion filters by name; keep this report under the same rule.
+    let _ = c;
+    let model = calibrated_model();
+    let limits = JointLimits::default();
+    let opts = IkOptions::default();
+    let poses = random_poses(&model, 10_000, 99);
+    let n = poses.len();
+    // Warm up caches and the branch predictor a little.
+    for p in poses.iter().take(200) {
+        let _ = ik::solve(&model, p, &limits, &opts);
+    }
+    let mut ns = Vec::with_capacity(n);
+    let mut converged = 0;
+    let mut iterations = 0usize;
+    for p in &poses {
+        let t = Instant::now();
+        let r = ik::solve(&model, black_box(p), &limits, &opts);
+        ns.push(t.elapsed().as_nanos() as u64);
+        if let Ok(s) = &r {
+            iterations += s.iter().map(|s| s.iterations).sum::<usize>();
+            if s.iter().any(|s| s.position_error_mm <= CONVERGED_MM) {
+                converged += 1;
+            }
+        }
+    }
+    println!(
+        "ik_per_call solve      ({n} poses): {}  converged {converged}/{n}  ({:.1} LM iterations/pose)",
+        distribution(&mut ns),
+        iterations as f64 / n as f64
+    );
+    ns.clear();
+    converged = 0;
+    for p in &poses {
+        let t = Instant::now();
+        let r = ik::solve_best(&model, black_box(p), &limits, &opts);
+        ns.push(t.elapsed().as_nanos() as u64);
+        if r.is_ok_and(|s| s.position_error_mm <= CONVERGED_MM) {
+            converged += 1;
+        }
+    }
+    println!(
+        "ik_per_call solve_best ({n} poses): {}  converged {converged}/{n}",
+        distribution(&mut ns)
+    );
+    let qs = random_qs(10_000, 5);
+    ns.clear();
+    for q in &qs {
+        let t = Instant::now();
+        let _ = black_box(model.tool_in_base(black_box(q)));
+        ns.push(t.elapsed().as_nanos() as u64);
+    }
+    println!("per_call fk            (10000 q):  {}", distribution(&mut ns));
+    ns.clear();
+    for q in &qs {
+        let t = Instant::now();
+        let _ = black_box(model.jacobian(black_box(q)));
+        ns.push(t.elapsed().as_nanos() as u64);
+    }
+    println!("per_call jacobian      (10000 q):  {}", distribution(&mut ns));
+}
+
 fn kinematics(c: &mut Criterion) {
     let model = calibrated_model();
-    let q = JointVector([0.2, 0.4, -0.9, 0.3, 0.7, -0.5]);
+    // Varied joint angles: a constant q reads about 22 % low (issue 17).
+    let qs = random_qs(1024, 5);
+    let mut i = 0;
     c.bench_function("fk_calibrated", |b| {
-        b.iter(|| black_box(&model).tool_in_base(black_box(&q)))
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            black_box(&model).tool_in_base(black_box(&qs[i]))
+        })
     });
     c.bench_function("geometric_jacobian", |b| {
-        b.iter(|| black_box(&model).jacobian(black_box(&q)))
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            black_box(&model).jacobian(black_box(&qs[i]))
+        })
     });
     c.bench_function("identification_jacobian_6x36", |b| {
-        b.iter(|| black_box(&model).identification_jacobian(black_box(&q)))
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            black_box(&model).identification_jacobian(black_box(&qs[i]))
+        })
     });
     c.bench_function("model_from_params", |b| {
         b.iter(|| NaviModel::new(black_box(model.params())))
     });
 
-    let poses = random_poses(&model, 256);
+    let poses = random_poses(&model, 256, 99);
     let limits = JointLimits::default();
     let opts = IkOptions::default();
     let mut i = 0;
@@ -64,12 +171,11 @@ fn kinematics(c: &mut Criterion) {
             ik::solve_best(&model, black_box(&poses[j]), &limits, &opts)
         })
     });
-    let nominal_limits = limits;
     let mut k = 0;
     c.bench_function("ik_closed_form_nominal", |b| {
         b.iter(|| {
             k = (k + 1) % poses.len();
-            ik::closed_form_nominal(black_box(&poses[k]), model.geometry(), &nominal_limits)
+            ik::closed_form_nominal(black_box(&poses[k]), model.geometry(), &limits)
         })
     });
 }
@@ -88,5 +194,5 @@ fn calibration(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, kinematics, calibration);
+criterion_group!(benches, ik_per_call, kinematics, calibration);
 criterion_main!(benches);
