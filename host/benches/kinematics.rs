@@ -65,66 +65,81 @@ fn distribution(ns: &mut [u64]) -> String {
 /// Converged: some solution within this of the pose (issue 17's criterion).
 const CONVERGED_MM: f64 = 1e-6;
 
+/// Passes over the inputs; each call's time is its fastest pass, so a
+/// preemption by another process on a shared machine does not land in the
+/// tail (the first pass alone is printed too).
+const PASSES: usize = 3;
+
+/// Times `f` on every input, `PASSES` times; returns (first pass, per-input
+/// minimum) in ns.
+fn per_call<T, R>(inputs: &[T], mut f: impl FnMut(&T) -> R) -> (Vec<u64>, Vec<u64>) {
+    let mut best = vec![u64::MAX; inputs.len()];
+    let mut first = Vec::with_capacity(inputs.len());
+    for pass in 0..PASSES {
+        for (b, x) in best.iter_mut().zip(inputs) {
+            let t = Instant::now();
+            black_box(f(black_box(x)));
+            let ns = t.elapsed().as_nanos() as u64;
+            if pass == 0 {
+                first.push(ns);
+            }
+            *b = (*b).min(ns);
+        }
+    }
+    (first, best)
+}
+
+fn report(name: &str, (mut first, mut best): (Vec<u64>, Vec<u64>), extra: &str) {
+    println!(
+        "per_call {name:<11} n={}  min of {PASSES}: {}{extra}",
+        best.len(),
+        distribution(&mut best)
+    );
+    println!(
+        "per_call {name:<11} n={}  one pass:  {}",
+        first.len(),
+        distribution(&mut first)
+    );
+}
+
 fn ik_per_call(c: &mut Criterion) {
-    // criterion filters by name; keep this report under the same rule.
     let _ = c;
     let model = calibrated_model();
     let limits = JointLimits::default();
     let opts = IkOptions::default();
     let poses = random_poses(&model, 10_000, 99);
     let n = poses.len();
-    // Warm up caches and the branch predictor a little.
-    for p in poses.iter().take(200) {
-        let _ = ik::solve(&model, p, &limits, &opts);
-    }
-    let mut ns = Vec::with_capacity(n);
     let mut converged = 0;
     let mut iterations = 0usize;
     for p in &poses {
-        let t = Instant::now();
-        let r = ik::solve(&model, black_box(p), &limits, &opts);
-        ns.push(t.elapsed().as_nanos() as u64);
-        if let Ok(s) = &r {
+        if let Ok(s) = ik::solve(&model, p, &limits, &opts) {
             iterations += s.iter().map(|s| s.iterations).sum::<usize>();
             if s.iter().any(|s| s.position_error_mm <= CONVERGED_MM) {
                 converged += 1;
             }
         }
     }
-    println!(
-        "ik_per_call solve      ({n} poses): {}  converged {converged}/{n}  ({:.1} LM iterations/pose)",
-        distribution(&mut ns),
-        iterations as f64 / n as f64
+    let t = per_call(&poses, |p| ik::solve(&model, p, &limits, &opts));
+    report(
+        "solve",
+        t,
+        &format!(
+            "  converged {converged}/{n} ({:.1} LM iterations/pose)",
+            iterations as f64 / n as f64
+        ),
     );
-    ns.clear();
-    converged = 0;
-    for p in &poses {
-        let t = Instant::now();
-        let r = ik::solve_best(&model, black_box(p), &limits, &opts);
-        ns.push(t.elapsed().as_nanos() as u64);
-        if r.is_ok_and(|s| s.position_error_mm <= CONVERGED_MM) {
-            converged += 1;
-        }
-    }
-    println!(
-        "ik_per_call solve_best ({n} poses): {}  converged {converged}/{n}",
-        distribution(&mut ns)
-    );
+    let converged = poses
+        .iter()
+        .filter(|p| {
+            ik::solve_best(&model, p, &limits, &opts)
+                .is_ok_and(|s| s.position_error_mm <= CONVERGED_MM)
+        })
+        .count();
+    let t = per_call(&poses, |p| ik::solve_best(&model, p, &limits, &opts));
+    report("solve_best", t, &format!("  converged {converged}/{n}"));
     let qs = random_qs(10_000, 5);
-    ns.clear();
-    for q in &qs {
-        let t = Instant::now();
-        let _ = black_box(model.tool_in_base(black_box(q)));
-        ns.push(t.elapsed().as_nanos() as u64);
-    }
-    println!("per_call fk            (10000 q):  {}", distribution(&mut ns));
-    ns.clear();
-    for q in &qs {
-        let t = Instant::now();
-        let _ = black_box(model.jacobian(black_box(q)));
-        ns.push(t.elapsed().as_nanos() as u64);
-    }
-    println!("per_call jacobian      (10000 q):  {}", distribution(&mut ns));
+    report("fk", per_call(&qs, |q| model.tool_in_base(q)), "");
+    report("jacobian", per_call(&qs, |q| model.jacobian(q)), "");
 }
 
 fn kinematics(c: &mut Criterion) {

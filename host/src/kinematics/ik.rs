@@ -124,28 +124,28 @@ fn tool_in_frame6(g: &NominalGeometry) -> Pose {
     )
 }
 
-/// Candidate joint vectors of the nominal closed form, limits not applied.
-/// With `clamp`, out-of-reach acos/asin arguments are clamped so there is
-/// always a nearest-configuration seed.
-fn closed_form_candidates(
-    tool_in_base: &Pose,
-    g: &NominalGeometry,
-    clamp: bool,
-    min_elbow_rad: f64,
-    out: &mut [JointVector; MAX_BRANCHES],
-    exact: &mut [bool; MAX_BRANCHES],
-) -> usize {
+/// The wrist-centre stage of the nominal closed form: frame 6 in base and
+/// the q1 branches (one or two), or `None` when the height is out of reach
+/// (and not clamped) or not finite.
+struct WristStage {
+    frame6_in_base: Pose,
+    q1s: [f64; 2],
+    n_q1: usize,
+    height_exact: bool,
+}
+
+fn wrist_stage(tool_in_base: &Pose, g: &NominalGeometry, clamp: bool) -> Option<WristStage> {
     let frame6_in_base = tool_in_base.then(&tool_in_frame6(g).inverse());
     let w = frame6_in_base.translation_mm;
     // Wrist-centre height depends on q1 only (the coupler translates on a circle).
     let mut s1 = (w.z - (g.d0_mm - g.l2_mm - g.d4_mm)) / g.l1_mm;
     if !s1.is_finite() {
-        return 0;
+        return None;
     }
     let height_exact = s1.abs() <= 1.0 + REACH_TOLERANCE;
     if s1.abs() > 1.0 {
         if !clamp {
-            return 0;
+            return None;
         }
         s1 = s1.clamp(-1.0, 1.0);
     }
@@ -156,41 +156,114 @@ fn closed_form_candidates(
     } else {
         2
     };
-    let mut n = 0;
-    for &q1 in &q1s[..n_q1] {
-        let axis_x = g.a0_mm + g.l1_mm * q1.cos() + g.a1_mm;
-        let (u, v) = (w.x - axis_x, w.y);
-        let mut c3 =
-            (u * u + v * v - g.a2_mm * g.a2_mm - g.a3_mm * g.a3_mm) / (2.0 * g.a2_mm * g.a3_mm);
-        let reach_exact = c3.abs() <= 1.0 + REACH_TOLERANCE;
-        if c3.abs() > 1.0 {
-            if !clamp {
-                continue;
-            }
-            c3 = c3.clamp(-1.0, 1.0);
+    Some(WristStage {
+        frame6_in_base,
+        q1s,
+        n_q1,
+        height_exact,
+    })
+}
+
+/// The planar stage for one q1: `(u, v, cos q3, reach exact)`, or `None`
+/// when out of reach and not clamped.
+fn planar_stage(
+    frame6_in_base: &Pose,
+    q1: f64,
+    g: &NominalGeometry,
+    clamp: bool,
+) -> Option<(f64, f64, f64, bool)> {
+    let w = frame6_in_base.translation_mm;
+    let axis_x = g.a0_mm + g.l1_mm * q1.cos() + g.a1_mm;
+    let (u, v) = (w.x - axis_x, w.y);
+    let mut c3 =
+        (u * u + v * v - g.a2_mm * g.a2_mm - g.a3_mm * g.a3_mm) / (2.0 * g.a2_mm * g.a3_mm);
+    let reach_exact = c3.abs() <= 1.0 + REACH_TOLERANCE;
+    if c3.abs() > 1.0 {
+        if !clamp {
+            return None;
         }
+        c3 = c3.clamp(-1.0, 1.0);
+    }
+    Some((u, v, c3, reach_exact))
+}
+
+/// Both wrist branches for one q1 and elbow sign.
+fn elbow_branches(
+    frame6_in_base: &Pose,
+    q1: f64,
+    (u, v, c3): (f64, f64, f64),
+    elbow: f64,
+    g: &NominalGeometry,
+    min_elbow_rad: f64,
+) -> [JointVector; 2] {
+    let q3 = elbow * c3.acos().max(min_elbow_rad);
+    let q2 = v.atan2(u) - (g.a3_mm * q3.sin()).atan2(g.a2_mm + g.a3_mm * q3.cos());
+    // Rz(q2 + q3)^T R6 = Rz(q4) Ry(pi/2 - q5) Rz(q6): ZYZ angles.
+    let m = rot_z(q2 + q3).transpose() * frame6_in_base.rotation;
+    zyz_branches(&m).map(|(a4, b, c6)| {
+        JointVector([
+            q1,
+            wrap_angle_rad(q2),
+            wrap_angle_rad(q3),
+            wrap_angle_rad(a4),
+            wrap_angle_rad(FRAC_PI_2 - b),
+            wrap_angle_rad(c6),
+        ])
+    })
+}
+
+/// Candidate joint vectors of the nominal closed form, limits not applied.
+/// With `clamp`, out-of-reach acos/asin arguments are clamped so there is
+/// always a nearest-configuration seed. Branch `k` is q1 branch `k / 4`,
+/// elbow `+` for `k % 4 < 2`, wrist branch `k % 2` (with `clamp`, always).
+fn closed_form_candidates(
+    tool_in_base: &Pose,
+    g: &NominalGeometry,
+    clamp: bool,
+    min_elbow_rad: f64,
+    out: &mut [JointVector; MAX_BRANCHES],
+    exact: &mut [bool; MAX_BRANCHES],
+) -> usize {
+    let Some(ws) = wrist_stage(tool_in_base, g, clamp) else {
+        return 0;
+    };
+    let mut n = 0;
+    for &q1 in &ws.q1s[..ws.n_q1] {
+        let Some((u, v, c3, reach_exact)) = planar_stage(&ws.frame6_in_base, q1, g, clamp) else {
+            continue;
+        };
         for elbow in [1.0, -1.0] {
-            let q3 = elbow * c3.acos().max(min_elbow_rad);
-            let q2 = v.atan2(u) - (g.a3_mm * q3.sin()).atan2(g.a2_mm + g.a3_mm * q3.cos());
-            // Rz(q2 + q3)^T R6 = Rz(q4) Ry(pi/2 - q5) Rz(q6): ZYZ angles.
-            let m = rot_z(q2 + q3).transpose() * frame6_in_base.rotation;
-            for (a4, b, c6) in zyz_branches(&m) {
+            for q in elbow_branches(&ws.frame6_in_base, q1, (u, v, c3), elbow, g, min_elbow_rad) {
                 if n < MAX_BRANCHES {
-                    out[n] = JointVector([
-                        q1,
-                        wrap_angle_rad(q2),
-                        wrap_angle_rad(q3),
-                        wrap_angle_rad(a4),
-                        wrap_angle_rad(FRAC_PI_2 - b),
-                        wrap_angle_rad(c6),
-                    ]);
-                    exact[n] = height_exact && reach_exact;
+                    out[n] = q;
+                    exact[n] = ws.height_exact && reach_exact;
                     n += 1;
                 }
             }
         }
     }
     n
+}
+
+/// Branch `k` alone of [`closed_form_candidates`] with `clamp` (the same
+/// numbers, a quarter of the work): `None` unless the pose has `n_q1` q1
+/// branches (the caller's branch layout) and branch `k` exists.
+fn closed_form_branch(
+    tool_in_base: &Pose,
+    g: &NominalGeometry,
+    min_elbow_rad: f64,
+    k: usize,
+    n_q1: usize,
+) -> Option<(JointVector, bool)> {
+    let ws = wrist_stage(tool_in_base, g, true)?;
+    if ws.n_q1 != n_q1 || k / 4 >= ws.n_q1 {
+        return None;
+    }
+    let q1 = ws.q1s[k / 4];
+    let (u, v, c3, reach_exact) = planar_stage(&ws.frame6_in_base, q1, g, true)?;
+    let elbow = if k % 4 < 2 { 1.0 } else { -1.0 };
+    let q = elbow_branches(&ws.frame6_in_base, q1, (u, v, c3), elbow, g, min_elbow_rad)[k % 2];
+    Some((q, ws.height_exact && reach_exact))
 }
 
 /// The two ZYZ Euler solutions `(a, b, c)` of `m = Rz(a) Ry(b) Rz(c)`.
@@ -256,10 +329,27 @@ pub fn refine(
     let mut cost = e.norm_squared();
     let mut lambda = 1e-6;
     let mut iterations = 0;
+    // Cost at the start of the last STALL_WINDOW iterations (ring buffer).
+    let mut history = [f64::INFINITY; STALL_WINDOW];
+    let accept_cost = opts.accept_position_mm * opts.accept_position_mm;
     while iterations < opts.max_iterations {
         if ep < opts.stop_position_mm && er < opts.stop_rotation_rad {
             break;
         }
+        // A stalled refinement (a local minimum off the pose, next to the
+        // reach boundary of a branch that cannot get there) would run to
+        // the iteration cap: stop it when the last STALL_WINDOW iterations
+        // did not halve the cost, or did not lower it at all once accepted.
+        let old = history[iterations % STALL_WINDOW];
+        let stalled = if cost > accept_cost {
+            cost > STALL_FACTOR * old
+        } else {
+            cost >= old
+        };
+        if stalled {
+            break;
+        }
+        history[iterations % STALL_WINDOW] = cost;
         iterations += 1;
         let mut jw: SMatrix<f64, 6, 6> = jac;
         for c in 0..JOINTS {
@@ -318,6 +408,13 @@ pub fn refine(
         iterations,
     })
 }
+
+/// Iterations over which a refinement must make progress.
+const STALL_WINDOW: usize = 8;
+/// Progress required over [`STALL_WINDOW`] iterations while the residual is
+/// above acceptance: the cost must fall below this fraction (converging
+/// refinements fall by orders of magnitude).
+const STALL_FACTOR: f64 = 0.5;
 
 fn accepted(s: &IkSolution, opts: &IkOptions) -> bool {
     s.position_error_mm <= opts.accept_position_mm
@@ -400,6 +497,24 @@ pub fn solve(
     limits: &JointLimits,
     opts: &IkOptions,
 ) -> Result<Vec<IkSolution>, IkError> {
+    solve_seeds(model, tool_in_base, limits, opts, false)
+}
+
+/// Seeds whose closed-form value lies this far outside the limits are not
+/// corrected at all: the correction moves a seed by the error parameters'
+/// effect plus at most [`ELBOW_SEED_MIN_RAD`], so it cannot come back
+/// within [`SEED_LIMIT_SLACK_RAD`].
+pub const SEED_SKIP_RAD: f64 = SEED_LIMIT_SLACK_RAD + ELBOW_SEED_MIN_RAD + 0.1;
+
+/// [`solve`] and [`solve_best`]: with `first_only`, seeds are refined in
+/// order of joint-limit margin and the first accepted solution ends it.
+fn solve_seeds(
+    model: &NaviModel,
+    tool_in_base: &Pose,
+    limits: &JointLimits,
+    opts: &IkOptions,
+    first_only: bool,
+) -> Result<Vec<IkSolution>, IkError> {
     let mut seeds = [JointVector::ZERO; MAX_BRANCHES];
     let mut exact = [false; MAX_BRANCHES];
     // Clamped: next to the nominal reach boundary (elbow straight) the
@@ -407,55 +522,70 @@ pub fn solve(
     // configuration is still the right seed.
     let g = model.geometry();
     let n = closed_form_candidates(tool_in_base, g, true, 0.0, &mut seeds, &mut exact);
-    // One correction of each seed by the calibrated model: if the model puts
-    // CF(X) at E X, solve the closed form again for X = E^-1 T = T P^-1 T.
-    // Base tilts of 0.2 deg move the tool by millimetres, enough to send a
-    // near-straight elbow to the wrong branch without this.
-    let mut fallback = [JointVector::ZERO; MAX_BRANCHES];
-    closed_form_candidates(
-        tool_in_base,
-        g,
-        true,
-        ELBOW_SEED_MIN_RAD,
-        &mut fallback,
-        &mut [false; MAX_BRANCHES],
-    );
-    let mut corrected = [JointVector::ZERO; MAX_BRANCHES];
-    let mut corrected_exact = [false; MAX_BRANCHES];
-    for i in 0..n {
-        let exact_seed = seeds[i];
-        seeds[i] = fallback[i];
-        if let Ok(p) = model.tool_in_base(&exact_seed) {
-            let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
-            let m = closed_form_candidates(
-                &x,
-                g,
-                true,
-                ELBOW_SEED_MIN_RAD,
-                &mut corrected,
-                &mut corrected_exact,
-            );
-            // Same branch layout (same number of q1 branches): same index.
-            if m == n {
-                seeds[i] = corrected[i];
-                exact[i] = exact[i] || corrected_exact[i];
-            }
-        }
-    }
+    let n_q1 = n / 4;
     let mut acc = Collector {
         found: Vec::with_capacity(n),
         best_residual: None,
         limit_violation: None,
     };
-    for (seed, &seed_exact) in seeds[..n].iter().zip(exact.iter()) {
-        acc.try_seed(model, tool_in_base, seed, seed_exact, limits, opts);
+    // Which seeds are worth refining at all.
+    let mut live = [false; MAX_BRANCHES];
+    // The limit violation of each skipped exact seed, reported in seed order.
+    let mut skipped: [Option<(usize, f64)>; MAX_BRANCHES] = [None; MAX_BRANCHES];
+    // One correction of each seed by the calibrated model: if the model puts
+    // CF(X) at E X, solve the closed form again for X = E^-1 T = T P^-1 T.
+    // Base tilts of 0.2 deg move the tool by millimetres, enough to send a
+    // near-straight elbow to the wrong branch without this. Only the seed's
+    // own branch is recomputed, and only for seeds near the limits.
+    for i in 0..n {
+        let exact_seed = seeds[i];
+        if let Some(v) = limits.violation_beyond(&limits.wrap_into(&exact_seed), SEED_SKIP_RAD) {
+            skipped[i] = exact[i].then_some(v);
+            continue;
+        }
+        live[i] = true;
+        let corrected = model
+            .tool_in_base(&exact_seed)
+            .ok()
+            .and_then(|p| {
+                let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
+                // Same branch layout (same number of q1 branches): same index.
+                closed_form_branch(&x, g, ELBOW_SEED_MIN_RAD, i, n_q1)
+            })
+            .or_else(|| closed_form_branch(tool_in_base, g, ELBOW_SEED_MIN_RAD, i, n_q1));
+        if let Some((q, corrected_exact)) = corrected {
+            seeds[i] = q;
+            exact[i] = exact[i] || corrected_exact;
+        }
+    }
+    let mut order: [usize; MAX_BRANCHES] = core::array::from_fn(|i| i);
+    let order = &mut order[..n];
+    if first_only {
+        // Best margin first: the first accepted one is almost always the
+        // solution `solve` ranks first, at a fraction of the work.
+        let mut margin = [f64::NEG_INFINITY; MAX_BRANCHES];
+        for i in 0..n {
+            margin[i] = limits.margin(&limits.wrap_into(&seeds[i]));
+        }
+        order.sort_by(|&a, &b| margin[b].total_cmp(&margin[a]));
+    }
+    for &i in order.iter() {
+        if live[i] {
+            acc.try_seed(model, tool_in_base, &seeds[i], exact[i], limits, opts);
+            if first_only && !acc.found.is_empty() {
+                break;
+            }
+        } else if let Some(v) = skipped[i] {
+            acc.limit_violation.get_or_insert(v);
+        }
     }
     if acc.found.is_empty() {
         // Next to the wrist singularity (q5 = +-pi/2) only q6 -+ q4 is fixed
         // by the nominal closed form; the calibrated solution can lie far
         // along that nearly flat valley. Only on failure: retry along it.
-        for (seed, &seed_exact) in seeds[..n].iter().zip(exact.iter()) {
-            if seed.0[4].cos().abs() > WRIST_SINGULAR_COS {
+        'retry: for &i in order.iter() {
+            let (seed, seed_exact) = (&seeds[i], exact[i]);
+            if !live[i] || seed.0[4].cos().abs() > WRIST_SINGULAR_COS {
                 continue;
             }
             let sign = if seed.0[4].sin() > 0.0 { -1.0 } else { 1.0 };
@@ -465,6 +595,9 @@ pub fn solve(
                 q.0[3] = wrap_angle_rad(q.0[3] + t);
                 q.0[5] = wrap_angle_rad(q.0[5] + sign * t);
                 acc.try_seed(model, tool_in_base, &q, seed_exact, limits, opts);
+                if first_only && !acc.found.is_empty() {
+                    break 'retry;
+                }
             }
         }
     }
@@ -494,14 +627,16 @@ pub fn solve(
     Ok(found)
 }
 
-/// The solution of [`solve`] farthest from the joint limits.
+/// One solution of [`solve`], the one farthest from the joint limits as
+/// far as the seeds tell: seeds are refined in order of their limit margin
+/// and the first accepted solution is returned (the rest are not computed).
 pub fn solve_best(
     model: &NaviModel,
     tool_in_base: &Pose,
     limits: &JointLimits,
     opts: &IkOptions,
 ) -> Result<IkSolution, IkError> {
-    let all = solve(model, tool_in_base, limits, opts)?;
+    let all = solve_seeds(model, tool_in_base, limits, opts, true)?;
     all.first().copied().ok_or(IkError::Unreachable {
         position_error_mm: f64::INFINITY,
         rotation_error_deg: f64::INFINITY,
