@@ -502,9 +502,10 @@ pub fn solve(
 
 /// Seeds whose closed-form value lies this far outside the limits are not
 /// corrected at all: the correction moves a seed by the error parameters'
-/// effect plus at most [`ELBOW_SEED_MIN_RAD`], so it cannot come back
-/// within [`SEED_LIMIT_SLACK_RAD`].
-pub const SEED_SKIP_RAD: f64 = SEED_LIMIT_SLACK_RAD + ELBOW_SEED_MIN_RAD + 0.1;
+/// effect (hundredths of a radian), so it cannot come back within
+/// [`SEED_LIMIT_SLACK_RAD`]. (The elbow floor [`ELBOW_SEED_MIN_RAD`] moves
+/// q3 only next to 0, far inside its limits.)
+pub const SEED_SKIP_RAD: f64 = SEED_LIMIT_SLACK_RAD + 0.1;
 
 /// [`solve`] and [`solve_best`]: with `first_only`, seeds are refined in
 /// order of joint-limit margin and the first accepted solution ends it.
@@ -532,30 +533,10 @@ fn solve_seeds(
     let mut live = [false; MAX_BRANCHES];
     // The limit violation of each skipped exact seed, reported in seed order.
     let mut skipped: [Option<(usize, f64)>; MAX_BRANCHES] = [None; MAX_BRANCHES];
-    // One correction of each seed by the calibrated model: if the model puts
-    // CF(X) at E X, solve the closed form again for X = E^-1 T = T P^-1 T.
-    // Base tilts of 0.2 deg move the tool by millimetres, enough to send a
-    // near-straight elbow to the wrong branch without this. Only the seed's
-    // own branch is recomputed, and only for seeds near the limits.
     for i in 0..n {
-        let exact_seed = seeds[i];
-        if let Some(v) = limits.violation_beyond(&limits.wrap_into(&exact_seed), SEED_SKIP_RAD) {
-            skipped[i] = exact[i].then_some(v);
-            continue;
-        }
-        live[i] = true;
-        let corrected = model
-            .tool_in_base(&exact_seed)
-            .ok()
-            .and_then(|p| {
-                let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
-                // Same branch layout (same number of q1 branches): same index.
-                closed_form_branch(&x, g, ELBOW_SEED_MIN_RAD, i, n_q1)
-            })
-            .or_else(|| closed_form_branch(tool_in_base, g, ELBOW_SEED_MIN_RAD, i, n_q1));
-        if let Some((q, corrected_exact)) = corrected {
-            seeds[i] = q;
-            exact[i] = exact[i] || corrected_exact;
+        match limits.violation_beyond(&limits.wrap_into(&seeds[i]), SEED_SKIP_RAD) {
+            Some(v) => skipped[i] = exact[i].then_some(v),
+            None => live[i] = true,
         }
     }
     let mut order: [usize; MAX_BRANCHES] = core::array::from_fn(|i| i);
@@ -570,13 +551,34 @@ fn solve_seeds(
         order.sort_by(|&a, &b| margin[b].total_cmp(&margin[a]));
     }
     for &i in order.iter() {
-        if live[i] {
-            acc.try_seed(model, tool_in_base, &seeds[i], exact[i], limits, opts);
-            if first_only && !acc.found.is_empty() {
-                break;
+        if !live[i] {
+            if let Some(v) = skipped[i] {
+                acc.limit_violation.get_or_insert(v);
             }
-        } else if let Some(v) = skipped[i] {
-            acc.limit_violation.get_or_insert(v);
+            continue;
+        }
+        // One correction of the seed by the calibrated model: if the model
+        // puts CF(X) at E X, solve the closed form again for
+        // X = E^-1 T = T P^-1 T. Base tilts of 0.2 deg move the tool by
+        // millimetres, enough to send a near-straight elbow to the wrong
+        // branch without this. Only the seed's own branch is recomputed,
+        // and only when the seed is about to be refined.
+        let corrected = model
+            .tool_in_base(&seeds[i])
+            .ok()
+            .and_then(|p| {
+                let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
+                // Same branch layout (same number of q1 branches): same index.
+                closed_form_branch(&x, g, ELBOW_SEED_MIN_RAD, i, n_q1)
+            })
+            .or_else(|| closed_form_branch(tool_in_base, g, ELBOW_SEED_MIN_RAD, i, n_q1));
+        if let Some((q, corrected_exact)) = corrected {
+            seeds[i] = q;
+            exact[i] = exact[i] || corrected_exact;
+        }
+        acc.try_seed(model, tool_in_base, &seeds[i], exact[i], limits, opts);
+        if first_only && !acc.found.is_empty() {
+            break;
         }
     }
     if acc.found.is_empty() {

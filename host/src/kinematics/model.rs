@@ -172,6 +172,10 @@ pub struct NaviModel {
     l3p: f64,
     l4p: f64,
     deltap: f64,
+    /// `L4' sin delta'`, `L4' cos delta'`: constant per model, kept so the
+    /// FK does not recompute them.
+    l4_sd: f64,
+    l4_cd: f64,
     /// Dx(L2') T_B1: from the coupler rotation to the q2 rotation.
     frame1_in_coupler: Pose,
     /// Constant parts after the rotations of q2..q6.
@@ -267,6 +271,8 @@ impl NaviModel {
             l3p: g.l3_mm + k[7],
             l4p: g.l4_mm + k[8],
             deltap: g.delta_rad + k[9],
+            l4_sd: (g.l4_mm + k[8]) * (g.delta_rad + k[9]).sin(),
+            l4_cd: (g.l4_mm + k[8]) * (g.delta_rad + k[9]).cos(),
             frame1_in_coupler,
             after_q,
             joint_offset_rad: [k[4], k[14], k[18], k[22], k[26] - FRAC_PI_2, 0.0],
@@ -310,30 +316,63 @@ impl NaviModel {
 
     /// Forward kinematics `T_Bt` (eq. 17).
     pub fn tool_in_base(&self, q: &JointVector) -> Result<Pose, KinematicsError> {
-        self.walk(q, |_, _| {})
+        self.walk(q, |_, _| {}).map(|(t, _)| t)
     }
 
     /// Walks the fast chain, calling `visit(joint, frame)` with the frame whose
     /// z axis is that joint's rotation axis (joint 0 = O1, 6 = hinge A).
+    /// The four-bar for the FK and the geometric Jacobian: `(sin, cos)` of
+    /// the coupler rotation `beta - q1'` and `d beta / d q1'`, from
+    /// `(sin, cos)` of `q1'`, with no inverse trigonometry (same equations
+    /// as [`four_bar`]: beta = xi + theta, expanded by the angle sum).
+    #[inline(always)]
+    fn coupler_sc(&self, q1p: f64, sq: f64, cq: f64) -> Result<(f64, f64, f64), KinematicsError> {
+        let (l1, l2, l3) = (self.l1p, self.l2p, self.l3p);
+        let fy = self.l4_sd - l1 * sq;
+        let fx = self.l4_cd - l1 * cq;
+        let f2 = fx * fx + fy * fy;
+        let f = f2.sqrt();
+        let c = (l2 * l2 + f2 - l3 * l3) / (2.0 * f * l2);
+        if c.is_nan() || c.abs() > 1.0 {
+            return Err(KinematicsError::FourBarOpen {
+                q1_rad: q1p,
+                acos_arg: c,
+            });
+        }
+        let st = (1.0 - c * c).sqrt();
+        let (sxi, cxi) = (fy / f, fx / f);
+        // beta = xi + theta.
+        let (sb, cb) = (sxi * c + cxi * st, cxi * c - sxi * st);
+        // d beta / d q1' exactly as four_bar computes it.
+        let (dfx, dfy) = (l1 * sq, -l1 * cq);
+        let dc_df = 1.0 / (2.0 * l2) - (l2 * l2 - l3 * l3) / (2.0 * f2 * l2);
+        let df = (fx * dfx + fy * dfy) / f;
+        let dxi = (fx * dfy - fy * dfx) / f2;
+        let d_beta_q1 = dxi - dc_df * df / st.max(1e-12);
+        // beta - q1'.
+        Ok((sb * cq - cb * sq, cb * cq + sb * sq, d_beta_q1))
+    }
+
+    /// Walks the chain, calling `visit` with each joint frame; returns the
+    /// tool pose and `d beta / d q1'`.
     #[inline(always)]
     fn walk(
         &self,
         q: &JointVector,
         mut visit: impl FnMut(usize, &Pose),
-    ) -> Result<Pose, KinematicsError> {
+    ) -> Result<(Pose, f64), KinematicsError> {
         if let Some(joint) = q.0.iter().position(|v| !v.is_finite()) {
             return Err(KinematicsError::NonFiniteJoint { joint });
         }
         let q1p = q.0[0] + self.joint_offset_rad[0];
-        let fb = four_bar(q1p, self.l1p, self.l2p, self.l3p, self.l4p, self.deltap)?;
+        let (sq, cq) = q1p.sin_cos();
+        let (s_coupler, c_coupler, d_beta_q1) = self.coupler_sc(q1p, sq, cq)?;
         let mut t = self.frame0_in_base;
         visit(0, &t);
-        let (s, c) = q1p.sin_cos();
-        t.rotate_z_sc(s, c);
+        t.rotate_z_sc(sq, cq);
         t.translate_x(self.l1p);
         visit(6, &t);
-        let (s, c) = (fb.beta_rad - q1p).sin_cos();
-        t.rotate_z_sc(s, c);
+        t.rotate_z_sc(s_coupler, c_coupler);
         t = t.then(&self.frame1_in_coupler);
         for j in 1..JOINTS {
             visit(j, &t);
@@ -341,7 +380,7 @@ impl NaviModel {
             t.rotate_z_sc(s, c);
             t = t.then(&self.after_q[j - 1]);
         }
-        Ok(t)
+        Ok((t, d_beta_q1))
     }
 
     /// Geometric Jacobian at `q`: rows 0-2 the tool-origin velocity (mm/rad),
@@ -350,10 +389,9 @@ impl NaviModel {
     /// four-bar's analytic d beta / d q1.
     pub fn jacobian(&self, q: &JointVector) -> Result<(Pose, SMatrix<f64, 6, 6>), KinematicsError> {
         let mut axes = [(Vector3::zeros(), Vector3::zeros()); 7];
-        let tool = self.walk(q, |j, f| {
+        let (tool, d_beta_q1) = self.walk(q, |j, f| {
             axes[j] = (f.rotation.column(2).into_owned(), f.translation_mm)
         })?;
-        let fb = self.four_bar(q.0[0])?;
         let p = tool.translation_mm;
         let mut jac = SMatrix::<f64, 6, 6>::zeros();
         let twist = |(z, o): (Vector3<f64>, Vector3<f64>)| (z.cross(&(p - o)), z);
@@ -361,7 +399,7 @@ impl NaviModel {
             let (v, w) = twist(axes[j]);
             let (v, w) = if j == 0 {
                 let (va, wa) = twist(axes[6]);
-                let k = fb.d_beta[0] - 1.0;
+                let k = d_beta_q1 - 1.0;
                 (v + va * k, w + wa * k)
             } else {
                 (v, w)
