@@ -46,8 +46,8 @@ impl Default for IkOptions {
     fn default() -> Self {
         Self {
             max_iterations: 60,
-            stop_position_mm: 1e-8,
-            stop_rotation_rad: 1e-11,
+            stop_position_mm: 1e-7,
+            stop_rotation_rad: 1e-10,
             accept_position_mm: 1e-3,
             accept_rotation_rad: 1e-6,
             rotation_weight_mm_per_rad: 100.0,
@@ -314,6 +314,54 @@ fn residual(target: &Pose, actual: &Pose, w: f64) -> (SVector<f64, 6>, f64, f64)
     (e, dp.norm(), dr.norm())
 }
 
+/// Solves `a x = b` for a symmetric positive definite 6x6 `a` by an
+/// unrolled Cholesky factorisation (the LM step; nalgebra's generic one
+/// costs about twice as much at this size). `None` if `a` is not positive
+/// definite.
+// Index loops read like the textbook factorisation; iterators would not.
+#[allow(clippy::needless_range_loop)]
+#[inline]
+fn solve_spd6(a: &SMatrix<f64, 6, 6>, b: &SVector<f64, 6>) -> Option<SVector<f64, 6>> {
+    const N: usize = 6;
+    let mut l = [[0.0f64; N]; N];
+    for j in 0..N {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= l[j][k] * l[j][k];
+        }
+        if d.is_nan() || d <= 0.0 {
+            return None;
+        }
+        let d = d.sqrt();
+        l[j][j] = d;
+        let inv = 1.0 / d;
+        for i in j + 1..N {
+            let mut v = a[(i, j)];
+            for k in 0..j {
+                v -= l[i][k] * l[j][k];
+            }
+            l[i][j] = v * inv;
+        }
+    }
+    let mut y = [0.0f64; N];
+    for i in 0..N {
+        let mut v = b[i];
+        for k in 0..i {
+            v -= l[i][k] * y[k];
+        }
+        y[i] = v / l[i][i];
+    }
+    let mut x = SVector::<f64, 6>::zeros();
+    for i in (0..N).rev() {
+        let mut v = y[i];
+        for k in i + 1..N {
+            v -= l[k][i] * x[k];
+        }
+        x[i] = v / l[i][i];
+    }
+    Some(x)
+}
+
 /// Refines `seed` onto the model by Levenberg-Marquardt. Always returns the best
 /// configuration found with its residual; the caller decides acceptance.
 pub fn refine(
@@ -364,11 +412,10 @@ pub fn refine(
             a[(i, i)] += lambda * scale;
         }
         let g = jt * e;
-        let Some(chol) = a.cholesky() else {
+        let Some(dq) = solve_spd6(&a, &g) else {
             lambda *= 10.0;
             continue;
         };
-        let dq = chol.solve(&g);
         let mut qn = q;
         for i in 0..JOINTS {
             qn.0[i] += dq[i];

@@ -160,6 +160,10 @@ impl JointVector {
 /// Wraps an angle to (-pi, pi].
 pub fn wrap_angle_rad(a: f64) -> f64 {
     let two_pi = core::f64::consts::TAU;
+    // Already wrapped (the common case in the IK): no fmod.
+    if a > -core::f64::consts::PI && a <= core::f64::consts::PI {
+        return a;
+    }
     let mut w = a % two_pi;
     if w > core::f64::consts::PI {
         w -= two_pi;
