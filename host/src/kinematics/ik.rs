@@ -457,7 +457,7 @@ pub fn refine(
 }
 
 /// Iterations over which a refinement must make progress.
-const STALL_WINDOW: usize = 8;
+const STALL_WINDOW: usize = 7;
 /// Progress required over [`STALL_WINDOW`] iterations while the residual is
 /// above acceptance: the cost must fall below this fraction (converging
 /// refinements fall by orders of magnitude).
