@@ -527,7 +527,8 @@ fn target_plans_inside_the_arm_configuration_limits() {
     ]);
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("q6"), "{e}");
+    // The other wrist branch needs q5 = -135 deg: the nearer reason is named.
+    assert!(e.contains("q5") && e.contains("beyond its limits"), "{e}");
     // fk says when angles are outside the file's limits; ik honours them.
     let v = json_of(&navi(&[
         "fk",

@@ -418,10 +418,20 @@ fn a_vertical_needle_is_planned_inside_the_count_limits() {
         &narrow,
         &IkOptions::default(),
     );
-    assert!(
-        matches!(r, Err(TargetError::OutsideJointLimits { joint: 6, .. })),
-        "{r:?}"
-    );
+    // q6 = +-pi on one wrist branch, q5 = -135 deg on the other: the one
+    // least beyond its limit is named.
+    match r {
+        Err(TargetError::OutsideJointLimits {
+            joint,
+            value_rad,
+            lower_rad,
+            upper_rad,
+        }) => {
+            assert_eq!(joint, 5, "{r:?}");
+            assert!(value_rad < lower_rad || value_rad > upper_rad, "{r:?}");
+        }
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]

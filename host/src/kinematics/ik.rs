@@ -474,11 +474,24 @@ const WRIST_SINGULAR_COS: f64 = 0.05;
 /// Seeds spread around the q4/q6 valley in that retry.
 const WRIST_RETRY_SEEDS: usize = 12;
 
+/// Keeps the violation `(joint, value)` that is least beyond its limit: the
+/// one a person can most likely fix (and independent of the seed order).
+fn note_violation(slot: &mut Option<(usize, f64)>, v: (usize, f64), limits: &JointLimits) {
+    let excess = |(j, x): (usize, f64)| (limits.lower_rad[j] - x).max(x - limits.upper_rad[j]);
+    if slot.is_none_or(|old| excess(v) < excess(old)) {
+        *slot = Some(v);
+    }
+}
+
 /// Refined solutions and the reasons seeds failed, while trying seeds.
 struct Collector {
     found: Vec<IkSolution>,
     best_residual: Option<IkSolution>,
+    /// First seed outside the limits (before refinement).
     limit_violation: Option<(usize, f64)>,
+    /// First pose-reaching solution outside the limits: the better reason
+    /// to report, whatever order the seeds were tried in.
+    solution_violation: Option<(usize, f64)>,
 }
 
 impl Collector {
@@ -497,7 +510,7 @@ impl Collector {
         let seed = &limits.wrap_into(seed);
         if let Some(v) = limits.violation_beyond(seed, SEED_LIMIT_SLACK_RAD) {
             if seed_exact {
-                self.limit_violation.get_or_insert(v);
+                note_violation(&mut self.limit_violation, v, limits);
             }
             return;
         }
@@ -517,7 +530,7 @@ impl Collector {
             return;
         }
         if let Some(v) = limits.violation(&s.q_rad) {
-            self.limit_violation.get_or_insert(v);
+            note_violation(&mut self.solution_violation, v, limits);
             return;
         }
         // Within the rounding slack of a limit: put it exactly inside.
@@ -569,23 +582,61 @@ fn solve_seeds(
     // calibrated robot may reach poses the nominal one cannot; the clamped
     // configuration is still the right seed.
     let g = model.geometry();
-    let n = closed_form_candidates(tool_in_base, g, true, 0.0, &mut seeds, &mut exact);
-    let n_q1 = n / 4;
     let mut acc = Collector {
-        found: Vec::with_capacity(n),
+        found: Vec::with_capacity(MAX_BRANCHES),
         best_residual: None,
         limit_violation: None,
+        solution_violation: None,
     };
     // Which seeds are worth refining at all.
     let mut live = [false; MAX_BRANCHES];
     // The limit violation of each skipped exact seed, reported in seed order.
     let mut skipped: [Option<(usize, f64)>; MAX_BRANCHES] = [None; MAX_BRANCHES];
-    for i in 0..n {
-        match limits.violation_beyond(&limits.wrap_into(&seeds[i]), SEED_SKIP_RAD) {
-            Some(v) => skipped[i] = exact[i].then_some(v),
-            None => live[i] = true,
+    // The closed form of closed_form_candidates (clamped, same branch
+    // layout), but a q1 branch far outside q1's limits (the second q1
+    // branch, almost always) stops before its planar and wrist stages.
+    let (n, n_q1) = match wrist_stage(tool_in_base, g, true) {
+        None => (0, 0),
+        Some(ws) => {
+            for a in 0..ws.n_q1 {
+                let q1 = ws.q1s[a];
+                let Some((u, v, c3, reach_exact)) = planar_stage(&ws.frame6_in_base, q1, g, true)
+                else {
+                    continue;
+                };
+                let ex = ws.height_exact && reach_exact;
+                // q1 alone, the other joints centred: only q1 can be flagged.
+                let mut probe = JointVector(core::array::from_fn(|i| {
+                    0.5 * (limits.lower_rad[i] + limits.upper_rad[i])
+                }));
+                probe.0[0] = q1;
+                let q1_outside = limits.violation_beyond(&limits.wrap_into(&probe), SEED_SKIP_RAD);
+                for (e, elbow) in [1.0, -1.0].into_iter().enumerate() {
+                    let k = 4 * a + 2 * e;
+                    exact[k] = ex;
+                    exact[k + 1] = ex;
+                    if let Some(v) = q1_outside {
+                        seeds[k].0[0] = q1;
+                        seeds[k + 1].0[0] = q1;
+                        skipped[k] = ex.then_some(v);
+                        skipped[k + 1] = ex.then_some(v);
+                        continue;
+                    }
+                    let [s0, s1] =
+                        elbow_branches(&ws.frame6_in_base, q1, (u, v, c3), elbow, g, 0.0);
+                    seeds[k] = s0;
+                    seeds[k + 1] = s1;
+                    for i in [k, k + 1] {
+                        match limits.violation_beyond(&limits.wrap_into(&seeds[i]), SEED_SKIP_RAD) {
+                            Some(v) => skipped[i] = exact[i].then_some(v),
+                            None => live[i] = true,
+                        }
+                    }
+                }
+            }
+            (4 * ws.n_q1, ws.n_q1)
         }
-    }
+    };
     let mut order: [usize; MAX_BRANCHES] = core::array::from_fn(|i| i);
     let order = &mut order[..n];
     if first_only {
@@ -600,7 +651,7 @@ fn solve_seeds(
     for &i in order.iter() {
         if !live[i] {
             if let Some(v) = skipped[i] {
-                acc.limit_violation.get_or_insert(v);
+                note_violation(&mut acc.limit_violation, v, limits);
             }
             continue;
         }
@@ -654,9 +705,10 @@ fn solve_seeds(
         mut found,
         best_residual,
         limit_violation,
+        solution_violation,
     } = acc;
     if found.is_empty() {
-        if let Some((joint, value_rad)) = limit_violation {
+        if let Some((joint, value_rad)) = solution_violation.or(limit_violation) {
             return Err(IkError::OutsideJointLimits {
                 joint: joint + 1,
                 value_rad,
