@@ -204,3 +204,62 @@ fn singular_configurations_still_converge_on_calibrated_models() {
         }
     }
 }
+
+#[test]
+fn solve_best_returns_one_of_the_solutions_nearly_always_the_best_ranked() {
+    // solve_best refines seeds in order of limit margin and stops at the
+    // first accepted one (issue 17): it must still be a solution `solve`
+    // finds, usually the one `solve` ranks first, else one of nearly the
+    // same margin (measured: 81 % the same, margin at most 0.066 lower).
+    let limits = JointLimits::default();
+    let opts = IkOptions::default();
+    let mut rng = SplitMix64::new(17);
+    let model = NaviModel::new(&random_params(&mut rng, 0.5, 0.2f64.to_radians()));
+    let (mut same, mut total) = (0, 0);
+    for _ in 0..500 {
+        let q = random_q(&mut rng, &limits);
+        let Ok(tool_in_base) = model.tool_in_base(&q) else {
+            continue;
+        };
+        let all = ik::solve(&model, &tool_in_base, &limits, &opts).unwrap();
+        let best = ik::solve_best(&model, &tool_in_base, &limits, &opts).unwrap();
+        assert!(best.position_error_mm <= opts.accept_position_mm);
+        assert!(contains(&all, &best.q_rad, 1e-6), "{best:?} not in {all:?}");
+        assert_eq!(limits.violation(&best.q_rad), None);
+        total += 1;
+        if contains(&all[..1], &best.q_rad, 1e-6) {
+            same += 1;
+        }
+        // Seeds are ranked before refinement, so a solution whose margin is
+        // close to the best one may come first; never a much worse one.
+        let (mb, m0) = (limits.margin(&best.q_rad), limits.margin(&all[0].q_rad));
+        assert!(mb >= m0 - 0.1, "margin {mb} against {m0}");
+    }
+    assert!(same * 100 >= total * 75, "{same} of {total}");
+}
+
+#[test]
+fn solutions_are_inside_the_joints_count_limits() {
+    // The count limits end one count short of +pi on q4 and q6: a solution
+    // at +pi is returned as -pi, never outside.
+    let limits = JointLimits::from_arm_config(&navi::arm_config::ArmConfig::default());
+    let model = NaviModel::nominal();
+    let pi = std::f64::consts::PI;
+    for q in [
+        JointVector([0.1, -0.5, 0.9, pi, 0.3, 0.2]),
+        JointVector([0.1, -0.5, 0.9, 0.4, -0.7, pi]),
+    ] {
+        let tool_in_base = model.tool_in_base(&q).unwrap();
+        let all = ik::solve(&model, &tool_in_base, &limits, &IkOptions::default()).unwrap();
+        for s in &all {
+            assert_eq!(limits.violation_beyond(&s.q_rad, 0.0), None, "{s:?}");
+        }
+        let mut wrapped = q;
+        for v in wrapped.0.iter_mut() {
+            if *v >= pi - 1e-12 {
+                *v -= 2.0 * pi;
+            }
+        }
+        assert!(contains(&all, &wrapped, 1e-6), "{all:?}");
+    }
+}
