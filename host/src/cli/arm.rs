@@ -3,8 +3,6 @@
 //! each parses and checks its numbers, then goes to a running server or
 //! straight to the port ([`crate::arm::Route`]) and prints the result.
 
-use std::time::Duration;
-
 use anyhow::Context as _;
 use navi_protocol::i2c::JointMode;
 use serde::Serialize;
@@ -131,19 +129,6 @@ impl From<ModeArg> for JointMode {
     }
 }
 
-/// Longest move the protocol's millisecond field (u16) can carry, s.
-pub const MAX_MOVE_TIME_S: f64 = moves::MAX_MOVE_MS as f64 / 1000.0;
-
-/// Opens the master's port directly (`--port`, else the first USB device
-/// with the master's id) and handshakes; no configuration is written.
-pub fn open(ctx: &Context) -> anyhow::Result<ArmClient<SerialTransport>> {
-    let path = match &ctx.port {
-        Some(p) => p.clone(),
-        None => crate::link::find_master().ok_or(crate::link::ClientError::NoArm)?,
-    };
-    connect(&path)
-}
-
 /// Opens the serial port at `path` and does the handshake with the master.
 pub fn connect(path: &std::path::Path) -> anyhow::Result<ArmClient<SerialTransport>> {
     let io = SerialTransport::open(path)?;
@@ -179,22 +164,6 @@ pub fn joint_targets_counts(q_rad: &[f64], joints: usize) -> anyhow::Result<Vec<
         .collect())
 }
 
-/// Puts every joint in ACTIVE mode, starts move `move_id` and waits for its
-/// `MoveDone`. Leaves the mode as it is: the caller locks or ESTOPs.
-/// (Unchecked: prefer [`crate::arm::Arm::execute`].)
-pub fn active_move<T: crate::link::Transport>(
-    arm: &mut ArmClient<T>,
-    move_id: u8,
-    duration_ms: u16,
-    targets: &[u16],
-) -> anyhow::Result<()> {
-    arm.set_mode_and_wait(JointMode::Active, MODE_TIMEOUT)?;
-    arm.start_move(move_id, duration_ms, targets)?;
-    let timeout = Duration::from_millis(u64::from(duration_ms)) + MOVE_DONE_SLACK;
-    arm.wait_move_done(move_id, timeout)?;
-    Ok(())
-}
-
 /// The route of this command line.
 pub fn route(ctx: &Context) -> crate::arm::Route {
     crate::arm::Route {
@@ -218,6 +187,26 @@ fn conn(ctx: &Context, name: &str, write: ConfigWrite) -> anyhow::Result<Conn> {
                 .with_context(|| format!("chain master on {}", p.display()))?,
         )),
     })
+}
+
+/// Every joint's angle (rad, joint order) through a running server or the
+/// port; refuses when a joint does not report one.
+pub fn joint_angles_rad(ctx: &Context) -> anyhow::Result<Vec<f64>> {
+    let out = match conn(ctx, "navi target", ConfigWrite::Skip)? {
+        Conn::Server(mut c) => c.status()?,
+        Conn::Port(mut a) => a.status()?,
+    };
+    out.joints
+        .iter()
+        .map(|j| {
+            j.angle_rad.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "joint {} does not report its angle; run navi status",
+                    j.joint
+                )
+            })
+        })
+        .collect()
 }
 
 /// Moves the arm through a running server or the port (the call `navi

@@ -88,22 +88,13 @@ pub fn read_params(path: &Path) -> anyhow::Result<ErrorParams> {
     Ok(ErrorParams(dk))
 }
 
-/// `--arm-config FILE` of fk/ik/target: the joint limits IK and targeting
-/// plan with (the same file the arm is configured from).
-#[derive(Debug, Clone, clap::Args)]
-pub struct ArmConfigArg {
-    /// Arm configuration (TOML, see `navi::arm_config`); default `navi.toml`
-    /// in the working directory if present, else the project defaults.
-    #[arg(long, value_name = "FILE.toml")]
-    pub arm_config: Option<PathBuf>,
-}
-
-impl ArmConfigArg {
-    /// The joint limits of the chosen arm configuration.
-    pub fn limits(&self) -> anyhow::Result<JointLimits> {
-        let cfg = ArmConfig::load_or_default(self.arm_config.as_deref())?;
-        Ok(JointLimits::from_arm_config(&cfg))
-    }
+/// The joint limits IK and targeting plan with: the global
+/// `--arm-config FILE` (the same file the arm is configured from), default
+/// `navi.toml` in the working directory if present, else the project
+/// defaults.
+fn limits(ctx: &Context) -> anyhow::Result<JointLimits> {
+    let cfg = ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
+    Ok(JointLimits::from_arm_config(&cfg))
 }
 
 /// Arguments of `navi fk`.
@@ -112,8 +103,6 @@ pub struct FkArgs {
     /// Joint angles q1..q6 (rad), comma-separated.
     #[arg(long, value_parser = parse_q, allow_hyphen_values = true)]
     pub q_rad: [f64; 6],
-    #[command(flatten)]
-    pub arm_config: ArmConfigArg,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -127,8 +116,6 @@ pub struct IkArgs {
     /// Tool rotation r11,r12,r13,r21,...,r33 (row-major) in the base frame.
     #[arg(long, value_parser = parse_mat3, allow_hyphen_values = true)]
     pub rotation: [f64; 9],
-    #[command(flatten)]
-    pub arm_config: ArmConfigArg,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -149,8 +136,6 @@ pub struct TargetArgs {
     /// master), lock it and report the pose reached according to the encoders.
     #[arg(long)]
     pub execute: bool,
-    #[command(flatten)]
-    pub arm_config: ArmConfigArg,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -185,7 +170,7 @@ fn q_text(q: &JointVector) -> String {
 
 pub fn fk(args: &FkArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
-    let limits = args.arm_config.limits()?;
+    let limits = limits(ctx)?;
     let q = JointVector(args.q_rad);
     let tool_in_base = model.tool_in_base(&q)?;
     let p = tool_in_base.translation_mm;
@@ -241,7 +226,7 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
         rotation_from_rows(&args.rotation)?,
         Vector3::from(args.position_mm),
     );
-    let limits = args.arm_config.limits()?;
+    let limits = limits(ctx)?;
     let reach_mm = model.reach_mm();
     let distance_mm = tool_in_base.translation_mm.norm();
     if !distance_mm.is_finite() || distance_mm > reach_mm {
@@ -278,7 +263,7 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
 
 pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
-    let limits = args.arm_config.limits()?;
+    let limits = limits(ctx)?;
     if let Some((j, v)) = args
         .from_q_rad
         .and_then(|q| limits.violation(&JointVector(q)))
@@ -368,59 +353,39 @@ struct Reached {
     move_time_s: f64,
 }
 
-fn encoder_angles(reports: &[navi_protocol::link::JointReport]) -> anyhow::Result<JointVector> {
-    let mut q = [0.0; 6];
-    if reports.len() != q.len() {
-        bail!(
-            "the arm reports {} joints, the model has {}",
-            reports.len(),
-            q.len()
-        );
-    }
-    for (v, r) in q.iter_mut().zip(reports) {
-        let Some(l) = r.latched else {
-            bail!("joint q{} did not report its encoder", r.joint + 1);
-        };
-        *v = crate::link::counts_to_rad(l.angle_counts);
-    }
-    Ok(JointVector(q))
-}
-
-/// Opens the arm (`--port` or auto-detected) and runs [`execute_on`].
+/// Moves the arm to the plan through one synchronised move (a running
+/// `navi serve`, else `--port` or the detected master), leaves it locked
+/// and reads back the encoders. The joint targets come from
+/// [`targeting::joint_move`] (the library: count-exact limits, travel the
+/// way the joint really turns); the move goes through [`super::arm::execute`],
+/// which checks it against the joints' limits before anything moves.
 fn execute(
     model: &NaviModel,
     plan: &targeting::NeedlePlan,
     limits: &JointLimits,
     ctx: &Context,
 ) -> anyhow::Result<Reached> {
-    let mut arm = super::arm::open(ctx)?;
-    execute_on(&mut arm, model, plan, limits)
-}
-
-/// Moves the arm to the plan through one synchronised move, locks it and
-/// reads back the encoders. Generic over the transport so an emulated arm
-/// can drive it in tests. The move itself is planned by
-/// [`targeting::joint_move`] (the library); this only sends it.
-fn execute_on<T: crate::link::Transport>(
-    arm: &mut crate::link::ArmClient<T>,
-    model: &NaviModel,
-    plan: &targeting::NeedlePlan,
-    limits: &JointLimits,
-) -> anyhow::Result<Reached> {
-    use navi_protocol::i2c::JointMode;
-    let reports = arm.status()?;
-    let from = encoder_angles(&reports)?;
+    let from = super::arm::joint_angles_rad(ctx)?;
+    let from =
+        JointVector(<[f64; 6]>::try_from(from.as_slice()).map_err(|_| {
+            anyhow::anyhow!("the arm reports {} joints, the model has 6", from.len())
+        })?);
     let joint_move = targeting::joint_move(&from, plan, limits).context("target refused")?;
     let move_time_s = joint_move.time_s();
-    let move_id = super::arm::next_move_id(&reports);
-    let targets: Vec<u16> = joint_move.target_counts.iter().map(|&c| c as u16).collect();
-    let duration_ms = joint_move.duration_ms;
-    let moved = super::arm::active_move(arm, move_id, duration_ms, &targets);
-    // Whatever happened, lock the arm: the needle guide must not drift.
-    let locked = arm.set_mode_and_wait(JointMode::Locked, super::arm::MODE_TIMEOUT);
-    moved?;
-    locked?;
-    let q_rad = encoder_angles(&arm.status()?)?;
+    let report = super::arm::execute(ctx, &joint_move.q_rad.0, Some(move_time_s))?;
+    let mut q = [f64::NAN; 6];
+    for a in &report.joints {
+        if let Some(slot) = usize::from(a.joint)
+            .checked_sub(1)
+            .and_then(|i| q.get_mut(i))
+        {
+            *slot = a.measured_rad;
+        }
+    }
+    if q.iter().any(|v| !v.is_finite()) {
+        bail!("the move ran but not every joint reported its angle; run navi status");
+    }
+    let q_rad = JointVector(q);
     let tool_in_base = model.tool_in_base(&q_rad)?;
     let entry = plan.needle_in_rcs.translation_mm;
     let axis = plan.needle_in_rcs.rotation.column(0).into_owned();
