@@ -13,8 +13,11 @@
 //! full-state cycle is therefore one LATCH general call plus one plain
 //! 4-byte read per joint, with no write phase.
 //!
-//! Multi-byte fields are little-endian. Decoders check, in this order:
-//! emptiness, maximum length, PEC, command code, exact length, field values.
+//! Multi-byte fields are little-endian. Write decoders check, in this
+//! order: emptiness, maximum length, PEC, command code, exact length, field
+//! values. Replies and general calls have a length known before the first
+//! byte, so they check emptiness, exact length, then the PEC, then the
+//! fields (docs/PROTOCOL.md §2.2; the negative golden vectors pin it).
 
 use core::fmt;
 

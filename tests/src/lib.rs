@@ -257,9 +257,17 @@ pub fn fast_config(joints: usize, seed: u64) -> ArmConfig {
     }
 }
 
-/// Handshakes with the default client options (in emulated time).
+/// Handshakes with the default client options (in emulated time), except
+/// telemetry at the master's full rate (every bus cycle): the scenarios
+/// check the 1 kHz stream, where a plain CLI session asks for 100 Hz.
 pub fn connect(link: EmuLink) -> Result<ArmClient<EmuLink>, ClientError> {
-    ArmClient::connect(link, ClientOptions::default())
+    ArmClient::connect(
+        link,
+        ClientOptions {
+            telemetry_hz: None,
+            ..ClientOptions::default()
+        },
+    )
 }
 
 /// Joint angle, rad -> signed encoder counts (the wire's i16).

@@ -53,8 +53,13 @@ pub type Bridge = PinHBridge<EmuPin, EmuPin>;
 /// The joint controller type on emulated hardware.
 pub type EmuJointController = JointController<EmuEncoder, EmuPin, EmuPin, EmuPin, Bridge, Sense>;
 
-/// A real joint core as an arm [`JointCore`].
-pub struct RealJoint(pub EmuJointController);
+/// The emulated joint's configuration flash: the board's geometry (three
+/// 16 KiB sectors, STM32F411 sectors 1-3) on the store's RAM flash model.
+pub type JointFlash = navi_store::ram::RamFlash<{ 48 * 1024 }, { 16 * 1024 }>;
+
+/// A real joint core as an arm [`JointCore`], with its configuration store
+/// (the same `navi-store` code the board runs, over [`JointFlash`]).
+pub struct RealJoint(pub EmuJointController, pub Box<JointFlash>);
 
 fn ticks(now_ns: u64) -> Ticks {
     Ticks::from_us(now_ns / 1000)
@@ -73,8 +78,28 @@ impl RealJoint {
             brake: PinHBridge::new(b1, b2),
             current: Sense(io.current),
         };
-        let cfg = JointConfig::for_joint(index as u8);
-        Self(JointController::new(cfg, hw, Ticks::ZERO))
+        // As the board boots: the stored configuration, or the defaults for
+        // this index when the store is blank (a new board).
+        let mut flash = Box::new(JointFlash::new());
+        let (cfg, outcome) = navi_store::load_joint(&mut *flash, index as u8).unwrap_or((
+            JointConfig::for_joint(index as u8),
+            navi_store::LoadOutcome::Loaded,
+        ));
+        let mut core = JointController::new(cfg, hw, Ticks::ZERO);
+        if outcome.is_fault() {
+            core.report_config_invalid(Ticks::ZERO);
+        }
+        Self(core, flash)
+    }
+
+    /// What the joint's store holds (`None`: nothing saved yet, or no
+    /// usable copy): what it would boot with after a power cycle.
+    pub fn stored_config(&mut self) -> Option<JointConfig> {
+        let index = self.0.config().joint_index;
+        match navi_store::load_joint(&mut *self.1, index) {
+            Ok((cfg, navi_store::LoadOutcome::Loaded)) => Some(cfg),
+            _ => None,
+        }
     }
 }
 
@@ -101,7 +126,15 @@ impl JointCore for RealJoint {
         let _ = self.0.step_tick();
     }
     fn poll(&mut self, now_ns: u64) {
-        self.0.poll(ticks(now_ns))
+        self.0.poll(ticks(now_ns));
+        // SAVE_CONFIG (accepted only while locked, stepper off): the board
+        // writes its store from the main loop after poll; so does this.
+        // The emulated flash erases instantly (the board's stall of up to
+        // 0.5 s is not modelled).
+        if self.0.take_save_request() {
+            let cfg = *self.0.config();
+            let _ = navi_store::save_joint(&mut *self.1, &cfg);
+        }
     }
 }
 

@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::physics::HandAction;
-use navi_protocol::i2c::{FaultCode, JointMode, JointState};
+use navi_protocol::i2c::{ConfigItem, FaultCode, JointMode, JointState};
 use navi_protocol::link::{
     decode_frame, encode_frame, FeedEvent, FrameAccumulator, Header, HostToMaster, JointSel,
     MasterToHost, MAX_LINK_FRAME,
@@ -678,4 +678,53 @@ fn the_estop_button_spec_reaches_the_master_board_input() {
     assert!(arm.master().estop_button_pressed(u64::MAX), "stays pressed");
     arm.master_mut().set_estop_button(None);
     assert!(!arm.master().estop_button_pressed(u64::MAX), "released");
+}
+
+/// The emulated joints keep their configuration in the board's store code
+/// (navi-store over a RAM flash): CONFIGURE then SAVE_CONFIG from the host
+/// leaves it stored, where a power cycle would load it.
+#[test]
+fn save_config_stores_the_running_configuration_in_the_joints_flash() {
+    let mut arm = EmulatedArm::new(fast_config(6, 44)).unwrap();
+    let mut host = Host::new();
+    host.handshake(&mut arm);
+    // Past the joints' power-up lock cycle (SAVE_CONFIG needs Locked).
+    host.run(&mut arm, 2500);
+    assert_eq!(
+        arm.joint_mut(2).unwrap().core.stored_config(),
+        None,
+        "a new board's store is blank"
+    );
+    let seq = host.send(
+        &mut arm,
+        &HostToMaster::Configure {
+            joint: 2,
+            item: ConfigItem::HoldToleranceCounts,
+            value: 77,
+        },
+    );
+    let ack = |seq: u16| move |m: &MasterToHost| m.reply_to() == Some(seq);
+    let reply = host.wait_for(&mut arm, 500, ack(seq)).expect("reply");
+    assert_eq!(reply, MasterToHost::Ack { reply_to: seq });
+    // Configured, not yet saved: the store still holds nothing.
+    assert_eq!(arm.joint_mut(2).unwrap().core.stored_config(), None);
+    let seq = host.send(
+        &mut arm,
+        &HostToMaster::SaveConfig {
+            joint: JointSel::One(2),
+        },
+    );
+    let reply = host.wait_for(&mut arm, 3000, ack(seq)).expect("reply");
+    assert_eq!(reply, MasterToHost::Ack { reply_to: seq });
+    host.run(&mut arm, 10);
+    let stored = arm
+        .joint_mut(2)
+        .unwrap()
+        .core
+        .stored_config()
+        .expect("a stored copy");
+    assert_eq!(stored.limits.hold_tolerance_counts, 77);
+    assert_eq!(stored, *arm.joint(2).unwrap().core.0.config());
+    // The other joints were not asked to save.
+    assert_eq!(arm.joint_mut(3).unwrap().core.stored_config(), None);
 }
