@@ -497,6 +497,7 @@ fn the_master_decodes_every_golden_host_frame() {
                 let (reply, cmds) = golden_request(&mut arm, v);
                 {
                     assert_eq!(reply, ack(seq), "{}", v.name);
+                    arm.run_for(Duration::from_millis(5)).expect("save");
                     let want: Vec<_> = (0..6u8)
                         .filter(|j| match joint {
                             JointSel::All => true,
@@ -505,9 +506,17 @@ fn the_master_decodes_every_golden_host_frame() {
                         .map(|j| (j, JointCommand::SaveConfig))
                         .collect();
                     assert_eq!(cmds, want, "{}", v.name);
+                    // Each selected joint's store now holds its running
+                    // configuration (the emulated board saves after poll).
                     for (j, _) in want {
-                        let core = &mut arm.joint_mut(usize::from(j)).expect("joint").core.0;
-                        assert!(core.take_save_request(), "{}: joint {j}", v.name);
+                        let joint = &mut arm.joint_mut(usize::from(j)).expect("joint").core;
+                        let running = *joint.0.config();
+                        assert_eq!(
+                            joint.stored_config(),
+                            Some(running),
+                            "{}: joint {j}",
+                            v.name
+                        );
                     }
                 }
             }

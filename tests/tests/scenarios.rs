@@ -935,3 +935,33 @@ fn an_overload_applied_during_a_move_faults_the_joint() {
     assert!(o.sag_at_fault_counts.abs() <= 200, "{o:?}");
     assert!(o.sag_locked_counts.abs() <= max_sag_counts(&o), "{o:?}");
 }
+
+/// `navi calibrate-brake` from the locked arm (the bring-up step): each unit
+/// is released while the other holds the shaft, locked again recording the
+/// current, and its threshold stored; no fault, the arm locked after.
+#[test]
+fn calibrating_brake_and_clutch_from_the_locked_arm_sets_their_thresholds() {
+    use navi_protocol::i2c::BrakeUnit;
+    use navi_protocol::link::HostToMaster;
+    let mut arm = connect(EmuLink::new(fast_config(6, 47)).expect("arm")).expect("handshake");
+    hold(&mut arm, Duration::from_millis(1500)).expect("alive");
+    let before = *link(&arm).arm.joint(2).expect("joint").core.0.config();
+    for unit in [BrakeUnit::Brake, BrakeUnit::Clutch] {
+        arm.request_ack(
+            "CalibrateBrake",
+            &HostToMaster::CalibrateBrake { joint: 2, unit },
+        )
+        .unwrap_or_else(|e| panic!("{unit:?}: {e}"));
+        hold(&mut arm, Duration::from_millis(3000)).expect("alive");
+        let j = &link(&arm).arm.joint(2).expect("joint").core.0;
+        assert_eq!(j.fault(), FaultCode::None, "{unit:?}");
+        assert_eq!(j.joint_state(), JointState::Locked, "{unit:?}");
+        assert!(brake_holding(&arm, 2), "{unit:?}: brake holds after");
+    }
+    let after = *link(&arm).arm.joint(2).expect("joint").core.0.config();
+    for i in 0..2 {
+        let t = after.brakes[i].threshold_ma;
+        assert_ne!(t, before.brakes[i].threshold_ma, "unit {i} calibrated");
+        assert!((100..=1500).contains(&t), "unit {i}: {t} mA");
+    }
+}

@@ -137,11 +137,11 @@ enum SeqStep {
     EnableIfCoupled,
 }
 
-/// Up to three steps run in order (mode changes, SET_BRAKE, calibration).
+/// Up to four steps run in order (mode changes, SET_BRAKE, calibration).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Sequence {
-    steps: [Option<SeqStep>; 3],
+    steps: [Option<SeqStep>; 4],
     next: u8,
     /// The power-up lock cycle: any command that starts a sequence of its
     /// own may take over (its brake commands re-drive both units).
@@ -149,7 +149,7 @@ pub struct Sequence {
 }
 
 impl Sequence {
-    fn new(steps: [Option<SeqStep>; 3]) -> Self {
+    fn new(steps: [Option<SeqStep>; 4]) -> Self {
         Sequence {
             steps,
             next: 0,
@@ -170,6 +170,7 @@ impl Sequence {
                 Some(SeqStep::Brake(BrakeUnit::Brake, BrakeCommand::Lock)),
                 Some(SeqStep::Brake(BrakeUnit::Clutch, BrakeCommand::Lock)),
                 Some(SeqStep::Enable(false)),
+                None,
             ],
             next: 0,
             boot: true,
@@ -885,8 +886,9 @@ where
     }
 
     fn advance_sequence(&mut self, now: Ticks) {
-        // At most one pass per step; a no-op step completes at once.
-        for _ in 0..4 {
+        // At most one pass per step plus the end; a no-op step completes
+        // at once.
+        for _ in 0..5 {
             let State::Transition(mut seq) = self.state else {
                 return;
             };
@@ -964,7 +966,7 @@ where
         }
     }
 
-    fn start_sequence(&mut self, steps: [Option<SeqStep>; 3], now: Ticks) -> CommandResult {
+    fn start_sequence(&mut self, steps: [Option<SeqStep>; 4], now: Ticks) -> CommandResult {
         if let Err(r) = self.require_quiet() {
             return r;
         }
@@ -981,17 +983,20 @@ where
                 Some(Brake(BrakeUnit::Clutch, BrakeCommand::Lock)),
                 Some(Enable(true)),
                 Some(Brake(BrakeUnit::Brake, BrakeCommand::Release)),
+                None,
             ],
             // Decouple the motor, then free the shaft.
             JointMode::Passive => [
                 Some(Enable(false)),
                 Some(Brake(BrakeUnit::Clutch, BrakeCommand::Release)),
                 Some(Brake(BrakeUnit::Brake, BrakeCommand::Release)),
+                None,
             ],
             // Hold the shaft, then stop powering the stepper.
             JointMode::Locked => [
                 Some(Brake(BrakeUnit::Brake, BrakeCommand::Lock)),
                 Some(Enable(false)),
+                None,
                 None,
             ],
         };
@@ -1028,33 +1033,58 @@ where
                 Some(Enable(false)),
                 Some(Brake(unit, BrakeCommand::Release)),
                 None,
+                None,
             ],
             (BrakeUnit::Clutch, BrakeAction::Lock) => {
-                [Some(Brake(unit, BrakeCommand::Lock)), None, None]
+                [Some(Brake(unit, BrakeCommand::Lock)), None, None, None]
             }
             // Hold with the stepper if coupled before the brake lets go.
             (BrakeUnit::Brake, BrakeAction::Release) => [
                 Some(EnableIfCoupled),
                 Some(Brake(unit, BrakeCommand::Release)),
                 None,
+                None,
             ],
             (BrakeUnit::Brake, BrakeAction::Lock) => [
                 Some(Brake(unit, BrakeCommand::Lock)),
                 Some(Enable(false)),
+                None,
                 None,
             ],
         };
         self.start_sequence(steps, now)
     }
 
+    /// CALIBRATE_BRAKE: the unit must start released to record the running
+    /// current and then the rise onto the drum (a unit already locked would
+    /// read stall current from the start and never calibrate), so the
+    /// sequence releases it first. The joint stays held throughout: the
+    /// clutch is calibrated only while the brake holds the shaft (stepper
+    /// off), the brake only while the clutch couples the stepper, which
+    /// holds torque until the brake has locked again. From the default
+    /// Locked mode both work; otherwise WrongMode (detail: the state).
     fn calibrate(&mut self, unit: BrakeUnit, now: Ticks) -> CommandResult {
         use SeqStep::*;
+        let (clutch, brake) = (&self.units[0], &self.units[1]);
+        let held = match unit {
+            BrakeUnit::Clutch => brake.is_locked(),
+            BrakeUnit::Brake => clutch.is_locked(),
+        };
+        if !held && !matches!(self.state, State::Faulted { .. }) {
+            return rejected(RejectReason::WrongMode, self.joint_state().code());
+        }
         let steps = match unit {
-            BrakeUnit::Clutch => [Some(Brake(unit, BrakeCommand::Calibrate)), None, None],
+            BrakeUnit::Clutch => [
+                Some(Enable(false)),
+                Some(Brake(unit, BrakeCommand::Release)),
+                Some(Brake(unit, BrakeCommand::Calibrate)),
+                None,
+            ],
             BrakeUnit::Brake => [
+                Some(EnableIfCoupled),
+                Some(Brake(unit, BrakeCommand::Release)),
                 Some(Brake(unit, BrakeCommand::Calibrate)),
                 Some(Enable(false)),
-                None,
             ],
         };
         self.start_sequence(steps, now)

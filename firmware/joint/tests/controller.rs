@@ -520,7 +520,14 @@ fn brake_faults_latch_and_lock() {
 #[test]
 fn calibrate_brake_stores_threshold() {
     let mut rig = Rig::new(JointConfig::DEFAULT);
-    rig.run_ms(2);
+    // From the locked joint (after the power-up lock cycle): the brake is
+    // released first (the clutch and the stepper hold), then locked again
+    // recording the current.
+    rig.run_until(3000, |r| {
+        r.ctrl.joint_state() == JointState::Locked && matches!(r.ctrl.state(), State::Idle)
+    })
+    .unwrap();
+    assert!(rig.plant.borrow().units[1].locked());
     assert_eq!(
         result(rig.command(JointCommand::CalibrateBrake {
             unit: BrakeUnit::Brake
@@ -534,6 +541,64 @@ fn calibrate_brake_stores_threshold() {
     // Running 150 mA, stall 1000 mA -> 150 + 3/4 * 850.
     assert_eq!(rig.ctrl.config().brakes[1].threshold_ma, 150 + 212 * 3);
     assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Locked);
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    assert!(!rig.ctrl.stepper_enabled(), "locked again: stepper off");
+    // The shaft was held all the time: no step while decoupled.
+    assert_eq!(rig.plant.borrow().violations, 0);
+}
+
+#[test]
+fn calibrate_clutch_from_locked_releases_it_first_while_the_brake_holds() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_until(3000, |r| {
+        r.ctrl.joint_state() == JointState::Locked && matches!(r.ctrl.state(), State::Idle)
+    })
+    .unwrap();
+    assert_eq!(
+        result(rig.command(JointCommand::CalibrateBrake {
+            unit: BrakeUnit::Clutch
+        })),
+        CommandResult::Accepted
+    );
+    rig.run_until(4000, |r| {
+        matches!(r.ctrl.state(), State::Idle) && r.ctrl.joint_state() == JointState::Locked
+    })
+    .unwrap();
+    assert_eq!(rig.ctrl.fault(), FaultCode::None);
+    assert_eq!(rig.ctrl.config().brakes[0].threshold_ma, 150 + 212 * 3);
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Clutch), BrakeState::Locked);
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Brake), BrakeState::Locked);
+}
+
+#[test]
+fn calibrating_the_clutch_while_the_brake_is_released_is_refused() {
+    let mut rig = Rig::new(JointConfig::DEFAULT);
+    rig.run_until(3000, |r| {
+        r.ctrl.joint_state() == JointState::Locked && matches!(r.ctrl.state(), State::Idle)
+    })
+    .unwrap();
+    assert_eq!(
+        result(rig.command(JointCommand::SetMode {
+            mode: JointMode::Active
+        })),
+        CommandResult::Accepted
+    );
+    rig.run_until(3000, |r| r.ctrl.joint_state() == JointState::Active)
+        .unwrap();
+    // Releasing the clutch now would leave the shaft free: refused, and
+    // nothing changes.
+    assert_eq!(
+        result(rig.command(JointCommand::CalibrateBrake {
+            unit: BrakeUnit::Clutch
+        })),
+        CommandResult::Rejected {
+            reason: RejectReason::WrongMode,
+            detail: JointState::Active.code()
+        }
+    );
+    rig.run_ms(50);
+    assert_eq!(rig.ctrl.joint_state(), JointState::Active);
+    assert_eq!(rig.ctrl.brake_state(BrakeUnit::Clutch), BrakeState::Locked);
 }
 
 #[test]

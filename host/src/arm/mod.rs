@@ -834,10 +834,29 @@ impl<T: Transport> Arm<T> {
                 .into());
             }
         }
-        self.client.request_ack(
+        // The joint calibrates a unit by releasing it and locking it again
+        // while the other unit holds the shaft; say so rather than pass a
+        // bare WrongMode on.
+        match self.client.request_ack(
             "CalibrateBrake",
             &HostToMaster::CalibrateBrake { joint, unit },
-        )?;
+        ) {
+            Err(crate::link::ClientError::Refused {
+                code: ErrorCode::JointRejected(navi_protocol::i2c::RejectReason::WrongMode),
+                ..
+            }) => {
+                let (other, mode) = match unit {
+                    BrakeUnit::Clutch => ("the brake", "locked"),
+                    BrakeUnit::Brake => ("the clutch", "locked or active"),
+                };
+                return Err(ArmError::Refused(format!(
+                    "joint {} cannot calibrate its {} now: {other} must hold the joint while it is released; put the arm in {mode} mode (navi mode locked) and try again",
+                    usize::from(joint) + 1,
+                    if unit == BrakeUnit::Clutch { "clutch" } else { "brake" },
+                )));
+            }
+            other => other?,
+        };
         let start = self.client.now();
         loop {
             self.client.keep_alive()?;
