@@ -19,3 +19,4 @@ pub mod cli;
 pub mod kinematics;
 pub mod link;
 pub mod server;
+pub mod web;

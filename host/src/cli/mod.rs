@@ -8,6 +8,7 @@ mod arm;
 mod bus;
 mod kin;
 mod sim;
+mod web;
 
 /// Command-line interface of the Navi-Robot host.
 #[derive(Debug, Parser)]
@@ -69,6 +70,10 @@ pub enum Command {
     // Emulator (issue 5): the arm without hardware.
     /// Serve the emulated arm on a pseudo-terminal; prints `port <path>` first.
     Sim(sim::SimArgs),
+    /// Live view in a browser (3D arm, joints, E-stop, plots); prints
+    /// `web http://ADDR/` once it listens (after `socket <path>` when it
+    /// starts the arm server itself).
+    Web(web::WebArgs),
     /// End-to-end job: handshake, active mode, a synchronised move, read-back
     /// with the tool pose, lock (on --port, a detected master, or the emulator).
     Demo(sim::DemoArgs),
@@ -117,6 +122,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Zero(args) => arm::zero(&args, &ctx),
         Command::Serve(args) => sim::run_serve(&args, &ctx),
         Command::Sim(args) => sim::run_sim(&args, &ctx),
+        Command::Web(args) => web::run_web(&args, &ctx),
         Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),
         Command::Ik(args) => kin::ik(&args, &ctx),

@@ -1,0 +1,149 @@
+//! `navi web`: the live view in a browser (host/src/web/). It attaches to
+//! the running arm server; when none answers on the socket it starts one
+//! in-process on the same socket, exactly as `navi serve` would (the
+//! chain master on --port or a detected one, else the emulated arm), so
+//! other `navi` commands share the arm with the page while it runs.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context as _};
+
+use super::sim::{sim_config, ServeArgs, SimArgs};
+use super::Context;
+use crate::server::{default_socket_path, is_live, serve, ArmSource, ServeOptions};
+use crate::web::{check_listen, WebOptions};
+
+/// Longest wait for an in-process arm server to accept clients.
+const SERVER_START_WAIT: Duration = Duration::from_secs(30);
+
+/// Arguments of `navi web`.
+#[derive(Debug, clap::Args)]
+pub struct WebArgs {
+    /// Address to listen on. Anything but loopback needs --token.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub listen: SocketAddr,
+    /// Access token (16..128 URL-safe characters): every API request and
+    /// the WebSocket must carry it; open the page as http://HOST:PORT/?token=T.
+    #[arg(long)]
+    pub token: Option<String>,
+    /// When no arm server runs: start the in-process one on the emulated
+    /// arm even when a chain master is attached.
+    #[arg(long)]
+    pub emulated: bool,
+    /// Seed of the emulated arm (in-process server only).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Joints of the emulated arm (in-process server only).
+    #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u8).range(1..=6))]
+    pub joints: u8,
+}
+
+pub fn run_web(args: &WebArgs, ctx: &Context) -> anyhow::Result<()> {
+    use nix::sys::signal::{SigSet, Signal};
+    // Refuse a bad --listen/--token before touching the arm.
+    check_listen(args.listen, args.token.as_deref())?;
+    let socket = ctx.server.clone().unwrap_or_else(default_socket_path);
+    let mut signals = SigSet::empty();
+    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
+        signals.add(s);
+    }
+    signals
+        .thread_block()
+        .context("cannot block SIGINT/SIGTERM")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("navi-web-signals".into())
+            .spawn(move || {
+                if signals.wait().is_ok() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            })?;
+    }
+    let mut server_thread = None;
+    if !is_live(&socket) {
+        let serve_args = ServeArgs {
+            socket: Some(socket.clone()),
+            emulated: args.emulated,
+            seed: args.seed,
+            joints: args.joints,
+            faults: Vec::new(),
+        };
+        let port = if serve_args.emulated {
+            None
+        } else {
+            ctx.port.clone().or_else(crate::link::find_master)
+        };
+        let source = match port {
+            Some(p) => ArmSource::Port(p),
+            None => ArmSource::Emulated(Box::new(sim_config(&SimArgs {
+                seed: serve_args.seed,
+                joints: serve_args.joints,
+                fast: false,
+                faults: Vec::new(),
+            })?)),
+        };
+        let arm_config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
+        let opts = ServeOptions {
+            socket: serve_args.socket,
+            source,
+            arm_config,
+            stop: stop.clone(),
+        };
+        eprintln!(
+            "navi web: no arm server on {}; starting one in-process",
+            socket.display()
+        );
+        let handle = std::thread::Builder::new()
+            .name("navi-web-serve".into())
+            .spawn(move || serve(opts))?;
+        let t0 = Instant::now();
+        while !is_live(&socket) {
+            if handle.is_finished() {
+                return match handle.join() {
+                    Ok(Err(e)) => Err(e).context("the in-process arm server did not start"),
+                    _ => bail!("the in-process arm server stopped at start"),
+                };
+            }
+            if t0.elapsed() > SERVER_START_WAIT {
+                stop.store(true, Ordering::Relaxed);
+                bail!(
+                    "the in-process arm server did not accept clients within {} s",
+                    SERVER_START_WAIT.as_secs()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        server_thread = Some(handle);
+    }
+    let token_query = args
+        .token
+        .as_ref()
+        .map(|t| format!("?token={t}"))
+        .unwrap_or_default();
+    let web = crate::web::run(WebOptions {
+        listen: args.listen,
+        token: args.token.clone(),
+        server_socket: socket,
+        stop: stop.clone(),
+        on_listening: Box::new(move |addr| {
+            // A line for people and scripts, after the server's `socket`.
+            println!("web http://{addr}/{token_query}");
+        }),
+    });
+    // The web view ended (signal or error): an in-process server locks the arm.
+    stop.store(true, Ordering::Relaxed);
+    if let Some(h) = server_thread {
+        match h.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => eprintln!("navi web: arm server: {e}"),
+            Err(_) => eprintln!("navi web: the arm server thread panicked"),
+        }
+    }
+    web?;
+    Ok(())
+}

@@ -1,0 +1,762 @@
+//! `navi web`: the live view of the arm in a browser. An HTTP server (axum)
+//! serves one page and its script, embedded in the binary, and a WebSocket
+//! that pushes the arm's telemetry (with the arm drawn as points computed
+//! here from the kinematic model, [`scene`]), its status and incidents. The
+//! page's buttons (E-stop, clear fault, mode) are HTTP POSTs that this
+//! process forwards to the arm server's socket (`host/docs/API.md`), so the
+//! web view is one more client of `navi serve` and never owns the link.
+//!
+//! Access: by default the server listens on loopback only. Listening on any
+//! other address needs a token given on the command line; then every API
+//! request and the WebSocket carry it. Every state-changing request must
+//! also come from the page itself (its `Origin` header is checked), so
+//! another web site open in the same browser cannot press the buttons.
+//! Refusals are HTTP 403 with a reason; a bad request is a 400 and changes
+//! nothing.
+
+pub mod scene;
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::SocketAddr;
+use std::os::unix::net::UnixStream;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use axum::body::Bytes;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{RawQuery, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use serde_json::{json, Value};
+use tokio::sync::broadcast;
+
+use crate::kinematics::{JointVector, JOINTS};
+use crate::server::client::ServerClient;
+
+/// Telemetry rate the view subscribes at, Hz (smooth drawing, light load).
+pub const VIEW_TELEMETRY_HZ: f64 = 25.0;
+/// How often the view asks the server for the full status, ms.
+pub const STATUS_PERIOD_MS: u64 = 250;
+/// Largest request body accepted, bytes (the API's bodies are tiny).
+pub const MAX_BODY_BYTES: usize = 4096;
+/// Header that carries the token on API requests (the WebSocket, which
+/// cannot set headers from a browser, carries `?token=` instead).
+pub const TOKEN_HEADER: &str = "x-navi-token";
+
+const INDEX_HTML: &str = include_str!("assets/index.html");
+const APP_JS: &str = include_str!("assets/app.js");
+const STYLE_CSS: &str = include_str!("assets/style.css");
+
+/// Why the web view cannot start.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum WebError {
+    /// Listening beyond loopback without `--token`.
+    NeedsToken { listen: SocketAddr },
+    /// The token has characters that would need escaping in a URL, or is short.
+    BadToken { reason: &'static str },
+    /// The listening socket could not be opened.
+    Bind { listen: SocketAddr, reason: String },
+    /// The async runtime could not start.
+    Runtime(String),
+}
+
+impl std::fmt::Display for WebError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::NeedsToken { listen } => write!(
+                f,
+                "{listen} is not a loopback address: anyone on the network could command the arm; give --token T (at least 16 characters) and open the page as http://HOST:PORT/?token=T, or listen on 127.0.0.1"
+            ),
+            Self::BadToken { reason } => write!(f, "bad --token: {reason}"),
+            Self::Bind { listen, reason } => write!(
+                f,
+                "cannot listen on {listen}: {reason}; choose another --listen address or port"
+            ),
+            Self::Runtime(e) => write!(f, "cannot start the web server's runtime: {e}"),
+        }
+    }
+}
+
+impl std::error::Error for WebError {}
+
+/// Checks `--listen` and `--token` together: loopback needs nothing,
+/// anything else a token of 16..=128 URL-safe characters.
+pub fn check_listen(listen: SocketAddr, token: Option<&str>) -> Result<(), WebError> {
+    if let Some(t) = token {
+        if t.len() < 16 || t.len() > 128 {
+            return Err(WebError::BadToken {
+                reason: "use 16 to 128 characters (e.g. from `openssl rand -hex 16`)",
+            });
+        }
+        if !t
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"-_.~".contains(&b))
+        {
+            return Err(WebError::BadToken {
+                reason: "use only letters, digits and - _ . ~ (it goes into the page's URL)",
+            });
+        }
+    } else if !listen.ip().is_loopback() {
+        return Err(WebError::NeedsToken { listen });
+    }
+    Ok(())
+}
+
+/// A refused request: HTTP status, a short kind and a sentence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refusal {
+    pub status: u16,
+    pub kind: &'static str,
+    pub reason: String,
+}
+
+impl Refusal {
+    fn forbidden(reason: impl Into<String>) -> Self {
+        Self {
+            status: 403,
+            kind: "forbidden",
+            reason: reason.into(),
+        }
+    }
+    fn bad_request(reason: impl Into<String>) -> Self {
+        Self {
+            status: 400,
+            kind: "bad_request",
+            reason: reason.into(),
+        }
+    }
+}
+
+impl IntoResponse for Refusal {
+    fn into_response(self) -> Response {
+        let status = StatusCode::from_u16(self.status).unwrap_or(StatusCode::FORBIDDEN);
+        (
+            status,
+            [(header::CONTENT_TYPE, "application/json")],
+            json!({"ok": false, "kind": self.kind, "error": self.reason}).to_string(),
+        )
+            .into_response()
+    }
+}
+
+/// The access rules of one listening address.
+#[derive(Debug, Clone)]
+pub struct Access {
+    listen: SocketAddr,
+    token: Option<String>,
+}
+
+/// Comparison whose time does not depend on where the strings differ.
+fn same_secret(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The `token=` value of a query string (tokens are URL-safe, no decoding).
+pub fn query_token(query: Option<&str>) -> Option<&str> {
+    query?
+        .split('&')
+        .find_map(|kv| kv.strip_prefix("token="))
+}
+
+impl Access {
+    pub fn new(listen: SocketAddr, token: Option<String>) -> Self {
+        Self { listen, token }
+    }
+
+    /// Host names the page may be reached by: on loopback the loopback
+    /// names with the port (a DNS-rebinding page's own name is refused);
+    /// elsewhere any name, as the token is what keeps others out.
+    fn host_allowed(&self, host: &str) -> bool {
+        if !self.listen.ip().is_loopback() {
+            return true;
+        }
+        let port = self.listen.port();
+        [
+            format!("127.0.0.1:{port}"),
+            format!("localhost:{port}"),
+            format!("[::1]:{port}"),
+            self.listen.to_string(),
+        ]
+        .iter()
+        .any(|h| h.eq_ignore_ascii_case(host))
+    }
+
+    /// Checks one request. `state_changing` requests need an `Origin`
+    /// equal to `http://` + their own `Host`; a read (the WebSocket, the
+    /// status) may omit `Origin` (a non-browser client) but not send a
+    /// foreign one. With a token every request must carry it (header
+    /// [`TOKEN_HEADER`] or `?token=`).
+    pub fn check(
+        &self,
+        headers: &HeaderMap,
+        query: Option<&str>,
+        state_changing: bool,
+    ) -> Result<(), Refusal> {
+        let host = headers
+            .get(header::HOST)
+            .and_then(|h| h.to_str().ok())
+            .ok_or_else(|| Refusal::forbidden("the request has no Host header"))?;
+        if !self.host_allowed(host) {
+            return Err(Refusal::forbidden(format!(
+                "Host {host:?} is not this server's loopback address; open http://{}/",
+                self.listen
+            )));
+        }
+        match headers.get(header::ORIGIN).map(|o| o.to_str()) {
+            Some(Ok(origin)) => {
+                if !origin.eq_ignore_ascii_case(&format!("http://{host}")) {
+                    return Err(Refusal::forbidden(format!(
+                        "Origin {origin:?} is not this page (http://{host}): only the navi web page may command the arm"
+                    )));
+                }
+            }
+            Some(Err(_)) => return Err(Refusal::forbidden("the Origin header is not text")),
+            None if state_changing => {
+                return Err(Refusal::forbidden(
+                    "state-changing requests need an Origin header (send them from the navi web page, or use the navi CLI)",
+                ))
+            }
+            None => {}
+        }
+        if let Some(expected) = &self.token {
+            let given = headers
+                .get(TOKEN_HEADER)
+                .and_then(|h| h.to_str().ok())
+                .or_else(|| query_token(query));
+            match given {
+                None => {
+                    return Err(Refusal::forbidden(
+                        "this server needs its token: open the page as http://HOST:PORT/?token=T with the --token given to navi web",
+                    ))
+                }
+                Some(t) if !same_secret(t, expected) => {
+                    return Err(Refusal::forbidden(
+                        "wrong token: use the --token given to navi web",
+                    ))
+                }
+                Some(_) => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One command of the page, checked before anything is sent.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PageCommand {
+    Estop,
+    ClearFault { joint: Option<u8> },
+    Mode { mode: &'static str },
+}
+
+impl PageCommand {
+    /// Parses the body of `POST /api/<name>`.
+    pub fn parse(name: &str, body: &[u8]) -> Result<Self, Refusal> {
+        let v: Value = if body.iter().all(|b| b.is_ascii_whitespace()) {
+            json!({})
+        } else {
+            serde_json::from_slice(body)
+                .map_err(|e| Refusal::bad_request(format!("the body is not JSON: {e}")))?
+        };
+        if !v.is_object() {
+            return Err(Refusal::bad_request("the body must be a JSON object"));
+        }
+        match name {
+            "estop" => Ok(Self::Estop),
+            "clear_fault" => match &v["joint"] {
+                Value::Null => Ok(Self::ClearFault { joint: None }),
+                j => match j.as_u64() {
+                    Some(n @ 1..=6) => Ok(Self::ClearFault {
+                        joint: Some(n as u8),
+                    }),
+                    _ => Err(Refusal::bad_request(format!(
+                        "joint must be 1..6 or null (every joint), not {j}"
+                    ))),
+                },
+            },
+            "mode" => match v["mode"].as_str() {
+                Some("locked") => Ok(Self::Mode { mode: "locked" }),
+                Some("active") => Ok(Self::Mode { mode: "active" }),
+                Some("passive") => Ok(Self::Mode { mode: "passive" }),
+                _ => Err(Refusal::bad_request(format!(
+                    "mode must be \"locked\", \"active\" or \"passive\", not {}",
+                    v["mode"]
+                ))),
+            },
+            other => Err(Refusal::bad_request(format!(
+                "unknown command {other:?}: use estop, clear_fault or mode"
+            ))),
+        }
+    }
+
+    /// The arm server request.
+    pub fn request(&self) -> Value {
+        match self {
+            Self::Estop => json!({"cmd": "estop"}),
+            Self::ClearFault { joint } => json!({"cmd": "clear_fault", "joint": joint}),
+            Self::Mode { mode } => json!({"cmd": "mode", "mode": mode}),
+        }
+    }
+}
+
+/// What the pages share: the latest messages and the broadcast of new ones.
+struct Live {
+    tx: broadcast::Sender<String>,
+    hello: Mutex<Option<String>>,
+    status: Mutex<Option<String>>,
+}
+
+struct App {
+    access: Access,
+    socket: PathBuf,
+    live: Live,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// How to run the web view.
+pub struct WebOptions {
+    pub listen: SocketAddr,
+    pub token: Option<String>,
+    /// The arm server's socket.
+    pub server_socket: PathBuf,
+    /// Set to stop.
+    pub stop: Arc<AtomicBool>,
+    /// Called with the bound address once the server accepts connections.
+    pub on_listening: Box<dyn FnOnce(SocketAddr) + Send>,
+}
+
+/// The page's telemetry message: the sample plus the arm drawn at it.
+pub fn telemetry_message(event: &Value) -> Option<Value> {
+    let angles: Vec<f64> = event["angles_rad"]
+        .as_array()?
+        .iter()
+        .map(|a| a.as_f64().unwrap_or(f64::NAN))
+        .collect();
+    // Joints the arm lacks (an emulated arm with fewer) are drawn at 0.
+    let mut q = [0.0; JOINTS];
+    for (i, a) in angles.iter().take(JOINTS).enumerate() {
+        q[i] = *a;
+    }
+    let scene = scene::scene(&JointVector(q)).ok();
+    Some(json!({
+        "type": "telemetry",
+        "master_time_us": event["master_time_us"],
+        "angles_rad": angles,
+        "moving": event["moving"],
+        "fault": event["fault"],
+        "brake_locked": event["brake_locked"],
+        "clutch_locked": event["clutch_locked"],
+        "scene": scene,
+    }))
+}
+
+/// One watching connection to the arm server: subscribes to telemetry,
+/// polls the status, and hands every message to the pages. Returns when
+/// the connection ends.
+fn watch_once(app: &App, stop: &AtomicBool) -> Result<(), String> {
+    let stream = UnixStream::connect(&app.socket)
+        .map_err(|e| format!("no navi serve answers on {}: {e}", app.socket.display()))?;
+    let mut writer = stream.try_clone().map_err(|e| e.to_string())?;
+    let mut reader = BufReader::new(stream);
+    let send = |w: &mut UnixStream, v: Value| -> std::io::Result<()> {
+        let mut line = v.to_string();
+        line.push('\n');
+        w.write_all(line.as_bytes())
+    };
+    send(
+        &mut writer,
+        json!({"v": 1, "id": "hello", "cmd": "hello", "name": "navi web (view)"}),
+    )
+    .and_then(|_| {
+        send(
+            &mut writer,
+            json!({"v": 1, "id": "sub", "cmd": "subscribe", "telemetry": true, "rate_hz": VIEW_TELEMETRY_HZ}),
+        )
+    })
+    .map_err(|e| e.to_string())?;
+    // The status poller: its own thread, so the reader never waits.
+    let poll_stop = Arc::new(AtomicBool::new(false));
+    {
+        let poll_stop = poll_stop.clone();
+        let mut w = writer.try_clone().map_err(|e| e.to_string())?;
+        std::thread::Builder::new()
+            .name("navi-web-status".into())
+            .spawn(move || {
+                while !poll_stop.load(Ordering::Relaxed) {
+                    if send(&mut w, json!({"v": 1, "id": "status", "cmd": "status"})).is_err() {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(STATUS_PERIOD_MS));
+                }
+            })
+            .map_err(|e| e.to_string())?;
+    }
+    let result = loop {
+        if stop.load(Ordering::Relaxed) {
+            break Ok(());
+        }
+        let mut line = String::new();
+        match reader.read_line(&mut line) {
+            Ok(0) => break Err("the arm server closed the connection".to_string()),
+            Ok(_) => {}
+            Err(e) => break Err(format!("reading from the arm server: {e}")),
+        }
+        let Ok(v) = serde_json::from_str::<Value>(&line) else {
+            continue;
+        };
+        let msg = match (v["event"].as_str(), v["id"].as_str()) {
+            (Some("hello"), _) => {
+                let m = json!({"type": "hello", "server": v, "token_required": app.access.token.is_some()})
+                    .to_string();
+                *lock(&app.live.hello) = Some(m.clone());
+                m
+            }
+            (Some("telemetry"), _) => match telemetry_message(&v) {
+                Some(m) => m.to_string(),
+                None => continue,
+            },
+            (Some("incident"), _) => json!({"type": "incident", "text": v["text"]}).to_string(),
+            (Some("move_done"), _) => json!({"type": "move_done", "move_id": v["move_id"]}).to_string(),
+            (None, Some("status")) if v["ok"] == json!(true) => {
+                let m = json!({"type": "status", "status": v["result"]}).to_string();
+                *lock(&app.live.status) = Some(m.clone());
+                m
+            }
+            _ => continue,
+        };
+        let _ = app.live.tx.send(msg);
+    };
+    poll_stop.store(true, Ordering::Relaxed);
+    let _ = writer.shutdown(std::net::Shutdown::Both);
+    result
+}
+
+/// Keeps a watching connection up while the web view runs, telling the
+/// pages when the arm server is gone and reconnecting every half second.
+fn watch(app: Arc<App>, stop: Arc<AtomicBool>) {
+    let mut told = false;
+    while !stop.load(Ordering::Relaxed) {
+        match watch_once(&app, &stop) {
+            Ok(()) => {}
+            Err(e) => {
+                if !told {
+                    eprintln!("navi web: {e}; retrying");
+                }
+                told = true;
+                *lock(&app.live.status) = None;
+                let _ = app.live.tx.send(
+                    json!({"type": "link", "connected": false, "error": format!("{e}; start navi serve (retrying)")})
+                        .to_string(),
+                );
+            }
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
+fn asset(content_type: &'static str, body: &'static str) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, content_type),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+async fn ws_handler(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), false) {
+        return r.into_response();
+    }
+    match ws {
+        Ok(ws) => ws.on_upgrade(move |socket| pump(app, socket)),
+        Err(_) => Refusal::bad_request("/ws is a WebSocket: connect with a WebSocket client")
+            .into_response(),
+    }
+}
+
+/// Sends the latest hello and status, then every new message, until the
+/// page goes away. What the page sends is ignored (commands are POSTs).
+async fn pump(app: Arc<App>, mut socket: WebSocket) {
+    let mut rx = app.live.tx.subscribe();
+    let first: Vec<String> = [lock(&app.live.hello).clone(), lock(&app.live.status).clone()]
+        .into_iter()
+        .flatten()
+        .collect();
+    for m in first {
+        if socket.send(Message::Text(m.into())).await.is_err() {
+            return;
+        }
+    }
+    loop {
+        tokio::select! {
+            msg = rx.recv() => match msg {
+                Ok(m) => {
+                    if socket.send(Message::Text(m.into())).await.is_err() {
+                        return;
+                    }
+                }
+                // A slow page skips samples rather than slowing the others.
+                Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => return,
+            },
+            incoming = socket.recv() => match incoming {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(_)) => {}
+            },
+        }
+    }
+}
+
+async fn status_handler(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), false) {
+        return r.into_response();
+    }
+    match lock(&app.live.status).clone() {
+        Some(m) => ([(header::CONTENT_TYPE, "application/json")], m).into_response(),
+        None => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            [(header::CONTENT_TYPE, "application/json")],
+            json!({"ok": false, "kind": "link", "error": "no status from the arm server yet; is navi serve running?"}).to_string(),
+        )
+            .into_response(),
+    }
+}
+
+async fn command_handler(
+    State(app): State<Arc<App>>,
+    axum::extract::Path(name): axum::extract::Path<String>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+    body: Bytes,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), true) {
+        return r.into_response();
+    }
+    let cmd = match PageCommand::parse(&name, &body) {
+        Ok(c) => c,
+        Err(r) => return r.into_response(),
+    };
+    let socket = app.socket.clone();
+    // One short connection per command: the motion lease (mode,
+    // clear_fault) is taken and given back with it, so the page never
+    // keeps other clients from the arm.
+    let outcome = tokio::task::spawn_blocking(move || {
+        let mut c = ServerClient::connect(&socket, "navi web page")?;
+        c.call(cmd.request())
+    })
+    .await;
+    let (status, body) = match outcome {
+        Ok(Ok(result)) => (StatusCode::OK, json!({"ok": true, "result": result})),
+        Ok(Err(e)) => (
+            StatusCode::CONFLICT,
+            json!({"ok": false, "kind": "refused", "error": e.to_string()}),
+        ),
+        Err(e) => (
+            StatusCode::INTERNAL_SERVER_ERROR,
+            json!({"ok": false, "kind": "server", "error": format!("the request failed inside navi web: {e}")}),
+        ),
+    };
+    (status, [(header::CONTENT_TYPE, "application/json")], body.to_string()).into_response()
+}
+
+/// The routes of the web view.
+fn router(app: Arc<App>) -> Router {
+    Router::new()
+        .route("/", get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }))
+        .route("/app.js", get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }))
+        .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
+        .route("/ws", get(ws_handler))
+        .route("/api/status", get(status_handler))
+        .route("/api/{name}", post(command_handler))
+        .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .with_state(app)
+}
+
+/// Runs the web view until `opts.stop` is set.
+pub fn run(opts: WebOptions) -> Result<(), WebError> {
+    check_listen(opts.listen, opts.token.as_deref())?;
+    let (tx, _) = broadcast::channel(256);
+    let app = Arc::new(App {
+        access: Access::new(opts.listen, opts.token.clone()),
+        socket: opts.server_socket.clone(),
+        live: Live {
+            tx,
+            hello: Mutex::new(None),
+            status: Mutex::new(None),
+        },
+    });
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| WebError::Runtime(e.to_string()))?;
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind(opts.listen))
+        .map_err(|e| WebError::Bind {
+            listen: opts.listen,
+            reason: e.to_string(),
+        })?;
+    let bound = listener.local_addr().map_err(|e| WebError::Bind {
+        listen: opts.listen,
+        reason: e.to_string(),
+    })?;
+    // A port chosen by the OS (`:0`) is part of the allowed Host names.
+    let app = if bound != opts.listen {
+        let mut a = Arc::try_unwrap(app).unwrap_or_else(|_| unreachable!("no clone yet"));
+        a.access.listen = bound;
+        Arc::new(a)
+    } else {
+        app
+    };
+    {
+        let app = app.clone();
+        let stop = opts.stop.clone();
+        std::thread::Builder::new()
+            .name("navi-web-watch".into())
+            .spawn(move || watch(app, stop))
+            .map_err(|e| WebError::Runtime(e.to_string()))?;
+    }
+    (opts.on_listening)(bound);
+    let stop = opts.stop.clone();
+    runtime
+        .block_on(async move {
+            axum::serve(listener, router(app))
+                .with_graceful_shutdown(async move {
+                    while !stop.load(Ordering::Relaxed) {
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                    }
+                })
+                .await
+        })
+        .map_err(|e| WebError::Runtime(e.to_string()))?;
+    // Open WebSockets would keep the runtime's tasks alive: do not wait.
+    runtime.shutdown_timeout(Duration::from_millis(200));
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::HeaderValue;
+
+    fn headers(host: &str, origin: Option<&str>, token: Option<&str>) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        h.insert(header::HOST, HeaderValue::from_str(host).unwrap());
+        if let Some(o) = origin {
+            h.insert(header::ORIGIN, HeaderValue::from_str(o).unwrap());
+        }
+        if let Some(t) = token {
+            h.insert(TOKEN_HEADER, HeaderValue::from_str(t).unwrap());
+        }
+        h
+    }
+
+    const LOOP: &str = "127.0.0.1:8080";
+
+    #[test]
+    fn loopback_needs_no_token_but_others_do() {
+        assert_eq!(check_listen(LOOP.parse().unwrap(), None), Ok(()));
+        assert!(matches!(
+            check_listen("0.0.0.0:8080".parse().unwrap(), None),
+            Err(WebError::NeedsToken { .. })
+        ));
+        assert!(matches!(
+            check_listen("0.0.0.0:8080".parse().unwrap(), Some("short")),
+            Err(WebError::BadToken { .. })
+        ));
+        assert!(matches!(
+            check_listen("0.0.0.0:8080".parse().unwrap(), Some("0123456789abcdef&x=1")),
+            Err(WebError::BadToken { .. })
+        ));
+        assert_eq!(
+            check_listen("0.0.0.0:8080".parse().unwrap(), Some("0123456789abcdef")),
+            Ok(())
+        );
+    }
+
+    #[test]
+    fn state_changes_need_the_pages_own_origin() {
+        let a = Access::new(LOOP.parse().unwrap(), None);
+        let ok = headers(LOOP, Some("http://127.0.0.1:8080"), None);
+        assert_eq!(a.check(&ok, None, true), Ok(()));
+        let foreign = headers(LOOP, Some("http://evil.example"), None);
+        assert_eq!(a.check(&foreign, None, true).unwrap_err().status, 403);
+        assert_eq!(a.check(&foreign, None, false).unwrap_err().status, 403);
+        let none = headers(LOOP, None, None);
+        assert_eq!(a.check(&none, None, true).unwrap_err().status, 403);
+        assert_eq!(a.check(&none, None, false), Ok(()));
+        // DNS rebinding: a foreign name that resolves to 127.0.0.1.
+        let rebound = headers("evil.example:8080", Some("http://evil.example:8080"), None);
+        assert!(a.check(&rebound, None, true).unwrap_err().reason.contains("Host"));
+    }
+
+    #[test]
+    fn token_is_checked_from_header_or_query() {
+        let a = Access::new(
+            "0.0.0.0:8080".parse().unwrap(),
+            Some("0123456789abcdef".into()),
+        );
+        let host = "10.0.0.5:8080";
+        let origin = Some("http://10.0.0.5:8080");
+        assert_eq!(
+            a.check(&headers(host, origin, Some("0123456789abcdef")), None, true),
+            Ok(())
+        );
+        assert_eq!(
+            a.check(&headers(host, origin, None), Some("x=1&token=0123456789abcdef"), false),
+            Ok(())
+        );
+        let r = a.check(&headers(host, origin, Some("0123456789abcdeX")), None, true);
+        assert!(r.unwrap_err().reason.contains("wrong token"));
+        let r = a.check(&headers(host, origin, None), None, false);
+        assert!(r.unwrap_err().reason.contains("needs its token"));
+    }
+
+    #[test]
+    fn commands_are_checked_before_sending() {
+        assert_eq!(PageCommand::parse("estop", b""), Ok(PageCommand::Estop));
+        assert_eq!(
+            PageCommand::parse("clear_fault", br#"{"joint":3}"#),
+            Ok(PageCommand::ClearFault { joint: Some(3) })
+        );
+        for (name, body) in [
+            ("clear_fault", &br#"{"joint":7}"#[..]),
+            ("clear_fault", br#"{"joint":-1}"#),
+            ("mode", br#"{"mode":"fast"}"#),
+            ("mode", b"[1,2"),
+            ("mode", b"\xff\xfe"),
+            ("move", br#"{}"#),
+            ("estop", b"42"),
+        ] {
+            assert_eq!(PageCommand::parse(name, body).unwrap_err().status, 400, "{name} {body:?}");
+        }
+    }
+
+    #[test]
+    fn telemetry_carries_the_scene() {
+        let m = telemetry_message(&json!({"angles_rad": [0.1, 0.2, 0.3, 0.0, 0.0, 0.0]})).unwrap();
+        assert_eq!(m["scene"]["points"].as_array().unwrap().len(), 13);
+        // A bad angle gives no scene, never a panic.
+        let m = telemetry_message(&json!({"angles_rad": ["x"]})).unwrap();
+        assert!(m["scene"].is_null());
+    }
+}
