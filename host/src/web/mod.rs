@@ -531,7 +531,11 @@ async fn status_handler(
         return r.into_response();
     }
     match lock(&app.live.status).clone() {
-        Some(m) => ([(header::CONTENT_TYPE, "application/json")], m).into_response(),
+        Some(m) => {
+            // The page message is {"type":"status","status":S}: answer S.
+            let s = serde_json::from_str::<Value>(&m).map(|v| v["status"].to_string());
+            ([(header::CONTENT_TYPE, "application/json")], s.unwrap_or(m)).into_response()
+        }
         None => (
             StatusCode::SERVICE_UNAVAILABLE,
             [(header::CONTENT_TYPE, "application/json")],

@@ -13,7 +13,7 @@ use serde::Serialize;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 /// Length of the needle axis drawn beyond the tool point, mm.
-pub const NEEDLE_DRAW_MM: f64 = 200.0;
+pub const NEEDLE_DRAW_MM: f64 = 300.0;
 
 /// One drawn point of the arm.
 #[derive(Debug, Clone, Serialize, PartialEq)]

@@ -44,7 +44,7 @@ window.naviView = view;
 // ---- camera ---------------------------------------------------------------
 const canvas = document.getElementById("view");
 const ctx = canvas.getContext("2d");
-const DEFAULT_CAM = { yaw: -0.9, pitch: 0.45, dist: 5200, target: [300, 0, 800] };
+const DEFAULT_CAM = { yaw: -0.9, pitch: 0.35, dist: 3900, target: [500, 0, 800] };
 let cam = { ...DEFAULT_CAM };
 
 function project(p) {
@@ -122,7 +122,7 @@ function draw() {
   const tp = tip && project(tip.p_mm);
   if (tp) {
     ctx.fillStyle = "#c00070";
-    ctx.fillText("needle axis", tp[0] + 6, tp[1] + 14);
+    ctx.fillText("needle axis", tp[0] + 8, tp[1] + 16);
   }
 }
 

@@ -1,0 +1,128 @@
+//! `navi web` HTTP/WebSocket API without a browser: pages served from the
+//! binary, the Origin and token checks (403 with a reason, nothing moves),
+//! bad bodies (400), and the E-stop request locking every emulated joint.
+
+mod web_support;
+use web_support::*;
+
+#[test]
+fn pages_origin_checks_and_estop_on_the_emulated_arm() {
+    let _arm = one_arm();
+    let web = start("api", &["--listen", "127.0.0.1:0"]);
+    let a = web.addr.as_str();
+    let origin = format!("Origin: http://{a}");
+
+    // The page and its assets come from the binary.
+    let page = http(a, "GET", "/", &[], b"");
+    assert_eq!(page.status, 200);
+    assert!(page.body.contains("E-STOP") && page.body.contains("app.js"));
+    let js = http(a, "GET", "/app.js", &[], b"");
+    assert!(js.status == 200 && js.head.contains("javascript"));
+    assert!(!js.body.contains("http://") || !js.body.contains("cdn"), "no CDN");
+
+    let before = wait_status(a, &[]);
+    assert_eq!(before["joints"].as_array().unwrap().len(), 6);
+    assert!(!all_estopped(&before));
+
+    // Refusals: no Origin, a foreign Origin, a rebinding Host; all 403 with
+    // a reason, and the arm is not E-stopped by any of them.
+    let r = http(a, "POST", "/api/estop", &[], b"{}");
+    assert_eq!(r.status, 403, "{r:?}");
+    assert!(r.json()["error"].as_str().unwrap().contains("Origin"));
+    let r = http(a, "POST", "/api/estop", &["Origin: http://evil.example"], b"{}");
+    assert_eq!(r.status, 403);
+    assert_eq!(r.json()["kind"], "forbidden");
+    let mut s = std::net::TcpStream::connect(a).unwrap();
+    use std::io::{Read, Write};
+    write!(
+        s,
+        "POST /api/estop HTTP/1.1\r\nHost: evil.example\r\nOrigin: http://evil.example\r\nConnection: close\r\nContent-Length: 0\r\n\r\n"
+    )
+    .unwrap();
+    let mut raw = String::new();
+    let _ = s.read_to_string(&mut raw);
+    assert!(raw.starts_with("HTTP/1.1 403"), "{raw}");
+    // A WebSocket from another site is refused too (browsers do not apply
+    // CORS to WebSockets).
+    let r = http(
+        a,
+        "GET",
+        "/ws",
+        &[
+            "Origin: http://evil.example",
+            "Upgrade: websocket",
+            "Connection: Upgrade",
+            "Sec-WebSocket-Version: 13",
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==",
+        ],
+        b"",
+    );
+    assert_eq!(r.status, 403);
+
+    // Bad requests: 400 with a reason, never a motion.
+    for (path, body) in [
+        ("/api/mode", &br#"{"mode":"fast"}"#[..]),
+        ("/api/mode", b"{not json"),
+        ("/api/clear_fault", br#"{"joint":9}"#),
+        ("/api/move", br#"{"q_rad":[1,1,1,1,1,1]}"#),
+        ("/api/estop", b"\xff\xfe\x00"),
+    ] {
+        let r = http(a, "POST", path, &[&origin], body);
+        assert_eq!(r.status, 400, "{path} {body:?}: {r:?}");
+        assert!(!r.json()["error"].as_str().unwrap().is_empty());
+    }
+    let big = vec![b' '; 100_000];
+    let r = http(a, "POST", "/api/estop", &[&origin], &big);
+    assert_eq!(r.status, 413, "an oversized body is refused");
+    std::thread::sleep(std::time::Duration::from_millis(600));
+    let after_refusals = wait_status(a, &[]);
+    assert!(!all_estopped(&after_refusals), "a refused request changed nothing");
+    assert!(after_refusals["events"].as_array().unwrap().is_empty());
+
+    // The page's E-stop: every joint E-stopped and locked.
+    let r = http(a, "POST", "/api/estop", &[&origin, "Content-Type: application/json"], b"{}");
+    assert_eq!(r.status, 200, "{r:?}");
+    assert_eq!(r.json()["ok"], true);
+    assert!(all_estopped(&r.json()["result"]), "{}", r.body);
+    // Mode and clear-fault go through as well (the lease is given back).
+    let r = http(a, "POST", "/api/clear_fault", &[&origin], br#"{"joint":null}"#);
+    assert_eq!(r.status, 200, "{r:?}");
+    let r = http(a, "POST", "/api/mode", &[&origin], br#"{"mode":"locked"}"#);
+    assert_eq!(r.status, 200, "{r:?}");
+}
+
+#[test]
+fn beyond_loopback_needs_a_token_and_every_request_checks_it() {
+    // Refused at start, before any arm is touched.
+    let out = std::process::Command::new(NAVI)
+        .args(["--server", "/nonexistent/navi.sock", "web", "--listen", "0.0.0.0:0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--token"), "{err}");
+
+    let _arm = one_arm();
+    let token = "0123456789abcdef0123";
+    let web = start("token", &["--listen", "0.0.0.0:0", "--token", token]);
+    assert!(web.url.ends_with(&format!("?token={token}")), "{}", web.url);
+    let a = web.addr.as_str();
+    let origin = format!("Origin: http://{a}");
+    let good = format!("X-Navi-Token: {token}");
+    let r = http(a, "GET", "/api/status", &[], b"");
+    assert_eq!(r.status, 403);
+    assert!(r.json()["error"].as_str().unwrap().contains("token"));
+    let r = http(a, "POST", "/api/estop", &[&origin], b"{}");
+    assert_eq!(r.status, 403);
+    let r = http(a, "POST", "/api/estop", &[&origin, "X-Navi-Token: 0123456789abcdef0124"], b"{}");
+    assert_eq!(r.status, 403);
+    assert!(r.json()["error"].as_str().unwrap().contains("wrong token"));
+    let st = wait_status(a, &[&good]);
+    assert!(!all_estopped(&st), "refused requests changed nothing");
+    // The token in the query (as the page's WebSocket sends it) works too.
+    let r = http(a, "GET", &format!("/api/status?token={token}"), &[], b"");
+    assert_eq!(r.status, 200);
+    let r = http(a, "POST", "/api/estop", &[&origin, &good], b"{}");
+    assert_eq!(r.status, 200, "{r:?}");
+    assert!(all_estopped(&r.json()["result"]));
+}
