@@ -18,7 +18,10 @@ fn pages_origin_checks_and_estop_on_the_emulated_arm() {
     assert!(page.body.contains("E-STOP") && page.body.contains("app.js"));
     let js = http(a, "GET", "/app.js", &[], b"");
     assert!(js.status == 200 && js.head.contains("javascript"));
-    assert!(!js.body.contains("http://") || !js.body.contains("cdn"), "no CDN");
+    assert!(
+        !js.body.contains("http://") || !js.body.contains("cdn"),
+        "no CDN"
+    );
 
     let before = wait_status(a, &[]);
     assert_eq!(before["joints"].as_array().unwrap().len(), 6);
@@ -29,7 +32,13 @@ fn pages_origin_checks_and_estop_on_the_emulated_arm() {
     let r = http(a, "POST", "/api/estop", &[], b"{}");
     assert_eq!(r.status, 403, "{r:?}");
     assert!(r.json()["error"].as_str().unwrap().contains("Origin"));
-    let r = http(a, "POST", "/api/estop", &["Origin: http://evil.example"], b"{}");
+    let r = http(
+        a,
+        "POST",
+        "/api/estop",
+        &["Origin: http://evil.example"],
+        b"{}",
+    );
     assert_eq!(r.status, 403);
     assert_eq!(r.json()["kind"], "forbidden");
     let mut s = std::net::TcpStream::connect(a).unwrap();
@@ -76,16 +85,31 @@ fn pages_origin_checks_and_estop_on_the_emulated_arm() {
     assert_eq!(r.status, 413, "an oversized body is refused");
     std::thread::sleep(std::time::Duration::from_millis(600));
     let after_refusals = wait_status(a, &[]);
-    assert!(!all_estopped(&after_refusals), "a refused request changed nothing");
+    assert!(
+        !all_estopped(&after_refusals),
+        "a refused request changed nothing"
+    );
     assert!(after_refusals["events"].as_array().unwrap().is_empty());
 
     // The page's E-stop: every joint E-stopped and locked.
-    let r = http(a, "POST", "/api/estop", &[&origin, "Content-Type: application/json"], b"{}");
+    let r = http(
+        a,
+        "POST",
+        "/api/estop",
+        &[&origin, "Content-Type: application/json"],
+        b"{}",
+    );
     assert_eq!(r.status, 200, "{r:?}");
     assert_eq!(r.json()["ok"], true);
     assert!(all_estopped(&r.json()["result"]), "{}", r.body);
     // Mode and clear-fault go through as well (the lease is given back).
-    let r = http(a, "POST", "/api/clear_fault", &[&origin], br#"{"joint":null}"#);
+    let r = http(
+        a,
+        "POST",
+        "/api/clear_fault",
+        &[&origin],
+        br#"{"joint":null}"#,
+    );
     assert_eq!(r.status, 200, "{r:?}");
     let r = http(a, "POST", "/api/mode", &[&origin], br#"{"mode":"locked"}"#);
     assert_eq!(r.status, 200, "{r:?}");
@@ -95,7 +119,13 @@ fn pages_origin_checks_and_estop_on_the_emulated_arm() {
 fn beyond_loopback_needs_a_token_and_every_request_checks_it() {
     // Refused at start, before any arm is touched.
     let out = std::process::Command::new(NAVI)
-        .args(["--server", "/nonexistent/navi.sock", "web", "--listen", "0.0.0.0:0"])
+        .args([
+            "--server",
+            "/nonexistent/navi.sock",
+            "web",
+            "--listen",
+            "0.0.0.0:0",
+        ])
         .output()
         .unwrap();
     assert!(!out.status.success());
@@ -114,7 +144,13 @@ fn beyond_loopback_needs_a_token_and_every_request_checks_it() {
     assert!(r.json()["error"].as_str().unwrap().contains("token"));
     let r = http(a, "POST", "/api/estop", &[&origin], b"{}");
     assert_eq!(r.status, 403);
-    let r = http(a, "POST", "/api/estop", &[&origin, "X-Navi-Token: 0123456789abcdef0124"], b"{}");
+    let r = http(
+        a,
+        "POST",
+        "/api/estop",
+        &[&origin, "X-Navi-Token: 0123456789abcdef0124"],
+        b"{}",
+    );
     assert_eq!(r.status, 403);
     assert!(r.json()["error"].as_str().unwrap().contains("wrong token"));
     let st = wait_status(a, &[&good]);

@@ -153,14 +153,16 @@ pub struct Access {
 
 /// Comparison whose time does not depend on where the strings differ.
 fn same_secret(a: &str, b: &str) -> bool {
-    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    a.len() == b.len()
+        && a.bytes()
+            .zip(b.bytes())
+            .fold(0u8, |acc, (x, y)| acc | (x ^ y))
+            == 0
 }
 
 /// The `token=` value of a query string (tokens are URL-safe, no decoding).
 pub fn query_token(query: Option<&str>) -> Option<&str> {
-    query?
-        .split('&')
-        .find_map(|kv| kv.strip_prefix("token="))
+    query?.split('&').find_map(|kv| kv.strip_prefix("token="))
 }
 
 impl Access {
@@ -208,13 +210,12 @@ impl Access {
             )));
         }
         match headers.get(header::ORIGIN).map(|o| o.to_str()) {
-            Some(Ok(origin)) => {
-                if !origin.eq_ignore_ascii_case(&format!("http://{host}")) {
-                    return Err(Refusal::forbidden(format!(
-                        "Origin {origin:?} is not this page (http://{host}): only the navi web page may command the arm"
-                    )));
-                }
+            Some(Ok(origin)) if !origin.eq_ignore_ascii_case(&format!("http://{host}")) => {
+                return Err(Refusal::forbidden(format!(
+                    "Origin {origin:?} is not this page (http://{host}): only the navi web page may command the arm"
+                )));
             }
+            Some(Ok(_)) => {}
             Some(Err(_)) => return Err(Refusal::forbidden("the Origin header is not text")),
             None if state_changing => {
                 return Err(Refusal::forbidden(
@@ -424,7 +425,9 @@ fn watch_once(app: &App, stop: &AtomicBool) -> Result<(), String> {
                 None => continue,
             },
             (Some("incident"), _) => json!({"type": "incident", "text": v["text"]}).to_string(),
-            (Some("move_done"), _) => json!({"type": "move_done", "move_id": v["move_id"]}).to_string(),
+            (Some("move_done"), _) => {
+                json!({"type": "move_done", "move_id": v["move_id"]}).to_string()
+            }
             (None, Some("status")) if v["ok"] == json!(true) => {
                 let m = json!({"type": "status", "status": v["result"]}).to_string();
                 *lock(&app.live.status) = Some(m.clone());
@@ -493,10 +496,13 @@ async fn ws_handler(
 /// page goes away. What the page sends is ignored (commands are POSTs).
 async fn pump(app: Arc<App>, mut socket: WebSocket) {
     let mut rx = app.live.tx.subscribe();
-    let first: Vec<String> = [lock(&app.live.hello).clone(), lock(&app.live.status).clone()]
-        .into_iter()
-        .flatten()
-        .collect();
+    let first: Vec<String> = [
+        lock(&app.live.hello).clone(),
+        lock(&app.live.status).clone(),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
     for m in first {
         if socket.send(Message::Text(m.into())).await.is_err() {
             return;
@@ -579,15 +585,29 @@ async fn command_handler(
             json!({"ok": false, "kind": "server", "error": format!("the request failed inside navi web: {e}")}),
         ),
     };
-    (status, [(header::CONTENT_TYPE, "application/json")], body.to_string()).into_response()
+    (
+        status,
+        [(header::CONTENT_TYPE, "application/json")],
+        body.to_string(),
+    )
+        .into_response()
 }
 
 /// The routes of the web view.
 fn router(app: Arc<App>) -> Router {
     Router::new()
-        .route("/", get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }))
-        .route("/app.js", get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }))
-        .route("/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }))
+        .route(
+            "/",
+            get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }),
+        )
+        .route(
+            "/app.js",
+            get(|| async { asset("text/javascript; charset=utf-8", APP_JS) }),
+        )
+        .route(
+            "/style.css",
+            get(|| async { asset("text/css; charset=utf-8", STYLE_CSS) }),
+        )
         .route("/ws", get(ws_handler))
         .route("/api/status", get(status_handler))
         .route("/api/{name}", post(command_handler))
@@ -688,7 +708,10 @@ mod tests {
             Err(WebError::BadToken { .. })
         ));
         assert!(matches!(
-            check_listen("0.0.0.0:8080".parse().unwrap(), Some("0123456789abcdef&x=1")),
+            check_listen(
+                "0.0.0.0:8080".parse().unwrap(),
+                Some("0123456789abcdef&x=1")
+            ),
             Err(WebError::BadToken { .. })
         ));
         assert_eq!(
@@ -710,7 +733,11 @@ mod tests {
         assert_eq!(a.check(&none, None, false), Ok(()));
         // DNS rebinding: a foreign name that resolves to 127.0.0.1.
         let rebound = headers("evil.example:8080", Some("http://evil.example:8080"), None);
-        assert!(a.check(&rebound, None, true).unwrap_err().reason.contains("Host"));
+        assert!(a
+            .check(&rebound, None, true)
+            .unwrap_err()
+            .reason
+            .contains("Host"));
     }
 
     #[test]
@@ -726,7 +753,11 @@ mod tests {
             Ok(())
         );
         assert_eq!(
-            a.check(&headers(host, origin, None), Some("x=1&token=0123456789abcdef"), false),
+            a.check(
+                &headers(host, origin, None),
+                Some("x=1&token=0123456789abcdef"),
+                false
+            ),
             Ok(())
         );
         let r = a.check(&headers(host, origin, Some("0123456789abcdeX")), None, true);
@@ -751,7 +782,11 @@ mod tests {
             ("move", br#"{}"#),
             ("estop", b"42"),
         ] {
-            assert_eq!(PageCommand::parse(name, body).unwrap_err().status, 400, "{name} {body:?}");
+            assert_eq!(
+                PageCommand::parse(name, body).unwrap_err().status,
+                400,
+                "{name} {body:?}"
+            );
         }
     }
 

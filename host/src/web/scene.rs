@@ -172,7 +172,11 @@ mod tests {
             let s = scene(&q).unwrap();
             let m = model_tool_mm(&q).unwrap();
             for k in 0..3 {
-                assert!((tool(&s)[k] - m[k]).abs() < 1e-9, "{q:?}: {:?} vs {m:?}", tool(&s));
+                assert!(
+                    (tool(&s)[k] - m[k]).abs() < 1e-9,
+                    "{q:?}: {:?} vs {m:?}",
+                    tool(&s)
+                );
             }
         }
     }

@@ -158,7 +158,7 @@ pub fn wait_status(addr: &str, headers: &[&str]) -> serde_json::Value {
 pub fn all_estopped(status: &serde_json::Value) -> bool {
     let joints = status["joints"].as_array().cloned().unwrap_or_default();
     joints.len() == 6
-        && joints.iter().all(|j| {
-            j["fault"] == "Estop" && j["brake"] == "Locked" && j["mode"] == "faulted"
-        })
+        && joints
+            .iter()
+            .all(|j| j["fault"] == "Estop" && j["brake"] == "Locked" && j["mode"] == "faulted")
 }

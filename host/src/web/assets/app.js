@@ -44,7 +44,7 @@ window.naviView = view;
 // ---- camera ---------------------------------------------------------------
 const canvas = document.getElementById("view");
 const ctx = canvas.getContext("2d");
-const DEFAULT_CAM = { yaw: -0.9, pitch: 0.35, dist: 3900, target: [500, 0, 800] };
+const DEFAULT_CAM = { yaw: -0.9, pitch: 0.35, dist: 3300, target: [550, 0, 750] };
 let cam = { ...DEFAULT_CAM };
 
 function project(p) {
@@ -116,13 +116,20 @@ function draw() {
     ctx.fill();
     ctx.fillStyle = "#1d2330";
     ctx.font = "bold 13px sans-serif";
-    ctx.fillText("q" + (k + 1), pp[0] + 9, pp[1] - 9);
+    // q5 and q6 share an origin: put q6's label below.
+    ctx.fillText("q" + (k + 1), pp[0] + 9, k === 5 ? pp[1] + 20 : pp[1] - 9);
   });
   const tip = s.points.find((q) => q.name === "needle");
-  const tp = tip && project(tip.p_mm);
-  if (tp) {
+  const tool = s.points.find((q) => q.name === "tool");
+  const tp = tip && project(tip.p_mm), op = tool && project(tool.p_mm);
+  if (tp && op) {
+    // The label sits beside the needle's middle, off the line.
+    const dx = tp[0] - op[0], dy = tp[1] - op[1], n = Math.hypot(dx, dy) || 1;
+    const nx = -dy / n, ny = dx / n, side = ny > 0 ? -1 : 1;
     ctx.fillStyle = "#c00070";
-    ctx.fillText("needle axis", tp[0] + 8, tp[1] + 16);
+    ctx.textAlign = "center";
+    ctx.fillText("needle axis", (tp[0] + op[0]) / 2 + side * nx * 14, (tp[1] + op[1]) / 2 + side * ny * 14 + 4);
+    ctx.textAlign = "left";
   }
 }
 
