@@ -5,6 +5,51 @@
 mod web_support;
 use web_support::*;
 
+use std::time::{Duration, Instant};
+use tungstenite::client::IntoClientRequest;
+
+/// Opens the view's WebSocket at `path` with `origin` (None: no header).
+fn ws_connect(
+    addr: &str,
+    path: &str,
+    origin: Option<&str>,
+) -> Result<tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<std::net::TcpStream>>, u16> {
+    let mut req = format!("ws://{addr}{path}").into_client_request().unwrap();
+    if let Some(o) = origin {
+        req.headers_mut().insert("Origin", o.parse().unwrap());
+    }
+    match tungstenite::connect(req) {
+        Ok((ws, _)) => {
+            // Bounded reads: a silent socket fails the test, never hangs it.
+            if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_ref() {
+                s.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+            }
+            Ok(ws)
+        }
+        Err(tungstenite::Error::Http(r)) => Err(r.status().as_u16()),
+        Err(e) => panic!("ws connect: {e}"),
+    }
+}
+
+/// Reads WebSocket messages until `want` has seen one of each type it needs.
+fn ws_messages(
+    ws: &mut tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<std::net::TcpStream>>,
+    types: &[&str],
+) -> Vec<serde_json::Value> {
+    let t0 = Instant::now();
+    let mut got: Vec<serde_json::Value> = Vec::new();
+    while !types.iter().all(|t| got.iter().any(|m| m["type"] == *t)) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "got {types:?}: {got:?}"
+        );
+        if let Ok(tungstenite::Message::Text(t)) = ws.read() {
+            got.push(serde_json::from_str(t.as_str()).unwrap());
+        }
+    }
+    got
+}
+
 #[test]
 fn pages_origin_checks_and_estop_on_the_emulated_arm() {
     let _arm = one_arm();
@@ -67,6 +112,31 @@ fn pages_origin_checks_and_estop_on_the_emulated_arm() {
         b"",
     );
     assert_eq!(r.status, 403);
+
+    // The WebSocket of the page: hello, status, and telemetry with the arm
+    // drawn at the telemetry's angles.
+    let mut ws = ws_connect(a, "/ws", Some(&format!("http://{a}"))).expect("ws opens");
+    let msgs = ws_messages(&mut ws, &["hello", "status", "telemetry"]);
+    let hello = msgs.iter().find(|m| m["type"] == "hello").unwrap();
+    assert_eq!(hello["server"]["emulated"], true);
+    let tel = msgs.iter().find(|m| m["type"] == "telemetry").unwrap();
+    let angles = tel["angles_rad"].as_array().unwrap();
+    assert_eq!(angles.len(), 6);
+    assert_eq!(tel["scene"]["q_rad"].as_array().unwrap(), angles);
+    let names: Vec<&str> = tel["scene"]["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["name"].as_str().unwrap())
+        .collect();
+    for n in ["base", "O1", "A", "B", "J2", "J6", "tool", "needle"] {
+        assert!(names.contains(&n), "{n} in {names:?}");
+    }
+    drop(ws);
+    assert_eq!(
+        ws_connect(a, "/ws", Some("http://evil.example")).err(),
+        Some(403)
+    );
 
     // Bad requests: 400 with a reason, never a motion.
     for (path, body) in [
@@ -158,6 +228,20 @@ fn beyond_loopback_needs_a_token_and_every_request_checks_it() {
     // The token in the query (as the page's WebSocket sends it) works too.
     let r = http(a, "GET", &format!("/api/status?token={token}"), &[], b"");
     assert_eq!(r.status, 200);
+    // The WebSocket needs the token too (in its query).
+    assert_eq!(
+        ws_connect(a, "/ws", Some(&format!("http://{a}"))).err(),
+        Some(403)
+    );
+    let mut ws = ws_connect(
+        a,
+        &format!("/ws?token={token}"),
+        Some(&format!("http://{a}")),
+    )
+    .expect("ws with the token opens");
+    let msgs = ws_messages(&mut ws, &["hello", "telemetry"]);
+    let hello = msgs.iter().find(|m| m["type"] == "hello").unwrap();
+    assert_eq!(hello["token_required"], true);
     let r = http(a, "POST", "/api/estop", &[&origin, &good], b"{}");
     assert_eq!(r.status, 200, "{r:?}");
     assert!(all_estopped(&r.json()["result"]));

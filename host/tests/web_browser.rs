@@ -242,7 +242,11 @@ fn live_view_in_headless_chromium() {
         if std::env::var("NAVI_REQUIRE_CHROMIUM").as_deref() == Ok("1") {
             panic!("chromium missing but NAVI_REQUIRE_CHROMIUM=1: apt-get install chromium");
         }
-        println!("skipped: chromium missing");
+        // Straight to stderr: the test harness hides println! of a passing test.
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipped: chromium missing (apt-get install chromium)"
+        );
         return;
     };
     let _arm = one_arm();
