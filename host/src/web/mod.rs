@@ -202,7 +202,9 @@ impl Access {
         let host = headers
             .get(header::HOST)
             .and_then(|h| h.to_str().ok())
-            .ok_or_else(|| Refusal::forbidden("the request has no Host header"))?;
+            .ok_or_else(|| {
+                Refusal::forbidden("the request has no Host header, or one that is not text")
+            })?;
         if !self.host_allowed(host) {
             return Err(Refusal::forbidden(format!(
                 "Host {host:?} is not this server's loopback address; open http://{}/",
@@ -618,16 +620,6 @@ fn router(app: Arc<App>) -> Router {
 /// Runs the web view until `opts.stop` is set.
 pub fn run(opts: WebOptions) -> Result<(), WebError> {
     check_listen(opts.listen, opts.token.as_deref())?;
-    let (tx, _) = broadcast::channel(256);
-    let app = Arc::new(App {
-        access: Access::new(opts.listen, opts.token.clone()),
-        socket: opts.server_socket.clone(),
-        live: Live {
-            tx,
-            hello: Mutex::new(None),
-            status: Mutex::new(None),
-        },
-    });
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -639,18 +631,22 @@ pub fn run(opts: WebOptions) -> Result<(), WebError> {
             listen: opts.listen,
             reason: e.to_string(),
         })?;
+    // The bound address (a port chosen by the OS for `:0`) is what the
+    // Host and Origin checks compare with.
     let bound = listener.local_addr().map_err(|e| WebError::Bind {
         listen: opts.listen,
         reason: e.to_string(),
     })?;
-    // A port chosen by the OS (`:0`) is part of the allowed Host names.
-    let app = if bound != opts.listen {
-        let mut a = Arc::try_unwrap(app).unwrap_or_else(|_| unreachable!("no clone yet"));
-        a.access.listen = bound;
-        Arc::new(a)
-    } else {
-        app
-    };
+    let (tx, _) = broadcast::channel(256);
+    let app = Arc::new(App {
+        access: Access::new(bound, opts.token.clone()),
+        socket: opts.server_socket.clone(),
+        live: Live {
+            tx,
+            hello: Mutex::new(None),
+            status: Mutex::new(None),
+        },
+    });
     {
         let app = app.clone();
         let stop = opts.stop.clone();
