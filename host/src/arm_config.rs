@@ -317,7 +317,7 @@ impl ArmConfig {
                 }
                 s.address = a;
             }
-            let range = "-180..=180 deg";
+            let range = "-179..=179 deg (the 16-bit encoder wraps at +-180 deg)";
             let min_deg = match j.min_deg {
                 Some(v) => checked(n, "min_deg", v, -180.0, 180.0, range)?,
                 None => f64::from(s.min_counts) * DEG_PER_COUNT,
@@ -335,6 +335,22 @@ impl ArmConfig {
             }
             s.min_counts = deg_to_counts_f(min_deg);
             s.max_counts = deg_to_counts_f(max_deg);
+            if !navi_protocol::limits::clear_of_wrap(s.min_counts, s.max_counts) {
+                return Err(ArmConfigError::BadValue {
+                    joint: n,
+                    field: if s.min_counts < i16::MIN + navi_protocol::limits::WRAP_MARGIN_COUNTS {
+                        "min_deg"
+                    } else {
+                        "max_deg"
+                    },
+                    value: if s.min_counts < i16::MIN + navi_protocol::limits::WRAP_MARGIN_COUNTS {
+                        min_deg
+                    } else {
+                        max_deg
+                    },
+                    allowed: "-179..=179 deg (the 16-bit encoder wraps at +-180 deg)",
+                });
+            }
             if let Some(v) = j.max_speed_deg_s {
                 // 360 deg/s is far beyond the joint (the step interrupt
                 // caps it lower) and keeps the count value inside u16.
@@ -460,10 +476,10 @@ mod tests {
         assert_eq!(c.joints[0].min_counts, -10_923);
         assert_eq!(c.joints[0].max_counts, 10_923);
         assert_eq!(c.joints[4].max_counts, 21_845);
-        assert_eq!(c.joints[5].max_counts, i16::MAX);
+        assert_eq!(c.joints[5].max_counts, 32_586);
         assert_eq!(c.joints[5].address, JOINT_BASE_ADDR + 5);
-        // +180 deg is one count short of pi: the host must never plan pi.
-        assert!(c.joints[5].max_rad() < core::f64::consts::PI);
+        // q6 stops a degree short of the encoder's wrap at pi.
+        assert!(c.joints[5].max_rad() < core::f64::consts::PI - 0.017);
         assert!((c.joints[0].max_rad() - 60f64.to_radians()).abs() < RAD_PER_COUNT);
     }
 
@@ -495,6 +511,13 @@ mod tests {
     fn bad_values_are_refused_with_the_field_and_range() {
         let e = ArmConfig::from_toml("[[joint]]\nmax_deg = 200\n", "t").unwrap_err();
         assert!(e.to_string().contains("joint 1: max_deg = 200"), "{e}");
+        // At the wrap: refused, the joint would read the other end.
+        let e = ArmConfig::from_toml(
+            "[[joint]]\n[[joint]]\n[[joint]]\n[[joint]]\nmax_deg = 180\n",
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("joint 4: max_deg = 180"), "{e}");
         let e = ArmConfig::from_toml("[[joint]]\nmin_deg = 10\nmax_deg = 5\n", "t").unwrap_err();
         assert!(
             matches!(e, ArmConfigError::EmptyRange { joint: 1, .. }),

@@ -493,14 +493,26 @@ fn target_refuses_absurd_coordinates_and_never_executes_them() {
 
 #[test]
 fn target_plans_inside_the_arm_configuration_limits() {
-    // Issue 9 #5: a needle straight down used to plan q6 = pi, one count
-    // beyond the joint's +180 deg (32767 counts).
-    let v = json_of(&navi(&[
+    // Issue 9 #5: a needle straight down used to plan q6 = pi, which the
+    // joint refused. Exactly vertical it needs q6 at the encoder's wrap
+    // (outside +-179 deg): refused, saying so; tilted 1.1 deg it is planned
+    // inside the limits.
+    let out = navi(&[
         "target",
         "--entry-mm",
         "1700,-50,150",
         "--target-mm",
         "1700,-50,100",
+    ]);
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("q6") && e.contains("beyond its limits"), "{e}");
+    let v = json_of(&navi(&[
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1700,-49,100",
         "--json",
     ]));
     let q6 = f(&v["q_rad"][5]);

@@ -365,28 +365,51 @@ fn default_limits_are_the_joints_count_limits() {
     assert_eq!(JointLimits::NAVI_DEFAULT, limits);
     assert_eq!(JointLimits::default(), limits);
     let rad_per_count = navi::arm_config::RAD_PER_COUNT;
-    // +180 deg is 32767 counts, one count short of pi; -180 deg is -pi.
-    assert_eq!(limits.upper_rad[5], 32767.0 * rad_per_count);
-    assert!(limits.upper_rad[5] < std::f64::consts::PI);
-    assert_eq!(limits.lower_rad[5], -std::f64::consts::PI);
+    // q6 stops at +-179 deg (32586 counts), clear of the encoder's wrap
+    // at +-pi.
+    assert_eq!(limits.upper_rad[5], 32586.0 * rad_per_count);
+    assert_eq!(limits.lower_rad[5], -32586.0 * rad_per_count);
+    assert!(limits.upper_rad[5] < std::f64::consts::PI - 0.017);
     assert_eq!(limits.upper_rad[0], 10_923.0 * rad_per_count);
 }
 
 #[test]
-fn a_vertical_needle_is_planned_inside_the_count_limits() {
-    // Issue 9 #5: a needle straight down forces q6 = +-pi; +pi is one count
-    // beyond the joint's range, -pi is its lower limit.
+fn a_vertical_needle_needing_q6_at_pi_is_refused_and_a_tilted_one_planned() {
+    // Issue 9 #5: a needle straight down forces q6 = +-pi on this geometry,
+    // which the planner used to pick and the joint refused. +-pi is the
+    // encoder's wrap, outside q6's +-179 deg: the plan is refused naming q6
+    // and the numbers, never sent.
     let model = NaviModel::nominal();
     let limits = count_exact_limits();
     let entry = Vector3::new(1700.0, -50.0, 150.0);
-    let target = Vector3::new(1700.0, -50.0, 100.0);
-    // The default limits (what `navi target` plans with without a file).
+    let r = plan(
+        &model,
+        &entry,
+        &Vector3::new(1700.0, -50.0, 100.0),
+        &JointVector::ZERO,
+        &JointLimits::default(),
+        &IkOptions::default(),
+    );
+    match r {
+        Err(TargetError::OutsideJointLimits {
+            joint, value_rad, ..
+        }) => {
+            assert_eq!(joint, 6, "{r:?}");
+            assert!(
+                (value_rad.abs() - std::f64::consts::PI).abs() < 1e-6,
+                "{r:?}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    // Tilted by about 1.1 deg: planned, every joint inside its counts.
+    let target = Vector3::new(1700.0, -49.0, 100.0);
     let p = plan(
         &model,
         &entry,
         &target,
         &JointVector::ZERO,
-        &JointLimits::default(),
+        &limits,
         &IkOptions::default(),
     )
     .unwrap();
@@ -396,41 +419,12 @@ fn a_vertical_needle_is_planned_inside_the_count_limits() {
         "{:?}",
         p.q_rad
     );
-    assert!((p.q_rad.0[5].abs() - std::f64::consts::PI).abs() < 1e-6);
     let tool = model.tool_in_base(&p.q_rad).unwrap();
     assert!((tool.translation_mm - entry).norm() < 1e-6);
-    // The counts sent are inside what each joint accepts.
     let cfg = navi::arm_config::ArmConfig::default();
     let m = joint_move(&JointVector::ZERO, &p, &limits).unwrap();
     for (c, j) in m.target_counts.iter().zip(cfg.joints.iter()) {
         assert!((j.min_counts..=j.max_counts).contains(c), "{c} {j:?}");
-    }
-    assert_eq!(m.target_counts[5], i16::MIN);
-    // A joint range that cannot reach +-pi: refused with the joint named.
-    let mut narrow = limits;
-    narrow.lower_rad[5] = -1.5;
-    narrow.upper_rad[5] = 1.5;
-    let r = plan(
-        &model,
-        &entry,
-        &target,
-        &JointVector::ZERO,
-        &narrow,
-        &IkOptions::default(),
-    );
-    // q6 = +-pi on one wrist branch, q5 = -135 deg on the other: the one
-    // least beyond its limit is named.
-    match r {
-        Err(TargetError::OutsideJointLimits {
-            joint,
-            value_rad,
-            lower_rad,
-            upper_rad,
-        }) => {
-            assert_eq!(joint, 5, "{r:?}");
-            assert!(value_rad < lower_rad || value_rad > upper_rad, "{r:?}");
-        }
-        other => panic!("{other:?}"),
     }
 }
 
@@ -438,11 +432,17 @@ fn a_vertical_needle_is_planned_inside_the_count_limits() {
 fn wrap_into_moves_angles_by_whole_turns_only_when_that_helps() {
     let limits = count_exact_limits();
     let pi = std::f64::consts::PI;
-    let q = JointVector([0.1, 0.0, 0.0, pi, 0.0, pi]);
+    // 200 deg is outside +-179 deg; a turn back brings it to -160 deg.
+    let deg = pi / 180.0;
+    let q = JointVector([0.1, 0.0, 0.0, 200.0 * deg, 0.0, -190.0 * deg]);
     let w = limits.wrap_into(&q);
-    assert_eq!(w.0[5], -pi);
-    assert_eq!(w.0[3], -pi);
+    assert!((w.0[3] - (-160.0 * deg)).abs() < 1e-12, "{w:?}");
+    assert!((w.0[5] - 170.0 * deg).abs() < 1e-12, "{w:?}");
     assert_eq!(w.0[0], 0.1);
+    // +-pi itself: no turn brings it inside +-179 deg; it stays (and is
+    // refused as outside).
+    let q = JointVector([0.0, 0.0, 0.0, 0.0, 0.0, pi]);
+    assert!(limits.violation(&limits.wrap_into(&q)).is_some());
     // q1 beyond its +-60 deg stays where it is (a turn does not help).
     let q = JointVector([1.5, 0.0, 0.0, 0.0, 0.0, 0.0]);
     assert_eq!(limits.wrap_into(&q), q);
@@ -500,19 +500,23 @@ fn joint_move_travels_through_the_counts_not_the_short_way_round() {
     let p = plan(
         &model,
         &Vector3::new(1700.0, -50.0, 150.0),
-        &Vector3::new(1700.0, -50.0, 100.0),
+        &Vector3::new(1700.0, -49.0, 100.0),
         &JointVector::ZERO,
         &limits,
         &IkOptions::default(),
     )
     .unwrap();
+    // q6 is planned near -3.11 rad; from +3.0 the joint turns through its
+    // counts (through 0), not the 0.17 rad "short way" across the wrap.
+    let q6 = p.q_rad.0[5];
+    assert!(q6 < -3.0, "{q6}");
     let mut from = p.q_rad;
     from.0[5] = 3.0;
     let m = joint_move(&from, &p, &limits).unwrap();
-    assert!((m.travel_rad - (3.0 + std::f64::consts::PI)).abs() < 1e-9);
+    assert!((m.travel_rad - (3.0 - q6)).abs() < 1e-9, "{}", m.travel_rad);
     assert_eq!(
         m.duration_ms,
-        ((3.0 + std::f64::consts::PI) / EXECUTE_SPEED_RAD_S * 1000.0).round() as u16
+        ((3.0 - q6) / EXECUTE_SPEED_RAD_S * 1000.0).round() as u16
     );
     // Already there: the shortest move.
     let m = joint_move(&p.q_rad, &p, &limits).unwrap();

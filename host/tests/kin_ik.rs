@@ -240,26 +240,29 @@ fn solve_best_returns_one_of_the_solutions_nearly_always_the_best_ranked() {
 
 #[test]
 fn solutions_are_inside_the_joints_count_limits() {
-    // The count limits end one count short of +pi on q4 and q6: a solution
-    // at +pi is returned as -pi, never outside.
+    // q4 and q6 stop at +-179 deg (the encoder wraps at +-180): no solution
+    // is returned outside the count limits; one near the limit is kept.
     let limits = JointLimits::from_arm_config(&navi::arm_config::ArmConfig::default());
     let model = NaviModel::nominal();
-    let pi = std::f64::consts::PI;
+    let deg = std::f64::consts::PI / 180.0;
     for q in [
-        JointVector([0.1, -0.5, 0.9, pi, 0.3, 0.2]),
-        JointVector([0.1, -0.5, 0.9, 0.4, -0.7, pi]),
+        JointVector([0.1, -0.5, 0.9, 178.0 * deg, 0.3, 0.2]),
+        JointVector([0.1, -0.5, 0.9, 0.4, -0.7, -178.0 * deg]),
     ] {
         let tool_in_base = model.tool_in_base(&q).unwrap();
         let all = ik::solve(&model, &tool_in_base, &limits, &IkOptions::default()).unwrap();
         for s in &all {
             assert_eq!(limits.violation_beyond(&s.q_rad, 0.0), None, "{s:?}");
         }
-        let mut wrapped = q;
-        for v in wrapped.0.iter_mut() {
-            if *v >= pi - 1e-12 {
-                *v -= 2.0 * pi;
-            }
+        assert!(contains(&all, &q, 1e-6), "{all:?}");
+    }
+    // At +pi (the wrap) the pose has no solution inside the limits on that
+    // branch: whatever is returned is inside them.
+    let q = JointVector([0.1, -0.5, 0.9, 0.4, -0.7, std::f64::consts::PI]);
+    let tool_in_base = model.tool_in_base(&q).unwrap();
+    if let Ok(all) = ik::solve(&model, &tool_in_base, &limits, &IkOptions::default()) {
+        for s in &all {
+            assert_eq!(limits.violation_beyond(&s.q_rad, 0.0), None, "{s:?}");
         }
-        assert!(contains(&all, &wrapped, 1e-6), "{all:?}");
     }
 }

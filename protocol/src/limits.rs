@@ -20,7 +20,17 @@ pub struct AngleRangeDeg {
 }
 
 /// Default angle range per joint (kinematics.md, "Joint limits"):
-/// q1 +-60, q2/q3 +-150, q4 +-180, q5 +-120, q6 +-180 degrees.
+/// q1 +-60, q2/q3 +-150, q5 +-120 degrees as the spec gives them; q4 and q6
+/// +-179 instead of the spec's +-180.
+///
+/// Why not 180: the 16-bit absolute encoder wraps at +-180 deg (+32767
+/// counts is followed by -32768). A joint parked at its +-180 limit reads
+/// the other end of the range after one count of noise or overshoot, so its
+/// angle, its step position and the host's plan disagree by a whole turn
+/// (found on the emulated arm: after a move to -pi the next move faulted
+/// FollowingError or was refused as infeasible). One degree (182 counts;
+/// [`WRAP_MARGIN_COUNTS`] is 180) keeps every allowed angle clear of the wrap by more than the hold
+/// tolerance (45) plus the largest corrected residual (45), with margin.
 pub const DEFAULT_ANGLE_RANGES_DEG: [AngleRangeDeg; MAX_JOINTS] = [
     AngleRangeDeg {
         min_deg: -60,
@@ -35,18 +45,29 @@ pub const DEFAULT_ANGLE_RANGES_DEG: [AngleRangeDeg; MAX_JOINTS] = [
         max_deg: 150,
     },
     AngleRangeDeg {
-        min_deg: -180,
-        max_deg: 180,
+        min_deg: -179,
+        max_deg: 179,
     },
     AngleRangeDeg {
         min_deg: -120,
         max_deg: 120,
     },
     AngleRangeDeg {
-        min_deg: -180,
-        max_deg: 180,
+        min_deg: -179,
+        max_deg: 179,
     },
 ];
+
+/// The encoder wrap at +-180 deg: no joint limit may come closer to it than
+/// this many counts (see [`DEFAULT_ANGLE_RANGES_DEG`]).
+pub const WRAP_MARGIN_COUNTS: i16 = 180;
+
+/// Whether an angle range in counts keeps [`WRAP_MARGIN_COUNTS`] from the
+/// encoder wrap (the joint firmware and the arm configuration refuse one
+/// that does not).
+pub const fn clear_of_wrap(min_counts: i16, max_counts: i16) -> bool {
+    min_counts >= i16::MIN + WRAP_MARGIN_COUNTS && max_counts <= i16::MAX - WRAP_MARGIN_COUNTS
+}
 
 /// Default speed limit of every joint: 30 deg/s in counts per second.
 pub const DEFAULT_MAX_SPEED_COUNTS_PER_S: u16 = 5461;
@@ -92,7 +113,12 @@ mod tests {
     fn counts_match_the_spec_table() {
         assert_eq!(default_angle_limits_counts(0), Some((-10_923, 10_923)));
         assert_eq!(default_angle_limits_counts(1), Some((-27_307, 27_307)));
-        assert_eq!(default_angle_limits_counts(3), Some((-32_768, 32_767)));
+        assert_eq!(default_angle_limits_counts(3), Some((-32_586, 32_586)));
+        for i in 0..MAX_JOINTS as u8 {
+            let (min, max) = default_angle_limits_counts(i).unwrap();
+            assert!(clear_of_wrap(min, max), "joint {i}");
+        }
+        assert!(!clear_of_wrap(-32_768, 32_767));
         assert_eq!(default_angle_limits_counts(4), Some((-21_845, 21_845)));
         assert_eq!(default_angle_limits_counts(6), None);
     }

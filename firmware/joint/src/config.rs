@@ -333,7 +333,15 @@ impl JointConfig {
                 max: MAX_USTEPS_PER_REV,
             });
         }
-        if self.limits.min_angle_counts >= self.limits.max_angle_counts {
+        // An empty range, or one reaching the encoder's wrap at +-180 deg
+        // (navi_protocol::limits::WRAP_MARGIN_COUNTS): there one count of
+        // noise reads as the other end of the range.
+        if self.limits.min_angle_counts >= self.limits.max_angle_counts
+            || !navi_protocol::limits::clear_of_wrap(
+                self.limits.min_angle_counts,
+                self.limits.max_angle_counts,
+            )
+        {
             return Err(ConfigError::AngleRange {
                 min: self.limits.min_angle_counts,
                 max: self.limits.max_angle_counts,

@@ -340,16 +340,19 @@ mod tests {
             e.to_string().starts_with("joint 5 target 2.2000 rad"),
             "{e}"
         );
-        // +pi is one count past the wire's +180 deg (32767): it is sent as
-        // 32767, the joint's own limit, exactly what the joint accepts.
-        let p = plan_move(
+        // pi lies past q6's +179 deg limit (the encoder wraps at 180):
+        // refused, naming the joint, not saturated.
+        let e = plan_move(
             &[0.0, 0.0, 0.0, 0.0, 0.0, std::f64::consts::PI],
             Some(15.0),
             &[0; 6],
             &limits(),
         )
-        .expect("pi saturates to the +180 deg limit");
-        assert_eq!(p.targets_counts[5], i16::MAX as u16);
+        .expect_err("pi is outside q6's limits");
+        assert!(
+            matches!(e, MoveRefused::OutsideLimits { joint: 6, .. }),
+            "{e}"
+        );
         let e = plan_move(
             &[0.0, 0.0, 0.0, 0.0, 0.0, 3.2],
             Some(15.0),
