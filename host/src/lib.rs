@@ -16,6 +16,7 @@ pub use navi_protocol as protocol;
 pub mod arm;
 pub mod arm_config;
 pub mod cli;
+pub mod igtl;
 pub mod kinematics;
 pub mod link;
 pub mod server;
