@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod igtl;
 mod kin;
 mod sim;
 
@@ -84,6 +85,8 @@ pub enum Command {
     Calibrate(kin::CalibrateArgs),
     /// Generate a synthetic calibration dataset (360-hole board, seeded noise).
     CalibDataset(kin::DatasetArgs),
+    /// OpenIGTLink bridge for 3D Slicer and other navigation software.
+    Igtl(igtl::IgtlArgs),
 }
 
 /// Options shared by every command.
@@ -123,5 +126,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Target(args) => kin::target(&args, &ctx),
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
         Command::CalibDataset(args) => kin::dataset(&args, &ctx),
+        Command::Igtl(args) => igtl::run(&args, &ctx),
     }
 }

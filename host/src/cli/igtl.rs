@@ -1,0 +1,144 @@
+//! `navi igtl`: the OpenIGTLink bridge (host/docs/IGTL.md).
+
+use std::io::Write;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+
+use super::Context;
+use crate::igtl::bridge::{self, BridgeOptions};
+use crate::kinematics::{JointLimits, NaviModel};
+
+/// Longest wait for the in-process emulated arm server to answer.
+const EMULATED_START_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Arguments of `navi igtl`.
+#[derive(Debug, clap::Args)]
+pub struct IgtlArgs {
+    #[command(subcommand)]
+    pub command: IgtlCommand,
+}
+
+/// `navi igtl` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum IgtlCommand {
+    /// OpenIGTLink server for 3D Slicer and other peers: streams
+    /// NeedleToRobot and JointAngles, plans Entry/Target points, executes a
+    /// plan on `EXECUTE plan-N`, E-stops on `ESTOP`; prints `listen ADDR` first.
+    Serve(IgtlServeArgs),
+}
+
+/// Arguments of `navi igtl serve`.
+#[derive(Debug, clap::Args)]
+pub struct IgtlServeArgs {
+    /// TCP address to listen on (port 0: any free port, printed).
+    #[arg(long, default_value = "127.0.0.1:18944")]
+    pub listen: SocketAddr,
+    /// Stream rate of NeedleToRobot and JointAngles, Hz (1..=1000).
+    #[arg(long, default_value_t = 30.0)]
+    pub rate_hz: f64,
+    /// Start an emulated arm server in this process (on a private socket)
+    /// instead of attaching to a running `navi serve`.
+    #[arg(long)]
+    pub emulated: bool,
+    /// Seed of the emulated arm.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Runs `navi igtl ...`.
+pub fn run(args: &IgtlArgs, ctx: &Context) -> anyhow::Result<()> {
+    match &args.command {
+        IgtlCommand::Serve(a) => serve(a, ctx),
+    }
+}
+
+fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
+    use nix::sys::signal::{SigSet, Signal};
+    if !(args.rate_hz.is_finite() && (1.0..=1000.0).contains(&args.rate_hz)) {
+        anyhow::bail!("--rate-hz {} is outside 1..=1000", args.rate_hz);
+    }
+    let arm_config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
+    let limits = JointLimits::from_arm_config(&arm_config);
+    let mut signals = SigSet::empty();
+    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
+        signals.add(s);
+    }
+    signals.thread_block().context("cannot block SIGINT/SIGTERM")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("navi-igtl-signals".into())
+            .spawn(move || {
+                if signals.wait().is_ok() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            })?;
+    }
+    let (server_path, server_thread) = if args.emulated {
+        let path = std::env::temp_dir().join(format!("navi-igtl-{}.sock", std::process::id()));
+        let config = super::sim::sim_config(&super::sim::SimArgs {
+            seed: args.seed,
+            joints: 6,
+            fast: false,
+            faults: Vec::new(),
+        })?;
+        let opts = crate::server::ServeOptions {
+            socket: Some(path.clone()),
+            source: crate::server::ArmSource::Emulated(Box::new(config)),
+            arm_config,
+            stop: stop.clone(),
+        };
+        let t = std::thread::Builder::new()
+            .name("navi-igtl-arm-server".into())
+            .spawn(move || crate::server::serve(opts))?;
+        let start = Instant::now();
+        while !crate::server::is_live(&path) {
+            if t.is_finished() || start.elapsed() > EMULATED_START_TIMEOUT {
+                let why = if t.is_finished() {
+                    match t.join() {
+                        Ok(Err(e)) => e.to_string(),
+                        _ => "it stopped".into(),
+                    }
+                } else {
+                    "it did not answer in 30 s".into()
+                };
+                anyhow::bail!("the emulated arm server did not start: {why}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        (path, Some(t))
+    } else {
+        (
+            ctx.server.clone().unwrap_or_else(crate::server::default_socket_path),
+            None,
+        )
+    };
+    let result = bridge::serve(
+        BridgeOptions {
+            listen: args.listen,
+            rate_hz: args.rate_hz,
+            server: server_path,
+            model: NaviModel::nominal(),
+            limits,
+            stop: stop.clone(),
+        },
+        |addr| {
+            println!("listen {addr}");
+            let _ = std::io::stdout().flush();
+        },
+    );
+    stop.store(true, Ordering::Relaxed);
+    if let Some(t) = server_thread {
+        // The in-process server locks the arm before it returns.
+        let _ = t.join();
+    }
+    let counters = result?;
+    eprintln!("igtl: stopped; {counters}");
+    Ok(())
+}
+
