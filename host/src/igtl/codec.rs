@@ -643,7 +643,7 @@ fn decode_content(type_name: &str, b: &[u8]) -> Result<Content, IgtlError> {
             Content::Query {
                 kind,
                 data_type: t[4..].into(),
-                body: b.to_vec(),
+                body: r.take(r.remaining())?.to_vec(),
             }
         }
     };
