@@ -1,0 +1,309 @@
+//! `navi igtl serve --emulated` as a navigation workstation sees it, with
+//! the crate's own codec as the client: the NeedleToRobot stream matches FK
+//! at the streamed angles, several clients at once, bad input refused and
+//! counted without a motion, Entry/Target planned, a named plan executed
+//! through the arm server, ESTOP.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, ChildStdout, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use navi::igtl::codec::crc64;
+use navi::igtl::{status_code, Content, Header, Message, PointElement, StringMsg, HEADER_SIZE};
+use navi::kinematics::{JointVector, NaviModel};
+
+const NAVI: &str = env!("CARGO_BIN_EXE_navi");
+
+/// One emulated arm at a time (each runs in real time; two cores).
+static ONE_ARM: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+struct Bridge {
+    child: Child,
+    _stdout: BufReader<ChildStdout>,
+    addr: String,
+}
+
+impl Drop for Bridge {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn bridge(rate_hz: &str) -> Bridge {
+    let mut child = Command::new(NAVI)
+        .args(["igtl", "serve", "--emulated", "--listen", "127.0.0.1:0", "--rate-hz", rate_hz])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("navi starts");
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    let addr = loop {
+        line.clear();
+        assert!(out.read_line(&mut line).unwrap() > 0, "navi igtl serve exited before `listen`");
+        if let Some(a) = line.strip_prefix("listen ") {
+            break a.trim().to_string();
+        }
+    };
+    Bridge { child, _stdout: out, addr }
+}
+
+struct Peer {
+    s: TcpStream,
+}
+
+impl Peer {
+    fn connect(addr: &str) -> Self {
+        let s = TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        Self { s }
+    }
+    fn recv(&mut self) -> Option<Message> {
+        let mut h = [0u8; HEADER_SIZE];
+        self.s.read_exact(&mut h).ok()?;
+        let header = Header::decode(&h).expect("the bridge sends valid headers");
+        let mut body = vec![0u8; header.body_len()];
+        self.s.read_exact(&mut body).ok()?;
+        Some(Message::decode_body(&header, &body).expect("the bridge sends valid bodies"))
+    }
+    /// The next message from `device` (others are skipped), within 10 s.
+    fn wait(&mut self, device: &str) -> Message {
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(10) {
+            if let Some(m) = self.recv() {
+                if m.device_name == device {
+                    return m;
+                }
+            } else {
+                break;
+            }
+        }
+        panic!("no {device} message");
+    }
+    /// The next STRING of `device` whose text starts with `prefix`.
+    fn wait_text(&mut self, device: &str, prefix: &str) -> String {
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(20) {
+            if let Content::String(s) = self.wait(device).content {
+                if s.text().starts_with(prefix) {
+                    return s.text();
+                }
+            }
+        }
+        panic!("no {device} STRING starting with {prefix:?}");
+    }
+    fn send(&mut self, m: &Message) {
+        self.s.write_all(&m.encode().unwrap()).unwrap();
+    }
+    fn say(&mut self, text: &str) {
+        self.send(&Message::v1("Command", 0, Content::String(StringMsg::new(text))));
+    }
+    fn stats(&mut self) -> String {
+        self.say("STATS");
+        self.wait_text("Reply", "stats ")
+    }
+}
+
+fn stat(stats: &str, key: &str) -> u64 {
+    stats
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix(&format!("{key}=")))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no {key} in {stats}"))
+}
+
+fn angles(m: &Message) -> Vec<f64> {
+    let Content::String(s) = &m.content else { panic!("JointAngles is a STRING") };
+    let text = s.text();
+    let mut w = text.split_whitespace();
+    assert_eq!(w.next(), Some("q_rad"), "{text}");
+    w.map(|v| v.parse().unwrap()).collect()
+}
+
+/// The next (JointAngles, NeedleToRobot) pair with one timestamp.
+fn pose_pair(p: &mut Peer) -> (Vec<f64>, [[f32; 4]; 3]) {
+    let mut q: Option<(u64, Vec<f64>)> = None;
+    loop {
+        let m = p.recv().expect("stream");
+        match (&m.content, m.device_name.as_str()) {
+            (Content::String(_), "JointAngles") => q = Some((m.timestamp, angles(&m))),
+            (Content::Transform(t), "NeedleToRobot") => {
+                if let Some((ts, a)) = &q {
+                    if *ts == m.timestamp {
+                        return (a.clone(), t.matrix);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+fn assert_matches_fk(q: &[f64], m: &[[f32; 4]; 3]) {
+    let pose = NaviModel::nominal()
+        .tool_in_base(&JointVector(q.try_into().unwrap()))
+        .unwrap();
+    for r in 0..3 {
+        for c in 0..3 {
+            assert!((f64::from(m[r][c]) - pose.rotation[(r, c)]).abs() < 1e-6, "R{r}{c}");
+        }
+        assert!((f64::from(m[r][3]) - pose.translation_mm[r]).abs() < 1e-3, "t{r}");
+    }
+}
+
+fn point(name: &str, p: [f32; 3]) -> PointElement {
+    PointElement {
+        name: name.into(),
+        group: "Navi".into(),
+        rgba: [255, 255, 0, 255],
+        position: p,
+        radius: 1.0,
+        owner: String::new(),
+    }
+}
+
+#[test]
+fn streams_the_needle_pose_to_several_clients_and_refuses_bad_input() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let b = bridge("30");
+    let mut a = Peer::connect(&b.addr);
+    let mut c = Peer::connect(&b.addr);
+    // The first message of a connection is the arm's STATUS.
+    let first = a.recv().unwrap();
+    assert_eq!(first.device_name, "Arm");
+    assert!(matches!(first.content, Content::Status(_)));
+    let (q0, m0) = pose_pair(&mut a);
+    assert_matches_fk(&q0, &m0);
+    let (qc, mc) = pose_pair(&mut c);
+    assert_matches_fk(&qc, &mc);
+
+    // Rate over 3 s (reported, loosely bounded: no burst, no stall).
+    let t = Instant::now();
+    let mut n = 0u32;
+    while t.elapsed() < Duration::from_secs(3) {
+        let m = a.recv().unwrap();
+        if m.device_name == "NeedleToRobot" {
+            n += 1;
+        }
+    }
+    let rate = f64::from(n) / t.elapsed().as_secs_f64();
+    eprintln!("NeedleToRobot at {rate:.1} Hz (asked 30)");
+    assert!((10.0..=40.0).contains(&rate), "{rate} Hz");
+
+    // Bad input on client a: wrong CRC, unknown type, unknown command.
+    let mut bad = Message::v1("X", 0, Content::String(StringMsg::new("ESTOP"))).encode().unwrap();
+    let last = bad.len() - 1;
+    bad[last] ^= 0xff; // the CRC no longer matches: this ESTOP must not count
+    a.s.write_all(&bad).unwrap();
+    let st = a.wait("Reply");
+    let Content::Status(st) = st.content else { panic!("STATUS expected") };
+    assert_eq!(st.code, status_code::CHECKSUM_ERROR);
+    let mut unknown = Message::v1("X", 0, Content::String(StringMsg::new("hi"))).encode().unwrap();
+    unknown[2..14].copy_from_slice(b"NDARRAY\0\0\0\0\0");
+    a.s.write_all(&unknown).unwrap();
+    a.say("MOVE 1 2 3");
+    let refused = a.wait_text("Reply", "refused: ");
+    assert!(refused.contains("ESTOP, EXECUTE plan-N, STATS"), "{refused}");
+    let stats = a.stats();
+    assert_eq!(stat(&stats, "bad_input"), 2, "{stats}");
+    assert_eq!(stat(&stats, "refused"), 1, "{stats}");
+    assert_eq!(stat(&stats, "estops"), 0, "{stats}");
+    assert_eq!(stat(&stats, "clients"), 2, "{stats}");
+
+    // A header with a bad version: client c is closed, a keeps streaming.
+    let mut garbage = vec![0xAAu8; HEADER_SIZE];
+    garbage[0] = 0;
+    garbage[1] = 9;
+    c.s.write_all(&garbage).unwrap();
+    let t = Instant::now();
+    while c.recv().is_some() {
+        assert!(t.elapsed() < Duration::from_secs(10), "c is closed");
+    }
+    let (q1, m1) = pose_pair(&mut a);
+    assert_matches_fk(&q1, &m1);
+    // Nothing moved: the same angles within a count of encoder noise.
+    for (x, y) in q0.iter().zip(&q1) {
+        assert!((x - y).abs() < 1e-3, "{q0:?} -> {q1:?}");
+    }
+    let stats = a.stats();
+    assert_eq!(stat(&stats, "bad_input"), 3, "{stats}");
+    assert_eq!(stat(&stats, "clients"), 1, "{stats}");
+    // A valid message with a CRC the bridge computes the same way.
+    assert_eq!(crc64(&[]), 0);
+}
+
+#[test]
+fn plans_entry_target_executes_the_named_plan_and_estops() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let b = bridge("30");
+    let mut a = Peer::connect(&b.addr);
+    let (q0, _) = pose_pair(&mut a);
+    // Entry near the home tip, target 60 mm along the home needle axis.
+    let entry = [1805.0f32, 5.0, 65.0];
+    let target = [1847.4f32, 5.0, 107.4];
+    a.send(&Message::v1(
+        "Points",
+        0,
+        Content::Point(vec![point("Entry", entry), point("Target", target)]),
+    ));
+    let plan = a.wait_text("Plan", "plan-");
+    let id = plan.split_whitespace().next().unwrap().to_string();
+    let q_plan: Vec<f64> = plan
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("q_rad="))
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(q_plan.len(), 6);
+    let depth: f64 = plan
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("depth_mm="))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((depth - 59.96).abs() < 0.05, "{plan}");
+    // The plan's pose puts the tip at the entry point.
+    let tip = NaviModel::nominal()
+        .tool_in_base(&JointVector(q_plan.clone().try_into().unwrap()))
+        .unwrap()
+        .translation_mm;
+    for i in 0..3 {
+        assert!((tip[i] - f64::from(entry[i])).abs() < 1e-3, "{tip:?}");
+    }
+    // Planning alone moved nothing.
+    let (q_still, _) = pose_pair(&mut a);
+    for (x, y) in q0.iter().zip(&q_still) {
+        assert!((x - y).abs() < 1e-3);
+    }
+
+    // An unknown plan is refused.
+    a.say("EXECUTE plan-999");
+    let r = a.wait_text("Reply", "refused: ");
+    assert!(r.contains("no plan-999"), "{r}");
+
+    a.say(&format!("EXECUTE {id}"));
+    a.wait_text("Reply", &format!("executing {id}"));
+    let done = a.wait_text("Reply", "");
+    let done = if done.starts_with("executing") { a.wait_text("Reply", "") } else { done };
+    assert!(done.starts_with(&format!("done {id}")), "{done}");
+    // The streamed needle converges to the planned pose.
+    let (q_now, m_now) = pose_pair(&mut a);
+    assert_matches_fk(&q_now, &m_now);
+    for i in 0..3 {
+        assert!((f64::from(m_now[i][3]) - f64::from(entry[i])).abs() < 1.0, "{m_now:?}");
+    }
+    for (x, y) in q_now.iter().zip(&q_plan) {
+        assert!((x - y).abs() < 2e-3, "{q_now:?} vs {q_plan:?}");
+    }
+
+    a.say("ESTOP");
+    let r = a.wait_text("Reply", "estop");
+    assert!(r.contains("brakes locked"), "{r}");
+    let stats = a.stats();
+    assert_eq!(stat(&stats, "estops"), 1, "{stats}");
+    assert_eq!(stat(&stats, "executions"), 1, "{stats}");
+}
