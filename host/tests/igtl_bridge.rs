@@ -33,7 +33,15 @@ impl Drop for Bridge {
 
 fn bridge(rate_hz: &str) -> Bridge {
     let mut child = Command::new(NAVI)
-        .args(["igtl", "serve", "--emulated", "--listen", "127.0.0.1:0", "--rate-hz", rate_hz])
+        .args([
+            "igtl",
+            "serve",
+            "--emulated",
+            "--listen",
+            "127.0.0.1:0",
+            "--rate-hz",
+            rate_hz,
+        ])
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -43,12 +51,19 @@ fn bridge(rate_hz: &str) -> Bridge {
     let mut line = String::new();
     let addr = loop {
         line.clear();
-        assert!(out.read_line(&mut line).unwrap() > 0, "navi igtl serve exited before `listen`");
+        assert!(
+            out.read_line(&mut line).unwrap() > 0,
+            "navi igtl serve exited before `listen`"
+        );
         if let Some(a) = line.strip_prefix("listen ") {
             break a.trim().to_string();
         }
     };
-    Bridge { child, _stdout: out, addr }
+    Bridge {
+        child,
+        _stdout: out,
+        addr,
+    }
 }
 
 struct Peer {
@@ -99,7 +114,11 @@ impl Peer {
         self.s.write_all(&m.encode().unwrap()).unwrap();
     }
     fn say(&mut self, text: &str) {
-        self.send(&Message::v1("Command", 0, Content::String(StringMsg::new(text))));
+        self.send(&Message::v1(
+            "Command",
+            0,
+            Content::String(StringMsg::new(text)),
+        ));
     }
     fn stats(&mut self) -> String {
         self.say("STATS");
@@ -116,7 +135,9 @@ fn stat(stats: &str, key: &str) -> u64 {
 }
 
 fn angles(m: &Message) -> Vec<f64> {
-    let Content::String(s) = &m.content else { panic!("JointAngles is a STRING") };
+    let Content::String(s) = &m.content else {
+        panic!("JointAngles is a STRING")
+    };
     let text = s.text();
     let mut w = text.split_whitespace();
     assert_eq!(w.next(), Some("q_rad"), "{text}");
@@ -142,15 +163,22 @@ fn pose_pair(p: &mut Peer) -> (Vec<f64>, [[f32; 4]; 3]) {
     }
 }
 
+#[allow(clippy::needless_range_loop)] // matrix indices read best
 fn assert_matches_fk(q: &[f64], m: &[[f32; 4]; 3]) {
     let pose = NaviModel::nominal()
         .tool_in_base(&JointVector(q.try_into().unwrap()))
         .unwrap();
     for r in 0..3 {
         for c in 0..3 {
-            assert!((f64::from(m[r][c]) - pose.rotation[(r, c)]).abs() < 1e-6, "R{r}{c}");
+            assert!(
+                (f64::from(m[r][c]) - pose.rotation[(r, c)]).abs() < 1e-6,
+                "R{r}{c}"
+            );
         }
-        assert!((f64::from(m[r][3]) - pose.translation_mm[r]).abs() < 1e-3, "t{r}");
+        assert!(
+            (f64::from(m[r][3]) - pose.translation_mm[r]).abs() < 1e-3,
+            "t{r}"
+        );
     }
 }
 
@@ -194,19 +222,28 @@ fn streams_the_needle_pose_to_several_clients_and_refuses_bad_input() {
     assert!((10.0..=40.0).contains(&rate), "{rate} Hz");
 
     // Bad input on client a: wrong CRC, unknown type, unknown command.
-    let mut bad = Message::v1("X", 0, Content::String(StringMsg::new("ESTOP"))).encode().unwrap();
+    let mut bad = Message::v1("X", 0, Content::String(StringMsg::new("ESTOP")))
+        .encode()
+        .unwrap();
     let last = bad.len() - 1;
     bad[last] ^= 0xff; // the CRC no longer matches: this ESTOP must not count
     a.s.write_all(&bad).unwrap();
     let st = a.wait("Reply");
-    let Content::Status(st) = st.content else { panic!("STATUS expected") };
+    let Content::Status(st) = st.content else {
+        panic!("STATUS expected")
+    };
     assert_eq!(st.code, status_code::CHECKSUM_ERROR);
-    let mut unknown = Message::v1("X", 0, Content::String(StringMsg::new("hi"))).encode().unwrap();
+    let mut unknown = Message::v1("X", 0, Content::String(StringMsg::new("hi")))
+        .encode()
+        .unwrap();
     unknown[2..14].copy_from_slice(b"NDARRAY\0\0\0\0\0");
     a.s.write_all(&unknown).unwrap();
     a.say("MOVE 1 2 3");
     let refused = a.wait_text("Reply", "refused: ");
-    assert!(refused.contains("ESTOP, EXECUTE plan-N, STATS"), "{refused}");
+    assert!(
+        refused.contains("ESTOP, EXECUTE plan-N, STATS"),
+        "{refused}"
+    );
     let stats = a.stats();
     assert_eq!(stat(&stats, "bad_input"), 2, "{stats}");
     assert_eq!(stat(&stats, "refused"), 1, "{stats}");
@@ -288,13 +325,20 @@ fn plans_entry_target_executes_the_named_plan_and_estops() {
     a.say(&format!("EXECUTE {id}"));
     a.wait_text("Reply", &format!("executing {id}"));
     let done = a.wait_text("Reply", "");
-    let done = if done.starts_with("executing") { a.wait_text("Reply", "") } else { done };
+    let done = if done.starts_with("executing") {
+        a.wait_text("Reply", "")
+    } else {
+        done
+    };
     assert!(done.starts_with(&format!("done {id}")), "{done}");
     // The streamed needle converges to the planned pose.
     let (q_now, m_now) = pose_pair(&mut a);
     assert_matches_fk(&q_now, &m_now);
     for i in 0..3 {
-        assert!((f64::from(m_now[i][3]) - f64::from(entry[i])).abs() < 1.0, "{m_now:?}");
+        assert!(
+            (f64::from(m_now[i][3]) - f64::from(entry[i])).abs() < 1.0,
+            "{m_now:?}"
+        );
     }
     for (x, y) in q_now.iter().zip(&q_plan) {
         assert!((x - y).abs() < 2e-3, "{q_now:?} vs {q_plan:?}");

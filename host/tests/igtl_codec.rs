@@ -217,7 +217,11 @@ fn py_expected() -> Vec<(&'static str, Message)> {
         ),
         (
             "STRING_EMPTY_META",
-            v2("Text", vec![], Content::String(StringMsg::new("no metadata"))),
+            v2(
+                "Text",
+                vec![],
+                Content::String(StringMsg::new("no metadata")),
+            ),
         ),
     ]
 }
@@ -279,7 +283,11 @@ fn a_body_size_beyond_the_bound_is_refused_before_reading_it() {
 
 #[test]
 fn an_unknown_type_is_refused_with_its_name() {
-    let mut m = Message::decode(&vector(CPP_V1, "STRING")).unwrap().0.encode().unwrap();
+    let mut m = Message::decode(&vector(CPP_V1, "STRING"))
+        .unwrap()
+        .0
+        .encode()
+        .unwrap();
     m[2..14].copy_from_slice(b"NDARRAY\0\0\0\0\0");
     assert_eq!(
         Message::decode(&m).unwrap_err(),
@@ -301,7 +309,10 @@ fn every_truncation_is_refused() {
 fn a_bad_version_and_malformed_bodies_are_refused() {
     let mut bytes = vector(CPP_V1, "TRANSFORM");
     bytes[1] = 3;
-    assert_eq!(Message::decode(&bytes).unwrap_err(), IgtlError::BadVersion(3));
+    assert_eq!(
+        Message::decode(&bytes).unwrap_err(),
+        IgtlError::BadVersion(3)
+    );
     // A 47-byte TRANSFORM body with a correct CRC.
     let good = vector(CPP_V1, "TRANSFORM");
     let mut short = good[..HEADER_SIZE + 47].to_vec();
@@ -341,32 +352,64 @@ fn content() -> impl Strategy<Value = Content> {
             }
             Content::Transform(Transform { matrix })
         }),
-        (proptest::array::uniform3(finite()), proptest::array::uniform4(finite()))
-            .prop_map(|(position, quaternion)| Content::Position(Position { position, quaternion })),
+        (
+            proptest::array::uniform3(finite()),
+            proptest::array::uniform4(finite())
+        )
+            .prop_map(|(position, quaternion)| Content::Position(Position {
+                position,
+                quaternion
+            })),
         proptest::collection::vec(
-            (name(64), name(32), any::<[u8; 4]>(), proptest::array::uniform3(finite()), finite(), name(20)),
+            (
+                name(64),
+                name(32),
+                any::<[u8; 4]>(),
+                proptest::array::uniform3(finite()),
+                finite(),
+                name(20)
+            ),
             0..4
         )
         .prop_map(|v| Content::Point(
             v.into_iter()
-                .map(|(name, group, rgba, position, radius, owner)| PointElement {
-                    name,
-                    group,
-                    rgba,
-                    position,
-                    radius,
-                    owner
-                })
+                .map(
+                    |(name, group, rgba, position, radius, owner)| PointElement {
+                        name,
+                        group,
+                        rgba,
+                        position,
+                        radius,
+                        owner
+                    }
+                )
                 .collect()
         )),
         (any::<u16>(), proptest::collection::vec(any::<u8>(), 0..200))
             .prop_map(|(encoding, bytes)| Content::String(StringMsg { encoding, bytes })),
-        (any::<u16>(), any::<i64>(), name(20), name(100)).prop_map(|(code, subcode, error_name, status)| {
-            Content::Status(Status { code, subcode, error_name, status })
-        }),
-        (1u8..3, prop_oneof![Just(3u8), Just(5u8), Just(10u8)], 1u16..4, 1u16..4, proptest::array::uniform12(finite()))
+        (any::<u16>(), any::<i64>(), name(20), name(100)).prop_map(
+            |(code, subcode, error_name, status)| {
+                Content::Status(Status {
+                    code,
+                    subcode,
+                    error_name,
+                    status,
+                })
+            }
+        ),
+        (
+            1u8..3,
+            prop_oneof![Just(3u8), Just(5u8), Just(10u8)],
+            1u16..4,
+            1u16..4,
+            proptest::array::uniform12(finite())
+        )
             .prop_flat_map(|(components, scalar_type, a, b, matrix)| {
-                let bytes = match scalar_type { 3 => 1, 5 => 2, _ => 4 };
+                let bytes = match scalar_type {
+                    3 => 1,
+                    5 => 2,
+                    _ => 4,
+                };
                 let n = usize::from(a) * usize::from(b) * usize::from(components) * bytes;
                 proptest::collection::vec(any::<u8>(), n).prop_map(move |data| {
                     Content::Image(Image {
@@ -383,9 +426,21 @@ fn content() -> impl Strategy<Value = Content> {
                     })
                 })
             }),
-        (prop_oneof![Just(QueryKind::Get), Just(QueryKind::Start), Just(QueryKind::Stop), Just(QueryKind::Ready)],
-         "[A-Z]{1,8}", proptest::collection::vec(any::<u8>(), 0..40))
-            .prop_map(|(kind, data_type, body)| Content::Query { kind, data_type, body }),
+        (
+            prop_oneof![
+                Just(QueryKind::Get),
+                Just(QueryKind::Start),
+                Just(QueryKind::Stop),
+                Just(QueryKind::Ready)
+            ],
+            "[A-Z]{1,8}",
+            proptest::collection::vec(any::<u8>(), 0..40)
+        )
+            .prop_map(|(kind, data_type, body)| Content::Query {
+                kind,
+                data_type,
+                body
+            }),
     ]
 }
 
@@ -395,23 +450,36 @@ fn message() -> impl Strategy<Value = Message> {
         name(20),
         any::<u64>(),
         any::<u32>(),
-        proptest::collection::vec(("[a-zA-Z]{1,10}", any::<u16>(), proptest::collection::vec(any::<u8>(), 0..20)), 0..3),
+        proptest::collection::vec(
+            (
+                "[a-zA-Z]{1,10}",
+                any::<u16>(),
+                proptest::collection::vec(any::<u8>(), 0..20),
+            ),
+            0..3,
+        ),
         content(),
     )
-        .prop_map(|(version, device_name, timestamp, id, meta, content)| Message {
-            version,
-            device_name,
-            timestamp,
-            message_id: if version == 2 { id } else { 0 },
-            metadata: if version == 2 {
-                meta.into_iter()
-                    .map(|(key, encoding, value)| MetaEntry { key, encoding, value })
-                    .collect()
-            } else {
-                Vec::new()
+        .prop_map(
+            |(version, device_name, timestamp, id, meta, content)| Message {
+                version,
+                device_name,
+                timestamp,
+                message_id: if version == 2 { id } else { 0 },
+                metadata: if version == 2 {
+                    meta.into_iter()
+                        .map(|(key, encoding, value)| MetaEntry {
+                            key,
+                            encoding,
+                            value,
+                        })
+                        .collect()
+                } else {
+                    Vec::new()
+                },
+                content,
             },
-            content,
-        })
+        )
 }
 
 proptest! {

@@ -29,7 +29,9 @@ fn pyigtl_client_streams_plans_and_survives_garbage() {
             "NAVI_REQUIRE_PYIGTL=1 but `{} -c 'import pyigtl, numpy'` fails: pip install pyigtl",
             python()
         );
-        println!("skipped: pyigtl missing (pip install pyigtl; NAVI_REQUIRE_PYIGTL=1 makes this fail)");
+        println!(
+            "skipped: pyigtl missing (pip install pyigtl; NAVI_REQUIRE_PYIGTL=1 makes this fail)"
+        );
         return;
     }
     let mut bridge = Command::new(NAVI)
@@ -43,12 +45,16 @@ fn pyigtl_client_streams_plans_and_survives_garbage() {
     let mut line = String::new();
     let port = loop {
         line.clear();
-        assert!(out.read_line(&mut line).unwrap() > 0, "navi igtl serve exited before `listen`");
+        assert!(
+            out.read_line(&mut line).unwrap() > 0,
+            "navi igtl serve exited before `listen`"
+        );
         if let Some(a) = line.strip_prefix("listen ") {
             break a.trim().rsplit(':').next().unwrap().to_string();
         }
     };
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/igtl_pyigtl_client.py");
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/igtl_pyigtl_client.py");
     let run = Command::new(python())
         .arg(&script)
         .args(["--port", &port, "--navi", NAVI])

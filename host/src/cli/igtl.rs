@@ -67,7 +67,9 @@ fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
     for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
         signals.add(s);
     }
-    signals.thread_block().context("cannot block SIGINT/SIGTERM")?;
+    signals
+        .thread_block()
+        .context("cannot block SIGINT/SIGTERM")?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -114,7 +116,9 @@ fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
         (path, Some(t))
     } else {
         (
-            ctx.server.clone().unwrap_or_else(crate::server::default_socket_path),
+            ctx.server
+                .clone()
+                .unwrap_or_else(crate::server::default_socket_path),
             None,
         )
     };
@@ -141,4 +145,3 @@ fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
     eprintln!("igtl: stopped; {counters}");
     Ok(())
 }
-

@@ -171,8 +171,8 @@ pub fn needle_transform(model: &NaviModel, q_rad: &[f64]) -> Option<Transform> {
     let pose = model.tool_in_base(&q).ok()?;
     let mut matrix = [[0f32; 4]; 3];
     for (r, row) in matrix.iter_mut().enumerate() {
-        for c in 0..3 {
-            row[c] = pose.rotation[(r, c)] as f32;
+        for (c, v) in row.iter_mut().take(3).enumerate() {
+            *v = pose.rotation[(r, c)] as f32;
         }
         row[3] = pose.translation_mm[r] as f32;
     }
@@ -180,8 +180,18 @@ pub fn needle_transform(model: &NaviModel, q_rad: &[f64]) -> Option<Transform> {
 }
 
 /// The plan text of STRING `Plan` (host/docs/IGTL.md).
-pub fn plan_text(id: u64, plan: &NeedlePlan, entry_mm: &Vector3<f64>, target_mm: &Vector3<f64>) -> String {
-    let list = |v: &[f64]| v.iter().map(|x| format!("{x:.9}")).collect::<Vec<_>>().join(",");
+pub fn plan_text(
+    id: u64,
+    plan: &NeedlePlan,
+    entry_mm: &Vector3<f64>,
+    target_mm: &Vector3<f64>,
+) -> String {
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.9}"))
+            .collect::<Vec<_>>()
+            .join(",")
+    };
     format!(
         "plan-{id} q_rad={} depth_mm={:.4} entry_error_mm={:.6} target_error_mm={:.6} axis_error_deg={:.6} entry_mm={} target_mm={}",
         list(&plan.q_rad.0),
@@ -231,7 +241,12 @@ impl Shared {
     fn arm_status_msg(&self) -> Message {
         let arm = lock(&self.arm);
         if arm.faulted {
-            status_msg(DEVICE_ARM_STATUS, status_code::HARDWARE_FAILURE, "Fault", &arm.summary)
+            status_msg(
+                DEVICE_ARM_STATUS,
+                status_code::HARDWARE_FAILURE,
+                "Fault",
+                &arm.summary,
+            )
         } else {
             status_msg(DEVICE_ARM_STATUS, status_code::OK, "", &arm.summary)
         }
@@ -266,8 +281,12 @@ impl Shared {
 
 /// Runs the bridge until `opts.stop` is set or the arm server goes away.
 pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyhow::Result<String> {
-    let listener = TcpListener::bind(opts.listen)
-        .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}; choose another --listen", opts.listen))?;
+    let listener = TcpListener::bind(opts.listen).map_err(|e| {
+        anyhow::anyhow!(
+            "cannot listen on {}: {e}; choose another --listen",
+            opts.listen
+        )
+    })?;
     let local = listener.local_addr()?;
     // Check the arm server answers before announcing the port.
     let poll_client = ServerClient::connect(&opts.server, "navi igtl (status)")?;
@@ -315,7 +334,9 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
                 let _ = stream.set_write_timeout(Some(CLIENT_WRITE_TIMEOUT));
                 let id = next_id;
                 next_id += 1;
-                let Ok(writer) = stream.try_clone() else { continue };
+                let Ok(writer) = stream.try_clone() else {
+                    continue;
+                };
                 lock(&shared.clients).push(Client { id, stream: writer });
                 shared.send_to(id, &shared.arm_status_msg());
                 let s = shared.clone();
@@ -338,9 +359,16 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
     Ok(shared.counters.text(n))
 }
 
-fn telemetry_stream(server: &std::path::Path, rate_hz: f64) -> anyhow::Result<BufReader<UnixStream>> {
-    let mut s = UnixStream::connect(server)
-        .map_err(|e| anyhow::anyhow!("no navi serve answers on {}: {e}; start `navi serve` or use --emulated", server.display()))?;
+fn telemetry_stream(
+    server: &std::path::Path,
+    rate_hz: f64,
+) -> anyhow::Result<BufReader<UnixStream>> {
+    let mut s = UnixStream::connect(server).map_err(|e| {
+        anyhow::anyhow!(
+            "no navi serve answers on {}: {e}; start `navi serve` or use --emulated",
+            server.display()
+        )
+    })?;
     let rate = (rate_hz * 2.0).clamp(10.0, 1000.0);
     for req in [
         json!({"v": API_VERSION, "id": 1, "cmd": "hello", "name": "navi igtl (telemetry)"}),
@@ -359,7 +387,9 @@ fn watch_telemetry(s: &Shared, mut r: BufReader<UnixStream>) {
             Ok(0) | Err(_) => break,
             Ok(_) => {}
         }
-        let Ok(v) = serde_json::from_str::<Value>(&line) else { continue };
+        let Ok(v) = serde_json::from_str::<Value>(&line) else {
+            continue;
+        };
         match v["event"].as_str() {
             Some("telemetry") => {
                 let angles: Option<Vec<f64>> = v["angles_rad"]
@@ -373,7 +403,12 @@ fn watch_telemetry(s: &Shared, mut r: BufReader<UnixStream>) {
             }
             Some("incident") => {
                 let text = v["text"].as_str().unwrap_or("incident");
-                s.broadcast(&status_msg(DEVICE_ARM_STATUS, status_code::HARDWARE_FAILURE, "Incident", text));
+                s.broadcast(&status_msg(
+                    DEVICE_ARM_STATUS,
+                    status_code::HARDWARE_FAILURE,
+                    "Incident",
+                    text,
+                ));
             }
             _ => {}
         }
@@ -477,7 +512,15 @@ fn read_client(s: &Arc<Shared>, id: u64, mut stream: TcpStream) {
             Err(e) => {
                 // Framing is lost: say why and close this connection only.
                 s.counters.bad_input.fetch_add(1, Ordering::Relaxed);
-                s.send_to(id, &status_msg(DEVICE_REPLY, status_for_error(&e), "BadHeader", &format!("{e}; closing")));
+                s.send_to(
+                    id,
+                    &status_msg(
+                        DEVICE_REPLY,
+                        status_for_error(&e),
+                        "BadHeader",
+                        &format!("{e}; closing"),
+                    ),
+                );
                 let _ = stream.shutdown(std::net::Shutdown::Both);
                 return;
             }
@@ -490,7 +533,15 @@ fn read_client(s: &Arc<Shared>, id: u64, mut stream: TcpStream) {
             Ok(m) => handle(s, id, &m, &mut input),
             Err(e) => {
                 s.counters.bad_input.fetch_add(1, Ordering::Relaxed);
-                s.send_to(id, &status_msg(DEVICE_REPLY, status_for_error(&e), "BadMessage", &e.to_string()));
+                s.send_to(
+                    id,
+                    &status_msg(
+                        DEVICE_REPLY,
+                        status_for_error(&e),
+                        "BadMessage",
+                        &e.to_string(),
+                    ),
+                );
             }
         }
     }
@@ -514,17 +565,28 @@ fn handle(s: &Arc<Shared>, id: u64, m: &Message, input: &mut PlanInput) {
     match &m.content {
         Content::Point(points) => {
             for p in points {
-                let name = if points.len() == 1 && !is_plan_name(&p.name) { &m.device_name } else { &p.name };
+                let name = if points.len() == 1 && !is_plan_name(&p.name) {
+                    &m.device_name
+                } else {
+                    &p.name
+                };
                 set(name, f32x3(p.position));
             }
         }
-        Content::Transform(t) => set(&m.device_name, f32x3([t.matrix[0][3], t.matrix[1][3], t.matrix[2][3]])),
+        Content::Transform(t) => set(
+            &m.device_name,
+            f32x3([t.matrix[0][3], t.matrix[1][3], t.matrix[2][3]]),
+        ),
         Content::Position(p) => set(&m.device_name, f32x3(p.position)),
         Content::String(text) => {
             command(s, id, &text.text());
             return;
         }
-        Content::Query { kind: super::codec::QueryKind::Get, data_type, .. } if data_type == "STATUS" => {
+        Content::Query {
+            kind: super::codec::QueryKind::Get,
+            data_type,
+            ..
+        } if data_type == "STATUS" => {
             s.send_to(id, &s.arm_status_msg());
             return;
         }
@@ -550,7 +612,14 @@ fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
         .live_angles()
         .and_then(|q| <[f64; JOINTS]>::try_from(q.as_slice()).ok())
         .unwrap_or([0.0; JOINTS]);
-    match targeting::plan(&s.opts_model, entry, target, &JointVector(from), &s.limits, &IkOptions::default()) {
+    match targeting::plan(
+        &s.opts_model,
+        entry,
+        target,
+        &JointVector(from),
+        &s.limits,
+        &IkOptions::default(),
+    ) {
         Ok(p) => {
             let n = s.next_plan.fetch_add(1, Ordering::Relaxed);
             {
@@ -561,13 +630,19 @@ fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
                 }
             }
             s.counters.plans.fetch_add(1, Ordering::Relaxed);
-            s.send_to(id, &string_msg(DEVICE_PLAN, &plan_text(n, &p, entry, target), now_stamp()));
+            s.send_to(
+                id,
+                &string_msg(DEVICE_PLAN, &plan_text(n, &p, entry, target), now_stamp()),
+            );
         }
         Err(e) => {
             s.counters.refused.fetch_add(1, Ordering::Relaxed);
             let text = format!("refused: {e}");
             s.send_to(id, &string_msg(DEVICE_PLAN, &text, now_stamp()));
-            s.send_to(id, &status_msg(DEVICE_PLAN, status_code::CONFIG_ERROR, "PlanRefused", &text));
+            s.send_to(
+                id,
+                &status_msg(DEVICE_PLAN, status_code::CONFIG_ERROR, "PlanRefused", &text),
+            );
         }
     }
 }
@@ -581,7 +656,12 @@ fn command(s: &Arc<Shared>, id: u64, text: &str) {
     match (verb.as_str(), arg, extra) {
         ("ESTOP", None, None) => match s.estop() {
             Ok(()) => {
-                s.broadcast(&status_msg(DEVICE_ARM_STATUS, status_code::DISABLED, "EStop", "E-stop: every joint stopped, brakes locked; clear-fault to go on"));
+                s.broadcast(&status_msg(
+                    DEVICE_ARM_STATUS,
+                    status_code::DISABLED,
+                    "EStop",
+                    "E-stop: every joint stopped, brakes locked; clear-fault to go on",
+                ));
                 s.reply(id, "estop: every joint stopped, brakes locked");
             }
             Err(e) => s.refuse(id, status_code::HARDWARE_FAILURE, &e),
@@ -600,43 +680,82 @@ fn command(s: &Arc<Shared>, id: u64, text: &str) {
 }
 
 fn execute(s: &Arc<Shared>, id: u64, plan_id: &str) {
-    let Some(n) = plan_id.strip_prefix("plan-").and_then(|n| n.parse::<u64>().ok()) else {
-        return s.refuse(id, status_code::NOT_FOUND, &format!("{plan_id:?} is not a plan id (plan-N, from a Plan reply)"));
+    let Some(n) = plan_id
+        .strip_prefix("plan-")
+        .and_then(|n| n.parse::<u64>().ok())
+    else {
+        return s.refuse(
+            id,
+            status_code::NOT_FOUND,
+            &format!("{plan_id:?} is not a plan id (plan-N, from a Plan reply)"),
+        );
     };
     let Some(plan) = lock(&s.plans).get(&n).copied() else {
         return s.refuse(id, status_code::NOT_FOUND, &format!("no plan-{n} (only the last {MAX_PLANS} plans are kept); send Entry and Target again"));
     };
-    let Some(from) = s.live_angles().and_then(|q| <[f64; JOINTS]>::try_from(q.as_slice()).ok()) else {
-        return s.refuse(id, status_code::NOT_READY, "no live joint angles from the arm server; check navi status");
+    let Some(from) = s
+        .live_angles()
+        .and_then(|q| <[f64; JOINTS]>::try_from(q.as_slice()).ok())
+    else {
+        return s.refuse(
+            id,
+            status_code::NOT_READY,
+            "no live joint angles from the arm server; check navi status",
+        );
     };
     let jm = match targeting::joint_move(&JointVector(from), &plan, &s.limits) {
         Ok(jm) => jm,
         Err(e) => return s.refuse(id, status_code::CONFIG_ERROR, &format!("plan-{n}: {e}")),
     };
     if s.executing.swap(true, Ordering::SeqCst) {
-        return s.refuse(id, status_code::BUSY, "another plan is executing; wait for its done/failed reply or ESTOP");
+        return s.refuse(
+            id,
+            status_code::BUSY,
+            "another plan is executing; wait for its done/failed reply or ESTOP",
+        );
     }
     s.counters.executions.fetch_add(1, Ordering::Relaxed);
     let time_s = jm.time_s();
     s.reply(id, &format!("executing plan-{n} time_s={time_s:.3}"));
     let s2 = s.clone();
-    let spawned = std::thread::Builder::new().name("igtl-execute".into()).spawn(move || {
-        // A fresh connection: it takes the motion lease for this move and
-        // gives it back when it closes.
-        let result = ServerClient::connect(&s2.server, &format!("navi igtl client {id} plan-{n}"))
-            .and_then(|mut c| c.execute(&jm.q_rad.0, Some(time_s), JointMode::Locked));
-        match result {
-            Ok(r) => s2.reply(id, &format!("done plan-{n} move_id={} duration_ms={}", r.move_id, r.duration_ms)),
-            Err(e) => {
-                s2.counters.refused.fetch_add(1, Ordering::Relaxed);
-                s2.reply(id, &format!("failed plan-{n}: {e}"));
-                s2.send_to(id, &status_msg(DEVICE_REPLY, status_code::HARDWARE_FAILURE, "ExecuteFailed", &e.to_string()));
+    let spawned = std::thread::Builder::new()
+        .name("igtl-execute".into())
+        .spawn(move || {
+            // A fresh connection: it takes the motion lease for this move and
+            // gives it back when it closes.
+            let result =
+                ServerClient::connect(&s2.server, &format!("navi igtl client {id} plan-{n}"))
+                    .and_then(|mut c| c.execute(&jm.q_rad.0, Some(time_s), JointMode::Locked));
+            match result {
+                Ok(r) => s2.reply(
+                    id,
+                    &format!(
+                        "done plan-{n} move_id={} duration_ms={}",
+                        r.move_id, r.duration_ms
+                    ),
+                ),
+                Err(e) => {
+                    s2.counters.refused.fetch_add(1, Ordering::Relaxed);
+                    s2.reply(id, &format!("failed plan-{n}: {e}"));
+                    s2.send_to(
+                        id,
+                        &status_msg(
+                            DEVICE_REPLY,
+                            status_code::HARDWARE_FAILURE,
+                            "ExecuteFailed",
+                            &e.to_string(),
+                        ),
+                    );
+                }
             }
-        }
-        s2.executing.store(false, Ordering::SeqCst);
-    });
+            s2.executing.store(false, Ordering::SeqCst);
+        });
     if spawned.is_err() {
         s.executing.store(false, Ordering::SeqCst);
-        s.refuse(id, status_code::RESOURCE_ERROR, "could not start the execution thread");
+        s.refuse(
+            id,
+            status_code::RESOURCE_ERROR,
+            "could not start the execution thread",
+        );
     }
 }

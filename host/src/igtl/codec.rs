@@ -61,7 +61,11 @@ pub mod status_code {
 #[non_exhaustive]
 pub enum IgtlError {
     /// Fewer bytes than the structure needs.
-    Truncated { what: &'static str, needed: usize, got: usize },
+    Truncated {
+        what: &'static str,
+        needed: usize,
+        got: usize,
+    },
     /// Header version other than 1 or 2.
     BadVersion(u16),
     /// Declared body size above [`MAX_BODY_SIZE`].
@@ -73,9 +77,16 @@ pub enum IgtlError {
     /// A name field is not NUL-padded ASCII.
     BadName { field: &'static str },
     /// A body whose size or content does not fit its type.
-    Malformed { type_name: &'static str, reason: String },
+    Malformed {
+        type_name: &'static str,
+        reason: String,
+    },
     /// Encoding: a text field longer than its wire field.
-    TooLong { field: &'static str, len: usize, max: usize },
+    TooLong {
+        field: &'static str,
+        len: usize,
+        max: usize,
+    },
 }
 
 impl fmt::Display for IgtlError {
@@ -347,7 +358,10 @@ impl Message {
         let body = if self.version == 2 {
             let mut meta_header = Vec::new();
             let mut meta_body = Vec::new();
-            put_u16(&mut meta_header, len_u16(self.metadata.len(), "metadata count")?);
+            put_u16(
+                &mut meta_header,
+                len_u16(self.metadata.len(), "metadata count")?,
+            );
             for e in &self.metadata {
                 put_u16(&mut meta_header, len_u16(e.key.len(), "metadata key")?);
                 put_u16(&mut meta_header, e.encoding);
@@ -355,7 +369,9 @@ impl Message {
                 meta_body.extend_from_slice(e.key.as_bytes());
                 meta_body.extend_from_slice(&e.value);
             }
-            let mut body = Vec::with_capacity(EXT_HEADER_SIZE + content.len() + meta_header.len() + meta_body.len());
+            let mut body = Vec::with_capacity(
+                EXT_HEADER_SIZE + content.len() + meta_header.len() + meta_body.len(),
+            );
             put_u16(&mut body, EXT_HEADER_SIZE as u16);
             put_u16(&mut body, len_u16(meta_header.len(), "metadata header")?);
             put_u32(&mut body, len_u32(meta_body.len(), "metadata")?);
@@ -375,7 +391,12 @@ impl Message {
         }
         let mut out = Vec::with_capacity(HEADER_SIZE + body.len());
         put_u16(&mut out, self.version);
-        put_name(&mut out, &self.content.type_name(), TYPE_NAME_LEN, "type name")?;
+        put_name(
+            &mut out,
+            &self.content.type_name(),
+            TYPE_NAME_LEN,
+            "type name",
+        )?;
         put_name(&mut out, &self.device_name, DEVICE_NAME_LEN, "device name")?;
         put_u64(&mut out, self.timestamp);
         put_u64(&mut out, body.len() as u64);
@@ -464,7 +485,10 @@ fn split_v2(body: &[u8]) -> Result<V2Parts<'_>, IgtlError> {
         if meta_header_size != 2 + 8 * count {
             return Err(IgtlError::Malformed {
                 type_name: "metadata",
-                reason: format!("{count} entries need a {}-byte header, not {meta_header_size}", 2 + 8 * count),
+                reason: format!(
+                    "{count} entries need a {}-byte header, not {meta_header_size}",
+                    2 + 8 * count
+                ),
             });
         }
         let mut v = Reader::new(&meta[meta_header_size..], "metadata");
@@ -475,7 +499,9 @@ fn split_v2(body: &[u8]) -> Result<V2Parts<'_>, IgtlError> {
             let key = v.take(key_size)?;
             let value = v.take(value_size)?.to_vec();
             let key = std::str::from_utf8(key)
-                .map_err(|_| IgtlError::BadName { field: "metadata key" })?
+                .map_err(|_| IgtlError::BadName {
+                    field: "metadata key",
+                })?
                 .to_string();
             metadata.push(MetaEntry {
                 key,
@@ -541,7 +567,10 @@ fn decode_content(type_name: &str, b: &[u8]) -> Result<Content, IgtlError> {
             if b.len() != 28 {
                 return Err(malformed(
                     "POSITION",
-                    format!("{} bytes; only the 28-byte form (position + quaternion) is accepted", b.len()),
+                    format!(
+                        "{} bytes; only the 28-byte form (position + quaternion) is accepted",
+                        b.len()
+                    ),
                 ));
             }
             let position = [r.f32()?, r.f32()?, r.f32()?];
@@ -555,7 +584,10 @@ fn decode_content(type_name: &str, b: &[u8]) -> Result<Content, IgtlError> {
             if b.len() % POINT_ELEMENT_SIZE != 0 {
                 return Err(malformed(
                     "POINT",
-                    format!("{} bytes is not a multiple of {POINT_ELEMENT_SIZE}", b.len()),
+                    format!(
+                        "{} bytes is not a multiple of {POINT_ELEMENT_SIZE}",
+                        b.len()
+                    ),
                 ));
             }
             let mut points = Vec::with_capacity(b.len() / POINT_ELEMENT_SIZE);
@@ -576,7 +608,10 @@ fn decode_content(type_name: &str, b: &[u8]) -> Result<Content, IgtlError> {
             let len = usize::from(r.u16()?);
             let bytes = r.take(len)?.to_vec();
             if r.remaining() != 0 {
-                return Err(malformed("STRING", format!("{} bytes after the string", r.remaining())));
+                return Err(malformed(
+                    "STRING",
+                    format!("{} bytes after the string", r.remaining()),
+                ));
             }
             Content::String(StringMsg { encoding, bytes })
         }
@@ -692,7 +727,9 @@ fn encode_content(c: &Content, out: &mut Vec<u8>) -> Result<(), IgtlError> {
             put_u64(out, s.subcode as u64);
             put_name(out, &s.error_name, 20, "status error name")?;
             if s.status.as_bytes().contains(&0) {
-                return Err(IgtlError::BadName { field: "status text" });
+                return Err(IgtlError::BadName {
+                    field: "status text",
+                });
             }
             out.extend_from_slice(s.status.as_bytes());
             out.push(0);
@@ -749,7 +786,12 @@ fn put_u64(out: &mut Vec<u8>, v: u64) {
 fn put_f32(out: &mut Vec<u8>, v: f32) {
     out.extend_from_slice(&v.to_bits().to_be_bytes());
 }
-fn put_name(out: &mut Vec<u8>, s: &str, width: usize, field: &'static str) -> Result<(), IgtlError> {
+fn put_name(
+    out: &mut Vec<u8>,
+    s: &str,
+    width: usize,
+    field: &'static str,
+) -> Result<(), IgtlError> {
     if !s.is_ascii() || s.as_bytes().contains(&0) {
         return Err(IgtlError::BadName { field });
     }
