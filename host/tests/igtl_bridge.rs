@@ -323,14 +323,28 @@ fn plans_entry_target_executes_the_named_plan_and_estops() {
     assert!(r.contains("no plan-999"), "{r}");
 
     a.say(&format!("EXECUTE {id}"));
-    a.wait_text("Reply", &format!("executing {id}"));
-    let done = a.wait_text("Reply", "");
-    let done = if done.starts_with("executing") {
-        a.wait_text("Reply", "")
-    } else {
-        done
-    };
-    assert!(done.starts_with(&format!("done {id}")), "{done}");
+    // Until the move is done: the replies, and the Arm STATUS of every mode change.
+    let mut replies = Vec::new();
+    let mut arm_texts = Vec::new();
+    let t = Instant::now();
+    while !replies.iter().any(|r: &String| !r.starts_with("executing")) {
+        assert!(t.elapsed() < Duration::from_secs(30), "{replies:?}");
+        let m = a.recv().unwrap();
+        match (m.device_name.as_str(), m.content) {
+            ("Reply", Content::String(s)) => replies.push(s.text()),
+            ("Arm", Content::Status(st)) => arm_texts.push(st.status),
+            _ => {}
+        }
+    }
+    assert!(
+        replies[0].starts_with(&format!("executing {id} time_s=")),
+        "{replies:?}"
+    );
+    assert!(replies[1].starts_with(&format!("done {id}")), "{replies:?}");
+    assert!(
+        arm_texts.iter().any(|t| t.contains("q1 active")),
+        "a STATUS for the mode change to active: {arm_texts:?}"
+    );
     // The streamed needle converges to the planned pose.
     let (q_now, m_now) = pose_pair(&mut a);
     assert_matches_fk(&q_now, &m_now);
@@ -345,6 +359,14 @@ fn plans_entry_target_executes_the_named_plan_and_estops() {
     }
 
     a.say("ESTOP");
+    loop {
+        if let Content::Status(st) = a.wait("Arm").content {
+            if st.code == status_code::DISABLED {
+                assert_eq!(st.error_name, "EStop");
+                break;
+            }
+        }
+    }
     let r = a.wait_text("Reply", "estop");
     assert!(r.contains("brakes locked"), "{r}");
     let stats = a.stats();
