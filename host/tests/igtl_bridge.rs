@@ -373,3 +373,49 @@ fn plans_entry_target_executes_the_named_plan_and_estops() {
     assert_eq!(stat(&stats, "estops"), 1, "{stats}");
     assert_eq!(stat(&stats, "executions"), 1, "{stats}");
 }
+
+#[test]
+fn estop_during_an_execution_stops_it() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let b = bridge("30");
+    let mut a = Peer::connect(&b.addr);
+    pose_pair(&mut a);
+    // A move of several seconds at the execution speed.
+    a.send(&Message::v1(
+        "Points",
+        0,
+        Content::Point(vec![
+            point("Entry", [1700.0, 150.0, 200.0]),
+            point("Target", [1760.0, 150.0, 260.0]),
+        ]),
+    ));
+    let plan = a.wait_text("Plan", "plan-");
+    let id = plan.split_whitespace().next().unwrap().to_string();
+    a.say(&format!("EXECUTE {id}"));
+    let started = a.wait_text("Reply", "executing");
+    let time_s: f64 = started.rsplit("time_s=").next().unwrap().parse().unwrap();
+    assert!(time_s > 3.0, "{started}");
+    // Once the arm is moving, a second client E-stops it.
+    loop {
+        if let Content::Status(st) = a.wait("Arm").content {
+            if st.status.contains("q1 active") {
+                break;
+            }
+        }
+    }
+    let mut c = Peer::connect(&b.addr);
+    c.say("ESTOP");
+    let r = c.wait_text("Reply", "estop");
+    assert!(r.contains("brakes locked"), "{r}");
+    // The execution ends as failed, well before its planned time.
+    let t = Instant::now();
+    let failed = a.wait_text("Reply", &format!("failed {id}"));
+    assert!(t.elapsed().as_secs_f64() < time_s, "{failed}");
+    // The arm stays where it stopped: not at the plan.
+    let (q1, _) = pose_pair(&mut a);
+    std::thread::sleep(Duration::from_millis(500));
+    let (q2, _) = pose_pair(&mut a);
+    for (x, y) in q1.iter().zip(&q2) {
+        assert!((x - y).abs() < 1e-3, "{q1:?} -> {q2:?}");
+    }
+}

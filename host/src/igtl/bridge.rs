@@ -42,6 +42,9 @@ pub const MAX_PLANS: usize = 16;
 /// A client that does not take a message within this time is dropped
 /// (one slow viewer must not stall the others).
 pub const CLIENT_WRITE_TIMEOUT: Duration = Duration::from_millis(250);
+/// Connections served at once; one more is told so and closed (each
+/// client has its own reader thread).
+pub const MAX_CLIENTS: usize = 32;
 /// Period of the status poll that detects mode changes.
 pub const STATUS_POLL: Duration = Duration::from_millis(100);
 /// Telemetry older than this is not streamed (the arm server stalled).
@@ -121,6 +124,8 @@ struct Shared {
     estop_client: Mutex<Option<ServerClient>>,
     counters: Counters,
     stop: Arc<AtomicBool>,
+    /// Set when the arm server went away (the bridge then stops with an error).
+    arm_lost: AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -302,6 +307,7 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
         estop_client: Mutex::new(ServerClient::connect(&opts.server, "navi igtl (estop)").ok()),
         counters: Counters::default(),
         stop: opts.stop.clone(),
+        arm_lost: AtomicBool::new(false),
     });
     let telemetry = telemetry_stream(&opts.server, opts.rate_hz)?;
     {
@@ -356,6 +362,13 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
         }
     }
     let n = lock(&shared.clients).len();
+    if shared.arm_lost.load(Ordering::Relaxed) {
+        anyhow::bail!(
+            "the arm server at {} stopped or lost the arm ({}); start `navi serve` again, then the bridge",
+            shared.server.display(),
+            shared.counters.text(n)
+        );
+    }
     Ok(shared.counters.text(n))
 }
 
@@ -420,6 +433,7 @@ fn watch_telemetry(s: &Shared, mut r: BufReader<UnixStream>) {
         "ArmServerGone",
         "the arm server stopped; the bridge stops",
     ));
+    s.arm_lost.store(true, Ordering::Relaxed);
     s.stop.store(true, Ordering::Relaxed);
 }
 
@@ -453,7 +467,10 @@ fn poll_status(s: &Shared, mut c: ServerClient) {
                 }
             }
             Err(_) => {
-                s.stop.store(true, Ordering::Relaxed);
+                if !s.stop.load(Ordering::Relaxed) {
+                    s.arm_lost.store(true, Ordering::Relaxed);
+                    s.stop.store(true, Ordering::Relaxed);
+                }
                 return;
             }
         }
@@ -608,10 +625,17 @@ fn is_plan_name(n: &str) -> bool {
 }
 
 fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
-    let from = s
+    // The plan starts from the live pose (eqs. 74-77): no angles, no plan.
+    let Some(from) = s
         .live_angles()
         .and_then(|q| <[f64; JOINTS]>::try_from(q.as_slice()).ok())
-        .unwrap_or([0.0; JOINTS]);
+    else {
+        return s.refuse(
+            id,
+            status_code::NOT_READY,
+            "no live joint angles from the arm server yet; send the points again in a moment",
+        );
+    };
     match targeting::plan(
         &s.opts_model,
         entry,
