@@ -404,8 +404,31 @@ fn estop_during_an_execution_stops_it() {
         }
     }
     let mut c = Peer::connect(&b.addr);
+    let mut watcher = Peer::connect(&b.addr);
+    pose_pair(&mut watcher);
+    let sent = Instant::now();
     c.say("ESTOP");
+    // Reported, not asserted: when the streamed angles stop changing (more
+    // than the encoder noise, 5 counts of 0.096 mrad) after the ESTOP message.
+    let mut last_q = pose_pair(&mut watcher).0;
+    let mut last_change = Instant::now();
+    while sent.elapsed() < Duration::from_millis(1500) {
+        let (q, _) = pose_pair(&mut watcher);
+        if q.iter().zip(&last_q).any(|(x, y)| (x - y).abs() > 4.8e-4) {
+            last_change = Instant::now();
+        }
+        last_q = q;
+    }
+    eprintln!(
+        "ESTOP message to the last streamed motion: {:.0} ms",
+        last_change.duration_since(sent).as_secs_f64() * 1e3
+    );
     let r = c.wait_text("Reply", "estop");
+    // Reported, not asserted: ESTOP message to confirmed (brakes locked).
+    eprintln!(
+        "ESTOP to confirmation: {:.1} ms",
+        sent.elapsed().as_secs_f64() * 1e3
+    );
     assert!(r.contains("brakes locked"), "{r}");
     // The execution ends as failed, well before its planned time.
     let t = Instant::now();
@@ -418,4 +441,35 @@ fn estop_during_an_execution_stops_it() {
     for (x, y) in q1.iter().zip(&q2) {
         assert!((x - y).abs() < 1e-3, "{q1:?} -> {q2:?}");
     }
+}
+
+#[test]
+fn refuses_to_start_without_an_arm_server_or_with_a_bad_rate() {
+    let out = Command::new(NAVI)
+        .args([
+            "--server",
+            "/nonexistent/navi.sock",
+            "igtl",
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no navi serve answers on /nonexistent/navi.sock"),
+        "{err}"
+    );
+    assert!(
+        out.stdout.is_empty(),
+        "no `listen` line without an arm server"
+    );
+    let out = Command::new(NAVI)
+        .args(["igtl", "serve", "--emulated", "--rate-hz", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--rate-hz 0 is outside 1..=1000"));
 }
