@@ -424,11 +424,6 @@ fn estop_during_an_execution_stops_it() {
         last_change.duration_since(sent).as_secs_f64() * 1e3
     );
     let r = c.wait_text("Reply", "estop");
-    // Reported, not asserted: ESTOP message to confirmed (brakes locked).
-    eprintln!(
-        "ESTOP to confirmation: {:.1} ms",
-        sent.elapsed().as_secs_f64() * 1e3
-    );
     assert!(r.contains("brakes locked"), "{r}");
     // The execution ends as failed, well before its planned time.
     let t = Instant::now();
