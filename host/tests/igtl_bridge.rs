@@ -10,7 +10,9 @@ use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use navi::igtl::codec::crc64;
-use navi::igtl::{status_code, Content, Header, Message, PointElement, StringMsg, HEADER_SIZE};
+use navi::igtl::{
+    status_code, Content, Header, Message, MetaEntry, PointElement, StringMsg, HEADER_SIZE,
+};
 use navi::kinematics::{JointVector, NaviModel};
 
 const NAVI: &str = env!("CARGO_BIN_EXE_navi");
@@ -281,11 +283,19 @@ fn plans_entry_target_executes_the_named_plan_and_estops() {
     // Entry near the home tip, target 60 mm along the home needle axis.
     let entry = [1805.0f32, 5.0, 65.0];
     let target = [1847.4f32, 5.0, 107.4];
-    a.send(&Message::v1(
-        "Points",
-        0,
-        Content::Point(vec![point("Entry", entry), point("Target", target)]),
-    ));
+    // As header version 2 with metadata (what OpenIGTLink 3 peers send).
+    a.send(&Message {
+        version: 2,
+        device_name: "Points".into(),
+        timestamp: 0,
+        message_id: 1,
+        metadata: vec![MetaEntry {
+            key: "Frame".into(),
+            encoding: 3,
+            value: b"Robot".to_vec(),
+        }],
+        content: Content::Point(vec![point("Entry", entry), point("Target", target)]),
+    });
     let plan = a.wait_text("Plan", "plan-");
     let id = plan.split_whitespace().next().unwrap().to_string();
     let q_plan: Vec<f64> = plan
