@@ -478,3 +478,37 @@ fn refuses_to_start_without_an_arm_server_or_with_a_bad_rate() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--rate-hz 0 is outside 1..=1000"));
 }
+
+#[test]
+fn execute_goes_through_the_arm_servers_motion_lease() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let b = bridge("30");
+    let mut a = Peer::connect(&b.addr);
+    let (q0, _) = pose_pair(&mut a);
+    // Another program takes the lease on the in-process arm server.
+    let sock = std::env::temp_dir().join(format!("navi-igtl-{}.sock", b.child.id()));
+    let mut other = navi::server::client::ServerClient::connect(&sock, "lease holder").unwrap();
+    other.call(serde_json::json!({"cmd": "lease"})).unwrap();
+    a.send(&Message::v1(
+        "Points",
+        0,
+        Content::Point(vec![
+            point("Entry", [1805.0, 5.0, 65.0]),
+            point("Target", [1847.4, 5.0, 107.4]),
+        ]),
+    ));
+    let plan = a.wait_text("Plan", "plan-");
+    let id = plan.split_whitespace().next().unwrap().to_string();
+    a.say(&format!("EXECUTE {id}"));
+    let failed = a.wait_text("Reply", &format!("failed {id}"));
+    assert!(failed.contains("lease holder"), "{failed}");
+    let (q1, _) = pose_pair(&mut a);
+    for (x, y) in q0.iter().zip(&q1) {
+        assert!((x - y).abs() < 1e-3, "a refused execution moved the arm");
+    }
+    // Once the lease is given back, the same plan executes.
+    other.call(serde_json::json!({"cmd": "release"})).unwrap();
+    a.say(&format!("EXECUTE {id}"));
+    let done = a.wait_text("Reply", &format!("done {id}"));
+    assert!(done.contains("move_id="), "{done}");
+}
