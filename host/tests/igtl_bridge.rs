@@ -512,3 +512,67 @@ fn execute_goes_through_the_arm_servers_motion_lease() {
     let done = a.wait_text("Reply", &format!("done {id}"));
     assert!(done.contains("move_id="), "{done}");
 }
+
+#[test]
+fn attaches_to_a_running_navi_serve_and_stops_when_it_goes() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(format!("navi-igtl-attach-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let sock = dir.join("navi.sock");
+    let mut server = Command::new(NAVI)
+        .args(["serve", "--emulated", "--socket"])
+        .arg(&sock)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut server_out = BufReader::new(server.stdout.take().unwrap());
+    let mut line = String::new();
+    server_out.read_line(&mut line).unwrap();
+    assert!(line.starts_with("socket "), "{line}");
+    let mut child = Command::new(NAVI)
+        .arg("--server")
+        .arg(&sock)
+        .args(["igtl", "serve", "--listen", "127.0.0.1:0"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    line.clear();
+    out.read_line(&mut line).unwrap();
+    let addr = line
+        .strip_prefix("listen ")
+        .expect("first line is `listen ADDR`")
+        .trim()
+        .to_string();
+    let mut a = Peer::connect(&addr);
+    let (q, m) = pose_pair(&mut a);
+    assert_matches_fk(&q, &m);
+    // The arm server stops: the clients hear it, the bridge exits with an error.
+    let _ = server.kill();
+    let _ = server.wait();
+    let t = Instant::now();
+    let mut told = false;
+    while let Some(msg) = a.recv() {
+        if let Content::Status(st) = msg.content {
+            told |= st.code == status_code::SHUTTING_DOWN;
+        }
+        assert!(t.elapsed() < Duration::from_secs(10));
+    }
+    assert!(told, "STATUS SHUTTING_DOWN before the bridge closed");
+    let status = child.wait().unwrap();
+    assert!(!status.success());
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    assert!(err.contains("the arm server at"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
