@@ -9,7 +9,7 @@
 //! in degrees in the file (what a person reads off a drawing) and radians
 //! everywhere in code; conversion happens here, once, through wire counts,
 //! so the limits the host plans with are exactly the ones the joints
-//! enforce (+180 deg is 32767 counts, 0.0055 deg short of pi).
+//! enforce (q4 and q6 stop at +-179 deg: the encoder wraps at +-180).
 //!
 //! ```toml
 //! # navi.toml

@@ -9,6 +9,9 @@
 //!   by the server, `navi demo` and the CLI;
 //! - [`server`]: `navi serve`, the one process that owns the link, and its
 //!   socket API (`host/docs/API.md`) with the client the CLI uses;
+//! - [`igtl`]: OpenIGTLink codec and `navi igtl serve`, the bridge to 3D
+//!   Slicer and other navigation software (`host/docs/IGTL.md`);
+//! - [`web`]: `navi web`, the live view in a browser, attached to the server;
 //! - `cli`: the `navi` command-line tool, one module per command group.
 
 pub use navi_protocol as protocol;
@@ -16,6 +19,7 @@ pub use navi_protocol as protocol;
 pub mod arm;
 pub mod arm_config;
 pub mod cli;
+pub mod igtl;
 pub mod kinematics;
 pub mod link;
 pub mod server;
