@@ -2,11 +2,8 @@
 
 use std::io::Write;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
-
-use anyhow::Context as _;
 
 use super::Context;
 use crate::igtl::bridge::{self, BridgeOptions};
@@ -57,30 +54,12 @@ pub fn run(args: &IgtlArgs, ctx: &Context) -> anyhow::Result<()> {
 }
 
 fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
-    use nix::sys::signal::{SigSet, Signal};
     if !(args.rate_hz.is_finite() && (1.0..=1000.0).contains(&args.rate_hz)) {
         anyhow::bail!("--rate-hz {} is outside 1..=1000", args.rate_hz);
     }
     let arm_config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
     let limits = JointLimits::from_arm_config(&arm_config);
-    let mut signals = SigSet::empty();
-    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
-        signals.add(s);
-    }
-    signals
-        .thread_block()
-        .context("cannot block SIGINT/SIGTERM")?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        std::thread::Builder::new()
-            .name("navi-igtl-signals".into())
-            .spawn(move || {
-                if signals.wait().is_ok() {
-                    stop.store(true, Ordering::Relaxed);
-                }
-            })?;
-    }
+    let stop = super::stop_on_signals("navi-igtl-signals")?;
     let (server_path, server_thread) = if args.emulated {
         let path = std::env::temp_dir().join(format!("navi-igtl-{}.sock", std::process::id()));
         let config = super::sim::sim_config(&super::sim::SimArgs {

@@ -135,3 +135,32 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Igtl(args) => igtl::run(&args, &ctx),
     }
 }
+
+/// Blocks SIGINT, SIGTERM and SIGHUP in this thread (and the threads it
+/// starts after) and returns a flag a thread named `name` raises when one
+/// arrives: the long-running commands (`serve`, `web`, `igtl serve`) poll
+/// it to lock the arm and exit cleanly, with no unsafe signal handler.
+pub(crate) fn stop_on_signals(
+    name: &str,
+) -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    use anyhow::Context as _;
+    use nix::sys::signal::{SigSet, Signal};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let mut signals = SigSet::empty();
+    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
+        signals.add(s);
+    }
+    signals
+        .thread_block()
+        .context("cannot block SIGINT/SIGTERM")?;
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            if signals.wait().is_ok() {
+                flag.store(true, Ordering::Relaxed);
+            }
+        })?;
+    Ok(stop)
+}

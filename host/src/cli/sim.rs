@@ -294,7 +294,6 @@ pub struct ServeArgs {
 
 pub fn run_serve(args: &ServeArgs, ctx: &Context) -> anyhow::Result<()> {
     use crate::server::{serve, ArmSource, ServeOptions};
-    use nix::sys::signal::{SigSet, Signal};
     let arm_config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
     let port = if args.emulated {
         None
@@ -313,24 +312,7 @@ pub fn run_serve(args: &ServeArgs, ctx: &Context) -> anyhow::Result<()> {
             ArmSource::Emulated(Box::new(config))
         }
     };
-    let mut signals = SigSet::empty();
-    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
-        signals.add(s);
-    }
-    signals
-        .thread_block()
-        .context("cannot block SIGINT/SIGTERM")?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        std::thread::Builder::new()
-            .name("navi-serve-signals".into())
-            .spawn(move || {
-                if signals.wait().is_ok() {
-                    stop.store(true, Ordering::Relaxed);
-                }
-            })?;
-    }
+    let stop = super::stop_on_signals("navi-serve-signals")?;
     serve(ServeOptions {
         socket: args.socket.clone(),
         source,

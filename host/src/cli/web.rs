@@ -5,8 +5,7 @@
 //! other `navi` commands share the arm with the page while it runs.
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
@@ -42,28 +41,10 @@ pub struct WebArgs {
 }
 
 pub fn run_web(args: &WebArgs, ctx: &Context) -> anyhow::Result<()> {
-    use nix::sys::signal::{SigSet, Signal};
     // Refuse a bad --listen/--token before touching the arm.
     check_listen(args.listen, args.token.as_deref())?;
     let socket = ctx.server.clone().unwrap_or_else(default_socket_path);
-    let mut signals = SigSet::empty();
-    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
-        signals.add(s);
-    }
-    signals
-        .thread_block()
-        .context("cannot block SIGINT/SIGTERM")?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        std::thread::Builder::new()
-            .name("navi-web-signals".into())
-            .spawn(move || {
-                if signals.wait().is_ok() {
-                    stop.store(true, Ordering::Relaxed);
-                }
-            })?;
-    }
+    let stop = super::stop_on_signals("navi-web-signals")?;
     let mut server_thread = None;
     if !is_live(&socket) {
         let serve_args = ServeArgs {
