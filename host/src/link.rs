@@ -248,6 +248,27 @@ impl fmt::Display for ClientError {
             Self::Nak { request, reason } => {
                 write!(f, "master could not read {request} ({reason:?}) even after retransmission")
             }
+            // The refusals a user meets with a healthy host, in words with
+            // what to do; every other one by its code and numbers.
+            Self::Refused {
+                request,
+                code: ErrorCode::Faulted,
+                detail,
+                ..
+            } if *detail == i32::from(FaultCode::EstopButton.code()) => write!(
+                f,
+                "{request} refused: the E-stop button on the master is pressed (or its wire is broken); release it, then run navi clear-fault"
+            ),
+            Self::Refused {
+                request,
+                code: ErrorCode::JointMissing,
+                joint: Some(j),
+                ..
+            } => write!(
+                f,
+                "{request} refused: joint {} is not answering; check its bus cable and power, then restart the master",
+                j + 1
+            ),
             Self::Refused { request, code, joint, detail } => {
                 write!(f, "{request} refused: {code:?}")?;
                 if let Some(j) = joint {
@@ -1059,6 +1080,37 @@ pub fn counts_to_rad(counts: u16) -> f64 {
 mod tests {
     use super::*;
     use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn refusals_a_user_meets_say_what_to_do() {
+        let pressed = ClientError::Refused {
+            request: "ClearFault",
+            code: ErrorCode::Faulted,
+            joint: None,
+            detail: i32::from(FaultCode::EstopButton.code()),
+        };
+        let text = pressed.to_string();
+        assert!(
+            text.contains("E-stop button") && text.contains("release it"),
+            "{text}"
+        );
+        let missing = ClientError::Refused {
+            request: "ClearFault",
+            code: ErrorCode::JointMissing,
+            joint: Some(2),
+            detail: 0,
+        };
+        let text = missing.to_string();
+        assert!(text.contains("joint 3 is not answering"), "{text}");
+        // Anything else keeps its code and numbers.
+        let other = ClientError::Refused {
+            request: "Move",
+            code: ErrorCode::Busy,
+            joint: None,
+            detail: 0,
+        };
+        assert_eq!(other.to_string(), "Move refused: Busy (detail 0)");
+    }
 
     #[test]
     fn counts_round_trip_and_sign() {
