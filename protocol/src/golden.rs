@@ -1077,6 +1077,17 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
             0x0C, 0x01, 0x17, 0x0C, 0x01, 0xE0, 0xC6, 0x5B, 0x99, 0x44, 0x7F, 0x90, 0x00,
         ],
     },
+    LinkVector {
+        name: "master_reset_watchdog",
+        header: Header {
+            version: 1,
+            seq: 24,
+        },
+        value: MasterToHost::MasterReset {
+            cause: ResetCause::Watchdog,
+        },
+        bytes: &[0x09, 0x01, 0x18, 0x0D, 0x02, 0xD0, 0x55, 0x6D, 0xD0, 0x00],
+    },
 ];
 
 /// Link frames the decoder must refuse, with the exact error.

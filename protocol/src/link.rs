@@ -565,6 +565,13 @@ pub enum MasterToHost {
         /// Master clock at the change, us.
         master_time_us: u64,
     },
+    /// 13: unsolicited, once, after the first compatible `Hello` since the
+    /// master came out of reset: why it did (so the host can say "the chain
+    /// master restarted after a watchdog reset" rather than nothing).
+    MasterReset {
+        /// The master MCU's reset cause.
+        cause: crate::i2c::ResetCause,
+    },
 }
 
 impl MasterToHost {
@@ -583,7 +590,8 @@ impl MasterToHost {
             | Self::MoveDone { .. }
             | Self::Fault { .. }
             | Self::WatchdogTripped { .. }
-            | Self::EstopInput { .. } => None,
+            | Self::EstopInput { .. }
+            | Self::MasterReset { .. } => None,
         }
     }
 }

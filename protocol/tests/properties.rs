@@ -325,6 +325,9 @@ fn master_to_host() -> impl Strategy<Value = MasterToHost> {
                 master_time_us,
             }
         }),
+        any::<u8>().prop_map(|c| MasterToHost::MasterReset {
+            cause: ResetCause::from_code(c)
+        }),
         (any::<u16>(), any::<u8>(), identify()).prop_map(|(reply_to, joint, identity)| {
             MasterToHost::Identity {
                 reply_to,

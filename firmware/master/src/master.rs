@@ -198,6 +198,9 @@ pub struct Master {
     /// A joint that accepted SAVE_CONFIG may be silent until then, us.
     saving_until_us: [u64; MAX_JOINTS],
     estop: EstopInput,
+    /// Why the master last came out of reset (the board reads its reset
+    /// flags at boot), reported once after the first compatible Hello.
+    reset_cause: Option<navi_protocol::i2c::ResetCause>,
     stats: MasterStats,
 }
 
@@ -260,6 +263,7 @@ impl Master {
             fault_code: [FaultCode::None; MAX_JOINTS],
             saving_until_us: [0; MAX_JOINTS],
             estop: EstopInput::default(),
+            reset_cause: None,
             stats: MasterStats::default(),
             cfg,
         })
@@ -314,6 +318,15 @@ impl Master {
     }
 
     // ---- hardware E-stop input -------------------------------------------
+
+    /// Records why the master MCU last reset (the board reads RCC_CSR at
+    /// boot); the first compatible Hello after it gets a
+    /// `MasterToHost::MasterReset` with it, so a host that finds the arm
+    /// locked learns the master rebooted (a watchdog reset, a brown-out)
+    /// rather than nothing.
+    pub fn set_reset_cause(&mut self, cause: navi_protocol::i2c::ResetCause) {
+        self.reset_cause = Some(cause);
+    }
 
     /// Feeds one raw sample of the hardware E-stop input: `pressed` is the
     /// contact *open* (normally-closed contact, so a broken wire or an
@@ -597,6 +610,9 @@ impl Master {
         self.session = Session::Connected;
         self.telemetry_every = 1;
         self.telemetry_countdown = 1;
+        if let Some(cause) = self.reset_cause.take() {
+            self.push_tx(MasterToHost::MasterReset { cause });
+        }
         if let Some((at, silent_ms)) = self.tripped_at_us.take() {
             self.push_tx(MasterToHost::WatchdogTripped {
                 master_time_us: at,

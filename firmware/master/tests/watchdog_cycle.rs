@@ -475,3 +475,47 @@ fn after_a_trip_clear_fault_waits_for_a_locking_brake_and_the_arm_moves_again() 
         .replies()
         .contains(&MasterToHost::MoveDone { move_id: 50 }));
 }
+
+/// The master's own reset cause reaches the first compatible host once, right
+/// after the HelloReply; a second Hello does not repeat it.
+#[test]
+fn the_masters_reset_cause_is_reported_once_after_the_first_hello() {
+    use navi_protocol::i2c::ResetCause;
+    let mut rig = Rig::new(6);
+    rig.master.set_reset_cause(ResetCause::Watchdog);
+    rig.run_for(5_000);
+    let unsolicited = |rig: &Rig, from: usize| -> Vec<MasterToHost> {
+        rig.host.rx[from..]
+            .iter()
+            .filter(|m| !matches!(m, MasterToHost::Telemetry(_)))
+            .cloned()
+            .collect()
+    };
+    let before = rig.host.rx.len();
+    let now = rig.now_us();
+    rig.host.hello(&mut rig.master, now);
+    rig.run_for(2_000);
+    let after = unsolicited(&rig, before);
+    assert!(
+        matches!(after.first(), Some(MasterToHost::HelloReply { .. })),
+        "{after:?}"
+    );
+    assert_eq!(
+        after.get(1),
+        Some(&MasterToHost::MasterReset {
+            cause: ResetCause::Watchdog
+        }),
+        "{after:?}"
+    );
+    let before = rig.host.rx.len();
+    let now = rig.now_us();
+    rig.host.hello(&mut rig.master, now);
+    rig.run_for(2_000);
+    let again = unsolicited(&rig, before);
+    assert!(
+        !again
+            .iter()
+            .any(|m| matches!(m, MasterToHost::MasterReset { .. })),
+        "{again:?}"
+    );
+}

@@ -76,6 +76,16 @@ pub fn event_text(
         } else {
             format!("E-stop button released at {}", when(*master_time_us, &to_wall))
         }),
+        // A power-up or the reset button is routine; anything else means
+        // the master lost what it was doing.
+        MasterToHost::MasterReset { cause } if cause.is_unexpected() => Some(format!(
+            "the chain master restarted after a {} reset: the joints' own watchdogs stopped and locked any joint that was active; check navi status, then run navi clear-fault",
+            match cause {
+                navi_protocol::i2c::ResetCause::Watchdog => "watchdog (its firmware hung)",
+                navi_protocol::i2c::ResetCause::BrownOut => "brown-out (supply dropped)",
+                _ => "software (after a panic)",
+            }
+        )),
         _ => None,
     }
 }
@@ -93,6 +103,20 @@ mod tests {
             format_wall_time(SystemTime::UNIX_EPOCH + Duration::from_secs(951_782_400)),
             "2000-02-29 00:00:00.000 UTC"
         );
+    }
+
+    #[test]
+    fn an_unexpected_master_reset_is_told_and_a_power_up_is_not() {
+        use navi_protocol::i2c::ResetCause;
+        let t = |cause| event_text(&MasterToHost::MasterReset { cause }, |_| None);
+        let text = t(ResetCause::Watchdog).expect("told");
+        assert!(
+            text.contains("watchdog") && text.contains("clear-fault"),
+            "{text}"
+        );
+        assert!(t(ResetCause::BrownOut).is_some());
+        assert_eq!(t(ResetCause::PowerOn), None);
+        assert_eq!(t(ResetCause::Pin), None);
     }
 
     #[test]

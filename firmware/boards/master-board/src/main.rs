@@ -323,6 +323,8 @@ async fn bridge(
     }
 }
 
-/// The master's own reset cause to its core. Until the core takes it (the
-/// master branch), it is only logged at boot (see `main`).
-fn master_reset_cause(_master: &mut Master, _cause: ResetCause) {}
+/// The master's own reset cause to its core, which reports it to the first
+/// host after the Hello (`MasterToHost::MasterReset`).
+fn master_reset_cause(master: &mut Master, cause: ResetCause) {
+    master.set_reset_cause(cause);
+}
