@@ -166,8 +166,12 @@ proptest! {
             prop_assert!(sol.position_error_mm < 1e-3 && sol.rotation_error_rad < 1e-6);
             prop_assert!(limits.violation(&sol.q_rad).is_none());
         }
-        // Away from the wrist singularity the original branch is among them.
-        if (q.0[4].abs() - std::f64::consts::FRAC_PI_2).abs() > 0.05 {
+        // Away from the wrist singularity (q5 = +-pi/2) and the stretched
+        // elbow (q3 = 0) the original branch is among them. Near the elbow
+        // the problem is ill-conditioned: seed 9696488867679273346 (q3 =
+        // 0.0012 rad) gave two solutions 1.2e-5 rad either side of the
+        // original, both within 7e-8 mm, which is right, not a miss.
+        if (q.0[4].abs() - std::f64::consts::FRAC_PI_2).abs() > 0.05 && q.0[2].abs() > 0.01 {
             prop_assert!(contains(&s, &q, 1e-5), "seed {seed}: q {:?} not in {:?}", q, s);
         }
     }
