@@ -32,11 +32,9 @@
 use std::fmt;
 use std::path::Path;
 
-use navi_protocol::i2c::{ConfigItem, JOINT_BASE_ADDR};
-use navi_protocol::limits::{
-    deg_to_counts, DEFAULT_ANGLE_RANGES_DEG, DEFAULT_MAX_ACCEL_COUNTS_PER_S2,
-    DEFAULT_MAX_SPEED_COUNTS_PER_S,
-};
+use navi_joint::config::JointConfig;
+use navi_protocol::i2c::ConfigItem;
+use navi_protocol::limits::{clear_of_wrap, WRAP_MARGIN_COUNTS};
 use navi_protocol::{ENCODER_COUNTS_PER_REV, MAX_JOINTS};
 use serde::{Deserialize, Serialize};
 
@@ -47,13 +45,6 @@ pub const DEG_PER_COUNT: f64 = 360.0 / ENCODER_COUNTS_PER_REV as f64;
 
 /// Default file name looked up in the working directory.
 pub const DEFAULT_FILE: &str = "navi.toml";
-
-/// Joint firmware default hold tolerance, counts (0.25 deg).
-pub const DEFAULT_HOLD_TOLERANCE_COUNTS: u16 = 45;
-/// Joint firmware default hold time, ms.
-pub const DEFAULT_HOLD_TIME_MS: u16 = 20;
-/// Joint firmware default brake and clutch threshold, mA.
-pub const DEFAULT_THRESHOLD_MA: u16 = 600;
 
 /// One joint's settings, in counts and wire units (what the joint stores).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -79,19 +70,21 @@ pub struct JointSettings {
 }
 
 impl JointSettings {
-    /// The project defaults for joint `index` (0-based).
+    /// The project defaults for joint `index` (0-based): exactly what the
+    /// joint firmware boots with (`JointConfig::for_joint`), so there is no
+    /// second copy of a default to drift.
     pub fn default_for(index: usize) -> Self {
-        let r = DEFAULT_ANGLE_RANGES_DEG[index.min(MAX_JOINTS - 1)];
+        let c = JointConfig::for_joint(index as u8);
         Self {
-            address: JOINT_BASE_ADDR + index as u8,
-            min_counts: deg_to_counts(r.min_deg),
-            max_counts: deg_to_counts(r.max_deg),
-            max_speed_counts_per_s: DEFAULT_MAX_SPEED_COUNTS_PER_S,
-            max_accel_counts_per_s2: DEFAULT_MAX_ACCEL_COUNTS_PER_S2,
-            clutch_threshold_ma: DEFAULT_THRESHOLD_MA,
-            brake_threshold_ma: DEFAULT_THRESHOLD_MA,
-            hold_tolerance_counts: DEFAULT_HOLD_TOLERANCE_COUNTS,
-            hold_time_ms: DEFAULT_HOLD_TIME_MS,
+            address: c.i2c_address,
+            min_counts: c.limits.min_angle_counts,
+            max_counts: c.limits.max_angle_counts,
+            max_speed_counts_per_s: c.limits.max_speed_counts_per_s,
+            max_accel_counts_per_s2: c.limits.max_accel_counts_per_s2,
+            clutch_threshold_ma: c.brakes[0].threshold_ma,
+            brake_threshold_ma: c.brakes[1].threshold_ma,
+            hold_tolerance_counts: c.limits.hold_tolerance_counts,
+            hold_time_ms: c.limits.hold_time_ms,
         }
     }
 
@@ -193,6 +186,14 @@ pub enum ArmConfigError {
         /// Upper limit, deg.
         max_deg: f64,
     },
+    /// A value the joint firmware itself would refuse (its own
+    /// `JointConfig::validate`, the one table of safety ranges).
+    RefusedByJoint {
+        /// Joint number, 1-based.
+        joint: usize,
+        /// The firmware's reason, with the value and its range.
+        reason: String,
+    },
     /// Two joints share an I2C address.
     DuplicateAddress {
         /// The address.
@@ -229,6 +230,10 @@ impl fmt::Display for ArmConfigError {
             } => write!(
                 f,
                 "joint {joint}: min_deg {min_deg} must be below max_deg {max_deg}"
+            ),
+            Self::RefusedByJoint { joint, reason } => write!(
+                f,
+                "joint {joint}: {reason} (the joint firmware refuses it); fix it in the arm configuration file"
             ),
             Self::DuplicateAddress { address, joints } => write!(
                 f,
@@ -335,19 +340,16 @@ impl ArmConfig {
             }
             s.min_counts = deg_to_counts_f(min_deg);
             s.max_counts = deg_to_counts_f(max_deg);
-            if !navi_protocol::limits::clear_of_wrap(s.min_counts, s.max_counts) {
+            if !clear_of_wrap(s.min_counts, s.max_counts) {
+                let (field, value) = if s.min_counts < i16::MIN + WRAP_MARGIN_COUNTS {
+                    ("min_deg", min_deg)
+                } else {
+                    ("max_deg", max_deg)
+                };
                 return Err(ArmConfigError::BadValue {
                     joint: n,
-                    field: if s.min_counts < i16::MIN + navi_protocol::limits::WRAP_MARGIN_COUNTS {
-                        "min_deg"
-                    } else {
-                        "max_deg"
-                    },
-                    value: if s.min_counts < i16::MIN + navi_protocol::limits::WRAP_MARGIN_COUNTS {
-                        min_deg
-                    } else {
-                        max_deg
-                    },
+                    field,
+                    value,
                     allowed: "-179..=179 deg (the 16-bit encoder wraps at +-180 deg)",
                 });
             }
@@ -362,34 +364,31 @@ impl ArmConfig {
                 s.max_accel_counts_per_s2 = (v / DEG_PER_COUNT).round() as u16;
             }
             if let Some(v) = j.clutch_threshold_ma {
-                checked(
-                    n,
-                    "clutch_threshold_ma",
-                    f64::from(v),
-                    50.0,
-                    1400.0,
-                    "50..=1400 mA",
-                )?;
                 s.clutch_threshold_ma = v;
             }
             if let Some(v) = j.brake_threshold_ma {
-                checked(
-                    n,
-                    "brake_threshold_ma",
-                    f64::from(v),
-                    50.0,
-                    1400.0,
-                    "50..=1400 mA",
-                )?;
                 s.brake_threshold_ma = v;
             }
             if let Some(v) = j.hold_tolerance_deg {
-                let v = checked(n, "hold_tolerance_deg", v, 0.02, 5.0, "0.02..=5 deg")?;
+                // The range is the firmware's (below); this only keeps the
+                // conversion to counts finite and inside u16.
+                let v = checked(n, "hold_tolerance_deg", v, 0.0, 360.0, "0..=360 deg")?;
                 s.hold_tolerance_counts = (v / DEG_PER_COUNT).round() as u16;
             }
             if let Some(v) = j.hold_time_ms {
-                checked(n, "hold_time_ms", f64::from(v), 1.0, 1000.0, "1..=1000 ms")?;
                 s.hold_time_ms = v;
+            }
+            // What the joint will do with these values at connect: the same
+            // CONFIGURE items in the same order, checked by the firmware's
+            // own validate (one table of safety ranges, no copy here).
+            let mut joint_cfg = JointConfig::for_joint(i as u8);
+            for (item, value) in s.configure_items() {
+                joint_cfg
+                    .set(item, value)
+                    .map_err(|e| ArmConfigError::RefusedByJoint {
+                        joint: n,
+                        reason: e.to_string(),
+                    })?;
             }
         }
         for a in 0..MAX_JOINTS {
@@ -469,6 +468,23 @@ fn round6(x: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use navi_protocol::i2c::JOINT_BASE_ADDR;
+    use navi_protocol::limits::deg_to_counts;
+
+    #[test]
+    fn values_the_joint_firmware_refuses_are_refused_here() {
+        for text in [
+            "[[joint]]\nhold_time_ms = 0\n",
+            "[[joint]]\nclutch_threshold_ma = 4000\n",
+            "[[joint]]\nhold_tolerance_deg = 20\n",
+        ] {
+            let e = ArmConfig::from_toml(text, "t").unwrap_err();
+            assert!(
+                matches!(e, ArmConfigError::RefusedByJoint { joint: 1, .. }),
+                "{text}: {e}"
+            );
+        }
+    }
 
     #[test]
     fn defaults_are_the_spec_limits_in_counts() {

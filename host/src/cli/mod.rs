@@ -137,15 +137,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 /// Blocks SIGINT, SIGTERM and SIGHUP in this thread (and the threads it
-/// starts after) and returns a flag a thread named `name` raises when one
-/// arrives: the long-running commands (`serve`, `web`, `igtl serve`) poll
-/// it to lock the arm and exit cleanly, with no unsafe signal handler.
-pub(crate) fn stop_on_signals(
-    name: &str,
-) -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+/// starts after: they inherit the mask) and returns the set, so one waiter
+/// thread receives them with `wait` and no unsafe handler is needed.
+pub(crate) fn block_stop_signals() -> anyhow::Result<nix::sys::signal::SigSet> {
     use anyhow::Context as _;
     use nix::sys::signal::{SigSet, Signal};
-    use std::sync::atomic::{AtomicBool, Ordering};
     let mut signals = SigSet::empty();
     for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
         signals.add(s);
@@ -153,6 +149,17 @@ pub(crate) fn stop_on_signals(
     signals
         .thread_block()
         .context("cannot block SIGINT/SIGTERM")?;
+    Ok(signals)
+}
+
+/// [`block_stop_signals`], and a flag a thread named `name` raises when one
+/// arrives: the long-running commands (`serve`, `web`, `igtl serve`) poll
+/// it to lock the arm and exit cleanly.
+pub(crate) fn stop_on_signals(
+    name: &str,
+) -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let signals = block_stop_signals()?;
     let stop = std::sync::Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     std::thread::Builder::new()

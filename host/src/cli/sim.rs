@@ -183,17 +183,10 @@ fn stdin_is_watchable() -> bool {
 }
 
 pub fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
-    use nix::sys::signal::{SigSet, Signal};
     let config = sim_config(args)?;
     // Block the stop signals before any thread starts (threads inherit the
     // mask), so only the waiter thread below receives them.
-    let mut signals = SigSet::empty();
-    for s in [Signal::SIGINT, Signal::SIGTERM, Signal::SIGHUP] {
-        signals.add(s);
-    }
-    signals
-        .thread_block()
-        .context("cannot block SIGINT/SIGTERM")?;
+    let signals = super::block_stop_signals()?;
     let mut arm = EmulatedArm::new(config).context("building the emulated arm")?;
     settle_discovery(&mut arm)?;
     let pty = arm.serve_pty().context("serving the pty")?;
