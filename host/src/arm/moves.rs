@@ -15,7 +15,7 @@
 
 use std::fmt;
 
-use crate::arm_config::{JointSettings, RAD_PER_COUNT};
+use crate::arm_config::JointSettings;
 use crate::link::rad_to_counts;
 
 /// Longest move the protocol's millisecond field (u16) can carry, ms.
@@ -267,15 +267,10 @@ pub fn plan_move(
     })
 }
 
-/// Radians of `counts` (wire `i16`).
-pub fn rad_of(counts: i16) -> f64 {
-    f64::from(counts) * RAD_PER_COUNT
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::arm_config::ArmConfig;
+    use crate::arm_config::{ArmConfig, RAD_PER_COUNT};
 
     fn limits() -> Vec<JointSettings> {
         ArmConfig::default().joints.to_vec()
