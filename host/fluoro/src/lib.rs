@@ -1,0 +1,7 @@
+//! Fluoroscopy geometry (chapters 3-4 of the Navi-Robot thesis): the camera
+//! model with radial, tangential and thin-prism distortion, calibration from
+//! images of a circle-grid board (Zhang initialisation, Levenberg-Marquardt,
+//! control-point refinement), DLT from a 3D object, two-view geometry
+//! (fundamental matrix, epipolar lines, triangulation) and the calibration of
+//! a C-arm tracked by an optical localizer.
+#![forbid(unsafe_code)]
