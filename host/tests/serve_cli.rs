@@ -730,3 +730,60 @@ fn one_client_holds_the_motion_lease_while_every_client_watches_and_may_estop() 
     let r = b.call(10, r#"{"v":1,"id":10,"cmd":"clear_fault"}"#);
     assert_eq!(r["ok"], true, "{r}");
 }
+
+/// `navi master-config`: shows the chain master's configuration; `--save`
+/// is refused (with what to do, nothing written) while a joint is active
+/// or for invalid settings, and on a locked arm stores the change for the
+/// master's next start.
+#[test]
+fn master_config_saves_only_on_a_locked_arm_and_refusals_change_nothing() {
+    let _arm = one_arm();
+    let (_server, sock) = serve("master-config", &[]);
+    let shown = json(&navi_server(&sock, &["--json", "master-config"]));
+    assert_eq!(shown["watchdog_ms"], 200);
+    assert_eq!(shown["restart_pending"], false);
+    assert_eq!(shown["source"], "defaults (nothing stored)");
+
+    // A change without --save writes nothing and says how.
+    let out = navi_server(&sock, &["master-config", "--watchdog-ms", "300"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("add --save"), "{}", stderr(&out));
+
+    // Invalid settings: refused with the reason.
+    let out = navi_server(
+        &sock,
+        &[
+            "master-config",
+            "--save",
+            "--addresses",
+            "0x20,0x21,0x22,0x23,0x24,0x21",
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("share an address"),
+        "{}",
+        stderr(&out)
+    );
+
+    // An active arm: refused, told to lock it.
+    json(&navi_server(&sock, &["--json", "mode", "active"]));
+    let out = navi_server(&sock, &["master-config", "--save", "--watchdog-ms", "300"]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("navi mode locked"),
+        "{}",
+        stderr(&out)
+    );
+    let after = json(&navi_server(&sock, &["--json", "master-config"]));
+    assert_eq!(after["restart_pending"], false, "a refusal wrote nothing");
+
+    json(&navi_server(&sock, &["--json", "mode", "locked"]));
+    let saved = json(&navi_server(
+        &sock,
+        &["--json", "master-config", "--save", "--watchdog-ms", "300"],
+    ));
+    // Stored for the next start; the running watchdog is unchanged.
+    assert_eq!(saved["restart_pending"], true);
+    assert_eq!(saved["watchdog_ms"], 200);
+}

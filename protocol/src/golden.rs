@@ -16,8 +16,8 @@ use crate::i2c::{
     JointState, LatchedReply, LatchedStatus, RejectReason, ResetCause, StatusReply,
 };
 use crate::link::{
-    abort_cause, ArmSample, ErrorCode, Header, HostToMaster, JointPresence, JointReport, JointSel,
-    LinkError, MasterToHost, NakReason, ProbeFault,
+    abort_cause, ArmSample, ConfigSource, ErrorCode, Header, HostToMaster, JointPresence,
+    JointReport, JointSel, LinkError, MasterSettings, MasterToHost, NakReason, ProbeFault,
 };
 
 /// A positive vector: `bytes` is the encoding of `value` for address `addr`.
@@ -811,6 +811,35 @@ pub const HOST_TO_MASTER: &[LinkVector<HostToMaster>] = &[
             0x0A, 0x01, 0x16, 0x0F, 0x01, 0x02, 0xBE, 0xC1, 0x79, 0x72, 0x00,
         ],
     },
+    LinkVector {
+        name: "read_master_config",
+        header: Header {
+            version: 1,
+            seq: 25,
+        },
+        value: HostToMaster::ReadMasterConfig,
+        bytes: &[0x08, 0x01, 0x19, 0x10, 0x59, 0x0A, 0x34, 0x78, 0x00],
+    },
+    LinkVector {
+        name: "save_master_config_defaults",
+        header: Header {
+            version: 1,
+            seq: 26,
+        },
+        value: HostToMaster::SaveMasterConfig {
+            settings: MasterSettings {
+                joint_addrs: heapless::Vec::from_array([0x20, 0x21, 0x22, 0x23, 0x24, 0x25]),
+                cycle_hz: 1_000,
+                retries: 3,
+                watchdog_ms: 200,
+                bus_hz: 400_000,
+            },
+        },
+        bytes: &[
+            0x17, 0x01, 0x1A, 0x11, 0x06, 0x20, 0x21, 0x22, 0x23, 0x24, 0x25, 0xE8, 0x07, 0x03,
+            0xC8, 0x01, 0x80, 0xB5, 0x18, 0x8A, 0x09, 0x9D, 0x18, 0x00,
+        ],
+    },
 ];
 
 /// Master -> host frames.
@@ -1087,6 +1116,40 @@ pub const MASTER_TO_HOST: &[LinkVector<MasterToHost>] = &[
             cause: ResetCause::Watchdog,
         },
         bytes: &[0x09, 0x01, 0x18, 0x0D, 0x02, 0xD0, 0x55, 0x6D, 0xD0, 0x00],
+    },
+    LinkVector {
+        name: "master_config_reply",
+        header: Header {
+            version: 1,
+            seq: 27,
+        },
+        value: MasterToHost::MasterConfig {
+            reply_to: 26,
+            running: MasterSettings {
+                joint_addrs: heapless::Vec::from_array([0x20, 0x21, 0x22, 0x23, 0x24, 0x25]),
+                cycle_hz: 1_000,
+                retries: 3,
+                watchdog_ms: 200,
+                bus_hz: 400_000,
+            },
+            source: ConfigSource::Stored,
+            restart_pending: true,
+        },
+        bytes: &[
+            0x1A, 0x01, 0x1B, 0x0E, 0x1A, 0x06, 0x20, 0x21, 0x22, 0x23, 0x24, 0x25, 0xE8, 0x07,
+            0x03, 0xC8, 0x01, 0x80, 0xB5, 0x18, 0x01, 0x01, 0xD5, 0x50, 0x50, 0xF6, 0x00,
+        ],
+    },
+    LinkVector {
+        name: "master_config_defaults_corrupt",
+        header: Header {
+            version: 1,
+            seq: 28,
+        },
+        value: MasterToHost::MasterConfigDefaults {
+            source: ConfigSource::DefaultsCorrupt,
+        },
+        bytes: &[0x09, 0x01, 0x1C, 0x0F, 0x03, 0x18, 0xAF, 0x55, 0x92, 0x00],
     },
 ];
 

@@ -258,6 +258,53 @@ pub enum HostToMaster {
         /// Which joints.
         joint: JointSel,
     },
+    /// 16: the master's own configuration; answered by `MasterConfig`.
+    ReadMasterConfig,
+    /// 17: write the master's own configuration to its flash; it takes
+    /// effect at the master's next start (the bus clock and cycle cannot
+    /// change under a running arm). `Ack` once written and read back, or
+    /// `Error`: `Busy` unless every joint is locked and nothing moves (the
+    /// CPU stalls for up to 0.5 s while a flash page is erased),
+    /// `InvalidConfig` (detail says which check of the master's own validation failed),
+    /// `StoreFailed`, `Unsupported` on a master without a store.
+    SaveMasterConfig {
+        /// The configuration to store.
+        settings: MasterSettings,
+    },
+}
+
+/// The master's own configuration as it crosses the link (the firmware
+/// build id belongs to the image and is not part of it).
+// No defmt::Format: heapless::Vec does not implement it (the boards log
+// the fields they need).
+#[derive(Clone, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct MasterSettings {
+    /// 7-bit I2C address of each joint, in joint order.
+    pub joint_addrs: heapless::Vec<u8, MAX_JOINTS>,
+    /// Full-state cycle rate, Hz.
+    pub cycle_hz: u32,
+    /// Retries after a failed bus transaction.
+    pub retries: u8,
+    /// Host watchdog timeout, ms.
+    pub watchdog_ms: u32,
+    /// I2C clock, Hz.
+    pub bus_hz: u32,
+}
+
+/// Where the master's running configuration came from at its start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum ConfigSource {
+    /// 0: the master did not say (an emulator without a store, an old image).
+    NotReported,
+    /// 1: its flash store.
+    Stored,
+    /// 2: the image's defaults: nothing was ever stored (a new board).
+    DefaultsBlank,
+    /// 3: the image's defaults because the stored copy could not be used
+    /// (damaged, another format, invalid): save a configuration again.
+    DefaultsCorrupt,
 }
 
 /// Frame-level refusal (the request was not understood at all).
@@ -309,6 +356,13 @@ pub enum ErrorCode {
     /// or a duplicate delivered out of order. It was not executed. `detail`
     /// = the `seq` of the last executed request.
     Stale,
+    /// `SaveMasterConfig` with settings the master would refuse at start
+    /// (`detail`: 1 no joints, 2 reserved address, 3 duplicate address, 4 bus
+    /// clock, 5 zero watchdog, 6 cycle rate beyond the bus, 7 other).
+    InvalidConfig,
+    /// The flash store failed to write or verify (`detail`: 1 flash error,
+    /// 2 refused, 3 other); the previous stored copy is still the one used.
+    StoreFailed,
 }
 
 /// Requests whose `seq` is up to this far ahead of the last executed one
@@ -572,6 +626,25 @@ pub enum MasterToHost {
         /// The master MCU's reset cause.
         cause: crate::i2c::ResetCause,
     },
+    /// 14: answer to `ReadMasterConfig`.
+    MasterConfig {
+        /// `seq` of the request.
+        reply_to: u16,
+        /// The configuration the master runs with.
+        running: MasterSettings,
+        /// Where it came from at start.
+        source: ConfigSource,
+        /// A different configuration was saved since the start and takes
+        /// effect at the next one.
+        restart_pending: bool,
+    },
+    /// 15: unsolicited, once, after the first compatible `Hello`: the
+    /// stored master configuration could not be used and the master runs
+    /// on its defaults (`source` = `DefaultsCorrupt`).
+    MasterConfigDefaults {
+        /// Why the defaults.
+        source: ConfigSource,
+    },
 }
 
 impl MasterToHost {
@@ -585,13 +658,15 @@ impl MasterToHost {
             | Self::Status { reply_to, .. }
             | Self::Identity { reply_to, .. }
             | Self::Discovery { reply_to, .. }
-            | Self::Config { reply_to, .. } => Some(*reply_to),
+            | Self::Config { reply_to, .. }
+            | Self::MasterConfig { reply_to, .. } => Some(*reply_to),
             Self::Telemetry(_)
             | Self::MoveDone { .. }
             | Self::Fault { .. }
             | Self::WatchdogTripped { .. }
             | Self::EstopInput { .. }
-            | Self::MasterReset { .. } => None,
+            | Self::MasterReset { .. }
+            | Self::MasterConfigDefaults { .. } => None,
         }
     }
 }

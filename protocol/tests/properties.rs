@@ -159,6 +159,8 @@ fn host_to_master() -> impl Strategy<Value = HostToMaster> {
         (any::<u8>(), sel(ConfigItem::ALL))
             .prop_map(|(joint, item)| HostToMaster::ReadConfig { joint, item }),
         joint_sel().prop_map(|joint| HostToMaster::SaveConfig { joint }),
+        Just(HostToMaster::ReadMasterConfig),
+        master_settings().prop_map(|settings| HostToMaster::SaveMasterConfig { settings }),
     ]
 }
 
@@ -328,6 +330,21 @@ fn master_to_host() -> impl Strategy<Value = MasterToHost> {
         any::<u8>().prop_map(|c| MasterToHost::MasterReset {
             cause: ResetCause::from_code(c)
         }),
+        (
+            any::<u16>(),
+            master_settings(),
+            config_source(),
+            any::<bool>()
+        )
+            .prop_map(|(reply_to, running, source, restart_pending)| {
+                MasterToHost::MasterConfig {
+                    reply_to,
+                    running,
+                    source,
+                    restart_pending,
+                }
+            }),
+        config_source().prop_map(|source| MasterToHost::MasterConfigDefaults { source }),
         (any::<u16>(), any::<u8>(), identify()).prop_map(|(reply_to, joint, identity)| {
             MasterToHost::Identity {
                 reply_to,
@@ -607,4 +624,32 @@ fn seq_age_across_the_host_wrap() {
     assert_eq!(seq_age(0, SEQ_WINDOW), SeqAge::Stale);
     assert_eq!(seq_age(SEQ_WINDOW, 0), SeqAge::Stale);
     assert_eq!(seq_age(0, SEQ_WINDOW - 1), SeqAge::New);
+}
+
+fn master_settings() -> impl Strategy<Value = MasterSettings> {
+    (
+        proptest::collection::vec(any::<u8>(), 0..=MAX_JOINTS),
+        any::<u32>(),
+        any::<u8>(),
+        any::<u32>(),
+        any::<u32>(),
+    )
+        .prop_map(
+            |(addrs, cycle_hz, retries, watchdog_ms, bus_hz)| MasterSettings {
+                joint_addrs: addrs.into_iter().collect(),
+                cycle_hz,
+                retries,
+                watchdog_ms,
+                bus_hz,
+            },
+        )
+}
+
+fn config_source() -> impl Strategy<Value = ConfigSource> {
+    prop_oneof![
+        Just(ConfigSource::NotReported),
+        Just(ConfigSource::Stored),
+        Just(ConfigSource::DefaultsBlank),
+        Just(ConfigSource::DefaultsCorrupt),
+    ]
 }

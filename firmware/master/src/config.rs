@@ -194,6 +194,52 @@ impl fmt::Display for ConfigError {
 
 impl core::error::Error for ConfigError {}
 
+impl ConfigError {
+    /// The `detail` of `ErrorCode::InvalidConfig` for this refusal
+    /// (documented on the error code).
+    pub const fn detail(&self) -> i32 {
+        match self {
+            Self::NoJoints => 1,
+            Self::ReservedAddress { .. } => 2,
+            Self::DuplicateAddress { .. } => 3,
+            Self::UnsupportedBusClock { .. } => 4,
+            Self::ZeroWatchdog => 5,
+            Self::CycleRateTooHigh { .. } => 6,
+        }
+    }
+}
+
+impl MasterConfig {
+    /// The link form (everything but the image's build id).
+    pub fn to_settings(&self) -> navi_protocol::link::MasterSettings {
+        navi_protocol::link::MasterSettings {
+            joint_addrs: self.joint_addrs.clone(),
+            cycle_hz: self.cycle_hz,
+            retries: self.retries,
+            watchdog_ms: self.watchdog_ms,
+            bus_hz: self.bus_hz,
+        }
+    }
+
+    /// A configuration from its link form, with this image's build id;
+    /// checked with [`MasterConfig::validate`].
+    pub fn from_settings(
+        settings: &navi_protocol::link::MasterSettings,
+        firmware_build_id: u32,
+    ) -> Result<Self, ConfigError> {
+        let cfg = Self {
+            joint_addrs: settings.joint_addrs.clone(),
+            cycle_hz: settings.cycle_hz,
+            retries: settings.retries,
+            watchdog_ms: settings.watchdog_ms,
+            bus_hz: settings.bus_hz,
+            firmware_build_id,
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -137,8 +137,8 @@ pub mod motion;
 pub use config::{ConfigError, MasterConfig};
 pub use discovery::{Discovery, JointPresence};
 pub use master::{
-    Master, MasterStats, Phase, Session, ESTOP_DEBOUNCE_SAMPLES, ESTOP_DEBOUNCE_US, ESTOP_HOLD_US,
-    ESTOP_SAMPLE_US, JOB_QUEUE_LEN, MODE_BUSY_RETRY_US, MODE_BUSY_WAIT_US, SAVE_STALL_US,
-    TELEMETRY_QUEUE_LEN, TX_QUEUE_LEN,
+    Master, MasterSaveError, MasterStats, Phase, Session, ESTOP_DEBOUNCE_SAMPLES,
+    ESTOP_DEBOUNCE_US, ESTOP_HOLD_US, ESTOP_SAMPLE_US, JOB_QUEUE_LEN, MODE_BUSY_RETRY_US,
+    MODE_BUSY_WAIT_US, SAVE_STALL_US, TELEMETRY_QUEUE_LEN, TX_QUEUE_LEN,
 };
 pub use motion::MotionState;

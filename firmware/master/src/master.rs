@@ -8,8 +8,8 @@ use navi_protocol::i2c::{
 };
 use navi_protocol::link::{
     abort_cause, check_compatible, decode_body, decode_frame_raw, encode_frame, seq_age, ArmSample,
-    ErrorCode, FeedEvent, FrameAccumulator, Header, HostToMaster, JointReport, JointSel, LinkError,
-    MasterToHost, NakReason, SeqAge, MAX_LINK_FRAME,
+    ConfigSource, ErrorCode, FeedEvent, FrameAccumulator, Header, HostToMaster, JointReport,
+    JointSel, LinkError, MasterSettings, MasterToHost, NakReason, SeqAge, MAX_LINK_FRAME,
 };
 use navi_protocol::{MAX_JOINTS, PROTOCOL_VERSION};
 
@@ -201,7 +201,45 @@ pub struct Master {
     /// Why the master last came out of reset (the board reads its reset
     /// flags at boot), reported once after the first compatible Hello.
     reset_cause: Option<navi_protocol::i2c::ResetCause>,
+    /// Where the running configuration came from; `NotReported` also
+    /// means "no store" (`SaveMasterConfig` is then unsupported).
+    config_source: ConfigSource,
+    /// Report `MasterConfigDefaults` after the next compatible Hello.
+    report_config_defaults: bool,
+    /// The master-configuration save in flight.
+    master_save: MasterSave,
+    /// A configuration other than the running one was saved.
+    restart_pending: bool,
     stats: MasterStats,
+}
+
+/// The life of one `SaveMasterConfig`: accepted by the core, handed to the
+/// board (which writes its flash outside `poll`), answered when it is done.
+#[derive(Clone, Debug, PartialEq, Eq)]
+enum MasterSave {
+    Idle,
+    /// Accepted, waiting for the board's [`Master::take_master_save`].
+    Requested {
+        seq: u16,
+        cfg: MasterConfig,
+    },
+    /// Taken by the board; [`Master::master_save_done`] answers it.
+    Writing {
+        seq: u16,
+        cfg: MasterConfig,
+    },
+}
+
+/// Why the board could not store a master configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum MasterSaveError {
+    /// The flash driver failed (programming error, write protection).
+    Flash,
+    /// The store refused the record.
+    Refused,
+    /// Anything else (geometry, a payload that does not fit).
+    Other,
 }
 
 /// Debounce of the hardware E-stop input (normally-closed contact: an open
@@ -264,6 +302,10 @@ impl Master {
             saving_until_us: [0; MAX_JOINTS],
             estop: EstopInput::default(),
             reset_cause: None,
+            config_source: ConfigSource::NotReported,
+            report_config_defaults: false,
+            master_save: MasterSave::Idle,
+            restart_pending: false,
             stats: MasterStats::default(),
             cfg,
         })
@@ -315,6 +357,90 @@ impl Master {
     /// `Hello` after power-up on, whatever the session state).
     pub fn watchdog_armed(&self) -> bool {
         self.watchdog_armed
+    }
+
+    // ---- the master's own configuration store -----------------------------
+
+    /// Records where the running configuration came from (the board loads
+    /// it from flash before [`Master::new`]). A master that was told this
+    /// has a store: `SaveMasterConfig` is accepted. `DefaultsCorrupt` is
+    /// reported to the first host after its Hello
+    /// (`MasterToHost::MasterConfigDefaults`).
+    pub fn set_config_source(&mut self, source: ConfigSource) {
+        self.config_source = source;
+        self.report_config_defaults = source == ConfigSource::DefaultsCorrupt;
+    }
+
+    /// A configuration to write to flash, once per accepted
+    /// `SaveMasterConfig`. Call it after [`Master::poll`], write the store
+    /// (the CPU stalls: nothing else runs), then call
+    /// [`Master::master_save_done`]. Checked again here: if a joint became
+    /// active since the request was accepted, the request is answered
+    /// `Busy` and `None` is returned (nothing is written).
+    pub fn take_master_save(&mut self) -> Option<MasterConfig> {
+        if !matches!(self.master_save, MasterSave::Requested { .. }) {
+            return None;
+        }
+        let MasterSave::Requested { seq, cfg } =
+            core::mem::replace(&mut self.master_save, MasterSave::Idle)
+        else {
+            return None;
+        };
+        if self.arm_active() || !self.jobs.is_empty() {
+            self.error(seq, ErrorCode::Busy, None, 0);
+            return None;
+        }
+        self.master_save = MasterSave::Writing {
+            seq,
+            cfg: cfg.clone(),
+        };
+        Some(cfg)
+    }
+
+    /// The board finished writing the configuration from
+    /// [`Master::take_master_save`]: answers the request (`Ack`, or
+    /// `StoreFailed`). `now_us` is the time after the write: the stall
+    /// does not count as host silence.
+    pub fn master_save_done(&mut self, result: Result<(), MasterSaveError>, now_us: u64) {
+        if !matches!(self.master_save, MasterSave::Writing { .. }) {
+            return;
+        }
+        let MasterSave::Writing { seq, cfg } =
+            core::mem::replace(&mut self.master_save, MasterSave::Idle)
+        else {
+            return;
+        };
+        self.last_rx_us = self.last_rx_us.max(now_us);
+        match result {
+            Ok(()) => {
+                self.restart_pending = cfg != self.cfg;
+                self.reply(MasterToHost::Ack { reply_to: seq });
+            }
+            Err(e) => {
+                let detail = match e {
+                    MasterSaveError::Flash => 1,
+                    MasterSaveError::Refused => 2,
+                    MasterSaveError::Other => 3,
+                };
+                self.error(seq, ErrorCode::StoreFailed, None, detail);
+            }
+        }
+    }
+
+    fn on_save_master_config(&mut self, seq: u16, settings: &MasterSettings) {
+        if self.config_source == ConfigSource::NotReported {
+            return self.error(seq, ErrorCode::Unsupported, None, 0);
+        }
+        // Checked before anything changes, so a refusal changes nothing:
+        // the flash erase stalls the CPU (no bus cycle, no host frame) for
+        // up to 0.5 s, which only a locked, still arm may sit through.
+        if self.arm_active() || !self.jobs.is_empty() || self.master_save != MasterSave::Idle {
+            return self.error(seq, ErrorCode::Busy, None, 0);
+        }
+        match MasterConfig::from_settings(settings, self.cfg.firmware_build_id) {
+            Ok(cfg) => self.master_save = MasterSave::Requested { seq, cfg },
+            Err(e) => self.error(seq, ErrorCode::InvalidConfig, None, e.detail()),
+        }
     }
 
     // ---- hardware E-stop input -------------------------------------------
@@ -574,7 +700,12 @@ impl Master {
     }
 
     fn in_progress(&self, seq: u16) -> bool {
-        self.motion.pending_seq() == Some(seq)
+        let saving = match &self.master_save {
+            MasterSave::Requested { seq: s, .. } | MasterSave::Writing { seq: s, .. } => *s == seq,
+            MasterSave::Idle => false,
+        };
+        saving
+            || self.motion.pending_seq() == Some(seq)
             || self.jobs.iter().any(|j| j.seq == seq)
             || self.urgent_acks.contains(&seq)
     }
@@ -612,6 +743,11 @@ impl Master {
         self.telemetry_countdown = 1;
         if let Some(cause) = self.reset_cause.take() {
             self.push_tx(MasterToHost::MasterReset { cause });
+        }
+        if core::mem::take(&mut self.report_config_defaults) {
+            self.push_tx(MasterToHost::MasterConfigDefaults {
+                source: self.config_source,
+            });
         }
         if let Some((at, silent_ms)) = self.tripped_at_us.take() {
             self.push_tx(MasterToHost::WatchdogTripped {
@@ -770,6 +906,17 @@ impl Master {
                 cmd: JointCommand::SaveConfig,
                 sel: joint,
             },
+            HostToMaster::ReadMasterConfig => {
+                return self.reply(MasterToHost::MasterConfig {
+                    reply_to: seq,
+                    running: self.cfg.to_settings(),
+                    source: self.config_source,
+                    restart_pending: self.restart_pending,
+                })
+            }
+            HostToMaster::SaveMasterConfig { settings } => {
+                return self.on_save_master_config(seq, &settings)
+            }
             // Answered from memory: discovery ran at boot, no bus work.
             HostToMaster::GetDiscovery => {
                 let mut joints = Vec::new();

@@ -1,4 +1,5 @@
-//! `cargo xtask size`: build both board images in release and report their
+//! `cargo xtask size`: build both board images (joint: `release`, master:
+//! `master`, the size profile) and report their
 //! flash and static RAM use, failing when one is over budget.
 //!
 //! Output is one line per image (CI greps it), then the same numbers as
@@ -32,8 +33,11 @@ pub const FLASH_BUDGET_BYTES: u64 = 64 * 1024;
 /// Static RAM budget per image (issue 4).
 pub const RAM_BUDGET_BYTES: u64 = 16 * 1024;
 
-/// The board images, as binary names of the boards workspace.
-const IMAGES: [&str; 2] = ["joint-board", "master-board"];
+/// The board images, as binary names of the boards workspace, with the
+/// cargo profile each is built with (`firmware/boards/Cargo.toml`: the
+/// master image is built for size, the joint image keeps its step
+/// interrupt fast).
+const IMAGES: [(&str, &str); 2] = [("joint-board", "release"), ("master-board", "master")];
 const TARGET: &str = "thumbv7em-none-eabihf";
 
 /// Build both images, print one size line each, fail if one is over budget.
@@ -49,8 +53,8 @@ pub fn run() -> Result<(), String> {
 
     let mut over_budget = Vec::new();
     let mut measured = Vec::new();
-    for name in IMAGES {
-        let elf_path = target_dir.join(TARGET).join("release").join(name);
+    for (name, profile) in IMAGES {
+        let elf_path = target_dir.join(TARGET).join(profile).join(name);
         let bytes = std::fs::read(&elf_path)
             .map_err(|e| format!("cannot read image {}: {e}", elf_path.display()))?;
         let sizes = measure_elf(&bytes).map_err(|e| format!("{}: {e}", elf_path.display()))?;
@@ -100,34 +104,72 @@ fn boards_dir() -> PathBuf {
     dir.canonicalize().unwrap_or(dir)
 }
 
+/// `--remap-path-prefix` flags that shorten the source paths kept in the
+/// images (panic locations of embassy, postcard, ...: about 1.3 KiB of
+/// `/root/.cargo/registry/src/index.crates.io-.../` and checkout prefixes
+/// in the master image). They also make the image independent of where
+/// the checkout and the cargo home are, so every machine measures the same.
+pub fn remap_flags(cargo_home: &Path, firmware_dir: &Path) -> Vec<String> {
+    let mut prefixes = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(cargo_home.join("registry").join("src")) {
+        let mut dirs: Vec<PathBuf> = entries.filter_map(|e| e.ok()).map(|e| e.path()).collect();
+        dirs.sort();
+        prefixes.extend(dirs);
+    }
+    prefixes.push(cargo_home.join("git").join("checkouts"));
+    prefixes.push(firmware_dir.to_path_buf());
+    prefixes
+        .iter()
+        .map(|p| format!("--remap-path-prefix={}/=", p.display()))
+        .collect()
+}
+
+fn cargo_home() -> PathBuf {
+    if let Some(home) = std::env::var_os("CARGO_HOME") {
+        return PathBuf::from(home);
+    }
+    let home = std::env::var_os("HOME").unwrap_or_else(|| "/".into());
+    PathBuf::from(home).join(".cargo")
+}
+
 fn build_images(boards_dir: &Path, target_dir: &Path) -> Result<(), String> {
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-    let mut cmd = Command::new(cargo);
-    // Run inside the boards workspace so its .cargo/config.toml applies;
-    // target and target dir are still explicit so the ELF paths are known.
-    cmd.current_dir(boards_dir)
-        .args(["build", "--release", "--target", TARGET])
-        .arg("--target-dir")
-        .arg(target_dir);
-    for name in IMAGES {
-        cmd.args(["-p", name]);
+    let firmware_dir = boards_dir.parent().unwrap_or(boards_dir);
+    let flags = remap_flags(&cargo_home(), firmware_dir);
+    let rustflags = format!(
+        "build.rustflags=[{}]",
+        flags
+            .iter()
+            .map(|f| format!("{f:?}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    for (name, profile) in IMAGES {
+        let mut cmd = Command::new(&cargo);
+        // Run inside the boards workspace so its .cargo/config.toml applies;
+        // target and target dir are still explicit so the ELF paths are known.
+        cmd.current_dir(boards_dir)
+            .args(["build", "--profile", profile, "--target", TARGET])
+            .args(["--config", &rustflags])
+            .arg("--target-dir")
+            .arg(target_dir)
+            .args(["-p", name]);
+        // The joint image's address comes from NAVI_JOINT_INDEX; every index
+        // builds the same code, so size joint 0 unless the caller chose one.
+        if std::env::var_os("NAVI_JOINT_INDEX").is_none() {
+            cmd.env("NAVI_JOINT_INDEX", "0");
+        }
+        let status = cmd
+            .status()
+            .map_err(|e| format!("cannot start cargo to build the board images: {e}"))?;
+        if !status.success() {
+            return Err(format!(
+                "building {name} in {} failed ({status})",
+                boards_dir.display()
+            ));
+        }
     }
-    // The joint image's address comes from NAVI_JOINT_INDEX; every index
-    // builds the same code, so size joint 0 unless the caller chose one.
-    if std::env::var_os("NAVI_JOINT_INDEX").is_none() {
-        cmd.env("NAVI_JOINT_INDEX", "0");
-    }
-    let status = cmd
-        .status()
-        .map_err(|e| format!("cannot start cargo to build the board images: {e}"))?;
-    if status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "building the board images in {} failed ({status})",
-            boards_dir.display()
-        ))
-    }
+    Ok(())
 }
 
 /// Flash and static RAM of one image, in bytes.

@@ -10,8 +10,8 @@ use embedded_hal::i2c::I2c;
 use navi_joint::brake::{unit_index, BrakeUnit, CurrentSense, PinHBridge};
 use navi_joint::{JointConfig, JointController, JointHardware, Ticks};
 use navi_master::config::MasterConfig;
-use navi_master::Master;
-use navi_protocol::link::MAX_LINK_FRAME;
+use navi_master::{Master, MasterSaveError};
+use navi_protocol::link::{ConfigSource, MAX_LINK_FRAME};
 use navi_protocol::timing::BusTiming;
 
 use super::engine::{ArmConfig, ArmEngine, ArmError, JointCore, MasterCore};
@@ -146,6 +146,9 @@ pub struct RealMaster {
     pending: VecDeque<u8>,
     /// From this emulated time (ns) the board's E-stop button is pressed.
     estop_button_at_ns: Option<u64>,
+    /// The master board's configuration store (the same `navi-store` record
+    /// ring as the board, over a RAM model of sectors 1-3), blank at start.
+    flash: Box<JointFlash>,
 }
 
 /// The master board's E-stop input as its GPIO read would give it, every
@@ -164,12 +167,42 @@ impl RealMaster {
 
     /// A master with `cfg` (cycle rate, bus clock, watchdog, addresses).
     pub fn with_config(cfg: MasterConfig) -> Result<Self, ArmError> {
-        let master = Master::new(cfg).map_err(|e| ArmError::Core(format!("{e:?}")))?;
+        let mut master = Master::new(cfg).map_err(|e| ArmError::Core(format!("{e:?}")))?;
+        // A new board: nothing stored yet, so the master runs on `cfg` (its
+        // defaults) and accepts SaveMasterConfig like the board does.
+        master.set_config_source(ConfigSource::DefaultsBlank);
         Ok(Self {
             master,
             pending: VecDeque::new(),
             estop_button_at_ns: None,
+            flash: Box::new(JointFlash::new()),
         })
+    }
+
+    /// What the master's store holds (`None`: nothing saved yet, or no
+    /// usable copy): what the master would start with after a power cycle.
+    pub fn stored_config(&mut self) -> Option<MasterConfig> {
+        let defaults = self.master.config().clone();
+        match navi_store::load_master(&mut *self.flash, defaults) {
+            Ok((cfg, navi_store::LoadOutcome::Loaded)) => Some(cfg),
+            _ => None,
+        }
+    }
+
+    /// Writes a save the core accepted, as the board's main loop does
+    /// after `poll` (the emulator does not stall for the erase).
+    fn run_master_save(&mut self, now_us: u64) {
+        let Some(cfg) = self.master.take_master_save() else {
+            return;
+        };
+        let result = navi_store::save_master(&mut *self.flash, &cfg)
+            .map(|_| ())
+            .map_err(|e| match e {
+                navi_store::StoreError::Flash(_) => MasterSaveError::Flash,
+                navi_store::StoreError::Refused(_) => MasterSaveError::Refused,
+                _ => MasterSaveError::Other,
+            });
+        self.master.master_save_done(result, now_us);
     }
 
     /// Presses the board's E-stop button from `at_ns` of emulated time on
@@ -208,7 +241,9 @@ impl<B: I2c> MasterCore<B> for RealMaster {
     fn poll(&mut self, bus: &mut B, now_ns: u64) -> u64 {
         let pressed = self.estop_button_pressed(now_ns);
         drive_estop_input(&mut self.master, pressed, now_ns / 1000);
-        self.master.poll(bus, now_ns / 1000).saturating_mul(1000)
+        let wake_us = self.master.poll(bus, now_ns / 1000);
+        self.run_master_save(now_ns / 1000);
+        wake_us.saturating_mul(1000)
     }
 }
 

@@ -481,6 +481,61 @@ impl<T: Transport> Arm<T> {
         }
     }
 
+    /// The chain master's own configuration: what it runs with, where that
+    /// came from, and whether a saved one waits for its next start.
+    pub fn master_config(&mut self) -> Result<MasterConfigOut, ArmError> {
+        match self
+            .client
+            .request("ReadMasterConfig", &HostToMaster::ReadMasterConfig)?
+        {
+            MasterToHost::MasterConfig {
+                running,
+                source,
+                restart_pending,
+                ..
+            } => Ok(MasterConfigOut::new(&running, source, restart_pending)),
+            other => Err(ClientError::UnexpectedReply {
+                request: "ReadMasterConfig",
+                reply: format!("{other:?}"),
+            }
+            .into()),
+        }
+    }
+
+    /// Writes `change` over the master's running configuration to its flash
+    /// (it takes effect at the master's next start) and reads it back.
+    /// Refused, with what to do, unless every joint is locked and still.
+    pub fn save_master_config(
+        &mut self,
+        change: &MasterConfigChange,
+    ) -> Result<MasterConfigOut, ArmError> {
+        let mut settings = match self
+            .client
+            .request("ReadMasterConfig", &HostToMaster::ReadMasterConfig)?
+        {
+            MasterToHost::MasterConfig { running, .. } => running,
+            other => {
+                return Err(ClientError::UnexpectedReply {
+                    request: "ReadMasterConfig",
+                    reply: format!("{other:?}"),
+                }
+                .into())
+            }
+        };
+        change.apply(&mut settings)?;
+        match self.client.request_ack(
+            "SaveMasterConfig",
+            &HostToMaster::SaveMasterConfig { settings },
+        ) {
+            Ok(()) => {}
+            Err(ClientError::Refused { code, detail, .. }) => {
+                return Err(ArmError::Refused(master_save_refusal(code, detail)))
+            }
+            Err(e) => return Err(e.into()),
+        }
+        self.master_config()
+    }
+
     /// Every joint's state, with the notes gathered so far (taken).
     pub fn status(&mut self) -> Result<StatusOut, ArmError> {
         let reports = self.client.status()?;
@@ -1227,5 +1282,106 @@ mod tests {
         assert!(hold_duration(f64::NAN).is_err());
         assert!(hold_duration(-0.5).is_err());
         assert_eq!(hold_duration(1.5).ok(), Some(Duration::from_millis(1500)));
+    }
+}
+
+/// The chain master's configuration as `navi master-config` shows it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct MasterConfigOut {
+    /// I2C address of each joint, in joint order.
+    pub joint_addrs: Vec<u8>,
+    pub cycle_hz: u32,
+    pub retries: u8,
+    pub watchdog_ms: u32,
+    pub bus_hz: u32,
+    /// `stored`, `defaults (nothing stored)`, `defaults (stored copy
+    /// unusable)` or `not reported`.
+    pub source: String,
+    /// A saved configuration takes effect at the master's next start.
+    pub restart_pending: bool,
+}
+
+impl MasterConfigOut {
+    fn new(
+        s: &navi_protocol::link::MasterSettings,
+        source: navi_protocol::link::ConfigSource,
+        restart_pending: bool,
+    ) -> Self {
+        use navi_protocol::link::ConfigSource as C;
+        Self {
+            joint_addrs: s.joint_addrs.to_vec(),
+            cycle_hz: s.cycle_hz,
+            retries: s.retries,
+            watchdog_ms: s.watchdog_ms,
+            bus_hz: s.bus_hz,
+            source: match source {
+                C::Stored => "stored",
+                C::DefaultsBlank => "defaults (nothing stored)",
+                C::DefaultsCorrupt => "defaults (stored copy unusable: save one again)",
+                _ => "not reported",
+            }
+            .into(),
+            restart_pending,
+        }
+    }
+}
+
+/// The fields `navi master-config --save` changes; `None` keeps the
+/// running value.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+pub struct MasterConfigChange {
+    pub joint_addrs: Option<Vec<u8>>,
+    pub cycle_hz: Option<u32>,
+    pub retries: Option<u8>,
+    pub watchdog_ms: Option<u32>,
+    pub bus_hz: Option<u32>,
+}
+
+impl MasterConfigChange {
+    fn apply(&self, s: &mut navi_protocol::link::MasterSettings) -> Result<(), ArmError> {
+        if let Some(addrs) = &self.joint_addrs {
+            s.joint_addrs = heapless::Vec::from_slice(addrs).map_err(|_| {
+                ArmError::Refused(format!(
+                    "{} joint addresses given; the master drives at most {}",
+                    addrs.len(),
+                    navi_protocol::MAX_JOINTS
+                ))
+            })?;
+        }
+        if let Some(v) = self.cycle_hz {
+            s.cycle_hz = v;
+        }
+        if let Some(v) = self.retries {
+            s.retries = v;
+        }
+        if let Some(v) = self.watchdog_ms {
+            s.watchdog_ms = v;
+        }
+        if let Some(v) = self.bus_hz {
+            s.bus_hz = v;
+        }
+        Ok(())
+    }
+}
+
+/// A refused `SaveMasterConfig` in words, with what to do.
+fn master_save_refusal(code: ErrorCode, detail: i32) -> String {
+    match code {
+        ErrorCode::Busy => "master configuration not saved: the arm must be locked and still (the master's flash write stalls it for up to 0.5 s); run `navi mode locked` and try again".into(),
+        ErrorCode::InvalidConfig => format!(
+            "master configuration not saved: {} ",
+            match detail {
+                1 => "no joint address given",
+                2 => "a joint address is reserved by I2C (use 0x08..=0x77)",
+                3 => "two joints share an address",
+                4 => "unsupported bus clock (use 100000, 400000 or 1000000)",
+                5 => "a zero watchdog would trip at once (use e.g. 200 ms)",
+                6 => "the cycle rate is beyond what this bus clock and joint count sustain (lower --cycle-hz)",
+                _ => "the master refused the settings",
+            }
+        ).trim_end().to_string(),
+        ErrorCode::StoreFailed => "master configuration not saved: its flash store failed to write or verify; the previous copy stays in use (check the board's flash write protection)".into(),
+        ErrorCode::Unsupported => "this master has no configuration store (older firmware): update it".into(),
+        other => format!("master configuration not saved: {other:?} (detail {detail})"),
     }
 }

@@ -86,6 +86,9 @@ pub fn event_text(
                 _ => "software (after a panic)",
             }
         )),
+        MasterToHost::MasterConfigDefaults { .. } => Some(
+            "the chain master's stored configuration could not be used (damaged or another format): it runs on its defaults; check `navi master-config`, then save one with `navi master-config --save`".into(),
+        ),
         _ => None,
     }
 }

@@ -497,3 +497,96 @@ pub fn zero(args: &ZeroArgs, ctx: &Context) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// Arguments of `navi master-config`.
+#[derive(Debug, clap::Args)]
+pub struct MasterConfigArgs {
+    /// Write the configuration (the running one with the changes below)
+    /// to the chain master's flash; it takes effect at the master's next
+    /// start. Needs the arm locked and still.
+    #[arg(long)]
+    pub save: bool,
+    /// Joint I2C addresses in joint order, e.g. 0x20,0x21,0x22 (hex or decimal).
+    #[arg(long, value_delimiter = ',')]
+    pub addresses: Option<Vec<String>>,
+    /// Full-state cycle rate, Hz.
+    #[arg(long)]
+    pub cycle_hz: Option<u32>,
+    /// Retries after a failed bus transaction.
+    #[arg(long)]
+    pub retries: Option<u8>,
+    /// Host watchdog timeout, ms.
+    #[arg(long)]
+    pub watchdog_ms: Option<u32>,
+    /// I2C clock, Hz (100000, 400000 or 1000000).
+    #[arg(long)]
+    pub bus_hz: Option<u32>,
+}
+
+fn parse_addr(s: &str) -> anyhow::Result<u8> {
+    let t = s.trim();
+    let v = match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
+        Some(h) => u8::from_str_radix(h, 16),
+        None => t.parse::<u8>(),
+    };
+    v.map_err(|_| anyhow::anyhow!("--addresses: `{s}` is not an I2C address (0x08..=0x77)"))
+}
+
+pub fn master_config(args: &MasterConfigArgs, ctx: &Context) -> anyhow::Result<()> {
+    let change = crate::arm::MasterConfigChange {
+        joint_addrs: args
+            .addresses
+            .as_ref()
+            .map(|a| {
+                a.iter()
+                    .map(|s| parse_addr(s))
+                    .collect::<anyhow::Result<Vec<u8>>>()
+            })
+            .transpose()?,
+        cycle_hz: args.cycle_hz,
+        retries: args.retries,
+        watchdog_ms: args.watchdog_ms,
+        bus_hz: args.bus_hz,
+    };
+    if !args.save && change != crate::arm::MasterConfigChange::default() {
+        anyhow::bail!("changes given without --save: nothing was written; add --save to store them in the chain master's flash");
+    }
+    let out: crate::arm::MasterConfigOut = match conn(ctx, "navi master-config", ConfigWrite::Skip)?
+    {
+        Conn::Server(mut c) => serde_json::from_value(
+            c.call(json!({"cmd": "master_config", "save": args.save, "change": change}))?,
+        )?,
+        Conn::Port(mut a) => {
+            if args.save {
+                a.save_master_config(&change)?
+            } else {
+                a.master_config()?
+            }
+        }
+    };
+    if ctx.json {
+        println!("{}", serde_json::to_string(&out)?);
+        return Ok(());
+    }
+    let addrs: Vec<String> = out
+        .joint_addrs
+        .iter()
+        .map(|a| format!("{a:#04x}"))
+        .collect();
+    println!(
+        "chain master: joints at {}, cycle {} Hz, {} retries, watchdog {} ms, bus {} Hz ({})",
+        addrs.join(","),
+        out.cycle_hz,
+        out.retries,
+        out.watchdog_ms,
+        out.bus_hz,
+        out.source
+    );
+    if args.save {
+        println!("saved to the chain master's flash");
+    }
+    if out.restart_pending {
+        println!("a saved configuration differs from the running one: it takes effect when the chain master restarts (unplug and replug its USB)");
+    }
+    Ok(())
+}

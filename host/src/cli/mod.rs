@@ -64,6 +64,9 @@ pub enum Command {
     CalibrateBrake(arm::CalibrateBrakeArgs),
     /// Encoder zeroing: the joint's current angle becomes 0.
     Zero(arm::ZeroArgs),
+    /// The chain master's own configuration (joint addresses, cycle,
+    /// retries, watchdog, bus clock); `--save` stores changes in its flash.
+    MasterConfig(arm::MasterConfigArgs),
     /// The arm server: owns the link (or an emulated arm), keeps the
     /// heartbeat, serves the API on a Unix socket; prints `socket <path>` first.
     Serve(sim::ServeArgs),
@@ -123,6 +126,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Configure(args) => arm::configure(&args, &ctx),
         Command::CalibrateBrake(args) => arm::calibrate_brake(&args, &ctx),
         Command::Zero(args) => arm::zero(&args, &ctx),
+        Command::MasterConfig(args) => arm::master_config(&args, &ctx),
         Command::Serve(args) => sim::run_serve(&args, &ctx),
         Command::Sim(args) => sim::run_sim(&args, &ctx),
         Command::Web(args) => web::run_web(&args, &ctx),

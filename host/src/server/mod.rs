@@ -323,6 +323,14 @@ pub enum Request {
     },
     /// CALIBRATE_BRAKE of one unit (`brake` or `clutch`).
     CalibrateBrake { joint: u8, unit: String },
+    /// The chain master's own configuration; with `save`, `change` is
+    /// written to its flash (effective at its next start).
+    MasterConfig {
+        #[serde(default)]
+        save: bool,
+        #[serde(default)]
+        change: crate::arm::MasterConfigChange,
+    },
     /// Encoder zeroing of one joint.
     Zero {
         joint: u8,
@@ -346,6 +354,7 @@ impl Request {
                 | Self::Configure { .. }
                 | Self::CalibrateBrake { .. }
                 | Self::Zero { .. }
+                | Self::MasterConfig { save: true, .. }
         )
     }
 }
@@ -921,6 +930,13 @@ fn run_job(
             })?;
             let read = arm.configure(joint_index(joint)?, it, value, save)?;
             json!({"joint": joint, "item": format!("{it:?}"), "value": value, "read_back": read, "saved": save})
+        }
+        Request::MasterConfig { save, change } => {
+            if save {
+                json!(arm.save_master_config(&change)?)
+            } else {
+                json!(arm.master_config()?)
+            }
         }
         Request::CalibrateBrake { joint, unit } => {
             let u = parse_unit(&unit).ok_or_else(|| {

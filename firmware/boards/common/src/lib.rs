@@ -57,3 +57,5 @@ pub fn take_reset_flags() -> u32 {
     rcc.csr().modify(|w| w.set_rmvf(true));
     flags
 }
+
+pub mod store_flash;

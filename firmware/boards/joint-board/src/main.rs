@@ -179,7 +179,7 @@ async fn main(_spawner: Spawner) {
     // The stored configuration (address, zero offset, limits, thresholds),
     // or the defaults for this joint index; a stored copy that cannot be
     // used latches ConfigInvalid below.
-    let mut store_flash = store::StoreFlash::new(
+    let mut store_flash = board_common::store_flash::StoreFlash::new(
         embassy_stm32::flash::Flash::new_blocking(p.FLASH)
             .into_blocking_regions()
             .bank1_region1,

@@ -27,6 +27,7 @@ mod panic;
 mod pins;
 mod usb_id;
 
+use board_common::store_flash::{with_stretched_watchdog, StoreFlash};
 use defmt::{info, warn};
 use defmt_rtt as _;
 use embassy_executor::Spawner;
@@ -44,9 +45,10 @@ use embassy_time::{Duration, Instant, Timer};
 use embassy_usb::class::cdc_acm::{CdcAcmClass, Receiver, Sender, State};
 use embassy_usb::driver::EndpointError;
 use embassy_usb::Builder;
-use navi_master::{Master, MasterConfig};
+use navi_master::{Master, MasterConfig, MasterSaveError};
 use navi_protocol::i2c::ResetCause;
-use navi_protocol::link::MAX_LINK_FRAME;
+use navi_protocol::link::{ConfigSource, MAX_LINK_FRAME};
+use navi_store::{CorruptReason, DefaultsReason, LoadOutcome};
 
 use crate::bus_recovery::RecoveringI2c;
 
@@ -156,6 +158,16 @@ async fn main(_spawner: Spawner) {
     // a broken wire) reads high through the pull-up.
     let estop = Input::new(p.PB0, Pull::Up);
 
+    // The stored configuration (joint addresses, cycle rate, retries,
+    // watchdog, bus clock), or the defaults with the reason; a stored copy
+    // that cannot be used is reported to the host after its Hello.
+    let mut store_flash = board_common::store_flash::StoreFlash::new(
+        embassy_stm32::flash::Flash::new_blocking(p.FLASH)
+            .into_blocking_regions()
+            .bank1_region1,
+    );
+    let (cfg, stored) = load_config(&mut store_flash);
+
     let mut ep_out_buffer = [0u8; 256];
     let mut usb_config = usb::Config::default();
     // Bus-powered board: VBUS sensing is not wired.
@@ -203,7 +215,7 @@ async fn main(_spawner: Spawner) {
         usb_dev.run(),
         host_rx(receiver),
         host_tx(sender),
-        bridge(i2c, estop, watchdog, reset_cause),
+        bridge(i2c, estop, watchdog, reset_cause, cfg, stored, store_flash),
     )
     .await;
 }
@@ -256,14 +268,17 @@ async fn bridge(
     estop: Input<'_>,
     mut watchdog: IndependentWatchdog<'_, peripherals::IWDG>,
     reset_cause: ResetCause,
+    cfg: MasterConfig,
+    stored: LoadOutcome,
+    mut store_flash: StoreFlash<'_>,
 ) -> ! {
-    let mut cfg = MasterConfig::default_arm(FIRMWARE_BUILD_ID);
-    cfg.bus_hz = I2C_BUS_HZ;
     let mut master = match Master::new(cfg) {
         Ok(m) => m,
-        // The configuration is a constant of this image: a build bug.
+        // load_config validated it (a stored copy that fails validation
+        // gives the defaults): only a build bug gets here.
         Err(e) => defmt::panic!("master config: {}", e),
     };
+    master.set_config_source(config_source(stored));
     master_reset_cause(&mut master, reset_cause);
     let mut rx = [0u8; USB_PACKET_BYTES as usize];
     let mut frame = [0u8; MAX_LINK_FRAME];
@@ -304,6 +319,23 @@ async fn bridge(
             master.on_host_bytes(rx.get(..n).unwrap_or(&[]), now);
         }
         next_us = master.poll(&mut i2c, now);
+        // A SaveMasterConfig the core accepted (every joint locked, nothing
+        // moving): the erase stalls the CPU for up to 0.5 s, so the
+        // watchdog is stretched for it; the joints sit locked meanwhile.
+        if let Some(cfg) = master.take_master_save() {
+            let result =
+                with_stretched_watchdog(|| navi_store::save_master(&mut store_flash, &cfg));
+            if result.is_err() {
+                warn!("master config save failed");
+            }
+            let result = result.map(|_| ()).map_err(|e| match e {
+                navi_store::StoreError::Flash(_) => MasterSaveError::Flash,
+                navi_store::StoreError::Refused(_) => MasterSaveError::Refused,
+                _ => MasterSaveError::Other,
+            });
+            master.master_save_done(result, now_us());
+            next_us = now_us();
+        }
         if i2c.recoveries != recoveries_logged {
             recoveries_logged = i2c.recoveries;
             warn!("i2c: {} bus recoveries so far", recoveries_logged);
@@ -320,6 +352,39 @@ async fn bridge(
         // The USB loops share this task: let them run even when the core
         // wants to be called again at once.
         yield_now().await;
+    }
+}
+
+/// This image's defaults: six joints, 1 kHz, the build's bus clock.
+fn default_config() -> MasterConfig {
+    let mut cfg = MasterConfig::default_arm(FIRMWARE_BUILD_ID);
+    cfg.bus_hz = I2C_BUS_HZ;
+    cfg
+}
+
+/// What the core tells the host about where its configuration came from.
+fn config_source(stored: LoadOutcome) -> ConfigSource {
+    match stored {
+        LoadOutcome::Loaded => ConfigSource::Stored,
+        LoadOutcome::Defaults(DefaultsReason::NoRecord) => ConfigSource::DefaultsBlank,
+        LoadOutcome::Defaults(DefaultsReason::Corrupt { .. }) => ConfigSource::DefaultsCorrupt,
+    }
+}
+
+/// The stored configuration, or the defaults and why.
+fn load_config(flash: &mut StoreFlash<'_>) -> (MasterConfig, LoadOutcome) {
+    match navi_store::load_master(flash, default_config()) {
+        Ok(loaded) => loaded,
+        Err(e) => {
+            let _ = e;
+            warn!("config store unreadable");
+            (
+                default_config(),
+                LoadOutcome::Defaults(DefaultsReason::Corrupt {
+                    reason: CorruptReason::NoValidCopy,
+                }),
+            )
+        }
     }
 }
 
