@@ -128,6 +128,10 @@ pub fn simultaneous(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
     let i3 = Matrix3::identity();
     let mut m = DMatrix::zeros(12 * n, 24);
     let mut b = DVector::zeros(12 * n);
+    let scale_mm = (pairs.iter().map(|p| p.1.norm_squared() + p.3.norm_squared()).sum::<f64>()
+        / (2 * n) as f64)
+        .sqrt()
+        .max(1.0);
     for (i, (ra, ta, rb, tb)) in pairs.iter().enumerate() {
         let r0 = 12 * i;
         // (I (x) R_A) vec(R_X) - (R_B^T (x) I) vec(R_Y) = 0   (eq. 2.23)
@@ -137,11 +141,17 @@ pub fn simultaneous(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
         for j in 0..3 {
             m.view_mut((r0 + 9, 9 + 3 * j), (3, 3)).copy_from(&(tb[j] * i3));
         }
-        m.view_mut((r0 + 9, 18), (3, 3)).copy_from(&(-ra));
-        m.view_mut((r0 + 9, 21), (3, 3)).copy_from(&i3);
+        // The translation unknowns are solved in units of `scale_mm`
+        // (column scaling: the same least-squares solution, better
+        // conditioned; vec(R) entries are O(1), translations O(1000) mm).
+        m.view_mut((r0 + 9, 18), (3, 3)).copy_from(&(-ra * scale_mm));
+        m.view_mut((r0 + 9, 21), (3, 3)).copy_from(&(i3 * scale_mm));
         b.rows_mut(r0 + 9, 3).copy_from(ta);
     }
-    let x = lstsq(m, b, "the simultaneous system (eq. 2.25)")?;
+    let mut x = lstsq(m, b, "the simultaneous system (eq. 2.25)")?;
+    for k in 18..24 {
+        x[k] *= scale_mm;
+    }
     let rx = project_to_so3(&unvec(&x.as_slice()[0..9]))
         .ok_or(HandEyeError::Singular { what: "R_X of eq. 2.25" })?;
     let ry = project_to_so3(&unvec(&x.as_slice()[9..18]))
