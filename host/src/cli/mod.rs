@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod handeye;
 mod igtl;
 mod kin;
 mod sim;
@@ -92,6 +93,13 @@ pub enum Command {
     CalibDataset(kin::DatasetArgs),
     /// OpenIGTLink bridge for 3D Slicer and other navigation software.
     Igtl(igtl::IgtlArgs),
+
+    // Hand-eye (issue 14): tracker to robot.
+    /// Robot-world/hand-eye calibration (AX = YB, or AX = XB with --axxb)
+    /// from a pose CSV; `navi handeye collect` records one.
+    Handeye(handeye::HandeyeArgs),
+    /// Pivot calibration of a tracked pointer from a pose CSV.
+    Pivot(handeye::PivotArgs),
 }
 
 /// Options shared by every command.
@@ -133,6 +141,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
         Command::CalibDataset(args) => kin::dataset(&args, &ctx),
         Command::Igtl(args) => igtl::run(&args, &ctx),
+        Command::Handeye(args) => handeye::run(&args, &ctx),
+        Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
     }
 }
 
