@@ -29,8 +29,13 @@ fn navi(args: &[&str]) -> Output {
 
 fn ok_json(args: &[&str]) -> Value {
     let out = navi(args);
-    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
 }
 
 fn matrix(v: &Value) -> [[f64; 4]; 4] {
@@ -86,7 +91,9 @@ fn handeye_json_has_the_issue_keys_and_recovers_exact_data() {
         }
     }
     for method in ["park", "refined"] {
-        let v = ok_json(&["handeye", "--axxb", "--poses", p, "--method", method, "--json"]);
+        let v = ok_json(&[
+            "handeye", "--axxb", "--poses", p, "--method", method, "--json",
+        ]);
         let (r, t) = max_diff(&v["tool_in_ee"], &truth["tool_in_ee"]);
         assert!(r < 1e-9 && t < 1e-8, "axxb {method}: {r:e} {t:e}");
     }
@@ -111,13 +118,27 @@ fn bad_input_is_refused_with_a_reason() {
     std::fs::write(&few, poses_to_csv(&noisy)).unwrap();
     let out = navi(&["handeye", "--poses", few.to_str().unwrap()]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("at least 4"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("at least 4"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let bad = d.join("bad.csv");
-    std::fs::write(&bad, format!("{POSES_HEADER}\n1,0,0,0,1,2,3,1,0,0,0,1,2,x\n")).unwrap();
+    std::fs::write(
+        &bad,
+        format!("{POSES_HEADER}\n1,0,0,0,1,2,3,1,0,0,0,1,2,x\n"),
+    )
+    .unwrap();
     let out = navi(&["handeye", "--poses", bad.to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("line 2"));
-    let out = navi(&["handeye", "--poses", few.to_str().unwrap(), "--method", "park"]);
+    let out = navi(&[
+        "handeye",
+        "--poses",
+        few.to_str().unwrap(),
+        "--method",
+        "park",
+    ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--axxb"));
     let out = navi(&["handeye"]);
     assert!(!out.status.success());
@@ -139,29 +160,69 @@ fn pivot_cli_finds_the_tip() {
     let f = d.join("pivot.csv");
     std::fs::write(&f, pivot_to_csv(&poses)).unwrap();
     for method in ["linear", "refined"] {
-        let v = ok_json(&["pivot", "--poses", f.to_str().unwrap(), "--method", method, "--json"]);
+        let v = ok_json(&[
+            "pivot",
+            "--poses",
+            f.to_str().unwrap(),
+            "--method",
+            method,
+            "--json",
+        ]);
         assert_eq!(v["method"], method);
-        let t: Vec<f64> = v["tip_in_tool_mm"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-        assert!((t[0] - tip.x).abs() < 1e-9 && (t[2] - tip.z).abs() < 1e-9, "{t:?}");
+        let t: Vec<f64> = v["tip_in_tool_mm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert!(
+            (t[0] - tip.x).abs() < 1e-9 && (t[2] - tip.z).abs() < 1e-9,
+            "{t:?}"
+        );
         assert!(v["rms_mm"].as_f64().unwrap() < 1e-9);
     }
     std::fs::remove_dir_all(&d).ok();
 }
 
-fn collect_and_calibrate(extra: &[&str], d: &Path, method: &str, poses: &str, seed: &str) -> (Value, Value) {
+fn collect_and_calibrate(
+    extra: &[&str],
+    d: &Path,
+    method: &str,
+    poses: &str,
+    seed: &str,
+) -> (Value, Value) {
     let out_csv = d.join("poses.csv");
     let truth = d.join("truth.json");
     let mut args = vec![
-        "handeye", "collect", "--out", out_csv.to_str().unwrap(), "--poses", poses, "--seed", seed,
-        "--truth-out", truth.to_str().unwrap(),
+        "handeye",
+        "collect",
+        "--out",
+        out_csv.to_str().unwrap(),
+        "--poses",
+        poses,
+        "--seed",
+        seed,
+        "--truth-out",
+        truth.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
     let out = navi(&args);
-    assert!(out.status.success(), "collect: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "collect: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = std::fs::read_to_string(&out_csv).unwrap();
     assert!(text.starts_with(POSES_HEADER));
     assert_eq!(text.lines().count(), 1 + poses.parse::<usize>().unwrap());
-    let v = ok_json(&["handeye", "--poses", out_csv.to_str().unwrap(), "--method", method, "--json"]);
+    let v = ok_json(&[
+        "handeye",
+        "--poses",
+        out_csv.to_str().unwrap(),
+        "--method",
+        method,
+        "--json",
+    ]);
     let truth: Value = serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
     (v, truth)
 }
@@ -197,10 +258,19 @@ fn collect_through_navi_serve_without_noise_recovers_the_truth_exactly() {
         .spawn()
         .expect("navi serve starts");
     let mut line = String::new();
-    BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    BufReader::new(server.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
     assert!(line.starts_with("socket "), "{line}");
     let (v, truth) = collect_and_calibrate(
-        &["--server", sock.to_str().unwrap(), "--tracker-noise-mm", "0", "--tracker-noise-deg", "0"],
+        &[
+            "--server",
+            sock.to_str().unwrap(),
+            "--tracker-noise-mm",
+            "0",
+            "--tracker-noise-deg",
+            "0",
+        ],
         &d,
         "separable",
         "6",

@@ -18,9 +18,11 @@ use crate::Calibration;
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector3};
 
 type M9 = SMatrix<f64, 9, 9>;
+/// One pose in thesis terms: `(R_A, t_A, R_B, t_B)`.
+type ThesisPair = (Matrix3<f64>, Vector3<f64>, Matrix3<f64>, Vector3<f64>);
 
 /// The thesis's `(A_i, B_i)` as rotation matrices and translations.
-fn thesis_pairs(poses: &[PosePair]) -> Vec<(Matrix3<f64>, Vector3<f64>, Matrix3<f64>, Vector3<f64>)> {
+fn thesis_pairs(poses: &[PosePair]) -> Vec<ThesisPair> {
     poses
         .iter()
         .map(|p| {
@@ -36,7 +38,8 @@ fn kron3(a: &Matrix3<f64>, b: &Matrix3<f64>) -> M9 {
     let mut k = M9::zeros();
     for i in 0..3 {
         for j in 0..3 {
-            k.fixed_view_mut::<3, 3>(3 * i, 3 * j).copy_from(&(a[(i, j)] * b));
+            k.fixed_view_mut::<3, 3>(3 * i, 3 * j)
+                .copy_from(&(a[(i, j)] * b));
         }
     }
     k
@@ -48,18 +51,28 @@ fn unvec(v: &[f64]) -> Matrix3<f64> {
 }
 
 /// Least squares `min |M x - b|` by SVD; `None` when `M` is rank deficient.
-fn lstsq(m: DMatrix<f64>, b: DVector<f64>, what: &'static str) -> Result<DVector<f64>, HandEyeError> {
+fn lstsq(
+    m: DMatrix<f64>,
+    b: DVector<f64>,
+    what: &'static str,
+) -> Result<DVector<f64>, HandEyeError> {
     let cols = m.ncols();
     let svd = m.svd(true, true);
     let smax = svd.singular_values.max();
     let smin = svd.singular_values.min();
-    if !(smax > 0.0) || smin < 1e-12 * smax || svd.singular_values.len() < cols {
+    if smax.is_nan() || smax <= 0.0 || smin < 1e-12 * smax || svd.singular_values.len() < cols {
         return Err(HandEyeError::Singular { what });
     }
-    svd.solve(&b, 0.0).map_err(|_| HandEyeError::Singular { what })
+    svd.solve(&b, 0.0)
+        .map_err(|_| HandEyeError::Singular { what })
 }
 
-fn calibration(rx: &Matrix3<f64>, tx: &Vector3<f64>, ry: &Matrix3<f64>, ty: &Vector3<f64>) -> Calibration {
+fn calibration(
+    rx: &Matrix3<f64>,
+    tx: &Vector3<f64>,
+    ry: &Matrix3<f64>,
+    ty: &Vector3<f64>,
+) -> Calibration {
     // X = base_in_ref; Y = ee_in_tool, so tool_in_ee = Y^-1.
     let ee_in_tool = from_parts(ry, ty);
     Calibration {
@@ -71,7 +84,7 @@ fn calibration(rx: &Matrix3<f64>, tx: &Vector3<f64>, ry: &Matrix3<f64>, ty: &Vec
 /// Translations given the rotations (eq. 2.22): `[R_A  -I] [t_X; t_Y] =
 /// R_Y t_B - t_A`, stacked over every pose, least squares.
 fn translations(
-    pairs: &[(Matrix3<f64>, Vector3<f64>, Matrix3<f64>, Vector3<f64>)],
+    pairs: &[ThesisPair],
     ry: &Matrix3<f64>,
 ) -> Result<(Vector3<f64>, Vector3<f64>), HandEyeError> {
     let n = pairs.len();
@@ -79,7 +92,8 @@ fn translations(
     let mut b = DVector::zeros(3 * n);
     for (i, (ra, ta, _, tb)) in pairs.iter().enumerate() {
         m.view_mut((3 * i, 0), (3, 3)).copy_from(ra);
-        m.view_mut((3 * i, 3), (3, 3)).copy_from(&(-Matrix3::identity()));
+        m.view_mut((3 * i, 3), (3, 3))
+            .copy_from(&(-Matrix3::identity()));
         b.rows_mut(3 * i, 3).copy_from(&(ry * tb - ta));
     }
     let x = lstsq(m, b, "the translation system (eq. 2.22)")?;
@@ -100,8 +114,12 @@ pub fn separable(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
         .fold(M9::zeros(), |acc, (ra, _, rb, _)| acc + kron3(rb, ra));
     let svd = k.svd(true, true);
     let (u, vt) = (
-        svd.u.ok_or(HandEyeError::Singular { what: "the SVD of K" })?,
-        svd.v_t.ok_or(HandEyeError::Singular { what: "the SVD of K" })?,
+        svd.u.ok_or(HandEyeError::Singular {
+            what: "the SVD of K",
+        })?,
+        svd.v_t.ok_or(HandEyeError::Singular {
+            what: "the SVD of K",
+        })?,
     );
     // nalgebra does not sort singular values: take the largest.
     let (imax, _) = svd
@@ -109,7 +127,9 @@ pub fn separable(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
         .iter()
         .enumerate()
         .max_by(|a, b| a.1.total_cmp(b.1))
-        .ok_or(HandEyeError::Singular { what: "the SVD of K" })?;
+        .ok_or(HandEyeError::Singular {
+            what: "the SVD of K",
+        })?;
     let v: Vec<f64> = vt.row(imax).iter().copied().collect();
     let uu: Vec<f64> = u.column(imax).iter().copied().collect();
     // c = sgn(det) / |det|^(1/3) (eq. after 2.21), then the nearest rotation.
@@ -128,7 +148,10 @@ pub fn simultaneous(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
     let i3 = Matrix3::identity();
     let mut m = DMatrix::zeros(12 * n, 24);
     let mut b = DVector::zeros(12 * n);
-    let scale_mm = (pairs.iter().map(|p| p.1.norm_squared() + p.3.norm_squared()).sum::<f64>()
+    let scale_mm = (pairs
+        .iter()
+        .map(|p| p.1.norm_squared() + p.3.norm_squared())
+        .sum::<f64>()
         / (2 * n) as f64)
         .sqrt()
         .max(1.0);
@@ -136,15 +159,18 @@ pub fn simultaneous(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
         let r0 = 12 * i;
         // (I (x) R_A) vec(R_X) - (R_B^T (x) I) vec(R_Y) = 0   (eq. 2.23)
         m.view_mut((r0, 0), (9, 9)).copy_from(&kron3(&i3, ra));
-        m.view_mut((r0, 9), (9, 9)).copy_from(&(-kron3(&rb.transpose(), &i3)));
+        m.view_mut((r0, 9), (9, 9))
+            .copy_from(&(-kron3(&rb.transpose(), &i3)));
         // (t_B^T (x) I) vec(R_Y) - R_A t_X + t_Y = t_A   (eq. 2.24)
         for j in 0..3 {
-            m.view_mut((r0 + 9, 9 + 3 * j), (3, 3)).copy_from(&(tb[j] * i3));
+            m.view_mut((r0 + 9, 9 + 3 * j), (3, 3))
+                .copy_from(&(tb[j] * i3));
         }
         // The translation unknowns are solved in units of `scale_mm`
         // (column scaling: the same least-squares solution, better
         // conditioned; vec(R) entries are O(1), translations O(1000) mm).
-        m.view_mut((r0 + 9, 18), (3, 3)).copy_from(&(-ra * scale_mm));
+        m.view_mut((r0 + 9, 18), (3, 3))
+            .copy_from(&(-ra * scale_mm));
         m.view_mut((r0 + 9, 21), (3, 3)).copy_from(&(i3 * scale_mm));
         b.rows_mut(r0 + 9, 3).copy_from(ta);
     }
@@ -152,10 +178,12 @@ pub fn simultaneous(poses: &[PosePair]) -> Result<Calibration, HandEyeError> {
     for k in 18..24 {
         x[k] *= scale_mm;
     }
-    let rx = project_to_so3(&unvec(&x.as_slice()[0..9]))
-        .ok_or(HandEyeError::Singular { what: "R_X of eq. 2.25" })?;
-    let ry = project_to_so3(&unvec(&x.as_slice()[9..18]))
-        .ok_or(HandEyeError::Singular { what: "R_Y of eq. 2.25" })?;
+    let rx = project_to_so3(&unvec(&x.as_slice()[0..9])).ok_or(HandEyeError::Singular {
+        what: "R_X of eq. 2.25",
+    })?;
+    let ry = project_to_so3(&unvec(&x.as_slice()[9..18])).ok_or(HandEyeError::Singular {
+        what: "R_Y of eq. 2.25",
+    })?;
     let tx = Vector3::new(x[18], x[19], x[20]);
     let ty = Vector3::new(x[21], x[22], x[23]);
     Ok(calibration(&rx, &tx, &ry, &ty))

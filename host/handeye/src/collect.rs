@@ -51,7 +51,7 @@ impl SimulatedTracker {
             truth,
             sigma_mm,
             sigma_deg,
-            rng: Rng::new(seed ^ 0x7472_6163_6b65_72),
+            rng: Rng::new(seed ^ 0x0074_7261_636b_6572),
         }
     }
 
@@ -60,7 +60,7 @@ impl SimulatedTracker {
     /// (-82.52, -11.58, -38.32) mm, both with seeded rotations and a few
     /// mm of seeded offset, so no test can pass by knowing the numbers.
     pub fn truth_for_seed(seed: u64) -> Calibration {
-        let mut rng = Rng::new(seed ^ 0x6861_6e64_6579_65);
+        let mut rng = Rng::new(seed ^ 0x0068_616e_6465_7965);
         let base_in_ref = Isometry3::new(
             Vector3::new(-900.0, 250.0, 600.0) + rng.normal3(30.0),
             Vector3::new(0.2, -0.3, 1.6) + rng.normal3(0.2),
@@ -79,7 +79,12 @@ impl SimulatedTracker {
 impl TrackerSource for SimulatedTracker {
     fn tool_in_ref(&mut self, robot_ee_in_base: &Isometry3<f64>) -> Result<Isometry3<f64>, String> {
         let exact = self.truth.base_in_ref * robot_ee_in_base * self.truth.tool_in_ee;
-        Ok(perturb(&exact, &mut self.rng, self.sigma_mm, self.sigma_deg))
+        Ok(perturb(
+            &exact,
+            &mut self.rng,
+            self.sigma_mm,
+            self.sigma_deg,
+        ))
     }
 }
 
@@ -128,7 +133,10 @@ pub fn plan_poses(
     mut ik: impl FnMut(&Isometry3<f64>) -> Option<Vec<f64>>,
 ) -> Result<Vec<PlannedPose>, HandEyeError> {
     if n < MIN_POSES {
-        return Err(HandEyeError::TooFewPoses { got: n, min: MIN_POSES });
+        return Err(HandEyeError::TooFewPoses {
+            got: n,
+            min: MIN_POSES,
+        });
     }
     let mut rng = Rng::new(seed);
     let mut found = Vec::with_capacity(n);
@@ -140,11 +148,19 @@ pub fn plan_poses(
         axis[k] = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
         let axis = (axis + rng.unit3() * 0.5).normalize();
         let angle = rng.range(spec.min_rot_deg, spec.max_rot_deg).to_radians();
-        let d = Vector3::new(rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0))
-            * spec.half_side_mm;
+        let d = Vector3::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        ) * spec.half_side_mm;
         let c = centre_ee_in_base;
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(exp_so3(&(axis * angle))));
-        let pose = Isometry3::from_parts(Translation3::from(c.translation.vector + d), c.rotation * rot);
+        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(exp_so3(
+            &(axis * angle),
+        )));
+        let pose = Isometry3::from_parts(
+            Translation3::from(c.translation.vector + d),
+            c.rotation * rot,
+        );
         if let Some(q) = ik(&pose) {
             found.push(PlannedPose {
                 ee_in_base: pose,

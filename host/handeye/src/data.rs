@@ -55,7 +55,11 @@ fn push_pose(out: &mut String, p: &Isometry3<f64>) {
 
 /// Parses rows of `columns` numbers under `header` (which must be the first
 /// non-comment line, exactly).
-fn parse_rows(text: &str, header: &str, columns: usize) -> Result<Vec<(usize, Vec<f64>)>, HandEyeError> {
+fn parse_rows(
+    text: &str,
+    header: &str,
+    columns: usize,
+) -> Result<Vec<(usize, Vec<f64>)>, HandEyeError> {
     let mut lines = text
         .lines()
         .enumerate()
@@ -158,9 +162,18 @@ mod tests {
 
     #[test]
     fn csv_round_trips_bit_exactly() {
-        let a = Isometry3::new(Vector3::new(1.5, -2.25, 1e3 / 7.0), Vector3::new(0.1, 0.2, -0.3));
+        let a = Isometry3::new(
+            Vector3::new(1.5, -2.25, 1e3 / 7.0),
+            Vector3::new(0.1, 0.2, -0.3),
+        );
         let b = Isometry3::new(Vector3::new(400.0, 0.1, -3.0), Vector3::new(-1.0, 0.5, 2.0));
-        let poses = vec![PosePair { tool_in_ref: a, ee_in_base: b }; 2];
+        let poses = vec![
+            PosePair {
+                tool_in_ref: a,
+                ee_in_base: b
+            };
+            2
+        ];
         let back = parse_poses_csv(&poses_to_csv(&poses)).unwrap();
         assert_eq!(back, poses);
     }
@@ -168,11 +181,20 @@ mod tests {
     #[test]
     fn bad_files_are_refused_with_the_line() {
         let bad_header = "qw,qx\n1,2\n";
-        assert!(matches!(parse_poses_csv(bad_header), Err(HandEyeError::Csv { line: 1, .. })));
+        assert!(matches!(
+            parse_poses_csv(bad_header),
+            Err(HandEyeError::Csv { line: 1, .. })
+        ));
         let short = format!("{POSES_HEADER}\n1,0,0,0,1,2,3\n");
-        assert!(matches!(parse_poses_csv(&short), Err(HandEyeError::Csv { line: 2, .. })));
+        assert!(matches!(
+            parse_poses_csv(&short),
+            Err(HandEyeError::Csv { line: 2, .. })
+        ));
         let nan = format!("{POSES_HEADER}\n1,0,0,0,1,2,NaN,1,0,0,0,1,2,3\n");
-        assert!(matches!(parse_poses_csv(&nan), Err(HandEyeError::Csv { line: 2, .. })));
+        assert!(matches!(
+            parse_poses_csv(&nan),
+            Err(HandEyeError::Csv { line: 2, .. })
+        ));
         let quat = format!("# comment\n{POSES_HEADER}\n\n2,0,0,0,1,2,3,1,0,0,0,1,2,3\n");
         assert!(matches!(
             parse_poses_csv(&quat),

@@ -122,11 +122,19 @@ pub struct Report {
 
 /// Checks `poses` ([`checks::check_pose_set`] on the robot poses) and
 /// calibrates with `method`; `noise` weights the refinement.
-pub fn calibrate(poses: &[PosePair], method: Method, noise: &NoiseModel) -> Result<Report, HandEyeError> {
+pub fn calibrate(
+    poses: &[PosePair],
+    method: Method,
+    noise: &NoiseModel,
+) -> Result<Report, HandEyeError> {
     let ee: Vec<_> = poses.iter().map(|p| p.ee_in_base).collect();
     checks::check_pose_set(&ee, checks::MIN_POSES)?;
     if let Some(i) = poses.iter().position(|p| {
-        !p.tool_in_ref.translation.vector.iter().all(|v| v.is_finite())
+        !p.tool_in_ref
+            .translation
+            .vector
+            .iter()
+            .all(|v| v.is_finite())
             || !p.tool_in_ref.rotation.coords.iter().all(|v| v.is_finite())
     }) {
         return Err(HandEyeError::NonFinite { pose: i });
@@ -155,7 +163,10 @@ pub fn calibrate(poses: &[PosePair], method: Method, noise: &NoiseModel) -> Resu
                     refine::weighted_cost(poses, &a.1, noise)
                         .total_cmp(&refine::weighted_cost(poses, &b.1, noise))
                 })
-                .map_or_else(|| closed_form::separable(poses).map(|c| (Method::Separable, c)), Ok)?;
+                .map_or_else(
+                    || closed_form::separable(poses).map(|c| (Method::Separable, c)),
+                    Ok,
+                )?;
             let (c, info) = refine::refine(poses, &start, noise)?;
             (c, Some(info), Some(m))
         }
@@ -192,4 +203,3 @@ pub fn report_json(r: &Report) -> serde_json::Value {
         "started_from": r.started_from.map(Method::name),
     })
 }
-

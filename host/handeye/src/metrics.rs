@@ -11,7 +11,7 @@
 //! in the thesis's `A, B, X, Y` (see [`crate::closed_form`]).
 
 use crate::data::PosePair;
-use crate::se3::{angle_deg, parts};
+use crate::se3::parts;
 use crate::Calibration;
 use serde::Serialize;
 
@@ -127,7 +127,6 @@ pub struct TruthError {
 pub fn truth_error(est: &Calibration, truth: &Calibration) -> TruthError {
     let (b_rot, b_t) = crate::se3::pose_distance(&est.base_in_ref, &truth.base_in_ref);
     let (t_rot, t_t) = crate::se3::pose_distance(&est.tool_in_ee, &truth.tool_in_ee);
-    let _ = angle_deg; // (same definition as angle_deg of R_est^T R_true)
     TruthError {
         base_in_ref_rot_deg: b_rot,
         base_in_ref_trans_mm: b_t,

@@ -36,7 +36,12 @@ fn errors(poses: &[Isometry3<f64>], tip: &Vector3<f64>, pivot: &Vector3<f64>) ->
         .collect()
 }
 
-fn result(method: &'static str, poses: &[Isometry3<f64>], tip: Vector3<f64>, pivot: Vector3<f64>) -> PivotResult {
+fn result(
+    method: &'static str,
+    poses: &[Isometry3<f64>],
+    tip: Vector3<f64>,
+    pivot: Vector3<f64>,
+) -> PivotResult {
     let e = errors(poses, &tip, &pivot);
     PivotResult {
         method,
@@ -57,7 +62,8 @@ pub fn pivot_linear(poses: &[Isometry3<f64>]) -> Result<PivotResult, HandEyeErro
     for (i, p) in poses.iter().enumerate() {
         let (r, t) = parts(p);
         m.view_mut((3 * i, 0), (3, 3)).copy_from(&r);
-        m.view_mut((3 * i, 3), (3, 3)).copy_from(&(-Matrix3::identity()));
+        m.view_mut((3 * i, 3), (3, 3))
+            .copy_from(&(-Matrix3::identity()));
         b.rows_mut(3 * i, 3).copy_from(&(-t));
     }
     let svd = m.svd(true, true);
@@ -66,9 +72,9 @@ pub fn pivot_linear(poses: &[Isometry3<f64>]) -> Result<PivotResult, HandEyeErro
             what: "the pivot system",
         });
     }
-    let x = svd
-        .solve(&b, 0.0)
-        .map_err(|_| HandEyeError::Singular { what: "the pivot system" })?;
+    let x = svd.solve(&b, 0.0).map_err(|_| HandEyeError::Singular {
+        what: "the pivot system",
+    })?;
     Ok(result(
         "linear",
         poses,
@@ -79,7 +85,10 @@ pub fn pivot_linear(poses: &[Isometry3<f64>]) -> Result<PivotResult, HandEyeErro
 
 /// [`pivot_linear`], then generalised least squares under `noise`'s tracker
 /// standard deviations (see the module doc).
-pub fn pivot_refined(poses: &[Isometry3<f64>], noise: &NoiseModel) -> Result<PivotResult, HandEyeError> {
+pub fn pivot_refined(
+    poses: &[Isometry3<f64>],
+    noise: &NoiseModel,
+) -> Result<PivotResult, HandEyeError> {
     crate::refine::check_noise(noise)?;
     let lin = pivot_linear(poses)?;
     let mut tip = Vector3::from(lin.tip_in_tool_mm);
@@ -92,17 +101,25 @@ pub fn pivot_refined(poses: &[Isometry3<f64>], noise: &NoiseModel) -> Result<Piv
             let (r, t) = parts(p);
             let rs = r * skew(&tip);
             let cov = st * st * Matrix3::identity() + sr * sr * rs * rs.transpose();
-            let w = cov.try_inverse().ok_or(HandEyeError::Singular { what: "a pivot covariance" })?;
+            let w = cov.try_inverse().ok_or(HandEyeError::Singular {
+                what: "a pivot covariance",
+            })?;
             let mut j = SMatrix::<f64, 3, 6>::zeros();
             j.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-            j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-Matrix3::identity()));
+            j.fixed_view_mut::<3, 3>(0, 3)
+                .copy_from(&(-Matrix3::identity()));
             h += j.transpose() * w * j;
             g += j.transpose() * w * (-t);
         }
         let x = Cholesky::new(h)
-            .ok_or(HandEyeError::Singular { what: "the pivot system" })?
+            .ok_or(HandEyeError::Singular {
+                what: "the pivot system",
+            })?
             .solve(&g);
-        let (new_tip, new_pivot) = (Vector3::new(x[0], x[1], x[2]), Vector3::new(x[3], x[4], x[5]));
+        let (new_tip, new_pivot) = (
+            Vector3::new(x[0], x[1], x[2]),
+            Vector3::new(x[3], x[4], x[5]),
+        );
         let moved = (new_tip - tip).norm() + (new_pivot - pivot).norm();
         tip = new_tip;
         pivot = new_pivot;

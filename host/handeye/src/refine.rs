@@ -108,14 +108,18 @@ fn whitened(s: &State, p: &PosePair, sg: &Sigmas) -> Option<(SVector<f64, 6>, M6
     let r_t = tm - tp;
     let jl = left_jacobian_inv(&r_rot);
     let mut j = M6x12::zeros();
-    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-jl * rbz.transpose()));
+    j.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&(-jl * rbz.transpose()));
     j.fixed_view_mut::<3, 3>(0, 6).copy_from(&(-jl));
     j.fixed_view_mut::<3, 3>(3, 0).copy_from(&(s.rx * skew(&w)));
-    j.fixed_view_mut::<3, 3>(3, 3).copy_from(&(-Matrix3::identity()));
+    j.fixed_view_mut::<3, 3>(3, 3)
+        .copy_from(&(-Matrix3::identity()));
     j.fixed_view_mut::<3, 3>(3, 9).copy_from(&(-(s.rx * rb)));
     let mut g = SMatrix::<f64, 6, 3>::zeros();
-    g.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-s.rz.transpose()));
-    g.fixed_view_mut::<3, 3>(3, 0).copy_from(&(s.rx * rb * skew(&s.tz)));
+    g.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&(-s.rz.transpose()));
+    g.fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&(s.rx * rb * skew(&s.tz)));
     let mut cov = M6::zeros();
     for k in 0..3 {
         cov[(k, k)] = sg.rot_a * sg.rot_a;

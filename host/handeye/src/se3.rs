@@ -73,7 +73,10 @@ pub fn project_to_so3(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
 
 /// Rotation matrix and translation (mm) of a pose.
 pub fn parts(p: &Isometry3<f64>) -> (Matrix3<f64>, Vector3<f64>) {
-    (p.rotation.to_rotation_matrix().into_inner(), p.translation.vector)
+    (
+        p.rotation.to_rotation_matrix().into_inner(),
+        p.translation.vector,
+    )
 }
 
 /// A pose from a rotation matrix (assumed orthonormal) and a translation.

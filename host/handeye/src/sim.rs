@@ -63,7 +63,11 @@ impl Rng {
     /// A uniformly distributed unit vector.
     pub fn unit3(&mut self) -> Vector3<f64> {
         loop {
-            let v = Vector3::new(self.range(-1.0, 1.0), self.range(-1.0, 1.0), self.range(-1.0, 1.0));
+            let v = Vector3::new(
+                self.range(-1.0, 1.0),
+                self.range(-1.0, 1.0),
+                self.range(-1.0, 1.0),
+            );
             let n = v.norm();
             if n > 0.1 && n <= 1.0 {
                 return v / n;
@@ -138,7 +142,10 @@ impl Scenario {
             let c = self.centre_ee_in_base;
             let ee_in_base = Isometry3::from_parts(
                 Translation3::from(c.translation.vector + d),
-                c.rotation * UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(exp_so3(&(axis * angle)))),
+                c.rotation
+                    * UnitQuaternion::from_rotation_matrix(
+                        &nalgebra::Rotation3::from_matrix_unchecked(exp_so3(&(axis * angle))),
+                    ),
             );
             let tool_in_ref = self.truth.base_in_ref * ee_in_base * self.truth.tool_in_ee;
             exact.push(PosePair {
@@ -146,8 +153,18 @@ impl Scenario {
                 ee_in_base,
             });
             noisy.push(PosePair {
-                tool_in_ref: perturb(&tool_in_ref, &mut rng, self.noise.tracker_mm, self.noise.tracker_deg),
-                ee_in_base: perturb(&ee_in_base, &mut rng, self.noise.robot_mm, self.noise.robot_deg),
+                tool_in_ref: perturb(
+                    &tool_in_ref,
+                    &mut rng,
+                    self.noise.tracker_mm,
+                    self.noise.tracker_deg,
+                ),
+                ee_in_base: perturb(
+                    &ee_in_base,
+                    &mut rng,
+                    self.noise.robot_mm,
+                    self.noise.robot_deg,
+                ),
             });
         }
         (noisy, exact)

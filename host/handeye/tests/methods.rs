@@ -2,11 +2,11 @@
 //! rounding), against noisy data (the refinement beats the closed forms),
 //! and the refusals of degenerate pose sets.
 
+use nalgebra::{Isometry3, Vector3};
 use navi_handeye::metrics::truth_error;
 use navi_handeye::pivot::{pivot_linear, pivot_refined};
 use navi_handeye::sim::{perturb, Rng, Scenario};
 use navi_handeye::{calibrate, HandEyeError, Method, NoiseModel, PosePair};
-use nalgebra::{Isometry3, Vector3};
 
 const ALL: [Method; 5] = [
     Method::Separable,
@@ -31,7 +31,10 @@ fn every_method_recovers_exact_data_to_rounding() {
                     && e.tool_in_ee_trans_mm < 1e-8,
                 "{m:?} seed {seed}: {e:?}"
             );
-            assert!(r.metrics.trans_mm.max < 1e-8 && r.metrics.rot_deg.max < 1e-9, "{m:?}");
+            assert!(
+                r.metrics.trans_mm.max < 1e-8 && r.metrics.rot_deg.max < 1e-9,
+                "{m:?}"
+            );
         }
     }
 }
@@ -54,7 +57,10 @@ fn refinement_beats_the_closed_forms_on_noisy_data() {
         }
     }
     for (k, v) in &sum {
-        eprintln!("{k:>14}: base {:.4} deg {:.3} mm, tool {:.4} deg {:.3} mm", v[0], v[1], v[2], v[3]);
+        eprintln!(
+            "{k:>14}: base {:.4} deg {:.3} mm, tool {:.4} deg {:.3} mm",
+            v[0], v[1], v[2], v[3]
+        );
     }
     let refined = sum["refined"];
     for closed in ["separable", "simultaneous", "park"] {
@@ -91,10 +97,21 @@ fn degenerate_pose_sets_are_refused_with_the_reason() {
     ));
     // Ten recordings of (nearly) three poses.
     let near = with_ee(&noisy, |i| {
-        noisy[i % 3].ee_in_base * Isometry3::new(Vector3::new(0.1, 0.0, 0.0), Vector3::new(0.001, 0.0, 0.0))
+        noisy[i % 3].ee_in_base
+            * Isometry3::new(Vector3::new(0.1, 0.0, 0.0), Vector3::new(0.001, 0.0, 0.0))
     });
     let e = calibrate(&near, Method::Separable, &noise).unwrap_err();
-    assert!(matches!(e, HandEyeError::NearIdenticalPoses { distinct: 3, total: 10, .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            HandEyeError::NearIdenticalPoses {
+                distinct: 3,
+                total: 10,
+                ..
+            }
+        ),
+        "{e}"
+    );
     // Rotations about one axis only (z of the base), positions spread.
     let one_axis = with_ee(&noisy, |i| {
         Isometry3::new(
@@ -148,7 +165,10 @@ fn pivot_recovers_the_tip_and_refines_under_noise() {
     let (mut e_lin, mut e_ref) = (0.0, 0.0);
     for seed in 0..20 {
         let mut rng = Rng::new(seed);
-        let noisy: Vec<_> = exact.iter().map(|p| perturb(p, &mut rng, 0.25, 0.1)).collect();
+        let noisy: Vec<_> = exact
+            .iter()
+            .map(|p| perturb(p, &mut rng, 0.25, 0.1))
+            .collect();
         let l = pivot_linear(&noisy).unwrap();
         let r = pivot_refined(&noisy, &noise).unwrap();
         e_lin += (Vector3::from(l.tip_in_tool_mm) - tip).norm();
@@ -164,5 +184,8 @@ fn pivot_recovers_the_tip_and_refines_under_noise() {
             Isometry3::from_parts((pivot - r * tip).into(), r)
         })
         .collect();
-    assert!(matches!(pivot_linear(&one), Err(HandEyeError::SingleRotationAxis { .. })));
+    assert!(matches!(
+        pivot_linear(&one),
+        Err(HandEyeError::SingleRotationAxis { .. })
+    ));
 }

@@ -46,9 +46,17 @@ fn run_opencv(poses: &[PosePair], tag: &str) -> Value {
     std::fs::create_dir_all(&dir).unwrap();
     let csv = dir.join(format!("{tag}.csv"));
     std::fs::write(&csv, poses_to_csv(poses)).unwrap();
-    let out = Command::new(python()).arg(script()).arg(&csv).output().expect("python runs");
+    let out = Command::new(python())
+        .arg(script())
+        .arg(&csv)
+        .output()
+        .expect("python runs");
     let _ = std::fs::remove_file(&csv);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).expect("one JSON object")
 }
 
@@ -71,7 +79,10 @@ fn pose_of(v: &Value) -> Option<Isometry3<f64>> {
 fn diff(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
     let ra = a.rotation.to_rotation_matrix().into_inner();
     let rb = b.rotation.to_rotation_matrix().into_inner();
-    ((ra - rb).amax(), (a.translation.vector - b.translation.vector).amax())
+    (
+        (ra - rb).amax(),
+        (a.translation.vector - b.translation.vector).amax(),
+    )
 }
 
 #[test]
@@ -89,21 +100,32 @@ fn closed_forms_equal_opencv_on_noise_free_data() {
             (Method::Simultaneous, "LI"),
             (Method::ParkMartin, "PARK"),
         ] {
-            let c = calibrate(&exact, ours, &NoiseModel::default()).unwrap().calibration;
+            let c = calibrate(&exact, ours, &NoiseModel::default())
+                .unwrap()
+                .calibration;
             let tool = pose_of(&cv[theirs]["tool_in_ee"]).unwrap();
             let (r, t) = diff(&c.tool_in_ee, &tool);
             worst = (worst.0.max(r), worst.1.max(t));
-            assert!(r < 1e-9 && t < 1e-9, "{ours:?} vs {theirs}, seed {seed}: rot {r:e}, trans {t:e} mm");
+            assert!(
+                r < 1e-9 && t < 1e-9,
+                "{ours:?} vs {theirs}, seed {seed}: rot {r:e}, trans {t:e} mm"
+            );
             if let Some(base) = pose_of(&cv[theirs]["base_in_ref"]) {
                 let (r, t) = diff(&c.base_in_ref, &base);
                 worst = (worst.0.max(r), worst.1.max(t));
-                assert!(r < 1e-9 && t < 1e-9, "{ours:?} vs {theirs} base_in_ref, seed {seed}: rot {r:e}, trans {t:e} mm");
+                assert!(
+                    r < 1e-9 && t < 1e-9,
+                    "{ours:?} vs {theirs} base_in_ref, seed {seed}: rot {r:e}, trans {t:e} mm"
+                );
             }
         }
         for theirs in ["TSAI", "HORAUD", "ANDREFF", "DANIILIDIS"] {
             let tool = pose_of(&cv[theirs]["tool_in_ee"]).unwrap();
             let (r, t) = diff(&s.truth.tool_in_ee, &tool);
-            assert!(r < 1e-6 && t < 1e-6, "{theirs} seed {seed}: rot {r:e}, trans {t:e}");
+            assert!(
+                r < 1e-6 && t < 1e-6,
+                "{theirs} seed {seed}: rot {r:e}, trans {t:e}"
+            );
         }
     }
     println!(
@@ -138,7 +160,15 @@ fn refined_has_at_most_half_of_opencvs_best_error() {
     for seed in 1..=seeds {
         let (noisy, _) = s.draw(30, 1000 + seed);
         let cv = run_opencv(&noisy, &format!("noisy{seed}"));
-        for m in ["SHAH", "LI", "TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS"] {
+        for m in [
+            "SHAH",
+            "LI",
+            "TSAI",
+            "PARK",
+            "HORAUD",
+            "ANDREFF",
+            "DANIILIDIS",
+        ] {
             let tool = pose_of(&cv[m]["tool_in_ee"]).unwrap();
             let base = pose_of(&cv[m]["base_in_ref"]);
             let has_base = base.is_some();
@@ -148,22 +178,44 @@ fn refined_has_at_most_half_of_opencvs_best_error() {
                 navi_handeye::closed_form::base_in_ref_given_tool(&noisy, &tool).unwrap()
             });
             let e = acc.entry(m).or_insert((Acc::default(), has_base));
-            e.0.add(&Calibration { base_in_ref: base, tool_in_ee: tool }, &s.truth, n);
+            e.0.add(
+                &Calibration {
+                    base_in_ref: base,
+                    tool_in_ee: tool,
+                },
+                &s.truth,
+                n,
+            );
         }
-        for m in [Method::Separable, Method::Simultaneous, Method::ParkMartin, Method::Refined] {
+        for m in [
+            Method::Separable,
+            Method::Simultaneous,
+            Method::ParkMartin,
+            Method::Refined,
+        ] {
             let c = calibrate(&noisy, m, &s.noise).unwrap().calibration;
-            acc.entry(m.name()).or_insert((Acc::default(), true)).0.add(&c, &s.truth, n);
+            acc.entry(m.name())
+                .or_insert((Acc::default(), true))
+                .0
+                .add(&c, &s.truth, n);
         }
     }
-    println!("30 poses, tracker 0.25 mm / 0.1 deg, robot 0.05 mm / 0.01 deg, mean of {seeds} seeds:");
-    println!("| method | base_in_ref rot deg | base_in_ref mm | tool_in_ee rot deg | tool_in_ee mm |");
+    println!(
+        "30 poses, tracker 0.25 mm / 0.1 deg, robot 0.05 mm / 0.01 deg, mean of {seeds} seeds:"
+    );
+    println!(
+        "| method | base_in_ref rot deg | base_in_ref mm | tool_in_ee rot deg | tool_in_ee mm |"
+    );
     println!("|---|---|---|---|---|");
     for (k, (a, has_base)) in &acc {
         rows.push((k, *a, *has_base));
         println!(
             "| {k}{} | {:.4} | {:.3} | {:.4} | {:.3} |",
             if *has_base { "" } else { " (base by mean)" },
-            a.0[0], a.0[1], a.0[2], a.0[3]
+            a.0[0],
+            a.0[1],
+            a.0[2],
+            a.0[3]
         );
     }
     let refined = acc["refined"].0;

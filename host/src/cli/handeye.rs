@@ -137,7 +137,11 @@ pub struct JointQ(pub [f64; 6]);
 fn parse_q(s: &str) -> Result<JointQ, String> {
     let v: Vec<f64> = s
         .split(',')
-        .map(|p| p.trim().parse::<f64>().map_err(|_| format!("`{p}` is not a number")))
+        .map(|p| {
+            p.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("`{p}` is not a number"))
+        })
         .collect::<Result<_, _>>()?;
     let a: [f64; 6] = v
         .try_into()
@@ -198,7 +202,10 @@ pub fn run(args: &HandeyeArgs, ctx: &Context) -> anyhow::Result<()> {
     ] {
         println!("{name}:");
         for row in to_rows(p) {
-            println!("  {:>12.6} {:>12.6} {:>12.6} {:>12.4}", row[0], row[1], row[2], row[3]);
+            println!(
+                "  {:>12.6} {:>12.6} {:>12.6} {:>12.4}",
+                row[0], row[1], row[2], row[3]
+            );
         }
     }
     println!(
@@ -213,7 +220,8 @@ pub fn run(args: &HandeyeArgs, ctx: &Context) -> anyhow::Result<()> {
 }
 
 pub fn run_pivot(args: &PivotArgs, ctx: &Context) -> anyhow::Result<()> {
-    let poses = parse_pivot_csv(&read(&args.poses)?).with_context(|| format!("{}", args.poses.display()))?;
+    let poses = parse_pivot_csv(&read(&args.poses)?)
+        .with_context(|| format!("{}", args.poses.display()))?;
     let r = if args.method == "linear" {
         pivot_linear(&poses)?
     } else {
@@ -237,7 +245,12 @@ fn to_iso(p: &Pose) -> Isometry3<f64> {
 
 /// The Navi-Robot's closed-form + refined IK, the solution nearest the
 /// centre configuration with some margin from every limit.
-fn ik_near(model: &NaviModel, limits: &JointLimits, centre: &[f64; 6], pose: &Isometry3<f64>) -> Option<Vec<f64>> {
+fn ik_near(
+    model: &NaviModel,
+    limits: &JointLimits,
+    centre: &[f64; 6],
+    pose: &Isometry3<f64>,
+) -> Option<Vec<f64>> {
     let (r, t) = parts(pose);
     let sols = ik::solve(model, &Pose::new(r, t), limits, &IkOptions::default()).ok()?;
     sols.into_iter()
@@ -245,7 +258,12 @@ fn ik_near(model: &NaviModel, limits: &JointLimits, centre: &[f64; 6], pose: &Is
         .map(|s| s.q_rad.0)
         .filter(|q| q.iter().zip(centre).all(|(a, b)| (a - b).abs() < 1.5))
         .min_by(|a, b| {
-            let d = |q: &[f64; 6]| q.iter().zip(centre).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            let d = |q: &[f64; 6]| {
+                q.iter()
+                    .zip(centre)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f64::max)
+            };
             d(a).total_cmp(&d(b))
         })
         .map(|q| q.to_vec())
@@ -271,12 +289,18 @@ impl Robot for NaviRobot {
         }
         .map_err(|e: ArmError| e.to_string())?;
         let measured: Vec<f64> = report.joints.iter().map(|j| j.measured_rad).collect();
-        let q: [f64; 6] = measured
-            .as_slice()
-            .try_into()
-            .map_err(|_| format!("the arm reported {} joints; the Navi-Robot has 6", measured.len()))?;
+        let q: [f64; 6] = measured.as_slice().try_into().map_err(|_| {
+            format!(
+                "the arm reported {} joints; the Navi-Robot has 6",
+                measured.len()
+            )
+        })?;
         if self.say {
-            eprintln!("  reached q = {:?} rad in {} ms", q.map(|v| (v * 1e4).round() / 1e4), report.duration_ms);
+            eprintln!(
+                "  reached q = {:?} rad in {} ms",
+                q.map(|v| (v * 1e4).round() / 1e4),
+                report.duration_ms
+            );
         }
         self.model
             .tool_in_base(&JointVector(q))
@@ -306,7 +330,11 @@ fn current_q(link: &mut ArmLink) -> anyhow::Result<Vec<f64>> {
     status
         .joints
         .iter()
-        .map(|j| j.angle_rad.ok_or_else(|| anyhow::anyhow!("joint {} reports no angle; run navi status", j.joint)))
+        .map(|j| {
+            j.angle_rad.ok_or_else(|| {
+                anyhow::anyhow!("joint {} reports no angle; run navi status", j.joint)
+            })
+        })
         .collect()
 }
 
@@ -334,7 +362,13 @@ pub fn run_collect(args: &CollectArgs, ctx: &Context) -> anyhow::Result<()> {
             println!("{}", json!({ "q_rad": rows }));
         } else {
             for q in rows {
-                println!("{}", q.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(","));
+                println!(
+                    "{}",
+                    q.iter()
+                        .map(|v| format!("{v:.5}"))
+                        .collect::<Vec<_>>()
+                        .join(",")
+                );
             }
         }
         return Ok(());
@@ -347,38 +381,46 @@ pub fn run_collect(args: &CollectArgs, ctx: &Context) -> anyhow::Result<()> {
         None => None,
     };
     let truth = SimulatedTracker::truth_for_seed(args.seed);
-    let mut simulated = SimulatedTracker::new(truth, args.tracker_noise_mm, args.tracker_noise_deg, args.seed);
+    let mut simulated = SimulatedTracker::new(
+        truth,
+        args.tracker_noise_mm,
+        args.tracker_noise_deg,
+        args.seed,
+    );
     if !(args.tracker_noise_mm >= 0.0 && args.tracker_noise_deg >= 0.0) {
         bail!("--tracker-noise-mm and --tracker-noise-deg must be >= 0");
     }
     // The arm: an emulated one in this process, else the route of the command line.
     let mut emulator = None;
-    let mut link = if args.emulated {
-        let mut arm = navi_hil::arm::EmulatedArm::new(navi_hil::arm::ArmConfig {
-            joints: 6,
-            seed: args.seed,
-            clock: navi_hil::arm::Clock::RealTime,
-            ..navi_hil::arm::ArmConfig::default()
-        })
-        .context("building the emulated arm")?;
-        crate::arm::emulated::settle_discovery(&mut arm)?;
-        let running = arm.spawn().context("starting the emulated arm")?;
-        let path = running.pty.path.clone();
-        emulator = Some(running);
-        eprintln!("arm: emulated (seed {}) on {}", args.seed, path.display());
-        ArmLink::Port(Box::new(crate::arm::open_port(&path, ctx.arm_config.as_deref(), ConfigWrite::Write)?))
-    } else {
-        match super::arm::route(ctx).resolve()? {
-            crate::arm::route::Target::Server(p) => ArmLink::Server(Box::new(
-                crate::server::client::ServerClient::connect(&p, "navi handeye collect")?,
-            )),
-            crate::arm::route::Target::Port(p) => ArmLink::Port(Box::new(crate::arm::open_port(
-                &p,
+    let mut link =
+        if args.emulated {
+            let mut arm = navi_hil::arm::EmulatedArm::new(navi_hil::arm::ArmConfig {
+                joints: 6,
+                seed: args.seed,
+                clock: navi_hil::arm::Clock::RealTime,
+                ..navi_hil::arm::ArmConfig::default()
+            })
+            .context("building the emulated arm")?;
+            crate::arm::emulated::settle_discovery(&mut arm)?;
+            let running = arm.spawn().context("starting the emulated arm")?;
+            let path = running.pty.path.clone();
+            emulator = Some(running);
+            eprintln!("arm: emulated (seed {}) on {}", args.seed, path.display());
+            ArmLink::Port(Box::new(crate::arm::open_port(
+                &path,
                 ctx.arm_config.as_deref(),
                 ConfigWrite::Write,
-            )?)),
-        }
-    };
+            )?))
+        } else {
+            match super::arm::route(ctx).resolve()? {
+                crate::arm::route::Target::Server(p) => ArmLink::Server(Box::new(
+                    crate::server::client::ServerClient::connect(&p, "navi handeye collect")?,
+                )),
+                crate::arm::route::Target::Port(p) => ArmLink::Port(Box::new(
+                    crate::arm::open_port(&p, ctx.arm_config.as_deref(), ConfigWrite::Write)?,
+                )),
+            }
+        };
     let result = (|| -> anyhow::Result<Vec<navi_handeye::PosePair>> {
         let start = current_q(&mut link)?;
         let plan = plan_at(&start)?;
@@ -387,7 +429,9 @@ pub fn run_collect(args: &CollectArgs, ctx: &Context) -> anyhow::Result<()> {
             model: NaviModel::nominal(),
             say: !ctx.json,
         };
-        let progress = |i: usize, _: &navi_handeye::PosePair| eprintln!("pose {}/{} recorded", i + 1, plan.len());
+        let progress = |i: usize, _: &navi_handeye::PosePair| {
+            eprintln!("pose {}/{} recorded", i + 1, plan.len())
+        };
         Ok(match &mut recorded {
             Some(t) => collect::collect(&mut robot, t, &plan, progress)?,
             None => collect::collect(&mut robot, &mut simulated, &plan, progress)?,
@@ -399,7 +443,8 @@ pub fn run_collect(args: &CollectArgs, ctx: &Context) -> anyhow::Result<()> {
         }
     }
     let pairs = result?;
-    std::fs::write(&args.out, poses_to_csv(&pairs)).with_context(|| format!("writing {}", args.out.display()))?;
+    std::fs::write(&args.out, poses_to_csv(&pairs))
+        .with_context(|| format!("writing {}", args.out.display()))?;
     let truth_json = json!({
         "base_in_ref": to_rows(&truth.base_in_ref),
         "tool_in_ee": to_rows(&truth.tool_in_ee),
@@ -407,10 +452,14 @@ pub fn run_collect(args: &CollectArgs, ctx: &Context) -> anyhow::Result<()> {
         "tracker_noise_deg": args.tracker_noise_deg,
     });
     if let (Some(p), None) = (&args.truth_out, &args.tracker_csv) {
-        std::fs::write(p, truth_json.to_string()).with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(p, truth_json.to_string())
+            .with_context(|| format!("writing {}", p.display()))?;
     }
     if ctx.json {
-        println!("{}", json!({"out": args.out, "poses": pairs.len(), "tracker": if args.tracker_csv.is_some() { "recorded" } else { "simulated" }}));
+        println!(
+            "{}",
+            json!({"out": args.out, "poses": pairs.len(), "tracker": if args.tracker_csv.is_some() { "recorded" } else { "simulated" }})
+        );
     } else {
         println!("wrote {} poses to {}", pairs.len(), args.out.display());
     }
