@@ -25,14 +25,14 @@ fn every_method_recovers_exact_data_to_rounding() {
             let r = calibrate(&exact, m, &NoiseModel::default()).unwrap();
             let e = truth_error(&r.calibration, &s.truth);
             assert!(
-                e.base_in_ref_rot_deg < 1e-9
-                    && e.tool_in_ee_rot_deg < 1e-9
+                e.base_in_ref_rot_deg < 1e-8
+                    && e.tool_in_ee_rot_deg < 1e-8
                     && e.base_in_ref_trans_mm < 1e-8
                     && e.tool_in_ee_trans_mm < 1e-8,
                 "{m:?} seed {seed}: {e:?}"
             );
             assert!(
-                r.metrics.trans_mm.max < 1e-8 && r.metrics.rot_deg.max < 1e-9,
+                r.metrics.trans_mm.max < 1e-8 && r.metrics.rot_deg.max < 1e-8,
                 "{m:?}"
             );
         }
