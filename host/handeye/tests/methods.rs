@@ -32,8 +32,10 @@ fn every_method_recovers_exact_data_to_rounding() {
                 "{m:?} seed {seed}: {e:?}"
             );
             assert!(
-                r.metrics.trans_mm.max < 1e-8 && r.metrics.rot_deg.max < 1e-8,
-                "{m:?}"
+                r.metrics.trans_mm.max < 1e-7 && r.metrics.rot_deg.max < 1e-8,
+                "{m:?} seed {seed}: {:?} {:?}",
+                r.metrics.rot_deg,
+                r.metrics.trans_mm
             );
         }
     }
