@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 
 use embedded_hal::i2c::I2c;
 
+use super::hand::SimHand;
 use crate::i2c::{BusFaults, EmulatedBus, I2cTarget, WireTiming};
 use crate::physics::{JointFaults, JointIo, JointParams, JointPhysics};
 use crate::pty::{LinkEndpoint, LinkFaults, PtyBridge, PtyError};
@@ -231,6 +232,8 @@ pub struct ArmEngine<J, M> {
     anchor: Option<(Instant, u64)>,
     /// In-process link: bytes for the host not yet read (no pty served).
     host_rx: VecDeque<u8>,
+    /// The simulated hand, once someone asked for it.
+    hand: Option<SimHand>,
 }
 
 /// Bytes kept for an in-process host that does not read (about 10 s of
@@ -295,6 +298,7 @@ impl<J: JointCore, M: MasterCore<EmulatedBus<JointNode<J>>>> ArmEngine<J, M> {
             next_pump_ns: 0,
             anchor: None,
             host_rx: VecDeque::new(),
+            hand: None,
         })
     }
 
@@ -357,6 +361,15 @@ impl<J: JointCore, M: MasterCore<EmulatedBus<JointNode<J>>>> ArmEngine<J, M> {
         &mut self.master
     }
 
+    /// The simulated hand of this arm (created on first call; every call
+    /// returns the same hand). Its motions are picked up every pump period.
+    pub fn sim_hand(&mut self) -> SimHand {
+        let joints = self.joint_count();
+        self.hand
+            .get_or_insert_with(|| SimHand::new(joints))
+            .clone()
+    }
+
     /// In-process link (no pty): bytes from the host to the master core, at
     /// the current emulated time. Link faults do not apply here.
     pub fn host_write(&mut self, bytes: &[u8]) {
@@ -406,6 +419,12 @@ impl<J: JointCore, M: MasterCore<EmulatedBus<JointNode<J>>>> ArmEngine<J, M> {
         // emulated time, the bus does).
         if now >= self.next_pump_ns && self.bus.now_ns() <= now {
             self.next_pump_ns = now + p.pump_ns;
+            if let Some(hand) = self.hand.as_ref() {
+                hand.pump(
+                    now,
+                    self.bus.targets_mut().iter_mut().map(|n| &mut n.physics),
+                );
+            }
             if let Some(pty) = self.pty.as_mut() {
                 pty.pump(&mut self.master, now)?;
             } else {

@@ -4,6 +4,7 @@
 //! with the real firmware cores (feature `cores`, on by default).
 
 mod engine;
+pub mod hand;
 mod link_host;
 #[cfg(feature = "cores")]
 mod real;
@@ -13,6 +14,7 @@ pub use engine::{
     ArmConfig, ArmEngine, ArmError, ArmFaults, ArmOutcome, Clock, JointCore, JointNode, MasterCore,
     Periods, PtyHandle, RunningArm,
 };
+pub use hand::{HandError, HandMotion, HandState, JointHandOutcome, SimHand, Tremor};
 pub use link_host::{LinkHost, HEARTBEAT_PERIOD_MS, HOST_STEP_MS};
 #[cfg(feature = "cores")]
 pub use real::{

@@ -728,3 +728,160 @@ fn save_config_stores_the_running_configuration_in_the_joints_flash() {
     // The other joints were not asked to save.
     assert_eq!(arm.joint_mut(3).unwrap().core.stored_config(), None);
 }
+
+mod sim_hand {
+    use super::*;
+    use crate::arm::{HandError, HandMotion, JointHandOutcome, SimHand, Tremor};
+
+    fn passive_arm(seed: u64) -> (EmulatedArm, Host) {
+        let mut arm = EmulatedArm::new(fast_config(6, seed)).unwrap();
+        let mut host = Host::new();
+        host.handshake(&mut arm);
+        host.send(
+            &mut arm,
+            &HostToMaster::SetMode {
+                joint: JointSel::All,
+                mode: JointMode::Passive,
+            },
+        );
+        host.run(&mut arm, 2500);
+        for i in 0..6 {
+            assert_eq!(
+                arm.joint(i).unwrap().core.0.joint_state(),
+                JointState::Passive
+            );
+        }
+        (arm, host)
+    }
+
+    fn run_until_done(arm: &mut EmulatedArm, host: &mut Host, hand: &SimHand) {
+        for _ in 0..200 {
+            host.run(arm, 50);
+            if hand.state().done() {
+                return;
+            }
+        }
+        panic!("hand still moving: {:?}", hand.state());
+    }
+
+    const TARGETS: [f64; 6] = [0.3, -0.2, 0.25, 0.4, -0.3, 0.15];
+
+    fn motion(tremor: Tremor) -> HandMotion {
+        HandMotion {
+            targets_rad: TARGETS.iter().map(|&t| Some(t)).collect(),
+            speed_rad_s: 0.8,
+            tremor,
+        }
+    }
+
+    #[test]
+    fn a_hand_guides_a_passive_arm_to_its_targets_and_lets_go() {
+        let (mut arm, mut host) = passive_arm(11);
+        let hand = arm.sim_hand();
+        hand.guide(motion(Tremor::NONE)).unwrap();
+        run_until_done(&mut arm, &mut host, &hand);
+        let st = hand.state();
+        for (i, j) in st.joints.iter().enumerate() {
+            assert_eq!(j.outcome, JointHandOutcome::Arrived, "joint {}", i + 1);
+            let angle = arm.joint(i).unwrap().physics.angle_rad();
+            assert!(
+                (angle - TARGETS[i]).abs() < 1e-9,
+                "joint {}: {angle}",
+                i + 1
+            );
+        }
+        // The encoders read the shafts (+-1 count of noise, 0.5 of rounding).
+        host.run(&mut arm, 20);
+        let s = host.last_telemetry.expect("telemetry");
+        for (i, &t) in TARGETS.iter().enumerate() {
+            let got = i64::from(s.angles_counts[i] as i16);
+            assert!((got - counts_of(t)).abs() <= 2, "joint {}: {got}", i + 1);
+        }
+        // Let go: nobody pushes, the passive arm stays put.
+        host.run(&mut arm, 500);
+        for (i, &t) in TARGETS.iter().enumerate() {
+            let angle = arm.joint(i).unwrap().physics.angle_rad();
+            assert!(
+                (angle - t).abs() < 1e-9,
+                "joint {} drifted to {angle}",
+                i + 1
+            );
+        }
+    }
+
+    #[test]
+    fn a_tremor_leaves_a_placing_error_within_its_amplitude() {
+        let (mut arm, mut host) = passive_arm(12);
+        let hand = arm.sim_hand();
+        let amplitude_rad = 1e-3;
+        hand.guide(motion(Tremor {
+            amplitude_rad,
+            frequency_hz: 9.0,
+            seed: 5,
+        }))
+        .unwrap();
+        run_until_done(&mut arm, &mut host, &hand);
+        let mut largest: f64 = 0.0;
+        for (i, &t) in TARGETS.iter().enumerate() {
+            assert_eq!(hand.state().joints[i].outcome, JointHandOutcome::Arrived);
+            let off = (arm.joint(i).unwrap().physics.angle_rad() - t).abs();
+            assert!(off <= amplitude_rad + 1e-6, "joint {}: {off}", i + 1);
+            largest = largest.max(off);
+        }
+        assert!(
+            largest > 1e-5,
+            "a shaking hand leaves some error: {largest}"
+        );
+    }
+
+    #[test]
+    fn a_locked_arm_does_not_follow_the_hand() {
+        let mut arm = EmulatedArm::new(fast_config(6, 13)).unwrap();
+        let mut host = Host::new();
+        host.handshake(&mut arm);
+        // Power-up lock cycle over: brakes locked.
+        host.run(&mut arm, 1500);
+        let before: Vec<f64> = (0..6)
+            .map(|i| arm.joint(i).unwrap().physics.angle_rad())
+            .collect();
+        let hand = arm.sim_hand();
+        hand.guide(motion(Tremor::NONE)).unwrap();
+        run_until_done(&mut arm, &mut host, &hand);
+        assert_eq!(hand.state().blocked(), vec![1, 2, 3, 4, 5, 6]);
+        for (i, b) in before.iter().enumerate() {
+            assert_eq!(
+                arm.joint(i).unwrap().physics.angle_rad(),
+                *b,
+                "joint {}",
+                i + 1
+            );
+        }
+    }
+
+    #[test]
+    fn bad_hand_motions_are_refused_and_change_nothing() {
+        let mut arm = EmulatedArm::new(fast_config(6, 14)).unwrap();
+        let hand = arm.sim_hand();
+        let before = hand.state();
+        let mut m = motion(Tremor::NONE);
+        m.targets_rad.pop();
+        assert_eq!(
+            hand.guide(m),
+            Err(HandError::JointCount {
+                given: 5,
+                joints: 6
+            })
+        );
+        let mut m = motion(Tremor::NONE);
+        m.targets_rad[2] = Some(f64::NAN);
+        assert_eq!(hand.guide(m), Err(HandError::NonFinite { joint: 3 }));
+        let mut m = motion(Tremor::NONE);
+        m.speed_rad_s = 0.0;
+        assert!(matches!(hand.guide(m), Err(HandError::Speed { .. })));
+        let mut m = motion(Tremor::NONE);
+        m.tremor.amplitude_rad = 1.0;
+        assert!(matches!(hand.guide(m), Err(HandError::Tremor { .. })));
+        assert_eq!(hand.state(), before);
+        assert!(hand.state().done());
+    }
+}
