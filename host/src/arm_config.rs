@@ -25,6 +25,21 @@
 //! address = 0x20
 //! ```
 //!
+//! An optional `[probe]` table describes the touch probe of the CT
+//! registration (thesis 5.2, strategy I: the passive arm's end-effector
+//! touches each skin marker):
+//!
+//! ```toml
+//! [probe]
+//! tip_in_tool_mm = [0.0, 0.0, 0.0]  # probe tip in the needle/tool frame (NCS)
+//! hole_depth_mm = 0.0               # probe tip at the hole's bottom -> sphere centre, along the probe axis
+//! ```
+//!
+//! Defaults ([`ProbeSettings::DEFAULT`]): the probe is the needle held in
+//! its guide, so its tip is the NCS origin, and the marker's hole is drilled
+//! to the sphere's centre (depth 0). Measure both for a real probe and
+//! real markers. The probe axis is the tool x axis (the needle axis, NCS).
+//!
 //! At connect the host writes each value to its joint with CONFIGURE
 //! ([`ArmConfig::configure_items`]) and reads it back (READ_CONFIG), so a
 //! joint that refuses a value is reported before any motion.
@@ -129,17 +144,50 @@ impl JointSettings {
     }
 }
 
+/// The touch probe of the CT registration (`[probe]` in the file).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProbeSettings {
+    /// Probe tip in the needle/tool frame (NCS), mm.
+    pub tip_in_tool_mm: [f64; 3],
+    /// Distance from the probe tip, seated at the bottom of a marker's
+    /// hole, to the marker sphere's centre, along the probe axis (tool x), mm.
+    pub hole_depth_mm: f64,
+}
+
+impl ProbeSettings {
+    /// The needle itself as the probe (tip at the NCS origin), holes drilled
+    /// to the sphere centres.
+    pub const DEFAULT: Self = Self {
+        tip_in_tool_mm: [0.0; 3],
+        hole_depth_mm: 0.0,
+    };
+    /// Farthest a probe tip may be from the tool frame origin, mm (farther
+    /// is not a probe on this end-effector: a unit mix-up).
+    pub const MAX_TIP_OFFSET_MM: f64 = 300.0;
+    /// Deepest a marker hole's bottom may sit from the sphere centre, mm.
+    pub const MAX_HOLE_DEPTH_MM: f64 = 50.0;
+}
+
+impl Default for ProbeSettings {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
 /// The whole arm's configuration.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ArmConfig {
     /// One entry per joint, in joint order.
     pub joints: [JointSettings; MAX_JOINTS],
+    /// The touch probe.
+    pub probe: ProbeSettings,
 }
 
 impl Default for ArmConfig {
     fn default() -> Self {
         Self {
             joints: core::array::from_fn(JointSettings::default_for),
+            probe: ProbeSettings::DEFAULT,
         }
     }
 }
@@ -194,6 +242,15 @@ pub enum ArmConfigError {
         /// The firmware's reason, with the value and its range.
         reason: String,
     },
+    /// A `[probe]` value is outside what makes sense.
+    BadProbe {
+        /// Field name as in the file.
+        field: &'static str,
+        /// The value given (the offset's length for `tip_in_tool_mm`).
+        value: f64,
+        /// The accepted range, in words.
+        allowed: &'static str,
+    },
     /// Two joints share an I2C address.
     DuplicateAddress {
         /// The address.
@@ -235,6 +292,14 @@ impl fmt::Display for ArmConfigError {
                 f,
                 "joint {joint}: {reason} (the joint firmware refuses it); fix it in the arm configuration file"
             ),
+            Self::BadProbe {
+                field,
+                value,
+                allowed,
+            } => write!(
+                f,
+                "[probe] {field} = {value} is outside {allowed}; fix it in the arm configuration file"
+            ),
             Self::DuplicateAddress { address, joints } => write!(
                 f,
                 "joints {} and {} both have I2C address {address:#04x}",
@@ -266,6 +331,42 @@ struct JointFile {
 struct ArmFile {
     #[serde(default)]
     joint: Vec<JointFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    probe: Option<ProbeFile>,
+}
+
+/// The `[probe]` table as written in the file.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+struct ProbeFile {
+    tip_in_tool_mm: Option<[f64; 3]>,
+    hole_depth_mm: Option<f64>,
+}
+
+fn probe_settings(file: &ProbeFile) -> Result<ProbeSettings, ArmConfigError> {
+    let mut p = ProbeSettings::DEFAULT;
+    if let Some(tip) = file.tip_in_tool_mm {
+        let len = tip.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(tip.iter().all(|v| v.is_finite()) && len <= ProbeSettings::MAX_TIP_OFFSET_MM) {
+            return Err(ArmConfigError::BadProbe {
+                field: "tip_in_tool_mm",
+                value: len,
+                allowed: "finite numbers within 300 mm of the tool frame origin (mm, NCS)",
+            });
+        }
+        p.tip_in_tool_mm = tip;
+    }
+    if let Some(d) = file.hole_depth_mm {
+        if !(d.is_finite() && (0.0..=ProbeSettings::MAX_HOLE_DEPTH_MM).contains(&d)) {
+            return Err(ArmConfigError::BadProbe {
+                field: "hole_depth_mm",
+                value: d,
+                allowed: "0..=50 mm",
+            });
+        }
+        p.hole_depth_mm = d;
+    }
+    Ok(p)
 }
 
 fn checked(
@@ -308,6 +409,9 @@ impl ArmConfig {
             });
         }
         let mut cfg = Self::default();
+        if let Some(p) = &file.probe {
+            cfg.probe = probe_settings(p)?;
+        }
         for (i, j) in file.joint.iter().enumerate() {
             let n = i + 1;
             let s = &mut cfg.joints[i];
@@ -456,6 +560,10 @@ impl ArmConfig {
                     hold_time_ms: Some(j.hold_time_ms),
                 })
                 .collect(),
+            probe: Some(ProbeFile {
+                tip_in_tool_mm: Some(self.probe.tip_in_tool_mm),
+                hole_depth_mm: Some(self.probe.hole_depth_mm),
+            }),
         };
         toml::to_string(&file).unwrap_or_default()
     }
@@ -515,6 +623,41 @@ mod tests {
         assert_eq!(c.joints[0].min_counts, -10_923);
         assert_eq!(c.joints[1].max_speed_counts_per_s, 1820);
         assert_eq!(c.joints[2], JointSettings::default_for(2));
+    }
+
+    #[test]
+    fn the_probe_table_is_read_checked_and_defaulted() {
+        assert_eq!(ArmConfig::default().probe, ProbeSettings::DEFAULT);
+        let c = ArmConfig::from_toml(
+            "[probe]\ntip_in_tool_mm = [1.5, -2, 30]\nhole_depth_mm = 2.5\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(c.probe.tip_in_tool_mm, [1.5, -2.0, 30.0]);
+        assert_eq!(c.probe.hole_depth_mm, 2.5);
+        assert_eq!(c.joints, ArmConfig::default().joints);
+        // One field given: the other keeps its default.
+        let c = ArmConfig::from_toml("[probe]\nhole_depth_mm = 1\n", "t").unwrap();
+        assert_eq!(c.probe.tip_in_tool_mm, [0.0; 3]);
+        assert_eq!(ArmConfig::from_toml(&c.to_toml(), "t").unwrap(), c);
+        for (text, field) in [
+            ("[probe]\nhole_depth_mm = -1\n", "hole_depth_mm"),
+            ("[probe]\nhole_depth_mm = nan\n", "hole_depth_mm"),
+            ("[probe]\nhole_depth_mm = 51\n", "hole_depth_mm"),
+            ("[probe]\ntip_in_tool_mm = [0, 0, 400]\n", "tip_in_tool_mm"),
+            ("[probe]\ntip_in_tool_mm = [0, inf, 0]\n", "tip_in_tool_mm"),
+        ] {
+            let e = ArmConfig::from_toml(text, "t").unwrap_err();
+            assert!(
+                matches!(e, ArmConfigError::BadProbe { field: f, .. } if f == field),
+                "{text}: {e}"
+            );
+            assert!(e.to_string().contains(field), "{e}");
+        }
+        let e = ArmConfig::from_toml("[probe]\ntip_mm = [0, 0, 0]\n", "t").unwrap_err();
+        assert!(matches!(e, ArmConfigError::Parse { .. }), "{e}");
+        let e = ArmConfig::from_toml("[probe]\ntip_in_tool_mm = [0, 0]\n", "t").unwrap_err();
+        assert!(matches!(e, ArmConfigError::Parse { .. }), "{e}");
     }
 
     #[test]

@@ -22,6 +22,7 @@
 //! connects until `clear_fault` succeeds.
 
 pub mod client;
+mod hand;
 
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Write};
@@ -174,6 +175,8 @@ struct Shared {
     hello: Value,
     discovery: Vec<JointPresence>,
     info: crate::link::MasterInfo,
+    /// The emulated arm's simulated hand (None: a real arm).
+    hand: Option<hand::HandGate>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -329,6 +332,18 @@ pub enum Request {
         #[serde(default)]
         save: bool,
     },
+    /// Emulated arm only: a simulated hand guides the free joints.
+    Hand {
+        q_rad: Vec<f64>,
+        #[serde(default)]
+        speed_rad_s: Option<f64>,
+        #[serde(default)]
+        tremor_rad: Option<f64>,
+        #[serde(default)]
+        tremor_hz: Option<f64>,
+        #[serde(default)]
+        seed: Option<u64>,
+    },
 }
 
 fn default_then() -> String {
@@ -346,6 +361,7 @@ impl Request {
                 | Self::Configure { .. }
                 | Self::CalibrateBrake { .. }
                 | Self::Zero { .. }
+                | Self::Hand { .. }
         )
     }
 }
@@ -418,6 +434,7 @@ pub fn serve(opts: ServeOptions) -> Result<(), ServeError> {
         return Err(ServeError::AlreadyRunning(socket));
     }
     let mut emulator = None;
+    let mut sim_hand = None;
     let (port, emulated) = match &opts.source {
         ArmSource::Port(p) => (p.clone(), false),
         ArmSource::Emulated(cfg) => {
@@ -425,6 +442,7 @@ pub fn serve(opts: ServeOptions) -> Result<(), ServeError> {
                 .map_err(|e| ServeError::Emulator(format!("{e:?}")))?;
             crate::arm::emulated::settle_discovery(&mut arm)
                 .map_err(|e| ServeError::Emulator(format!("{e:#}")))?;
+            sim_hand = Some(arm.sim_hand());
             let running = arm
                 .spawn()
                 .map_err(|e| ServeError::Emulator(format!("{e:?}")))?;
@@ -474,6 +492,7 @@ pub fn serve(opts: ServeOptions) -> Result<(), ServeError> {
         hello,
         discovery: arm.discovery.clone(),
         info,
+        hand: sim_hand.map(|h| hand::HandGate::new(h, &opts.arm_config)),
     });
     // Trips and faults reported at connect are incidents for every client.
     for note in &start_notes {
@@ -774,6 +793,32 @@ fn handle_line(
                 let _ = tx.send(ok_line(&id, json!({"lease": true})));
                 return;
             }
+            if let Request::Hand {
+                q_rad,
+                speed_rad_s,
+                tremor_rad,
+                tremor_hz,
+                seed,
+            } = req
+            {
+                // Not an arm-thread job: the hand moves the emulated shafts
+                // directly and the arm thread keeps the heartbeat meanwhile.
+                let hand_req = hand::HandRequest {
+                    q_rad,
+                    speed_rad_s,
+                    tremor_rad,
+                    tremor_hz,
+                    seed,
+                };
+                hand::handle(
+                    shared.hand.as_ref(),
+                    &shared.status(),
+                    hand_req,
+                    id,
+                    tx.clone(),
+                );
+                return;
+            }
             // The arm thread answers straight to this client's writer, so
             // this reader keeps reading: a client that goes away mid-move
             // is seen at once.
@@ -933,6 +978,7 @@ fn run_job(
             json!({"joint": joint, "zero_offset_counts": offset, "saved": save})
         }
         Request::Hello { .. }
+        | Request::Hand { .. }
         | Request::Status
         | Request::Subscribe { .. }
         | Request::Lease
