@@ -12,6 +12,8 @@
 //! - [`igtl`]: OpenIGTLink codec and `navi igtl serve`, the bridge to 3D
 //!   Slicer and other navigation software (`host/docs/IGTL.md`);
 //! - [`web`]: `navi web`, the live view in a browser, attached to the server;
+//! - [`workflow`]: clinical workflows (CT-guided biopsy: touch probe, plan
+//!   and place from CT coordinates);
 //! - `cli`: the `navi` command-line tool, one module per command group.
 
 pub use navi_protocol as protocol;
@@ -24,3 +26,4 @@ pub mod kinematics;
 pub mod link;
 pub mod server;
 pub mod web;
+pub mod workflow;

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod ct_workflow;
 mod igtl;
 mod kin;
 mod sim;
@@ -70,7 +71,7 @@ pub enum Command {
 
     // Emulator (issue 5): the arm without hardware.
     /// Serve the emulated arm on a pseudo-terminal; prints `port <path>` first.
-    Sim(sim::SimArgs),
+    Sim(sim::SimCommand),
     /// Live view in a browser (3D arm, joints, E-stop, plots); prints
     /// `web http://ADDR/` once it listens (after `socket <path>` when it
     /// starts the arm server itself).
@@ -92,6 +93,9 @@ pub enum Command {
     CalibDataset(kin::DatasetArgs),
     /// OpenIGTLink bridge for 3D Slicer and other navigation software.
     Igtl(igtl::IgtlArgs),
+    /// CT workflow, arm side (touch probe, plan and place); moves under `navi ct`.
+    #[command(hide = true)]
+    CtWorkflow(ct_workflow::CtWorkflowArgs),
 }
 
 /// Options shared by every command.
@@ -124,7 +128,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::CalibrateBrake(args) => arm::calibrate_brake(&args, &ctx),
         Command::Zero(args) => arm::zero(&args, &ctx),
         Command::Serve(args) => sim::run_serve(&args, &ctx),
-        Command::Sim(args) => sim::run_sim(&args, &ctx),
+        Command::Sim(args) => sim::run_sim_command(&args, &ctx),
         Command::Web(args) => web::run_web(&args, &ctx),
         Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),
@@ -133,6 +137,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
         Command::CalibDataset(args) => kin::dataset(&args, &ctx),
         Command::Igtl(args) => igtl::run(&args, &ctx),
+        Command::CtWorkflow(args) => ct_workflow::run(&args, &ctx),
     }
 }
 

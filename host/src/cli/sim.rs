@@ -122,6 +122,89 @@ pub struct SimArgs {
     pub faults: Vec<String>,
 }
 
+/// `navi sim [OPTIONS]` (serve an emulated arm) or `navi sim ACTION`
+/// (script the emulated arm of a running `navi serve --emulated`).
+#[derive(Debug, clap::Args)]
+#[command(after_help = SIM_FAULT_HELP, args_conflicts_with_subcommands = true)]
+pub struct SimCommand {
+    #[command(flatten)]
+    pub args: SimArgs,
+    #[command(subcommand)]
+    pub action: Option<SimAction>,
+}
+
+/// Runs `navi sim`: an action, or the emulated arm on a pty.
+pub fn run_sim_command(cmd: &SimCommand, ctx: &Context) -> anyhow::Result<()> {
+    match &cmd.action {
+        Some(SimAction::Hand(h)) => run_hand(h, ctx),
+        None => run_sim(&cmd.args, ctx),
+    }
+}
+
+/// `navi sim` actions on a running emulated arm.
+#[derive(Debug, clap::Subcommand)]
+pub enum SimAction {
+    /// A simulated hand guides the free joints of the passive emulated arm
+    /// (run `navi mode passive` first) to --q-rad, then lets go.
+    Hand(HandArgs),
+}
+
+/// Arguments of `navi sim hand`.
+#[derive(Debug, clap::Args)]
+pub struct HandArgs {
+    /// Joint targets, rad, one per joint (q1,...,q6; may start with '-').
+    #[arg(long, allow_hyphen_values = true, value_parser = parse_list)]
+    pub q_rad: NumberList,
+    /// Speed of the hand, deg/s (default 17.2 deg/s = 0.3 rad/s; the
+    /// emulated joint caps a hand at 57.3 deg/s).
+    #[arg(long)]
+    pub speed_deg_s: Option<f64>,
+    /// Tremor amplitude per joint, deg (default 0: a steady hand).
+    #[arg(long, default_value_t = 0.0)]
+    pub tremor_deg: f64,
+    /// Tremor frequency, Hz.
+    #[arg(long, default_value_t = 9.0)]
+    pub tremor_hz: f64,
+    /// Seed of the tremor's phases.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// `navi sim hand`: one `hand` request to the running server.
+pub fn run_hand(args: &HandArgs, ctx: &Context) -> anyhow::Result<()> {
+    let socket = match super::arm::route(ctx).resolve() {
+        Ok(crate::arm::route::Target::Server(p)) => p,
+        _ => anyhow::bail!(
+            "navi sim hand scripts the emulated arm of a running server: start `navi serve --emulated` first"
+        ),
+    };
+    let mut client = crate::server::client::ServerClient::connect(&socket, "navi sim hand")?;
+    if let Some(q) = args.q_rad.0.iter().find(|q| !q.is_finite()) {
+        anyhow::bail!("--q-rad: {q} is not a finite number");
+    }
+    let result = client.call(serde_json::json!({
+        "cmd": "hand",
+        "q_rad": args.q_rad.0,
+        "speed_rad_s": args.speed_deg_s.map(f64::to_radians),
+        "tremor_rad": args.tremor_deg.to_radians(),
+        "tremor_hz": args.tremor_hz,
+        "seed": args.seed,
+    }))?;
+    if ctx.json {
+        println!("{result}");
+    } else {
+        for j in result["joints"].as_array().into_iter().flatten() {
+            println!(
+                "q{}: {} (shaft {:+.5} rad)",
+                j["joint"],
+                j["outcome"].as_str().unwrap_or("?"),
+                j["shaft_rad"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The emulator configuration for `navi sim` arguments.
 pub fn sim_config(args: &SimArgs) -> anyhow::Result<ArmConfig> {
     let mut config = ArmConfig {

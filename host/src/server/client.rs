@@ -102,6 +102,17 @@ impl ServerClient {
         }
     }
 
+    /// The next event line (one without `"id"`: telemetry, move_done,
+    /// incident), after a `subscribe`; waits at most [`REPLY_WAIT`].
+    pub fn next_event(&mut self) -> Result<Value, ArmError> {
+        loop {
+            let v = self.read_line()?;
+            if v.get("event").is_some() && v.get("id").is_none() {
+                return Ok(v);
+            }
+        }
+    }
+
     /// The arm's state.
     pub fn status(&mut self) -> Result<StatusOut, ArmError> {
         let v = self.call(json!({"cmd": "status"}))?;
