@@ -71,7 +71,8 @@ pub fn run_touch(args: &TouchArgs, ctx: &Context) -> anyhow::Result<()> {
         ),
     };
     let mut client = ServerClient::connect(&socket, "navi ct touch")?;
-    let t = ct::touch(&mut client, &model, &config.probe).context("touch refused, nothing recorded")?;
+    let t =
+        ct::touch(&mut client, &model, &config.probe).context("touch refused, nothing recorded")?;
     if let Some(path) = &args.out {
         ct::write_touch_csv(path, &t.marker_rcs_mm, args.append).map_err(anyhow::Error::msg)?;
     }
@@ -141,9 +142,10 @@ pub fn run_plan(args: &PlanArgs, ctx: &Context) -> anyhow::Result<()> {
     let reg = Registration::load(&args.registration).context("plan refused, nothing moved")?;
     let from = match &args.from_q_rad {
         None => JointVector([0.0; 6]),
-        Some(l) => JointVector(<[f64; 6]>::try_from(l.0.as_slice()).map_err(|_| {
-            anyhow::anyhow!("--from-q-rad has {} values; give 6", l.0.len())
-        })?),
+        Some(l) => JointVector(
+            <[f64; 6]>::try_from(l.0.as_slice())
+                .map_err(|_| anyhow::anyhow!("--from-q-rad has {} values; give 6", l.0.len()))?,
+        ),
     };
     let plan = ct::plan_from_ct(
         &reg.rcs_from_ct,
@@ -156,7 +158,12 @@ pub fn run_plan(args: &PlanArgs, ctx: &Context) -> anyhow::Result<()> {
     )
     .context("plan refused, nothing moved")?;
     let placed = if args.execute {
-        Some(ct::execute(&plan, &super::arm::route(ctx), &model, &limits)?)
+        Some(ct::execute(
+            &plan,
+            &super::arm::route(ctx),
+            &model,
+            &limits,
+        )?)
     } else {
         None
     };
@@ -197,7 +204,13 @@ pub fn run_plan(args: &PlanArgs, ctx: &Context) -> anyhow::Result<()> {
         let t = plan.target_rcs_mm;
         println!("entry (RCS mm):  {:.3} {:.3} {:.3}", e.x, e.y, e.z);
         println!("target (RCS mm): {:.3} {:.3} {:.3}", t.x, t.y, t.z);
-        let q: Vec<String> = plan.needle.q_rad.0.iter().map(|v| format!("{v:.6}")).collect();
+        let q: Vec<String> = plan
+            .needle
+            .q_rad
+            .0
+            .iter()
+            .map(|v| format!("{v:.6}"))
+            .collect();
         println!("q_rad:           {}", q.join(","));
         println!("depth_mm:        {:.3}", plan.needle.depth_mm);
         match &plan.predicted {

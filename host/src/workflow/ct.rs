@@ -140,8 +140,8 @@ pub fn marker_from_joints(
     q_rad: &JointVector,
 ) -> Result<(Pose, Vector3<f64>, Vector3<f64>), KinematicsError> {
     let tool_in_rcs = model.tool_in_base(q_rad)?;
-    let tip = tool_in_rcs.rotation * Vector3::from(probe.tip_in_tool_mm)
-        + tool_in_rcs.translation_mm;
+    let tip =
+        tool_in_rcs.rotation * Vector3::from(probe.tip_in_tool_mm) + tool_in_rcs.translation_mm;
     let axis = tool_in_rcs.rotation.column(0).into_owned();
     let marker = tip + axis * probe.hole_depth_mm;
     Ok((tool_in_rcs, tip, marker))
@@ -184,9 +184,13 @@ impl TouchSample {
 
 /// Averages a window of samples to joint angles (rad) and per-joint
 /// spreads, refusing a window in which a joint moved or was not free.
-pub fn average_samples(samples: &[TouchSample]) -> Result<(JointVector, [i32; JOINTS]), TouchError> {
+pub fn average_samples(
+    samples: &[TouchSample],
+) -> Result<(JointVector, [i32; JOINTS]), TouchError> {
     if samples.is_empty() {
-        return Err(TouchError::Arm("no telemetry arrived from the server".into()));
+        return Err(TouchError::Arm(
+            "no telemetry arrived from the server".into(),
+        ));
     }
     let mut sum = [0i64; JOINTS];
     let mut lo = [i32::MAX; JOINTS];
@@ -451,7 +455,11 @@ impl Registration {
             for (j, x) in row.iter().enumerate() {
                 m[(i, j)] = x.as_f64().filter(|f| f.is_finite()).ok_or_else(|| {
                     RegistrationError::BadMatrix {
-                        reason: format!("row {} column {}: {x} is not a finite number", i + 1, j + 1),
+                        reason: format!(
+                            "row {} column {}: {x} is not a finite number",
+                            i + 1,
+                            j + 1
+                        ),
                     }
                 })?;
             }
@@ -509,10 +517,11 @@ impl Registration {
                 reason: "not an array of [x, y, z]".into(),
             })?;
             for p in list {
-                let xyz: Option<Vec<f64>> = p
-                    .as_array()
-                    .filter(|a| a.len() == 3)
-                    .and_then(|a| a.iter().map(|c| c.as_f64().filter(|f| f.is_finite())).collect());
+                let xyz: Option<Vec<f64>> = p.as_array().filter(|a| a.len() == 3).and_then(|a| {
+                    a.iter()
+                        .map(|c| c.as_f64().filter(|f| f.is_finite()))
+                        .collect()
+                });
                 let xyz = xyz.ok_or_else(|| RegistrationError::BadField {
                     field: "moving_mm",
                     reason: format!("{p} is not [x, y, z] in mm"),
@@ -686,13 +695,20 @@ pub fn plan_from_ct(
     from_q_rad: &JointVector,
     accuracy: Option<&RegistrationAccuracy>,
 ) -> Result<CtPlan, CtPlanError> {
-    for (what, p) in [("the CT entry", entry_ct_lps_mm), ("the CT target", target_ct_lps_mm)] {
+    for (what, p) in [
+        ("the CT entry", entry_ct_lps_mm),
+        ("the CT target", target_ct_lps_mm),
+    ] {
         if !p.iter().all(|v| v.is_finite()) {
             return Err(CtPlanError::NonFinite { what });
         }
     }
-    let entry_rcs_mm = rcs_from_ct.transform_point(&(*entry_ct_lps_mm).into()).coords;
-    let target_rcs_mm = rcs_from_ct.transform_point(&(*target_ct_lps_mm).into()).coords;
+    let entry_rcs_mm = rcs_from_ct
+        .transform_point(&(*entry_ct_lps_mm).into())
+        .coords;
+    let target_rcs_mm = rcs_from_ct
+        .transform_point(&(*target_ct_lps_mm).into())
+        .coords;
     let needle = targeting::plan(
         model,
         &entry_rcs_mm,
@@ -792,7 +808,10 @@ pub fn joints_for_plan(status: &StatusOut) -> Result<JointVector, CtExecuteError
             )));
         }
         *slot = j.angle_rad.ok_or_else(|| {
-            CtExecuteError::Refused(format!("joint {} reports no angle; run navi status", j.joint))
+            CtExecuteError::Refused(format!(
+                "joint {} reports no angle; run navi status",
+                j.joint
+            ))
         })?;
     }
     if let Some(e) = status.events.iter().find(|e| e.contains("clear-fault")) {
@@ -825,7 +844,10 @@ pub fn execute(
     .map_err(arm)?;
     let mut q = [f64::NAN; JOINTS];
     for a in &report.joints {
-        if let Some(slot) = usize::from(a.joint).checked_sub(1).and_then(|i| q.get_mut(i)) {
+        if let Some(slot) = usize::from(a.joint)
+            .checked_sub(1)
+            .and_then(|i| q.get_mut(i))
+        {
             *slot = a.measured_rad;
         }
     }
