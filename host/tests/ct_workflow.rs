@@ -1,0 +1,482 @@
+//! Issue 11, strategy I and plan and place, on the emulated arm as a user
+//! runs it: `navi serve --emulated`, `navi mode passive`, `navi sim hand`
+//! (the simulated hand), `navi ct-workflow touch` and `plan --execute`,
+//! each its own process. Every test has its own socket and emulated arm.
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Output, Stdio};
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use navi::arm_config::{ProbeSettings, RAD_PER_COUNT};
+use navi::kinematics::{JointLimits, JointVector, NaviModel};
+use navi::workflow::ct;
+
+const NAVI: &str = env!("CARGO_BIN_EXE_navi");
+
+/// One emulated arm at a time (real time against the 200 ms watchdog on a
+/// shared machine; see serve_cli.rs).
+static ONE_ARM: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_arm() -> std::sync::MutexGuard<'static, ()> {
+    ONE_ARM.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+struct Proc {
+    child: Child,
+    _stdin: Option<std::process::ChildStdin>,
+    first_line: String,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_first_line(args: &[&str], prefix: &str) -> Proc {
+    let mut child = Command::new(NAVI)
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("navi starts");
+    let stdin = child.stdin.take();
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("first line");
+    let first_line = line
+        .strip_prefix(prefix)
+        .unwrap_or_else(|| panic!("first line is `{prefix}<path>`, got {line:?}"))
+        .trim()
+        .to_string();
+    Proc {
+        child,
+        _stdin: stdin,
+        first_line,
+    }
+}
+
+fn test_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("navi-ct-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// `navi serve --emulated` (or on `--port`) with its socket in `dir`.
+fn serve(dir: &std::path::Path, extra: &[&str]) -> (Proc, String) {
+    let sock = dir.join("navi.sock").display().to_string();
+    let mut args = vec!["serve", "--socket", &sock];
+    args.extend_from_slice(extra);
+    if !extra.contains(&"--port") {
+        args.push("--emulated");
+    }
+    let p = spawn_first_line(&args, "socket ");
+    assert_eq!(p.first_line, sock);
+    (p, sock)
+}
+
+fn navi(sock: &str, args: &[&str]) -> Output {
+    Command::new(NAVI)
+        .args(["--server", sock])
+        .args(args)
+        .output()
+        .expect("navi runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "navi failed: {}\n{}",
+        stderr(out),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or(""))
+        .unwrap_or_else(|e| panic!("{e}: {text}"))
+}
+
+/// Refused cleanly: exit status 1 (not a panic), with `needle` in stderr.
+fn refused(out: &Output, needle: &str) {
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(out));
+    let e = stderr(out);
+    assert!(e.contains(needle), "expected `{needle}` in: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+fn modes(status: &serde_json::Value) -> Vec<String> {
+    status["joints"]
+        .as_array()
+        .expect("joints")
+        .iter()
+        .map(|j| j["mode"].as_str().unwrap_or("-").to_string())
+        .collect()
+}
+
+fn angles(status: &serde_json::Value) -> Vec<f64> {
+    status["joints"]
+        .as_array()
+        .expect("joints")
+        .iter()
+        .map(|j| j["angle_rad"].as_f64().expect("angle"))
+        .collect()
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
+
+const HAND_Q: [f64; 6] = [0.1, 0.2, -0.3, 0.2, 0.4, 0.1];
+
+fn q_text(q: &[f64]) -> String {
+    q.iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+const PROBE_TOML: &str = "[probe]\ntip_in_tool_mm = [4.0, -3.0, 12.0]\nhole_depth_mm = 2.5\n";
+const PROBE: ProbeSettings = ProbeSettings {
+    tip_in_tool_mm: [4.0, -3.0, 12.0],
+    hole_depth_mm: 2.5,
+};
+
+#[test]
+fn a_hand_moves_the_passive_arm_and_touch_records_the_marker_centre() {
+    let _arm = one_arm();
+    let dir = test_dir("touch");
+    let cfg = dir.join("navi.toml");
+    std::fs::write(&cfg, PROBE_TOML).unwrap();
+    let cfg_s = cfg.display().to_string();
+    let (_server, sock) = serve(&dir, &[]);
+    let passive = json(&navi(&sock, &["mode", "passive", "--json"]));
+    assert!(modes(&passive).iter().all(|m| m == "passive"), "{passive}");
+
+    let hand = json(&navi(
+        &sock,
+        &[
+            "sim",
+            "hand",
+            "--q-rad",
+            &q_text(&HAND_Q),
+            "--speed-deg-s",
+            "40",
+            "--json",
+        ],
+    ));
+    for (j, want) in hand["joints"].as_array().unwrap().iter().zip(HAND_Q) {
+        assert_eq!(j["outcome"], "arrived", "{hand}");
+        assert!(
+            (j["shaft_rad"].as_f64().unwrap() - want).abs() < 1e-9,
+            "{hand}"
+        );
+    }
+
+    let csv = dir.join("touched.csv");
+    let csv_s = csv.display().to_string();
+    let touch = json(&navi(
+        &sock,
+        &[
+            "--arm-config",
+            &cfg_s,
+            "ct-workflow",
+            "touch",
+            "--out",
+            &csv_s,
+            "--json",
+        ],
+    ));
+    assert_eq!(touch["samples"], 20);
+    assert_eq!(touch["calibrated"], false);
+    let got = Vector3::from_vec(floats(&touch["marker_rcs_mm"]));
+    // Expected: the nominal model at the hand's angles, with the probe.
+    let model = NaviModel::nominal();
+    let q = JointVector(HAND_Q);
+    let (_, _, want) = ct::marker_from_joints(&model, &PROBE, &q).unwrap();
+    // Allowed: 1.5 counts per joint (0.5 rounding, +-1 noise before
+    // averaging), each joint's effect on the marker added up.
+    let tol_mm: f64 = (0..6)
+        .map(|j| {
+            let mut dq = q;
+            dq.0[j] += 1.5 * RAD_PER_COUNT;
+            let (_, _, p) = ct::marker_from_joints(&model, &PROBE, &dq).unwrap();
+            (p - want).norm()
+        })
+        .sum();
+    let err = (got - want).norm();
+    assert!(
+        err <= tol_mm,
+        "marker off by {err:.4} mm (allowed {tol_mm:.4}): {touch}"
+    );
+    // The probe offset mattered: without it the point is far from this one.
+    let (_, _, bare) = ct::marker_from_joints(&model, &ProbeSettings::DEFAULT, &q).unwrap();
+    assert!((got - bare).norm() > 10.0);
+    let row = format!("{:.4},{:.4},{:.4}", got.x, got.y, got.z);
+    assert_eq!(
+        std::fs::read_to_string(&csv).unwrap(),
+        format!("x_mm,y_mm,z_mm\n{row}\n")
+    );
+
+    // A second marker, appended.
+    let q2 = [0.0, 0.1, -0.2, -0.1, 0.3, 0.0];
+    json(&navi(
+        &sock,
+        &[
+            "sim",
+            "hand",
+            "--q-rad",
+            &q_text(&q2),
+            "--speed-deg-s",
+            "40",
+            "--json",
+        ],
+    ));
+    let touch2 = json(&navi(
+        &sock,
+        &[
+            "--arm-config",
+            &cfg_s,
+            "ct-workflow",
+            "touch",
+            "--out",
+            &csv_s,
+            "--append",
+            "--json",
+        ],
+    ));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 3, "{text}");
+    assert!(
+        text.starts_with(&format!("x_mm,y_mm,z_mm\n{row}\n")),
+        "{text}"
+    );
+    let got2 = Vector3::from_vec(floats(&touch2["marker_rcs_mm"]));
+    let (_, _, want2) = ct::marker_from_joints(&model, &PROBE, &JointVector(q2)).unwrap();
+    assert!((got2 - want2).norm() <= tol_mm * 2.0, "{touch2}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn touch_and_hand_are_refused_on_a_locked_arm_and_change_nothing() {
+    let _arm = one_arm();
+    let dir = test_dir("locked");
+    let (_server, sock) = serve(&dir, &[]);
+    let before = json(&navi(&sock, &["status", "--json"]));
+    assert!(modes(&before).iter().all(|m| m == "locked"), "{before}");
+
+    let csv = dir.join("touched.csv");
+    let out = navi(
+        &sock,
+        &["ct-workflow", "touch", "--out", &csv.display().to_string()],
+    );
+    refused(&out, "navi mode passive");
+    assert!(!csv.exists(), "a refused touch wrote {}", csv.display());
+
+    let out = navi(&sock, &["sim", "hand", "--q-rad", &q_text(&HAND_Q)]);
+    refused(&out, "joint 1 is locked");
+    refused(&out, "navi mode passive");
+    let after = json(&navi(&sock, &["status", "--json"]));
+    for (a, b) in angles(&before).iter().zip(angles(&after)) {
+        assert!(
+            ((a - b) / RAD_PER_COUNT).abs() <= 2.0,
+            "moved: {before} -> {after}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_server_on_a_real_port_refuses_the_hand() {
+    let _arm = one_arm();
+    let dir = test_dir("port");
+    // `navi sim` serves an emulated arm on a pty: to `navi serve --port`
+    // that is a real arm (it has no emulator to reach into).
+    let sim = spawn_first_line(&["sim", "--seed", "5"], "port ");
+    let (_server, sock) = serve(&dir, &["--port", &sim.first_line]);
+    json(&navi(&sock, &["mode", "passive", "--json"]));
+    let out = navi(&sock, &["sim", "hand", "--q-rad", &q_text(&HAND_Q)]);
+    refused(&out, "this server drives a real arm");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A registration whose CT frame is the robot's turned 90 deg about z and
+/// shifted, and entry/target reached by the arm at `HAND_Q`.
+fn known_registration() -> (Isometry3<f64>, Vector3<f64>, Vector3<f64>) {
+    let rcs_from_ct = Isometry3::from_parts(
+        Translation3::new(1000.0, 100.0, 50.0),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2),
+    );
+    let tool = NaviModel::nominal()
+        .tool_in_base(&JointVector(HAND_Q))
+        .unwrap();
+    let e = tool.translation_mm;
+    let t = e + tool.rotation.column(0).into_owned() * 50.0;
+    let e_ct = rcs_from_ct.inverse_transform_point(&e.into()).coords;
+    let t_ct = rcs_from_ct.inverse_transform_point(&t.into()).coords;
+    (rcs_from_ct, e_ct, t_ct)
+}
+
+fn p_text(p: &Vector3<f64>) -> String {
+    format!("{},{},{}", p.x, p.y, p.z)
+}
+
+#[test]
+fn plan_from_ct_executes_through_the_server_and_leaves_the_arm_locked() {
+    let _arm = one_arm();
+    let dir = test_dir("plan");
+    let (iso, e_ct, t_ct) = known_registration();
+    let reg = dir.join("reg.json");
+    std::fs::write(
+        &reg,
+        serde_json::json!({"fixed_from_moving": ct::matrix_rows(&iso), "fre_mm": 0.5}).to_string(),
+    )
+    .unwrap();
+    let reg_s = reg.display().to_string();
+    let (_server, sock) = serve(&dir, &[]);
+    let (e_s, t_s) = (p_text(&e_ct), p_text(&t_ct));
+    let args = [
+        "ct-workflow",
+        "plan",
+        "--registration",
+        &reg_s,
+        "--entry-ct",
+        &e_s,
+        "--target-ct",
+        &t_s,
+        "--dicom",
+        "/data/series1",
+        "--json",
+    ];
+    // Without --execute nothing moves.
+    let before = json(&navi(&sock, &["status", "--json"]));
+    let plan = json(&navi(&sock, &args));
+    assert_eq!(plan["placed"], serde_json::Value::Null);
+    assert_eq!(plan["dicom"], "/data/series1");
+    assert!(
+        (plan["depth_mm"].as_f64().unwrap() - 50.0).abs() < 1e-6,
+        "{plan}"
+    );
+    assert_eq!(
+        plan["predicted_error"]["tre_mm"],
+        serde_json::Value::Null,
+        "{plan}"
+    );
+    assert_eq!(plan["fre_mm"], 0.5);
+    // The same answer as the library (targeting on the mapped points).
+    let lib = ct::plan_from_ct(
+        &iso,
+        &e_ct,
+        &t_ct,
+        &NaviModel::nominal(),
+        &JointLimits::default(),
+        &JointVector([0.0; 6]),
+        None,
+    )
+    .unwrap();
+    let q_plan = floats(&plan["q_rad"]);
+    for (a, b) in q_plan.iter().zip(lib.needle.q_rad.0) {
+        assert!((a - b).abs() < 1e-9, "{plan}");
+    }
+    let mid = json(&navi(&sock, &["status", "--json"]));
+    for (a, b) in angles(&before).iter().zip(angles(&mid)) {
+        assert!(
+            ((a - b) / RAD_PER_COUNT).abs() <= 2.0,
+            "a plan moved the arm"
+        );
+    }
+
+    // From a passive arm (just after touching), --execute places and locks.
+    json(&navi(&sock, &["mode", "passive", "--json"]));
+    let mut exec: Vec<&str> = args.to_vec();
+    exec.push("--execute");
+    let placed = json(&navi(&sock, &exec));
+    let p = &placed["placed"];
+    assert_eq!(p["then"], "locked", "{placed}");
+    assert!(p["entry_error_mm"].as_f64().unwrap() < 0.5, "{placed}");
+    assert!(p["axis_error_deg"].as_f64().unwrap() < 0.05, "{placed}");
+    let after = json(&navi(&sock, &["status", "--json"]));
+    assert!(modes(&after).iter().all(|m| m == "locked"), "{after}");
+    for (a, b) in angles(&after).iter().zip(&q_plan) {
+        assert!(
+            ((a - b) / RAD_PER_COUNT).abs() <= 10.0,
+            "{after} vs {q_plan:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bad_registration_is_refused_with_a_reason_and_nothing_moves() {
+    let _arm = one_arm();
+    let dir = test_dir("badreg");
+    let (iso, e_ct, t_ct) = known_registration();
+    let mut mirrored = ct::matrix_rows(&iso);
+    for r in mirrored.iter_mut().take(3) {
+        r[2] = -r[2];
+    }
+    let (_server, sock) = serve(&dir, &[]);
+    json(&navi(&sock, &["mode", "passive", "--json"]));
+    let before = json(&navi(&sock, &["status", "--json"]));
+    let (e_s, t_s) = (p_text(&e_ct), p_text(&t_ct));
+    for (name, text, want) in [
+        ("missing.json", None, "cannot read registration"),
+        (
+            "garbage.json",
+            Some("{\"fixed".to_string()),
+            "not a JSON object",
+        ),
+        (
+            "mirror.json",
+            Some(serde_json::json!({"fixed_from_moving": mirrored}).to_string()),
+            "reflection",
+        ),
+        (
+            "short.json",
+            Some("{\"fixed_from_moving\": [[1,0,0,0],[0,1,0,0],[0,0,1,0]]}".to_string()),
+            "3 rows",
+        ),
+    ] {
+        let path = dir.join(name);
+        if let Some(t) = text {
+            std::fs::write(&path, t).unwrap();
+        }
+        let out = navi(
+            &sock,
+            &[
+                "ct-workflow",
+                "plan",
+                "--registration",
+                &path.display().to_string(),
+                "--entry-ct",
+                &e_s,
+                "--target-ct",
+                &t_s,
+                "--execute",
+            ],
+        );
+        refused(&out, want);
+        refused(&out, "nothing moved");
+    }
+    let after = json(&navi(&sock, &["status", "--json"]));
+    assert!(modes(&after).iter().all(|m| m == "passive"), "{after}");
+    for (a, b) in angles(&before).iter().zip(angles(&after)) {
+        assert!(
+            ((a - b) / RAD_PER_COUNT).abs() <= 2.0,
+            "moved: {before} -> {after}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
