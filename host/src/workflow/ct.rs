@@ -582,7 +582,7 @@ pub fn fitzpatrick_tre_mm(
             .map(|p| dist2(&(p - centroid), &axis))
             .sum::<f64>()
             / n as f64;
-        if !(f2 > 1e-9) {
+        if f2.is_nan() || f2 <= 1e-9 {
             return None;
         }
         sum += dist2(&t, &axis) / f2;
@@ -815,7 +815,7 @@ pub fn joints_for_plan(status: &StatusOut) -> Result<JointVector, CtExecuteError
         })?;
     }
     if let Some(e) = status.events.iter().find(|e| e.contains("clear-fault")) {
-        return Err(CtExecuteError::Refused(format!("{e}")));
+        return Err(CtExecuteError::Refused(e.clone()));
     }
     Ok(JointVector(q))
 }
