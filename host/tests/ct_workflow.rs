@@ -480,3 +480,94 @@ fn a_bad_registration_is_refused_with_a_reason_and_nothing_moves() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn strategy_one_touches_every_marker_and_recovers_the_registration() {
+    let _arm = one_arm();
+    let dir = test_dir("strategy1");
+    let (_server, sock) = serve(&dir, &[]);
+    let model = NaviModel::nominal();
+    let limits = JointLimits::default();
+    // Four markers the arm can touch (built from reachable poses), their
+    // CT coordinates from a known registration.
+    let (iso, _, _) = known_registration();
+    let qs = [
+        HAND_Q,
+        [0.0, 0.1, -0.2, -0.1, 0.3, 0.0],
+        [-0.2, 0.3, -0.1, 0.1, 0.2, 0.2],
+        [0.25, 0.05, -0.35, 0.0, 0.5, -0.1],
+    ];
+    let mut markers = Vec::new();
+    let mut axes = Vec::new();
+    for q in qs {
+        let (tool, _, m) = ct::marker_from_joints(&model, &PROBE, &JointVector(q)).unwrap();
+        markers.push(m);
+        axes.push(tool.rotation.column(0).into_owned());
+    }
+    let ct_pts: Vec<Vector3<f64>> = markers
+        .iter()
+        .map(|m| iso.inverse_transform_point(&(*m).into()).coords)
+        .collect();
+    let mut client =
+        navi::server::client::ServerClient::connect(std::path::Path::new(&sock), "test")
+            .expect("server");
+    let reg = ct::touch_registration(
+        &mut client,
+        &model,
+        &model,
+        &PROBE,
+        &limits,
+        &markers,
+        &axes,
+        &ct_pts,
+        &ct::TouchingHand {
+            speed_rad_s: 0.8,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    // A steady hand and an exact model: only the encoders' quantisation.
+    for (t, m) in reg.touched_rcs_mm.iter().zip(&markers) {
+        assert!((t - m).norm() < 0.2, "touched {t:?} vs {m:?}");
+    }
+    assert!(reg.fre_mm < 0.2, "{}", reg.fre_mm);
+    let dt = (reg.rcs_from_ct.translation.vector - iso.translation.vector).norm();
+    let dr = reg
+        .rcs_from_ct
+        .rotation
+        .angle_to(&iso.rotation)
+        .to_degrees();
+    assert!(dr < 0.05, "rotation off by {dr} deg");
+    // The translation error is the rotation error times the lever to the
+    // CT origin (about 1.9 m here) plus the touch error.
+    assert!(dt < 2.0, "translation off by {dt} mm");
+    let status = json(&navi(&sock, &["status", "--json"]));
+    assert!(modes(&status).iter().all(|m| m == "passive"), "{status}");
+
+    // A shaking hand: the touched points spread, the registration still holds.
+    let shaky = ct::touch_registration(
+        &mut client,
+        &model,
+        &model,
+        &PROBE,
+        &limits,
+        &markers,
+        &axes,
+        &ct_pts,
+        &ct::TouchingHand {
+            speed_rad_s: 0.8,
+            tremor_rad: 3e-4,
+            seed: 7,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let worst = shaky
+        .touched_rcs_mm
+        .iter()
+        .zip(&markers)
+        .map(|(t, m)| (t - m).norm())
+        .fold(0.0, f64::max);
+    assert!(worst > 0.05 && worst < 3.0, "touching error {worst} mm");
+    let _ = std::fs::remove_dir_all(&dir);
+}

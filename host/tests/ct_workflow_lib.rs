@@ -307,3 +307,57 @@ fn the_touch_csv_is_written_new_or_appended_under_its_header() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn rigid_fit_recovers_a_rigid_transform_and_refuses_a_line() {
+    let iso = rcs_from_ct();
+    let moving = [
+        Vector3::new(0.0, 0.0, 0.0),
+        Vector3::new(120.0, 10.0, -5.0),
+        Vector3::new(-20.0, 150.0, 30.0),
+        Vector3::new(40.0, 60.0, 90.0),
+    ];
+    let fixed: Vec<Vector3<f64>> = moving
+        .iter()
+        .map(|m| iso.transform_point(&(*m).into()).coords)
+        .collect();
+    let (got, res) = ct::rigid_fit(&fixed, &moving).unwrap();
+    assert!((got.to_homogeneous() - iso.to_homogeneous()).abs().max() < 1e-9);
+    assert!(res.iter().all(|r| *r < 1e-9), "{res:?}");
+    // Mirrored points: the best *rotation* (det +1), with residuals, never a reflection.
+    let mirrored: Vec<Vector3<f64>> = fixed.iter().map(|p| Vector3::new(-p.x, p.y, p.z)).collect();
+    let (m, res) = ct::rigid_fit(&mirrored, &moving).unwrap();
+    assert!((m.rotation.to_rotation_matrix().matrix().determinant() - 1.0).abs() < 1e-9);
+    assert!(res.iter().any(|r| *r > 1.0), "{res:?}");
+    let line = [
+        Vector3::zeros(),
+        Vector3::new(1.0, 1.0, 1.0),
+        Vector3::new(2.0, 2.0, 2.0),
+    ];
+    let e = ct::rigid_fit(&line, &line).unwrap_err();
+    assert!(e.contains("collinear"), "{e}");
+    assert!(ct::rigid_fit(&fixed[..2], &moving[..2]).is_err());
+    assert!(ct::rigid_fit(&fixed, &moving[..3]).is_err());
+}
+
+#[test]
+fn the_probe_joints_for_a_marker_seat_the_probe_in_its_hole() {
+    let model = calibrated();
+    let limits = JointLimits::default();
+    let probe = ProbeSettings {
+        tip_in_tool_mm: [4.0, -3.0, 12.0],
+        hole_depth_mm: 2.5,
+    };
+    let q = JointVector([0.1, 0.2, -0.3, 0.2, 0.4, 0.1]);
+    let (tool, _, marker) = marker_from_joints(&model, &probe, &q).unwrap();
+    let axis = tool.rotation.column(0).into_owned();
+    let got = ct::probe_joints_for_marker(&model, &probe, &marker, &axis, &limits).unwrap();
+    let (tool2, _, reached) = marker_from_joints(&model, &probe, &got).unwrap();
+    assert!((reached - marker).norm() < 0.01);
+    let axis2 = tool2.rotation.column(0).into_owned();
+    assert!(axis2.dot(&axis) > 1.0 - 1e-9);
+    assert!(limits.violation(&got).is_none());
+    // Far away: refused.
+    let far = Vector3::new(1e5, 0.0, 0.0);
+    assert!(ct::probe_joints_for_marker(&model, &probe, &far, &axis, &limits).is_err());
+}

@@ -879,3 +879,271 @@ pub fn matrix_rows(iso: &Isometry3<f64>) -> [[f64; 4]; 4] {
     let m = iso.to_homogeneous();
     core::array::from_fn(|i| core::array::from_fn(|j| m[(i, j)]))
 }
+
+// ---------------------------------------------------------------------------
+// Strategy I end to end (the core of `navi trial ct --strategy 1`).
+
+/// Joint angles that seat the probe in a marker's hole: the probe axis
+/// (tool x) along `approach_axis_rcs` (pointing into the marker), the
+/// probe tip `hole_depth_mm` short of `marker_rcs_mm`, on `model` (the
+/// arm's *true* geometry in a trial). Free roll about the probe axis is
+/// chosen for joint-limit margin ([`crate::kinematics::ik::align_needle`]),
+/// then the full pose is solved with the probe's tip offset.
+pub fn probe_joints_for_marker(
+    model: &NaviModel,
+    probe: &ProbeSettings,
+    marker_rcs_mm: &Vector3<f64>,
+    approach_axis_rcs: &Vector3<f64>,
+    limits: &JointLimits,
+) -> Result<JointVector, TargetError> {
+    let n = approach_axis_rcs.norm();
+    if !(n.is_finite() && n > 1e-9 && marker_rcs_mm.iter().all(|v| v.is_finite())) {
+        return Err(TargetError::NonFinite);
+    }
+    let axis = approach_axis_rcs / n;
+    let r0 = Rotation3::rotation_between(&Vector3::x(), &axis)
+        .unwrap_or_else(|| Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI))
+        .into_inner();
+    let tip_target = marker_rcs_mm - axis * probe.hole_depth_mm;
+    let opts = IkOptions::default();
+    let tip_in_tool = Vector3::from(probe.tip_in_tool_mm);
+    // The tool origin is the tip minus the offset turned by the roll the
+    // alignment chooses: align once for the roll, then solve the full pose.
+    let first = crate::kinematics::ik::align_needle(model, &r0, &tip_target, limits, &opts)?;
+    let rotation = first.tool_in_base.rotation;
+    let origin = tip_target - rotation * tip_in_tool;
+    let pose = Pose::new(rotation, origin);
+    let solutions = crate::kinematics::ik::solve(model, &pose, limits, &opts)?;
+    let near = |q: &JointVector| {
+        q.0.iter()
+            .zip(first.solution.q_rad.0.iter())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
+    let best = solutions
+        .iter()
+        .min_by(|a, b| near(&a.q_rad).total_cmp(&near(&b.q_rad)))
+        .ok_or(TargetError::Unreachable {
+            position_error_mm: f64::INFINITY,
+            rotation_error_deg: f64::INFINITY,
+        })?;
+    let (_, _, reached) =
+        marker_from_joints(model, probe, &best.q_rad).map_err(TargetError::Kinematics)?;
+    let err = (reached - marker_rcs_mm).norm();
+    if !(err <= targeting::MAX_POSITION_ERROR_MM) {
+        return Err(TargetError::BadPlan {
+            what: "the probe's distance from the marker centre (mm)",
+            value: err,
+            max: targeting::MAX_POSITION_ERROR_MM,
+        });
+    }
+    Ok(best.q_rad)
+}
+
+/// Paired-point rigid registration (Horn/Umeyama by SVD, with the
+/// reflection guard): `fixed_from_moving` minimising the squared
+/// distances, and each pair's residual (mm). Refuses fewer than 3 pairs,
+/// unequal lists and (near-)collinear moving points. A local stand-in for
+/// navi-register's (which adds automatic correspondence and TRE): swap it
+/// in at [`touch_registration`] once that crate lands.
+pub fn rigid_fit(
+    fixed: &[Vector3<f64>],
+    moving: &[Vector3<f64>],
+) -> Result<(Isometry3<f64>, Vec<f64>), String> {
+    if fixed.len() != moving.len() {
+        return Err(format!(
+            "{} fixed and {} moving points: give them in pairs",
+            fixed.len(),
+            moving.len()
+        ));
+    }
+    let n = fixed.len();
+    if n < 3 {
+        return Err(format!(
+            "{n} point pairs: a rigid registration needs at least 3"
+        ));
+    }
+    let cf = fixed.iter().sum::<Vector3<f64>>() / n as f64;
+    let cm = moving.iter().sum::<Vector3<f64>>() / n as f64;
+    let mut h = Matrix3::zeros();
+    for (f, m) in fixed.iter().zip(moving) {
+        h += (m - cm) * (f - cf).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Err("the SVD did not converge".into());
+    };
+    let mut s = svd.singular_values.as_slice().to_vec();
+    s.sort_by(|a, b| b.total_cmp(a));
+    if !(s[1] > 1e-6 * s[0].max(1e-12)) {
+        return Err("the markers are (nearly) collinear: the rotation about their line is undetermined; place them in a triangle".into());
+    }
+    let v = v_t.transpose();
+    let d = (v * u.transpose()).determinant().signum();
+    let r = v * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
+    let t = cf - r * cm;
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let iso = Isometry3::from_parts(Translation3::from(t), rotation);
+    let residuals = fixed
+        .iter()
+        .zip(moving)
+        .map(|(f, m)| (iso.transform_point(&(*m).into()).coords - f).norm())
+        .collect();
+    Ok((iso, residuals))
+}
+
+/// How the simulated hand places the probe in a trial.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TouchingHand {
+    /// Speed of the hand, rad/s.
+    pub speed_rad_s: f64,
+    /// Tremor amplitude per joint, rad (the touching error: the joint
+    /// stays where the tremor leaves it when the hand lets go).
+    pub tremor_rad: f64,
+    /// Tremor frequency, Hz.
+    pub tremor_hz: f64,
+    /// Seed of the tremor phases (marker i uses seed + i).
+    pub seed: u64,
+}
+
+impl Default for TouchingHand {
+    fn default() -> Self {
+        Self {
+            speed_rad_s: 0.5,
+            tremor_rad: 0.0,
+            tremor_hz: 9.0,
+            seed: 0,
+        }
+    }
+}
+
+/// One strategy I registration, touched on the arm.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TouchRegistration {
+    /// Marker centres as touched (RCS, calibrated model), mm.
+    pub touched_rcs_mm: Vec<Vector3<f64>>,
+    /// The joint angles the hand aimed for (true model), rad.
+    pub aimed_q_rad: Vec<JointVector>,
+    /// The registration.
+    pub rcs_from_ct: Isometry3<f64>,
+    /// Residual per marker, mm.
+    pub fre_per_marker_mm: Vec<f64>,
+    /// RMS of the residuals, mm.
+    pub fre_mm: f64,
+}
+
+/// Why a touch registration stopped (the arm is left passive).
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum TouchRegistrationError {
+    /// Marker lists of different lengths.
+    Lists {
+        markers: usize,
+        axes: usize,
+        ct: usize,
+    },
+    /// A marker the probe cannot reach.
+    Unreachable { marker: usize, reason: String },
+    /// The hand could not place the probe.
+    Hand { marker: usize, reason: String },
+    /// Touching failed.
+    Touch { marker: usize, error: TouchError },
+    /// The registration was refused.
+    Register(String),
+    /// The arm server failed.
+    Arm(String),
+}
+
+impl fmt::Display for TouchRegistrationError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Lists { markers, axes, ct } => write!(
+                f,
+                "{markers} markers, {axes} approach axes and {ct} CT markers: give one of each per marker"
+            ),
+            Self::Unreachable { marker, reason } => {
+                write!(f, "marker {}: the probe cannot reach it: {reason}", marker + 1)
+            }
+            Self::Hand { marker, reason } => write!(f, "marker {}: {reason}", marker + 1),
+            Self::Touch { marker, error } => write!(f, "marker {}: {error}", marker + 1),
+            Self::Register(e) => write!(f, "registration refused: {e}"),
+            Self::Arm(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for TouchRegistrationError {}
+
+/// Strategy I on the emulated arm of a running `navi serve --emulated`:
+/// puts the arm in passive mode; for each marker the simulated hand seats
+/// the probe in its hole (joint angles from `true_model`, the arm's real
+/// geometry, approaching along `approach_axes_rcs[i]`, with `hand`'s
+/// tremor as the touching error); [`touch`] records it through `model`
+/// (the calibrated one); then [`rigid_fit`] registers the touched centres
+/// (fixed, RCS) to `markers_ct_mm` (moving, CT), in the given order.
+#[allow(clippy::too_many_arguments)]
+pub fn touch_registration(
+    client: &mut ServerClient,
+    true_model: &NaviModel,
+    model: &NaviModel,
+    probe: &ProbeSettings,
+    limits: &JointLimits,
+    markers_rcs_mm: &[Vector3<f64>],
+    approach_axes_rcs: &[Vector3<f64>],
+    markers_ct_mm: &[Vector3<f64>],
+    hand: &TouchingHand,
+) -> Result<TouchRegistration, TouchRegistrationError> {
+    if markers_rcs_mm.len() != approach_axes_rcs.len()
+        || markers_rcs_mm.len() != markers_ct_mm.len()
+    {
+        return Err(TouchRegistrationError::Lists {
+            markers: markers_rcs_mm.len(),
+            axes: approach_axes_rcs.len(),
+            ct: markers_ct_mm.len(),
+        });
+    }
+    // Every marker reachable before anything moves.
+    let mut aimed = Vec::with_capacity(markers_rcs_mm.len());
+    for (i, (m, a)) in markers_rcs_mm.iter().zip(approach_axes_rcs).enumerate() {
+        aimed.push(
+            probe_joints_for_marker(true_model, probe, m, a, limits).map_err(|e| {
+                TouchRegistrationError::Unreachable {
+                    marker: i,
+                    reason: e.to_string(),
+                }
+            })?,
+        );
+    }
+    client
+        .status_call(json!({"cmd": "mode", "mode": "passive"}))
+        .map_err(|e| TouchRegistrationError::Arm(e.to_string()))?;
+    let mut touched = Vec::with_capacity(aimed.len());
+    for (i, q) in aimed.iter().enumerate() {
+        client
+            .call(json!({
+                "cmd": "hand",
+                "q_rad": q.0,
+                "speed_rad_s": hand.speed_rad_s,
+                "tremor_rad": hand.tremor_rad,
+                "tremor_hz": hand.tremor_hz,
+                "seed": hand.seed.wrapping_add(i as u64),
+            }))
+            .map_err(|e| TouchRegistrationError::Hand {
+                marker: i,
+                reason: e.to_string(),
+            })?;
+        let t = touch(client, model, probe)
+            .map_err(|error| TouchRegistrationError::Touch { marker: i, error })?;
+        touched.push(t.marker_rcs_mm);
+    }
+    let (rcs_from_ct, residuals) =
+        rigid_fit(&touched, markers_ct_mm).map_err(TouchRegistrationError::Register)?;
+    let fre_mm = (residuals.iter().map(|r| r * r).sum::<f64>() / residuals.len() as f64).sqrt();
+    Ok(TouchRegistration {
+        touched_rcs_mm: touched,
+        aimed_q_rad: aimed,
+        rcs_from_ct,
+        fre_per_marker_mm: residuals,
+        fre_mm,
+    })
+}
