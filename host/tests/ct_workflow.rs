@@ -537,6 +537,10 @@ fn strategy_one_touches_every_marker_and_recovers_the_registration() {
         .rotation
         .angle_to(&iso.rotation)
         .to_degrees();
+    eprintln!(
+        "steady hand: FRE {:.4} mm, registration off by {dr:.5} deg and {dt:.4} mm",
+        reg.fre_mm
+    );
     assert!(dr < 0.05, "rotation off by {dr} deg");
     // The translation error is the rotation error times the lever to the
     // CT origin (about 1.9 m here) plus the touch error.
@@ -568,6 +572,45 @@ fn strategy_one_touches_every_marker_and_recovers_the_registration() {
         .zip(&markers)
         .map(|(t, m)| (t - m).norm())
         .fold(0.0, f64::max);
+    eprintln!(
+        "tremor 3e-4 rad: worst touching error {worst:.3} mm, FRE {:.3} mm",
+        shaky.fre_mm
+    );
     assert!(worst > 0.05 && worst < 3.0, "touching error {worst} mm");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn touch_is_refused_while_the_arm_moves() {
+    let _arm = one_arm();
+    let dir = test_dir("moving");
+    let (_server, sock) = serve(&dir, &[]);
+    json(&navi(&sock, &["mode", "passive", "--json"]));
+    // A slow hand (0.3 rad at 3 deg/s: 5.7 s) in the background.
+    let mut hand = Command::new(NAVI)
+        .args([
+            "--server",
+            &sock,
+            "sim",
+            "hand",
+            "--q-rad",
+            "0.3,0,0,0,0,0",
+            "--speed-deg-s",
+            "3",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("navi sim hand");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let csv = dir.join("touched.csv");
+    let out = navi(
+        &sock,
+        &["ct-workflow", "touch", "--out", &csv.display().to_string()],
+    );
+    refused(&out, "joint 1 moved");
+    refused(&out, "hold the probe still");
+    assert!(!csv.exists());
+    assert!(hand.wait().expect("hand ends").success());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -709,12 +709,16 @@ fn handle_line(
             } else {
                 Duration::ZERO
             };
-            lock(&shared.subscribers).push(Subscriber {
+            let mut subs = lock(&shared.subscribers);
+            // A second subscribe replaces the first (one stream per client).
+            subs.retain(|s| s.client != client);
+            subs.push(Subscriber {
                 client,
                 tx: tx.clone(),
                 period,
                 last: None,
             });
+            drop(subs);
             let _ = tx.send(ok_line(
                 &id,
                 json!({"telemetry": telemetry, "rate_hz": rate}),

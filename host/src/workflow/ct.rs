@@ -3,9 +3,10 @@
 //!
 //! - **Touch** ([`touch`]): with the arm in passive mode a person seats the
 //!   probe tip in a skin marker's hole; the joint angles are read through
-//!   the arm server, averaged over [`TOUCH_SAMPLES`] telemetry samples
-//!   (refused if any joint moved more than [`TOUCH_STILL_COUNTS`] in that
-//!   window), and the marker centre follows from the *calibrated* model:
+//!   the arm server, averaged over [`TOUCH_SAMPLES`] distinct telemetry
+//!   samples (100 Hz: 0.2 s) in which no joint spread more than
+//!   [`TOUCH_STILL_COUNTS`]; the touch waits up to [`TOUCH_SETTLE`] for
+//!   such a still window and refuses otherwise, and the marker centre follows from the *calibrated* model:
 //!   `marker = tool_in_rcs * tip_in_tool + hole_depth * x_tool` (the probe
 //!   axis is the needle axis, NCS x). Rows go to the `x_mm,y_mm,z_mm` CSV
 //!   that `navi register --fixed` reads.
@@ -44,6 +45,8 @@ pub const TOUCH_RATE_HZ: f64 = 100.0;
 /// Largest spread (max - min) of one joint's counts over the window: the
 /// encoder's noise is +-1 count, so a still arm spreads 2; more is motion.
 pub const TOUCH_STILL_COUNTS: i32 = 4;
+/// Longest a touch waits for the arm to be still over a whole window.
+pub const TOUCH_SETTLE: std::time::Duration = std::time::Duration::from_secs(2);
 /// Header of the touched-points CSV (what `navi register` reads).
 pub const CSV_HEADER: &str = "x_mm,y_mm,z_mm";
 
@@ -241,7 +244,8 @@ fn arm_err(e: ArmError) -> TouchError {
 }
 
 /// Touches one marker through a running arm server: refuses unless every
-/// joint is passive, averages [`TOUCH_SAMPLES`] samples (refusing motion),
+/// joint is passive, averages the first still window of [`TOUCH_SAMPLES`]
+/// samples (refusing motion that lasts [`TOUCH_SETTLE`]),
 /// computes the marker centre on `model` (the calibrated one) with `probe`.
 pub fn touch(
     client: &mut ServerClient,
@@ -253,17 +257,39 @@ pub fn touch(
     client
         .call(json!({"cmd": "subscribe", "telemetry": true, "rate_hz": TOUCH_RATE_HZ}))
         .map_err(arm_err)?;
-    let mut samples = Vec::with_capacity(TOUCH_SAMPLES);
-    while samples.len() < TOUCH_SAMPLES {
+    // A sliding window of the newest distinct samples: the touch waits (at
+    // most TOUCH_SETTLE) for the arm to be still over a whole window, since
+    // the stream can lag a hand that just let go by a few tens of ms.
+    let started = std::time::Instant::now();
+    let mut window: std::collections::VecDeque<TouchSample> =
+        std::collections::VecDeque::with_capacity(TOUCH_SAMPLES);
+    let mut last_seq = None;
+    let (q_rad, spread_counts) = loop {
         let ev = client.next_event().map_err(arm_err)?;
         if ev["event"] != "telemetry" {
             continue;
         }
+        let seq = ev["sample_seq"].as_u64();
+        if seq.is_some() && seq == last_seq {
+            continue; // the same sample twice (a second subscription)
+        }
+        last_seq = seq;
         let s = TouchSample::from_event(&ev)
             .ok_or_else(|| TouchError::Arm(format!("bad telemetry event from the server: {ev}")))?;
-        samples.push(s);
-    }
-    let (q_rad, spread_counts) = average_samples(&samples)?;
+        if window.len() == TOUCH_SAMPLES {
+            window.pop_front();
+        }
+        window.push_back(s);
+        if window.len() < TOUCH_SAMPLES {
+            continue;
+        }
+        match average_samples(window.make_contiguous()) {
+            Ok(r) => break r,
+            Err(TouchError::Moving { .. }) if started.elapsed() < TOUCH_SETTLE => {}
+            Err(e) => return Err(e),
+        }
+    };
+    let samples = window;
     let (tool_in_rcs, tip_rcs_mm, marker_rcs_mm) =
         marker_from_joints(model, probe, &q_rad).map_err(TouchError::Kinematics)?;
     Ok(Touch {
@@ -883,12 +909,15 @@ pub fn matrix_rows(iso: &Isometry3<f64>) -> [[f64; 4]; 4] {
 // ---------------------------------------------------------------------------
 // Strategy I end to end (the core of `navi trial ct --strategy 1`).
 
+/// Rolls about the probe axis tried by [`probe_joints_for_marker`] (10 deg apart).
+pub const PROBE_ROLL_STEPS: usize = 36;
+
 /// Joint angles that seat the probe in a marker's hole: the probe axis
 /// (tool x) along `approach_axis_rcs` (pointing into the marker), the
 /// probe tip `hole_depth_mm` short of `marker_rcs_mm`, on `model` (the
 /// arm's *true* geometry in a trial). Free roll about the probe axis is
-/// chosen for joint-limit margin ([`crate::kinematics::ik::align_needle`]),
-/// then the full pose is solved with the probe's tip offset.
+/// chosen for joint-limit margin among [`PROBE_ROLL_STEPS`] full-pose IK
+/// solutions (with the probe's tip offset).
 pub fn probe_joints_for_marker(
     model: &NaviModel,
     probe: &ProbeSettings,
@@ -907,28 +936,38 @@ pub fn probe_joints_for_marker(
     let tip_target = marker_rcs_mm - axis * probe.hole_depth_mm;
     let opts = IkOptions::default();
     let tip_in_tool = Vector3::from(probe.tip_in_tool_mm);
-    // The tool origin is the tip minus the offset turned by the roll the
-    // alignment chooses: align once for the roll, then solve the full pose.
-    let first = crate::kinematics::ik::align_needle(model, &r0, &tip_target, limits, &opts)?;
-    let rotation = first.tool_in_base.rotation;
-    let origin = tip_target - rotation * tip_in_tool;
-    let pose = Pose::new(rotation, origin);
-    let solutions = crate::kinematics::ik::solve(model, &pose, limits, &opts)?;
-    let near = |q: &JointVector| {
-        q.0.iter()
-            .zip(first.solution.q_rad.0.iter())
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max)
+    // Roll about the probe axis is free: try a grid of rolls (the tool
+    // origin is the tip minus the offset turned by the roll), keep the
+    // solution with the most joint-limit margin.
+    let mut best: Option<(f64, JointVector)> = None;
+    let mut last_err = None;
+    for k in 0..PROBE_ROLL_STEPS {
+        let roll =
+            -std::f64::consts::PI + std::f64::consts::TAU * k as f64 / PROBE_ROLL_STEPS as f64;
+        let rotation = r0 * Rotation3::from_axis_angle(&Vector3::x_axis(), roll).into_inner();
+        let pose = Pose::new(rotation, tip_target - rotation * tip_in_tool);
+        match crate::kinematics::ik::solve(model, &pose, limits, &opts) {
+            Ok(solutions) => {
+                for s in solutions {
+                    let m = limits.margin(&s.q_rad);
+                    if best.as_ref().is_none_or(|(bm, _)| m > *bm) {
+                        best = Some((m, s.q_rad));
+                    }
+                }
+            }
+            Err(e) => last_err = Some(e),
+        }
+    }
+    let Some((_, q_rad)) = best else {
+        return Err(last_err
+            .map(TargetError::from)
+            .unwrap_or(TargetError::Unreachable {
+                position_error_mm: f64::INFINITY,
+                rotation_error_deg: f64::INFINITY,
+            }));
     };
-    let best = solutions
-        .iter()
-        .min_by(|a, b| near(&a.q_rad).total_cmp(&near(&b.q_rad)))
-        .ok_or(TargetError::Unreachable {
-            position_error_mm: f64::INFINITY,
-            rotation_error_deg: f64::INFINITY,
-        })?;
     let (_, _, reached) =
-        marker_from_joints(model, probe, &best.q_rad).map_err(TargetError::Kinematics)?;
+        marker_from_joints(model, probe, &q_rad).map_err(TargetError::Kinematics)?;
     let err = (reached - marker_rcs_mm).norm();
     if !(err <= targeting::MAX_POSITION_ERROR_MM) {
         return Err(TargetError::BadPlan {
@@ -937,7 +976,7 @@ pub fn probe_joints_for_marker(
             max: targeting::MAX_POSITION_ERROR_MM,
         });
     }
-    Ok(best.q_rad)
+    Ok(q_rad)
 }
 
 /// Paired-point rigid registration (Horn/Umeyama by SVD, with the
