@@ -969,7 +969,7 @@ pub fn probe_joints_for_marker(
     let (_, _, reached) =
         marker_from_joints(model, probe, &q_rad).map_err(TargetError::Kinematics)?;
     let err = (reached - marker_rcs_mm).norm();
-    if !(err <= targeting::MAX_POSITION_ERROR_MM) {
+    if err.is_nan() || err > targeting::MAX_POSITION_ERROR_MM {
         return Err(TargetError::BadPlan {
             what: "the probe's distance from the marker centre (mm)",
             value: err,
@@ -1014,7 +1014,7 @@ pub fn rigid_fit(
     };
     let mut s = svd.singular_values.as_slice().to_vec();
     s.sort_by(|a, b| b.total_cmp(a));
-    if !(s[1] > 1e-6 * s[0].max(1e-12)) {
+    if s[1].is_nan() || s[1] <= 1e-6 * s[0].max(1e-12) {
         return Err("the markers are (nearly) collinear: the rotation about their line is undetermined; place them in a triangle".into());
     }
     let v = v_t.transpose();
