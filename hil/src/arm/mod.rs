@@ -2,6 +2,8 @@
 //! master core + the pty bridge. [`ArmEngine`] is the loop over any cores
 //! implementing [`JointCore`] / [`MasterCore`]; [`EmulatedArm`] is the one
 //! with the real firmware cores (feature `cores`, on by default).
+//! [`SimHand`] ([`ArmEngine::sim_hand`]) is a person's hand guiding the free
+//! joints of a passive arm, scripted from another thread.
 
 mod engine;
 pub mod hand;
