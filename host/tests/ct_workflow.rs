@@ -288,6 +288,22 @@ fn touch_and_hand_are_refused_on_a_locked_arm_and_change_nothing() {
     let out = navi(&sock, &["sim", "hand", "--q-rad", &q_text(&HAND_Q)]);
     refused(&out, "joint 1 is locked");
     refused(&out, "navi mode passive");
+    let out = navi(&sock, &["sim", "hand", "--q-rad", "2,0,0,0,0,0"]);
+    refused(&out, "q1 = 2 rad is outside its limits");
+    let out = navi(&sock, &["sim", "hand", "--q-rad", "0,0,0,0,0"]);
+    refused(&out, "q_rad has 5 values; the arm has 6 joints");
+    let out = navi(
+        &sock,
+        &[
+            "sim",
+            "hand",
+            "--q-rad",
+            &q_text(&HAND_Q),
+            "--speed-deg-s",
+            "500",
+        ],
+    );
+    refused(&out, "joint 1 is locked");
     let after = json(&navi(&sock, &["status", "--json"]));
     for (a, b) in angles(&before).iter().zip(angles(&after)) {
         assert!(
