@@ -2,8 +2,11 @@
 //! master core + the pty bridge. [`ArmEngine`] is the loop over any cores
 //! implementing [`JointCore`] / [`MasterCore`]; [`EmulatedArm`] is the one
 //! with the real firmware cores (feature `cores`, on by default).
+//! [`SimHand`] ([`ArmEngine::sim_hand`]) is a person's hand guiding the free
+//! joints of a passive arm, scripted from another thread.
 
 mod engine;
+pub mod hand;
 mod link_host;
 #[cfg(feature = "cores")]
 mod real;
@@ -13,6 +16,7 @@ pub use engine::{
     ArmConfig, ArmEngine, ArmError, ArmFaults, ArmOutcome, Clock, JointCore, JointNode, MasterCore,
     Periods, PtyHandle, RunningArm,
 };
+pub use hand::{HandError, HandMotion, HandState, JointHandOutcome, SimHand, Tremor};
 pub use link_host::{LinkHost, HEARTBEAT_PERIOD_MS, HOST_STEP_MS};
 #[cfg(feature = "cores")]
 pub use real::{

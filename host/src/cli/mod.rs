@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod ct_workflow;
 mod handeye;
 mod igtl;
 mod kin;
@@ -74,7 +75,7 @@ pub enum Command {
 
     // Emulator (issue 5): the arm without hardware.
     /// Serve the emulated arm on a pseudo-terminal; prints `port <path>` first.
-    Sim(sim::SimArgs),
+    Sim(sim::SimCommand),
     /// Live view in a browser (3D arm, joints, E-stop, plots); prints
     /// `web http://ADDR/` once it listens (after `socket <path>` when it
     /// starts the arm server itself).
@@ -103,6 +104,9 @@ pub enum Command {
     Handeye(handeye::HandeyeArgs),
     /// Pivot calibration of a tracked pointer from a pose CSV.
     Pivot(handeye::PivotArgs),
+    /// CT workflow, arm side (touch probe, plan and place); moves under `navi ct`.
+    #[command(hide = true)]
+    CtWorkflow(ct_workflow::CtWorkflowArgs),
 }
 
 /// Options shared by every command.
@@ -136,7 +140,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Zero(args) => arm::zero(&args, &ctx),
         Command::MasterConfig(args) => arm::master_config(&args, &ctx),
         Command::Serve(args) => sim::run_serve(&args, &ctx),
-        Command::Sim(args) => sim::run_sim(&args, &ctx),
+        Command::Sim(args) => sim::run_sim_command(&args, &ctx),
         Command::Web(args) => web::run_web(&args, &ctx),
         Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),
@@ -147,6 +151,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Igtl(args) => igtl::run(&args, &ctx),
         Command::Handeye(args) => handeye::run(&args, &ctx),
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
+        Command::CtWorkflow(args) => ct_workflow::run(&args, &ctx),
     }
 }
 
