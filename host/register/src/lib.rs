@@ -4,4 +4,47 @@
 //! the patient frame Pat_CS from three skin markers, registration strategy II
 //! through an optical localizer (thesis eqs. 80-86), and the tracker-input
 //! trait that recorded CSV streams and OpenIGTLink clients both feed.
+//!
+//! Layers, bottom up:
+//! - [`rigid`]: the SVD fit with the reflection guard and its refusals
+//!   ([`RegistrationError`]), FRE overall and per marker;
+//! - [`correspond`]: unordered point sets matched from their distance
+//!   matrices (interpretation tree), refused when ambiguous;
+//! - [`tre`]: expected FRE and predicted TRE at a target from a stated FLE;
+//! - [`frames`]: Pat_CS from 3 skin markers, the marker frame M from 4 spheres;
+//! - [`strategy2`]: the transform chain of eqs. 80-86, every transform named
+//!   by its frames (`rcs_from_ct` maps CT coordinates to robot coordinates);
+//! - [`tracker`]: [`TrackerSource`] (object safe, std only), a recorded CSV
+//!   stream and a simulated tracker with a stated noise model;
+//! - [`file`]: the registration file `navi register` writes and `navi ct plan`
+//!   reads, and the `x_mm,y_mm,z_mm` point CSV.
+//!
+//! Conventions: lengths in mm, angles in rad; `a_from_b` maps coordinates in
+//! frame b to frame a (`p_a = a_from_b * p_b`). For CT registration the fixed
+//! set is the robot (RCS) and the moving set is CT (DICOM LPS), so
+//! `fixed_from_moving` is `rcs_from_ct`.
 #![forbid(unsafe_code)]
+
+pub mod correspond;
+pub mod error;
+pub mod file;
+pub mod frames;
+pub mod noise;
+pub mod rigid;
+pub mod strategy2;
+pub mod tracker;
+pub mod tre;
+
+pub use correspond::{find_correspondence, register_unordered, Correspondence, MatchOptions};
+pub use error::RegistrationError;
+pub use file::{read_points_csv, PointsCsvError, RegistrationFile, RegistrationFileError};
+pub use frames::{marker_frame, patient_frame, NEEDLE_IN_M_MM};
+pub use rigid::{register_paired, PointRegistration, MIN_SPREAD_RATIO};
+pub use strategy2::{StrategyTwo, StrategyTwoInput};
+pub use tracker::{
+    CsvTracker, SimulatedTracker, ToolSample, TrackerError, TrackerNoise, TrackerSource,
+};
+pub use tre::{expected_fre_mm, predicted_tre_mm};
+
+/// A point in mm (re-exported so callers need not name nalgebra's types).
+pub type Point = nalgebra::Point3<f64>;
