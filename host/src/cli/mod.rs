@@ -8,6 +8,7 @@ mod arm;
 mod bus;
 mod igtl;
 mod kin;
+mod register;
 mod sim;
 mod web;
 
@@ -92,6 +93,9 @@ pub enum Command {
     CalibDataset(kin::DatasetArgs),
     /// OpenIGTLink bridge for 3D Slicer and other navigation software.
     Igtl(igtl::IgtlArgs),
+    /// Paired-point registration of two marker lists (CT to robot), FRE,
+    /// predicted TRE; `register patient-frame` for Pat_CS.
+    Register(register::RegisterArgs),
 }
 
 /// Options shared by every command.
@@ -133,6 +137,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
         Command::CalibDataset(args) => kin::dataset(&args, &ctx),
         Command::Igtl(args) => igtl::run(&args, &ctx),
+        Command::Register(args) => register::run(&args, &ctx),
     }
 }
 
