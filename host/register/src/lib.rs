@@ -38,9 +38,12 @@ pub mod tre;
 pub use correspond::{find_correspondence, register_unordered, Correspondence, MatchOptions};
 pub use error::RegistrationError;
 pub use file::{read_points_csv, PointsCsvError, RegistrationFile, RegistrationFileError};
-pub use frames::{marker_frame, patient_frame, NEEDLE_IN_M_MM};
+pub use frames::{m_from_needle, marker_frame, patient_frame, NEEDLE_IN_M_MM};
 pub use rigid::{register_paired, PointRegistration, MIN_SPREAD_RATIO};
-pub use strategy2::{StrategyTwo, StrategyTwoInput};
+pub use strategy2::{
+    adj_needle_from_init_needle, marker_geometry_in_m, StrategyTwo, StrategyTwoInput,
+    TrackerReading,
+};
 pub use tracker::{
     CsvTracker, SimulatedTracker, ToolSample, TrackerError, TrackerNoise, TrackerSource,
 };

@@ -23,6 +23,9 @@
 
 use crate::error::RegistrationError;
 use crate::frames::{marker_frame, patient_frame};
+use crate::rigid::register_paired;
+use crate::tracker::{mean_of, TrackerError, TrackerSource};
+use crate::tre::predicted_tre_mm;
 use crate::Point;
 use nalgebra::Isometry3;
 
@@ -42,23 +45,145 @@ pub struct StrategyTwoInput {
     pub m_from_needle: Isometry3<f64>,
 }
 
+/// How the localizer-side frames are built from measured marker positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameFit {
+    /// The thesis's construction on the measured points: [`marker_frame`]
+    /// on the 4 spheres, [`patient_frame`] on the 3 skin markers.
+    Constructive,
+    /// Least-squares (Horn) fit of the known geometry to the measured
+    /// points: the spheres as the tool definition gives them in M, the skin
+    /// markers in Pat_CS (from CT). Same result on exact data, less noise,
+    /// and the error follows [`predicted_target_error_mm`].
+    LeastSquares,
+}
+
+/// Raw marker positions of one strategy II reading.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MarkerReadings {
+    /// The 3 skin markers in CT, in the same order as `patient_markers_in_loc`.
+    pub patient_markers_in_ct: [Point; 3],
+    /// The same 3 markers as the localizer sees them.
+    pub patient_markers_in_loc: [Point; 3],
+    /// Index of the pelvis marker (0, 1, 2).
+    pub pelvis: usize,
+    /// The end-effector marker's sphere centres in M (tool definition,
+    /// [`marker_geometry_in_m`]).
+    pub m_spheres_in_m: [Point; 4],
+    /// The same spheres as the localizer sees them, same order.
+    pub m_spheres_in_loc: [Point; 4],
+}
+
 impl StrategyTwoInput {
-    /// Builds the frames from raw marker positions: the 3 skin markers in CT
-    /// and in the localizer (same order in both, `pelvis` indexes the pelvis
-    /// marker) and the 4 end-effector spheres in the localizer (in their
-    /// tool-definition order, see [`marker_frame`]).
+    /// Builds the frames from raw marker positions (`ct_from_pat` always by
+    /// the Pat_CS construction on the CT markers; the localizer side by `fit`).
     pub fn from_markers(
-        patient_markers_in_ct: &[Point; 3],
-        patient_markers_in_loc: &[Point; 3],
-        pelvis: usize,
-        m_spheres_in_loc: &[Point; 4],
+        readings: &MarkerReadings,
+        fit: FrameFit,
         rcs_from_needle: Isometry3<f64>,
         m_from_needle: Isometry3<f64>,
     ) -> Result<Self, RegistrationError> {
+        let r = readings;
+        let ct_from_pat = patient_frame(&r.patient_markers_in_ct, r.pelvis)?;
+        let (loc_from_pat, loc_from_m) = match fit {
+            FrameFit::Constructive => (
+                patient_frame(&r.patient_markers_in_loc, r.pelvis)?,
+                marker_frame(&r.m_spheres_in_loc)?,
+            ),
+            FrameFit::LeastSquares => {
+                let pat_from_ct = ct_from_pat.inverse();
+                let in_pat = r.patient_markers_in_ct.map(|p| pat_from_ct * p);
+                (
+                    register_paired(&r.patient_markers_in_loc, &in_pat)?.fixed_from_moving,
+                    register_paired(&r.m_spheres_in_loc, &r.m_spheres_in_m)?.fixed_from_moving,
+                )
+            }
+        };
         Ok(StrategyTwoInput {
-            ct_from_pat: patient_frame(patient_markers_in_ct, pelvis)?,
-            loc_from_pat: patient_frame(patient_markers_in_loc, pelvis)?,
-            loc_from_m: marker_frame(m_spheres_in_loc)?,
+            ct_from_pat,
+            loc_from_pat,
+            loc_from_m,
+            rcs_from_needle,
+            m_from_needle,
+        })
+    }
+}
+
+/// First-order RMS error (mm) of a CT target mapped to the robot by
+/// strategy II with [`FrameFit::LeastSquares`], for a localizer error of
+/// `localizer_fle_mm` (RMS 3D, per sphere and per skin marker): the
+/// Fitzpatrick-West TRE of the marker fit at the target (expressed in M)
+/// and of the patient fit at the target (in Pat_CS), added in quadrature.
+/// CT marker localisation and the robot's own error are not included.
+pub fn predicted_target_error_mm(
+    readings: &MarkerReadings,
+    input: &StrategyTwoInput,
+    target_ct: &Point,
+    localizer_fle_mm: f64,
+) -> Result<f64, RegistrationError> {
+    let pat_from_ct = input.ct_from_pat.inverse();
+    let target_pat = pat_from_ct * target_ct;
+    let target_m = input.loc_from_m.inverse() * input.loc_from_pat * target_pat;
+    let markers_pat = readings.patient_markers_in_ct.map(|p| pat_from_ct * p);
+    let tre_m = predicted_tre_mm(&readings.m_spheres_in_m, &target_m, localizer_fle_mm)?;
+    let tre_pat = predicted_tre_mm(&markers_pat, &target_pat, localizer_fle_mm)?;
+    Ok(tre_m.hypot(tre_pat))
+}
+
+/// Tool names and averaging of a strategy II reading from a tracker stream.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackerReading<'a> {
+    /// Tracker tool of the end-effector marker: its pose is `loc_from_m`
+    /// (the tool definition's origin and axes must be M's, e.g. built with
+    /// [`marker_geometry_in_m`]).
+    pub marker_tool: &'a str,
+    /// Tracker tool of the skin markers: its pose is `loc_from_pat` (the tool
+    /// definition holds the 3 markers in Pat_CS, i.e. `pat_from_ct * p_ct`).
+    pub patient_tool: &'a str,
+    /// Valid samples averaged per tool (the tools must stay still meanwhile).
+    pub samples: usize,
+}
+
+impl StrategyTwoInput {
+    /// Reads `loc_from_m` and `loc_from_pat` from a tracker stream (mean of
+    /// `reading.samples` valid samples of each tool; the stream is read until
+    /// both are complete, so a recording must interleave the tools).
+    pub fn from_tracker(
+        source: &mut dyn TrackerSource,
+        reading: &TrackerReading<'_>,
+        ct_from_pat: Isometry3<f64>,
+        rcs_from_needle: Isometry3<f64>,
+        m_from_needle: Isometry3<f64>,
+    ) -> Result<Self, TrackerError> {
+        let need = reading.samples.max(1);
+        let mut m: Vec<Isometry3<f64>> = Vec::with_capacity(need);
+        let mut pat: Vec<Isometry3<f64>> = Vec::with_capacity(need);
+        while m.len() < need || pat.len() < need {
+            let Some(s) = source.next_sample()? else {
+                let (name, got) = if m.len() < need {
+                    (reading.marker_tool, m.len())
+                } else {
+                    (reading.patient_tool, pat.len())
+                };
+                return Err(TrackerError::NotEnoughSamples {
+                    name: name.into(),
+                    got,
+                    need,
+                });
+            };
+            if !s.valid {
+                continue;
+            }
+            if s.name == reading.marker_tool && m.len() < need {
+                m.push(s.tool_in_tracker);
+            } else if s.name == reading.patient_tool && pat.len() < need {
+                pat.push(s.tool_in_tracker);
+            }
+        }
+        Ok(StrategyTwoInput {
+            ct_from_pat,
+            loc_from_pat: mean_of(&pat),
+            loc_from_m: mean_of(&m),
             rcs_from_needle,
             m_from_needle,
         })
@@ -171,7 +296,7 @@ mod tests {
         }
     }
 
-    fn input(s: &Scene, rng: Option<(&mut GaussianRng, f64)>) -> StrategyTwoInput {
+    fn readings(s: &Scene, rng: Option<(&mut GaussianRng, f64)>) -> MarkerReadings {
         let loc_from_rcs = s.rcs_from_loc.inverse();
         let loc_from_m = loc_from_rcs * s.rcs_from_needle * m_from_needle().inverse();
         let loc_from_ct = loc_from_rcs * s.rcs_from_ct;
@@ -182,15 +307,26 @@ mod tests {
                 *p += rng.normal3(sigma);
             }
         }
-        StrategyTwoInput::from_markers(
-            &s.markers_in_ct,
-            &markers,
-            2,
-            &spheres,
-            s.rcs_from_needle,
-            m_from_needle(),
-        )
-        .unwrap()
+        MarkerReadings {
+            patient_markers_in_ct: s.markers_in_ct,
+            patient_markers_in_loc: markers,
+            pelvis: 2,
+            m_spheres_in_m: s.spheres_in_m,
+            m_spheres_in_loc: spheres,
+        }
+    }
+
+    fn input(s: &Scene, rng: Option<(&mut GaussianRng, f64)>) -> StrategyTwoInput {
+        input_fit(s, rng, FrameFit::Constructive)
+    }
+
+    fn input_fit(
+        s: &Scene,
+        rng: Option<(&mut GaussianRng, f64)>,
+        fit: FrameFit,
+    ) -> StrategyTwoInput {
+        StrategyTwoInput::from_markers(&readings(s, rng), fit, s.rcs_from_needle, m_from_needle())
+            .unwrap()
     }
 
     #[test]
@@ -224,31 +360,111 @@ mod tests {
         assert!((adj.translation.vector - Vector3::new(-10.0, 0.0, 0.0)).norm() < 1e-9);
     }
 
+    #[test]
+    fn tracker_stream_feeds_the_chain() {
+        use crate::tracker::{to_csv, CsvTracker, SimulatedTracker, TrackerNoise};
+        let s = scene();
+        let exact = input(&s, None);
+        let tools = vec![
+            ("marker".to_string(), exact.loc_from_m),
+            ("patient".to_string(), exact.loc_from_pat),
+        ];
+        let noise = TrackerNoise {
+            position_std_mm: 0.2,
+            rotation_std_rad: 0.001,
+            dropout_probability: 0.1,
+        };
+        let mut sim = SimulatedTracker::new(tools, noise, 1.0 / 60.0, 9).with_frames(200);
+        let mut recorded = Vec::new();
+        while let Some(x) = sim.next_sample().unwrap() {
+            recorded.push(x);
+        }
+        let mut replay = CsvTracker::parse(&to_csv(&recorded)).unwrap();
+        let reading = TrackerReading {
+            marker_tool: "marker",
+            patient_tool: "patient",
+            samples: 150,
+        };
+        let got = StrategyTwoInput::from_tracker(
+            &mut replay,
+            &reading,
+            exact.ct_from_pat,
+            s.rcs_from_needle,
+            m_from_needle(),
+        )
+        .unwrap();
+        let chain = StrategyTwo::compute(&got);
+        let e = (chain.rcs_point_from_ct(&s.target_ct) - s.rcs_from_ct * s.target_ct).norm();
+        assert!(e < 1.0, "target error {e} mm from 150 averaged samples");
+        // Too short a recording names the tool that ran out.
+        let mut short = CsvTracker::parse(&to_csv(&recorded[..40])).unwrap();
+        match StrategyTwoInput::from_tracker(
+            &mut short,
+            &reading,
+            exact.ct_from_pat,
+            s.rcs_from_needle,
+            m_from_needle(),
+        ) {
+            Err(TrackerError::NotEnoughSamples {
+                name, need: 150, ..
+            }) => assert_eq!(name, "marker"),
+            other => panic!("expected NotEnoughSamples, got {other:?}"),
+        }
+    }
+
     /// 0.7 mm localizer noise: RMS target error in the robot frame over 4000
-    /// draws, for a per-axis std of 0.7 mm and for an RMS 3D error of 0.7 mm.
+    /// draws, for a per-axis std of 0.7 mm and for an RMS 3D error of 0.7 mm,
+    /// with both frame fits; the least-squares one against the prediction.
     #[test]
     fn localizer_noise_error_at_the_target() {
         let s = scene();
         let truth = s.rcs_from_ct * s.target_ct;
+        let exact = input_fit(&s, None, FrameFit::LeastSquares);
+        let lever_mm = (exact.loc_from_m.inverse()
+            * exact.loc_from_pat
+            * exact.ct_from_pat.inverse()
+            * s.target_ct)
+            .coords
+            .norm();
+        println!("strategy II scene: target {lever_mm:.0} mm from the marker frame origin");
         let mut rng = GaussianRng::new(53);
         for (label, sigma) in [
             ("per-axis 0.7 mm", 0.7),
             ("3D RMS 0.7 mm", 0.7 / 3f64.sqrt()),
         ] {
-            let n = 4000;
-            let mut sum2 = 0.0;
-            let mut max: f64 = 0.0;
-            for _ in 0..n {
-                let chain = StrategyTwo::compute(&input(&s, Some((&mut rng, sigma))));
-                let e = (chain.rcs_point_from_ct(&s.target_ct) - truth).norm();
-                sum2 += e * e;
-                max = max.max(e);
+            let fle = 3f64.sqrt() * sigma;
+            let predicted =
+                predicted_target_error_mm(&readings(&s, None), &exact, &s.target_ct, fle).unwrap();
+            for fit in [FrameFit::Constructive, FrameFit::LeastSquares] {
+                let n = 4000;
+                let mut sum2 = 0.0;
+                let mut max: f64 = 0.0;
+                for _ in 0..n {
+                    let chain = StrategyTwo::compute(&input_fit(&s, Some((&mut rng, sigma)), fit));
+                    let e = (chain.rcs_point_from_ct(&s.target_ct) - truth).norm();
+                    sum2 += e * e;
+                    max = max.max(e);
+                }
+                let rms = (sum2 / n as f64).sqrt();
+                println!(
+                    "strategy II, localizer {label}, {fit:?}: target error RMS {rms:.2} mm, \
+                     max {max:.2} mm (predicted {predicted:.2} mm)"
+                );
+                match fit {
+                    FrameFit::LeastSquares => {
+                        let rel = (rms - predicted).abs() / predicted;
+                        assert!(rel < 0.05, "{label}: simulated {rms} predicted {predicted}");
+                    }
+                    // The construction takes y from sphere 0 alone: close to
+                    // the optimum for this marker, not better than it.
+                    FrameFit::Constructive => {
+                        assert!(
+                            rms > 0.95 * predicted && rms < 1.3 * predicted,
+                            "{label}: {rms}"
+                        )
+                    }
+                }
             }
-            let rms = (sum2 / n as f64).sqrt();
-            println!("strategy II, localizer noise {label}: target error RMS {rms:.2} mm, max {max:.2} mm");
-            // The marker spans about 50 mm and sits about 200 mm from the
-            // target: its orientation error dominates (~ sigma/50 rad * 200 mm).
-            assert!(rms > 0.5 * sigma && rms < 12.0 * sigma, "{label}: {rms}");
         }
     }
 }

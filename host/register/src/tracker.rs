@@ -371,14 +371,34 @@ pub fn mean_pose(
             }
         }
     }
-    let n = got.len() as f64;
-    let mean_t: Vector3<f64> = got
+    let tool_in_tracker = mean_of(&got);
+    let spread = (got
+        .iter()
+        .map(|p| (p.translation.vector - tool_in_tracker.translation.vector).norm_squared())
+        .sum::<f64>()
+        / got.len() as f64)
+        .sqrt();
+    Ok(MeanPose {
+        tool_in_tracker,
+        samples: got.len(),
+        position_spread_mm: spread,
+    })
+}
+
+/// Mean of poses: mean position, normalised sum of the quaternions put in one
+/// hemisphere (accurate for small spreads). The identity for no poses.
+pub fn mean_of(poses: &[Isometry3<f64>]) -> Isometry3<f64> {
+    let Some(first) = poses.first() else {
+        return Isometry3::identity();
+    };
+    let n = poses.len() as f64;
+    let mean_t: Vector3<f64> = poses
         .iter()
         .map(|p| p.translation.vector)
         .sum::<Vector3<f64>>()
         / n;
-    let q0 = got[0].rotation.into_inner();
-    let sum = got
+    let q0 = first.rotation.into_inner();
+    let sum = poses
         .iter()
         .fold(Quaternion::new(0.0, 0.0, 0.0, 0.0), |acc, p| {
             let q = p.rotation.into_inner();
@@ -388,20 +408,10 @@ pub fn mean_pose(
                 acc + q
             }
         });
-    let spread = (got
-        .iter()
-        .map(|p| (p.translation.vector - mean_t).norm_squared())
-        .sum::<f64>()
-        / n)
-        .sqrt();
-    Ok(MeanPose {
-        tool_in_tracker: Isometry3::from_parts(
-            Translation3::from(mean_t),
-            UnitQuaternion::from_quaternion(sum),
-        ),
-        samples: got.len(),
-        position_spread_mm: spread,
-    })
+    Isometry3::from_parts(
+        Translation3::from(mean_t),
+        UnitQuaternion::from_quaternion(sum),
+    )
 }
 
 #[cfg(test)]
