@@ -23,6 +23,29 @@
 //! frame b to frame a (`p_a = a_from_b * p_b`). For CT registration the fixed
 //! set is the robot (RCS) and the moving set is CT (DICOM LPS), so
 //! `fixed_from_moving` is `rcs_from_ct`.
+//!
+//! ```
+//! use navi_register::{predicted_tre_mm, register_paired, Point};
+//! use nalgebra::{Isometry3, Vector3};
+//!
+//! let ct = [
+//!     Point::new(150.0, -110.0, 0.0),
+//!     Point::new(-150.0, -110.0, 10.0),
+//!     Point::new(0.0, -90.0, -450.0),
+//!     Point::new(40.0, -130.0, -220.0),
+//! ];
+//! let rcs_from_ct_true = Isometry3::new(Vector3::new(800.0, -200.0, -300.0), Vector3::new(1.5, 0.1, -0.2));
+//! let rcs: Vec<Point> = ct.iter().map(|p| rcs_from_ct_true * p).collect();
+//! let reg = register_paired(&rcs, &ct)?;
+//! let rcs_from_ct = reg.fixed_from_moving;
+//! assert!(reg.fre_mm < 1e-9);
+//! let target_ct = Point::new(30.0, -20.0, -200.0);
+//! assert!((rcs_from_ct * target_ct - rcs_from_ct_true * target_ct).norm() < 1e-9);
+//! // With markers localised to 0.5 mm RMS the target error is predicted at:
+//! let tre_mm = predicted_tre_mm(&ct, &target_ct, 0.5)?;
+//! assert!(tre_mm > 0.25 && tre_mm < 0.5);
+//! # Ok::<(), navi_register::RegistrationError>(())
+//! ```
 #![forbid(unsafe_code)]
 
 pub mod correspond;

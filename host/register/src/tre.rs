@@ -122,6 +122,10 @@ mod tests {
             let simulated = (acc / trials as f64).sqrt();
             let predicted = predicted_tre_mm(&fid, t, fle).unwrap();
             let rel = (simulated - predicted).abs() / predicted;
+            println!(
+                "TRE at {t}: simulated {simulated:.4} mm, predicted {predicted:.4} mm ({:+.1} %)",
+                100.0 * (simulated / predicted - 1.0)
+            );
             assert!(
                 rel < 0.03,
                 "target {t}: simulated {simulated:.4} predicted {predicted:.4}"
@@ -129,6 +133,7 @@ mod tests {
         }
         let fre_sim = (fre2 / trials as f64).sqrt();
         let fre_pred = expected_fre_mm(fid.len(), fle).unwrap();
+        println!("FRE: simulated {fre_sim:.4} mm, expected {fre_pred:.4} mm");
         assert!(
             (fre_sim - fre_pred).abs() / fre_pred < 0.03,
             "{fre_sim} vs {fre_pred}"
