@@ -23,11 +23,12 @@
 
 use crate::error::RegistrationError;
 use crate::frames::{marker_frame, patient_frame};
+use crate::noise::GaussianRng;
 use crate::rigid::register_paired;
 use crate::tracker::{mean_of, TrackerError, TrackerSource};
 use crate::tre::predicted_tre_mm;
 use crate::Point;
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Vector3};
 
 /// The measured inputs of strategy II, each transform named by its frames.
 #[derive(Debug, Clone, PartialEq)]
@@ -246,33 +247,38 @@ pub fn marker_geometry_in_m(spheres: &[Point; 4]) -> Result<[Point; 4], Registra
     Ok(spheres.map(|s| m_from_space * s))
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::frames::m_from_needle;
-    use crate::noise::GaussianRng;
-    use nalgebra::Vector3;
+/// A known scene to simulate strategy II readings from (tests, trials).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulatedScene {
+    /// Where the localizer stands.
+    pub rcs_from_loc: Isometry3<f64>,
+    /// Where the patient (the CT volume) lies.
+    pub rcs_from_ct: Isometry3<f64>,
+    /// The needle pose when the localizer is read (exact: the encoders).
+    pub rcs_from_needle: Isometry3<f64>,
+    /// The marker-to-needle calibration.
+    pub m_from_needle: Isometry3<f64>,
+    /// The end-effector marker's sphere centres in M.
+    pub m_spheres_in_m: [Point; 4],
+    /// The 3 skin markers in CT; `pelvis` indexes the pelvis marker.
+    pub patient_markers_in_ct: [Point; 3],
+    pub pelvis: usize,
+}
 
-    /// A bench scene: localizer 1.6 m away, patient on the table, needle
-    /// held above the entry point.
-    struct Scene {
-        rcs_from_loc: Isometry3<f64>,
-        rcs_from_ct: Isometry3<f64>,
-        rcs_from_needle: Isometry3<f64>,
-        spheres_in_m: [Point; 4],
-        markers_in_ct: [Point; 3],
-        target_ct: Point,
-    }
-
-    fn scene() -> Scene {
-        let spheres_in_m = marker_geometry_in_m(&[
+impl SimulatedScene {
+    /// A bench scene: localizer about 1.8 m away, patient on the table
+    /// (clavicles and pelvis on the anterior skin, LPS), needle held above
+    /// the abdomen, an asymmetric planar marker of 4 spheres about 100 mm
+    /// across, the spec's needle offset.
+    pub fn bench() -> Self {
+        let m_spheres_in_m = marker_geometry_in_m(&[
             Point::new(0.0, 0.0, 55.0),
             Point::new(0.0, 50.0, -5.0),
             Point::new(0.0, -10.0, -40.0),
             Point::new(0.0, -45.0, 10.0),
         ])
-        .unwrap();
-        Scene {
+        .unwrap_or([Point::origin(); 4]);
+        SimulatedScene {
             rcs_from_loc: Isometry3::new(
                 Vector3::new(1400.0, 900.0, 700.0),
                 Vector3::new(0.2, -0.4, 2.4),
@@ -285,35 +291,68 @@ mod tests {
                 Vector3::new(780.0, -150.0, -120.0),
                 Vector3::new(0.1, 1.4, 0.3),
             ),
-            spheres_in_m,
-            // Clavicles and pelvis on the anterior skin (LPS: y posterior, z superior).
-            markers_in_ct: [
+            m_from_needle: crate::frames::m_from_needle(),
+            m_spheres_in_m,
+            patient_markers_in_ct: [
                 Point::new(150.0, -110.0, 0.0),
                 Point::new(-150.0, -110.0, 0.0),
                 Point::new(0.0, -90.0, -450.0),
             ],
-            target_ct: Point::new(30.0, -20.0, -200.0),
+            pelvis: 2,
         }
     }
 
-    fn readings(s: &Scene, rng: Option<(&mut GaussianRng, f64)>) -> MarkerReadings {
-        let loc_from_rcs = s.rcs_from_loc.inverse();
-        let loc_from_m = loc_from_rcs * s.rcs_from_needle * m_from_needle().inverse();
-        let loc_from_ct = loc_from_rcs * s.rcs_from_ct;
-        let mut spheres = s.spheres_in_m.map(|p| loc_from_m * p);
-        let mut markers = s.markers_in_ct.map(|p| loc_from_ct * p);
-        if let Some((rng, sigma)) = rng {
+    /// The localizer's view of the scene; with `noise = Some((rng, sigma))`
+    /// every sphere and skin marker gets independent N(0, sigma^2 I3) (mm).
+    pub fn readings(&self, noise: Option<(&mut GaussianRng, f64)>) -> MarkerReadings {
+        let loc_from_rcs = self.rcs_from_loc.inverse();
+        let loc_from_m = loc_from_rcs * self.rcs_from_needle * self.m_from_needle.inverse();
+        let loc_from_ct = loc_from_rcs * self.rcs_from_ct;
+        let mut spheres = self.m_spheres_in_m.map(|p| loc_from_m * p);
+        let mut markers = self.patient_markers_in_ct.map(|p| loc_from_ct * p);
+        if let Some((rng, sigma)) = noise {
             for p in spheres.iter_mut().chain(markers.iter_mut()) {
                 *p += rng.normal3(sigma);
             }
         }
         MarkerReadings {
-            patient_markers_in_ct: s.markers_in_ct,
+            patient_markers_in_ct: self.patient_markers_in_ct,
             patient_markers_in_loc: markers,
-            pelvis: 2,
-            m_spheres_in_m: s.spheres_in_m,
+            pelvis: self.pelvis,
+            m_spheres_in_m: self.m_spheres_in_m,
             m_spheres_in_loc: spheres,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frames::m_from_needle;
+    use crate::noise::GaussianRng;
+    use nalgebra::Vector3;
+
+    struct Scene {
+        sim: SimulatedScene,
+        target_ct: Point,
+    }
+
+    impl std::ops::Deref for Scene {
+        type Target = SimulatedScene;
+        fn deref(&self) -> &SimulatedScene {
+            &self.sim
+        }
+    }
+
+    fn scene() -> Scene {
+        Scene {
+            sim: SimulatedScene::bench(),
+            target_ct: Point::new(30.0, -20.0, -200.0),
+        }
+    }
+
+    fn readings(s: &Scene, rng: Option<(&mut GaussianRng, f64)>) -> MarkerReadings {
+        s.sim.readings(rng)
     }
 
     fn input(s: &Scene, rng: Option<(&mut GaussianRng, f64)>) -> StrategyTwoInput {
