@@ -64,11 +64,12 @@ pub use file::{read_points_csv, PointsCsvError, RegistrationFile, RegistrationFi
 pub use frames::{m_from_needle, marker_frame, patient_frame, NEEDLE_IN_M_MM};
 pub use rigid::{register_paired, PointRegistration, MIN_SPREAD_RATIO};
 pub use strategy2::{
-    adj_needle_from_init_needle, marker_geometry_in_m, StrategyTwo, StrategyTwoInput,
-    TrackerReading,
+    adj_needle_from_init_needle, marker_geometry_in_m, predicted_target_error_mm, FrameFit,
+    MarkerReadings, SimulatedScene, StrategyTwo, StrategyTwoInput, TrackerReading,
 };
 pub use tracker::{
-    CsvTracker, SimulatedTracker, ToolSample, TrackerError, TrackerNoise, TrackerSource,
+    mean_of, mean_pose, to_csv, CsvTracker, MeanPose, SimulatedTracker, ToolSample, TrackerError,
+    TrackerNoise, TrackerSource, TRACKER_CSV_HEADER,
 };
 pub use tre::{expected_fre_mm, predicted_tre_mm};
 

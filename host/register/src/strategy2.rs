@@ -202,6 +202,10 @@ pub struct StrategyTwo {
     pub rcs_from_pat: Isometry3<f64>,
     /// Eqs. 84-85 as one transform: CT (LPS) to the robot.
     pub rcs_from_ct: Isometry3<f64>,
+    /// The localizer in the robot frame (`rcs_from_needle * loc_from_needle^-1`).
+    pub rcs_from_loc: Isometry3<f64>,
+    /// The localizer in CT (`ct_from_pat * loc_from_pat^-1`).
+    pub ct_from_loc: Isometry3<f64>,
 }
 
 impl StrategyTwo {
@@ -209,13 +213,17 @@ impl StrategyTwo {
     pub fn compute(input: &StrategyTwoInput) -> StrategyTwo {
         let pat_from_ct = input.ct_from_pat.inverse();
         let loc_from_needle = input.loc_from_m * input.m_from_needle;
-        let rcs_from_pat = input.rcs_from_needle * loc_from_needle.inverse() * input.loc_from_pat;
+        let rcs_from_loc = input.rcs_from_needle * loc_from_needle.inverse();
+        let rcs_from_pat = rcs_from_loc * input.loc_from_pat;
         let rcs_from_ct = rcs_from_pat * pat_from_ct;
+        let ct_from_loc = input.ct_from_pat * input.loc_from_pat.inverse();
         StrategyTwo {
             pat_from_ct,
             loc_from_needle,
             rcs_from_pat,
             rcs_from_ct,
+            rcs_from_loc,
+            ct_from_loc,
         }
     }
 

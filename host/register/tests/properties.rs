@@ -101,3 +101,30 @@ proptest! {
         prop_assert_eq!(c.unmatched_fixed, (n..n + extra).collect::<Vec<_>>());
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(512))]
+
+    /// Bad bytes give an error, never a panic: the point CSV, the tracker
+    /// CSV (behind each header, so the row parsers are reached) and the
+    /// registration file.
+    #[test]
+    fn parsers_never_panic(body in "[0-9a-zA-Z,.+\\-\\n ]{0,200}") {
+        let _ = navi_register::read_points_csv(&body);
+        let _ = navi_register::read_points_csv(&format!("x_mm,y_mm,z_mm\n{body}"));
+        let _ = navi_register::CsvTracker::parse(&format!("{}\n{body}", navi_register::TRACKER_CSV_HEADER));
+        let _ = navi_register::RegistrationFile::from_json(&body);
+    }
+
+    /// Any finite point lists: registration and matching answer or refuse.
+    #[test]
+    fn registration_never_panics(
+        f in prop::collection::vec(prop::array::uniform3(-1e3..1e3f64), 0..7),
+        m in prop::collection::vec(prop::array::uniform3(-1e3..1e3f64), 0..7),
+    ) {
+        let f: Vec<Point> = f.into_iter().map(|c| Point::new(c[0], c[1], c[2])).collect();
+        let m: Vec<Point> = m.into_iter().map(|c| Point::new(c[0], c[1], c[2])).collect();
+        let _ = register_paired(&f, &m);
+        let _ = find_correspondence(&f, &m, &MatchOptions::default());
+    }
+}
