@@ -10,6 +10,7 @@ mod ct_workflow;
 mod handeye;
 mod igtl;
 mod kin;
+mod register;
 mod sim;
 mod web;
 
@@ -107,6 +108,9 @@ pub enum Command {
     /// CT workflow, arm side (touch probe, plan and place); moves under `navi ct`.
     #[command(hide = true)]
     CtWorkflow(ct_workflow::CtWorkflowArgs),
+    /// Paired-point registration of two marker lists (CT to robot), FRE,
+    /// predicted TRE; `register patient-frame` for Pat_CS.
+    Register(register::RegisterArgs),
 }
 
 /// Options shared by every command.
@@ -152,6 +156,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Handeye(args) => handeye::run(&args, &ctx),
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
         Command::CtWorkflow(args) => ct_workflow::run(&args, &ctx),
+        Command::Register(args) => register::run(&args, &ctx),
     }
 }
 
