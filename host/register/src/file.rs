@@ -142,6 +142,11 @@ pub struct RegistrationFile {
     pub moving_frame: String,
     /// The fiducial localisation error stated for the prediction, if any.
     pub fle_mm: Option<f64>,
+    /// The matched fiducials in the moving frame (CT, LPS mm), in pair
+    /// order: what the target registration error at any target is
+    /// predicted from (`navi ct plan`). Empty in files from before.
+    #[serde(default)]
+    pub moving_mm: Vec<[f64; 3]>,
 }
 
 /// Largest deviation from an orthonormal rotation a file may have.
@@ -170,7 +175,19 @@ impl RegistrationFile {
             fixed_frame: fixed_frame.into(),
             moving_frame: moving_frame.into(),
             fle_mm,
+            moving_mm: Vec::new(),
         }
+    }
+
+    /// Records the matched moving-frame fiducials (`moving[j]` for every
+    /// pair `(i, j)`), so a reader can predict the error at its target.
+    pub fn with_moving_fiducials(mut self, moving: &[nalgebra::Point3<f64>]) -> Self {
+        self.moving_mm = self
+            .pairs
+            .iter()
+            .filter_map(|&[_, j]| moving.get(j).map(|p| [p.x, p.y, p.z]))
+            .collect();
+        self
     }
 
     /// `fixed_from_moving` as a transform, refused unless it is rigid

@@ -123,7 +123,8 @@ pub fn run(args: &RegisterArgs, ctx: &Context) -> anyhow::Result<()> {
     } else {
         (register_paired(&fixed, &moving)?, vec![], vec![])
     };
-    let file = RegistrationFile::new(&reg, &args.fixed_frame, &args.moving_frame, args.fle_mm);
+    let file = RegistrationFile::new(&reg, &args.fixed_frame, &args.moving_frame, args.fle_mm)
+        .with_moving_fiducials(&moving);
     let mut out = serde_json::to_value(&file)?;
     out["unmatched_fixed"] = json!(unmatched_fixed);
     out["unmatched_moving"] = json!(unmatched_moving);

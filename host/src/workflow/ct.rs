@@ -989,46 +989,12 @@ pub fn rigid_fit(
     fixed: &[Vector3<f64>],
     moving: &[Vector3<f64>],
 ) -> Result<(Isometry3<f64>, Vec<f64>), String> {
-    if fixed.len() != moving.len() {
-        return Err(format!(
-            "{} fixed and {} moving points: give them in pairs",
-            fixed.len(),
-            moving.len()
-        ));
-    }
-    let n = fixed.len();
-    if n < 3 {
-        return Err(format!(
-            "{n} point pairs: a rigid registration needs at least 3"
-        ));
-    }
-    let cf = fixed.iter().sum::<Vector3<f64>>() / n as f64;
-    let cm = moving.iter().sum::<Vector3<f64>>() / n as f64;
-    let mut h = Matrix3::zeros();
-    for (f, m) in fixed.iter().zip(moving) {
-        h += (m - cm) * (f - cf).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        return Err("the SVD did not converge".into());
-    };
-    let mut s = svd.singular_values.as_slice().to_vec();
-    s.sort_by(|a, b| b.total_cmp(a));
-    if s[1].is_nan() || s[1] <= 1e-6 * s[0].max(1e-12) {
-        return Err("the markers are (nearly) collinear: the rotation about their line is undetermined; place them in a triangle".into());
-    }
-    let v = v_t.transpose();
-    let d = (v * u.transpose()).determinant().signum();
-    let r = v * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
-    let t = cf - r * cm;
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let iso = Isometry3::from_parts(Translation3::from(t), rotation);
-    let residuals = fixed
-        .iter()
-        .zip(moving)
-        .map(|(f, m)| (iso.transform_point(&(*m).into()).coords - f).norm())
-        .collect();
-    Ok((iso, residuals))
+    // One implementation of the paired-point fit: navi-register's
+    // (Horn/Umeyama with the reflection guard and the collinearity check).
+    let f: Vec<navi_register::Point> = fixed.iter().map(|v| (*v).into()).collect();
+    let m: Vec<navi_register::Point> = moving.iter().map(|v| (*v).into()).collect();
+    let reg = navi_register::register_paired(&f, &m).map_err(|e| e.to_string())?;
+    Ok((reg.fixed_from_moving, reg.fre_per_marker_mm))
 }
 
 /// How the simulated hand places the probe in a trial.
