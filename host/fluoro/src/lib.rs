@@ -5,3 +5,9 @@
 //! (fundamental matrix, epipolar lines, triangulation) and the calibration of
 //! a C-arm tracked by an optical localizer.
 #![forbid(unsafe_code)]
+pub mod carm;
+pub mod dlt;
+pub mod quat_mean;
+pub mod stereo;
+pub mod targeting;
+pub mod trial;
