@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod fluoro_stereo;
 mod igtl;
 mod kin;
 mod sim;
@@ -92,6 +93,12 @@ pub enum Command {
     CalibDataset(kin::DatasetArgs),
     /// OpenIGTLink bridge for 3D Slicer and other navigation software.
     Igtl(igtl::IgtlArgs),
+    /// Two-view fluoroscopy geometry (epiline, triangulate); moves under `navi fluoro`.
+    #[command(hide = true)]
+    FluoroStereo(fluoro_stereo::FluoroStereoArgs),
+    /// Fluoroscopy targeting trials on the emulated arm; becomes `navi trial fluoro`.
+    #[command(hide = true)]
+    TrialFluoro(fluoro_stereo::TrialFluoroArgs),
 }
 
 /// Options shared by every command.
@@ -133,6 +140,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
         Command::CalibDataset(args) => kin::dataset(&args, &ctx),
         Command::Igtl(args) => igtl::run(&args, &ctx),
+        Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
+        Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
     }
 }
 
