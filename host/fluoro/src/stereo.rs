@@ -111,9 +111,11 @@ pub fn fundamental_matrix(
         return Err(StereoError::NoBaseline { baseline_mm });
     }
     let e_b = camera_b * Vector4::new(ca.x, ca.y, ca.z, 1.0);
-    // P+ = P^T (P P^T)^-1 (P has full row rank for a finite camera).
-    let ppt = camera_a * camera_a.transpose();
-    let pinv = camera_a.transpose() * ppt.try_inverse().ok_or(StereoError::NotAFiniteCamera)?;
+    // P+ by SVD (P P^T mixes pixel and mm scales: its inverse loses ~6
+    // digits). A finite camera has full row rank.
+    let pinv = camera_a
+        .pseudo_inverse(1e-12 * camera_a.norm())
+        .map_err(|_| StereoError::NotAFiniteCamera)?;
     let f = skew(&e_b) * camera_b * pinv;
     let n = f.norm();
     if !(n.is_finite() && n > 0.0) {
