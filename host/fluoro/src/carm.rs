@@ -14,6 +14,9 @@
 //! With the calibration, any later marker reading gives the camera's pose
 //! in the localizer and so its camera matrix ([`projection_in_world`]): two
 //! such images are a stereo pair.
+// `!(x > min)` is meant: a NaN must fail every check, and it does not
+// fail `x <= min`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use crate::dlt::ProjectionMatrix;
 use crate::quat_mean::{mean_rotation, QuatMeanError};
@@ -56,7 +59,12 @@ impl ErrorStats {
         Self {
             mean: deviations.iter().map(|d| d.abs()).sum::<f64>() / n,
             max: deviations.iter().fold(0.0, |m: f64, d| m.max(d.abs())),
-            std: (deviations.iter().map(|d| (d - mean_signed).powi(2)).sum::<f64>() / n).sqrt(),
+            std: (deviations
+                .iter()
+                .map(|d| (d - mean_signed).powi(2))
+                .sum::<f64>()
+                / n)
+                .sqrt(),
         }
     }
 }
@@ -108,7 +116,10 @@ fn finite(iso: &Isometry3<f64>) -> bool {
 }
 
 /// Eq. 56 for one image.
-pub fn camera_in_marker_of(board_in_localizer: &Isometry3<f64>, view: &CalibrationView) -> Isometry3<f64> {
+pub fn camera_in_marker_of(
+    board_in_localizer: &Isometry3<f64>,
+    view: &CalibrationView,
+) -> Isometry3<f64> {
     view.marker_in_localizer.inverse() * board_in_localizer * view.board_in_camera.inverse()
 }
 

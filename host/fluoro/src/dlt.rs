@@ -9,6 +9,9 @@
 //! This is the thesis's fall-back for a real fluoroscope, where a 3D object
 //! (metal spheres at several depths) replaces the planar board. A planar or
 //! collinear object leaves a family of camera matrices: it is refused.
+// `!(x > min)` is meant: a NaN must fail every check, and it does not
+// fail `x <= min`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use core::fmt;
 use nalgebra::{DMatrix, Matrix3, Matrix3x4, Matrix4, Vector2, Vector3, Vector4};
@@ -95,7 +98,10 @@ fn normalisation<const D: usize>(
     points: impl Iterator<Item = nalgebra::SVector<f64, D>> + Clone,
 ) -> Option<(f64, nalgebra::SVector<f64, D>)> {
     let n = points.clone().count() as f64;
-    let centroid = points.clone().fold(nalgebra::SVector::<f64, D>::zeros(), |a, p| a + p) / n;
+    let centroid = points
+        .clone()
+        .fold(nalgebra::SVector::<f64, D>::zeros(), |a, p| a + p)
+        / n;
     let mean_distance = points.map(|p| (p - centroid).norm()).sum::<f64>() / n;
     if !(mean_distance.is_finite() && mean_distance > 0.0) {
         return None;
@@ -131,7 +137,10 @@ pub fn check_object(points_mm: &[Vector3<f64>]) -> Result<(), DltError> {
             min: MIN_DLT_POINTS,
         });
     }
-    if let Some(index) = points_mm.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+    if let Some(index) = points_mm
+        .iter()
+        .position(|p| !p.iter().all(|v| v.is_finite()))
+    {
         return Err(DltError::NonFinite { index });
     }
     let s = principal_extents(points_mm);
@@ -161,7 +170,10 @@ pub fn check_object(points_mm: &[Vector3<f64>]) -> Result<(), DltError> {
 /// The camera matrix from `points_mm` (world) and their ideal pixels
 /// `pixels` (undistorted first), scaled so `|P[2, 0..3]| = 1` with the
 /// camera facing the points (positive depth).
-pub fn dlt(points_mm: &[Vector3<f64>], pixels: &[Vector2<f64>]) -> Result<ProjectionMatrix, DltError> {
+pub fn dlt(
+    points_mm: &[Vector3<f64>],
+    pixels: &[Vector2<f64>],
+) -> Result<ProjectionMatrix, DltError> {
     if points_mm.len() != pixels.len() {
         return Err(DltError::LengthMismatch {
             points: points_mm.len(),
@@ -179,15 +191,33 @@ pub fn dlt(points_mm: &[Vector3<f64>], pixels: &[Vector2<f64>]) -> Result<Projec
     let (s2, c2) = normalisation(pixels.iter().copied()).ok_or(DltError::DegeneratePixels)?;
     // T3: world -> normalised world; T2: pixel -> normalised pixel.
     let t3 = Matrix4::new(
-        s3, 0.0, 0.0, -s3 * c3.x, //
-        0.0, s3, 0.0, -s3 * c3.y, //
-        0.0, 0.0, s3, -s3 * c3.z, //
-        0.0, 0.0, 0.0, 1.0,
+        s3,
+        0.0,
+        0.0,
+        -s3 * c3.x, //
+        0.0,
+        s3,
+        0.0,
+        -s3 * c3.y, //
+        0.0,
+        0.0,
+        s3,
+        -s3 * c3.z, //
+        0.0,
+        0.0,
+        0.0,
+        1.0,
     );
     let t2 = Matrix3::new(
-        s2, 0.0, -s2 * c2.x, //
-        0.0, s2, -s2 * c2.y, //
-        0.0, 0.0, 1.0,
+        s2,
+        0.0,
+        -s2 * c2.x, //
+        0.0,
+        s2,
+        -s2 * c2.y, //
+        0.0,
+        0.0,
+        1.0,
     );
     // Eq. 42 with w = 1: two rows per point.
     let n = points_mm.len();
@@ -293,7 +323,11 @@ pub fn decompose(p: &ProjectionMatrix) -> Result<Decomposition, DltError> {
 }
 
 /// `K R [I | -C]` (eq. 48).
-pub fn compose(k: &Matrix3<f64>, camera_from_world: &Matrix3<f64>, center_mm: &Vector3<f64>) -> ProjectionMatrix {
+pub fn compose(
+    k: &Matrix3<f64>,
+    camera_from_world: &Matrix3<f64>,
+    center_mm: &Vector3<f64>,
+) -> ProjectionMatrix {
     let mut rt = Matrix3x4::zeros();
     rt.fixed_view_mut::<3, 3>(0, 0).copy_from(camera_from_world);
     rt.set_column(3, &(-camera_from_world * center_mm));

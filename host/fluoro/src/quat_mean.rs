@@ -6,6 +6,9 @@
 //! `q` and `-q` are the same rotation: every quaternion is first flipped into
 //! the hemisphere of the first one, or the sum of two nearly equal rotations
 //! could cancel to nothing.
+// `!(x > min)` is meant: a NaN must fail every check, and it does not
+// fail `x <= min`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use core::fmt;
 use nalgebra::{Quaternion, UnitQuaternion};
@@ -42,7 +45,9 @@ impl fmt::Display for QuatMeanError {
 impl std::error::Error for QuatMeanError {}
 
 /// Eq. 60 with sign alignment to the first rotation.
-pub fn mean_rotation(rotations: &[UnitQuaternion<f64>]) -> Result<UnitQuaternion<f64>, QuatMeanError> {
+pub fn mean_rotation(
+    rotations: &[UnitQuaternion<f64>],
+) -> Result<UnitQuaternion<f64>, QuatMeanError> {
     let Some(first) = rotations.first() else {
         return Err(QuatMeanError::Empty);
     };

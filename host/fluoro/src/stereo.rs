@@ -11,6 +11,9 @@
 //! Pixels are ideal (undistorted): undistort picked pixels with the camera
 //! model first. Every function refuses, with a reason, two views from the
 //! same place and points the two rays cannot fix (rays nearly parallel).
+// `!(x > min)` is meant: a NaN must fail every check, and it does not
+// fail `x <= min`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use crate::dlt::{project, ProjectionMatrix};
 use core::fmt;
@@ -255,7 +258,11 @@ pub fn sampson_correct(
 }
 
 /// Reprojection error of a point in one view, px (infinite behind it).
-pub fn reprojection_error_px(p: &ProjectionMatrix, point_mm: &Vector3<f64>, uv: &Vector2<f64>) -> f64 {
+pub fn reprojection_error_px(
+    p: &ProjectionMatrix,
+    point_mm: &Vector3<f64>,
+    uv: &Vector2<f64>,
+) -> f64 {
     project(p, point_mm).map_or(f64::INFINITY, |q| (q - uv).norm())
 }
 
@@ -324,7 +331,8 @@ pub fn triangulate(
     let mut x = triangulate_linear(camera_a, camera_b, &sa, &sb).unwrap_or(linear_mm);
     let cams = [camera_a, camera_b];
     let uvs = [uv_a, uv_b];
-    let cost = |x: &Vector3<f64>| residuals(cams, uvs, x).map_or(f64::INFINITY, |(r, _)| r.norm_squared());
+    let cost =
+        |x: &Vector3<f64>| residuals(cams, uvs, x).map_or(f64::INFINITY, |(r, _)| r.norm_squared());
     if cost(&linear_mm) < cost(&x) {
         x = linear_mm;
     }

@@ -11,6 +11,9 @@
 //! the spheres and `needle_in_rcs` from the encoders and the kinematic model.
 //! Also a least-squares rigid fit (Kabsch) of a known sphere layout, for the
 //! localizer's tracking of the C-arm marker and the board.
+// `!(x > min)` is meant: a NaN must fail every check, and it does not
+// fail `x <= min`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use core::fmt;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -80,7 +83,9 @@ pub fn ee_spheres_in_marker() -> [Vector3<f64>; 4] {
 /// centroid, x the best-fit plane's normal, z the in-plane direction from
 /// the middle of spheres 2, 3 to the middle of 0, 1, y = z x x, with x's
 /// sign chosen so sphere 0 has y > 0 (as in [`EE_SPHERES_IN_MARKER_MM`]).
-pub fn marker_frame_from_spheres(spheres: &[Vector3<f64>; 4]) -> Result<Isometry3<f64>, FrameError> {
+pub fn marker_frame_from_spheres(
+    spheres: &[Vector3<f64>; 4],
+) -> Result<Isometry3<f64>, FrameError> {
     if !spheres.iter().all(|p| p.iter().all(|v| v.is_finite())) {
         return Err(FrameError::NonFinite);
     }
@@ -97,7 +102,7 @@ pub fn marker_frame_from_spheres(spheres: &[Vector3<f64>; 4]) -> Result<Isometry
         eig.eigenvalues[order[2]],
     );
     let spread_ratio = (l_mid.max(0.0) / l_max.max(f64::MIN_POSITIVE)).sqrt();
-    if !(l_max > 0.0 && spread_ratio >= MIN_SPHERE_SPREAD_RATIO) || !l_min.is_finite() {
+    if !(l_max > 0.0 && spread_ratio >= MIN_SPHERE_SPREAD_RATIO && l_min.is_finite()) {
         return Err(FrameError::Degenerate { spread_ratio });
     }
     let mut x = eig.eigenvectors.column(order[0]).into_owned().normalize();
@@ -113,19 +118,29 @@ pub fn marker_frame_from_spheres(spheres: &[Vector3<f64>; 4]) -> Result<Isometry
         y = -y;
     }
     let r = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-    Ok(Isometry3::from_parts(Translation3::from(c), UnitQuaternion::from_rotation_matrix(&r)))
+    Ok(Isometry3::from_parts(
+        Translation3::from(c),
+        UnitQuaternion::from_rotation_matrix(&r),
+    ))
 }
 
 /// Least-squares rigid fit (Kabsch): the pose `frame_in_world` that best
 /// maps `model` (points in the frame) onto `measured` (world).
-pub fn fit_rigid(model: &[Vector3<f64>], measured: &[Vector3<f64>]) -> Result<Isometry3<f64>, FrameError> {
+pub fn fit_rigid(
+    model: &[Vector3<f64>],
+    measured: &[Vector3<f64>],
+) -> Result<Isometry3<f64>, FrameError> {
     if model.len() != measured.len() || model.len() < 3 {
         return Err(FrameError::Count {
             given: measured.len(),
             needed: model.len().max(3),
         });
     }
-    if !model.iter().chain(measured).all(|p| p.iter().all(|v| v.is_finite())) {
+    if !model
+        .iter()
+        .chain(measured)
+        .all(|p| p.iter().all(|v| v.is_finite()))
+    {
         return Err(FrameError::NonFinite);
     }
     let n = model.len() as f64;
@@ -134,7 +149,9 @@ pub fn fit_rigid(model: &[Vector3<f64>], measured: &[Vector3<f64>]) -> Result<Is
     let h = model
         .iter()
         .zip(measured)
-        .fold(Matrix3::zeros(), |a, (m, w)| a + (w - cw) * (m - cm).transpose());
+        .fold(Matrix3::zeros(), |a, (m, w)| {
+            a + (w - cw) * (m - cm).transpose()
+        });
     let svd = h.svd(true, true);
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
         return Err(FrameError::Degenerate { spread_ratio: 0.0 });

@@ -19,6 +19,9 @@
 //! spheres -> marker frame -> RCS); the trial loop with the arm lives in the
 //! `navi` CLI (`trial-fluoro`), [`run_ideal_robot`] runs the same trials with
 //! a robot that reaches its commanded pose exactly (for the error budget).
+// `!(x > min)` is meant: a NaN must fail every check, and it does not
+// fail `x <= min`.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use crate::carm::{self, CalibrationView, CarmCalibration, CarmError};
 use crate::dlt::{project, ProjectionMatrix};
@@ -142,12 +145,17 @@ impl TrialConfig {
 #[non_exhaustive]
 pub enum TrialError {
     /// A parameter is out of range (named).
-    BadParameter { what: &'static str, value: f64 },
+    BadParameter {
+        what: &'static str,
+        value: f64,
+    },
     Carm(CarmError),
     Stereo(StereoError),
     Frame(FrameError),
     /// A point fell outside a view's image (0 = a, 1 = b).
-    OutOfImage { view: usize },
+    OutOfImage {
+        view: usize,
+    },
 }
 
 impl fmt::Display for TrialError {
@@ -276,7 +284,8 @@ impl Rig {
     /// looking at the isocentre.
     pub fn camera_in_world(&self, angle_deg: f64) -> Isometry3<f64> {
         let a = angle_deg.to_radians();
-        let centre = Vector3::new(a.cos(), a.sin(), 0.0) * self.source_distance_mm + Vector3::new(0.0, 0.0, 40.0);
+        let centre = Vector3::new(a.cos(), a.sin(), 0.0) * self.source_distance_mm
+            + Vector3::new(0.0, 0.0, 40.0);
         let z = (-centre).normalize();
         let x = z.cross(&Vector3::z()).normalize();
         let y = z.cross(&x);
@@ -370,7 +379,11 @@ impl Rig {
 
     /// C-arm calibration from `cfg.calibration_images` images spread over
     /// +-40 deg of the orbit (eq. 56, averaged by eq. 60).
-    pub fn calibrate(&self, cfg: &TrialConfig, rng: &mut Rng) -> Result<CarmCalibration, TrialError> {
+    pub fn calibrate(
+        &self,
+        cfg: &TrialConfig,
+        rng: &mut Rng,
+    ) -> Result<CarmCalibration, TrialError> {
         let n = cfg.calibration_images;
         if n < carm::MIN_CALIBRATION_IMAGES {
             return Err(TrialError::Carm(CarmError::TooFewImages {
@@ -382,13 +395,15 @@ impl Rig {
         let loc_std = if on { cfg.localizer_std_mm } else { 0.0 };
         let px_std = if on { cfg.board_pixel_std_px } else { 0.0 };
         // The board is measured once by the localizer (its 4 spheres).
-        let board_in_localizer = self.track(&self.board_spheres_mm, &self.board_in_world, loc_std, rng)?;
+        let board_in_localizer =
+            self.track(&self.board_spheres_mm, &self.board_in_world, loc_std, rng)?;
         let mut views = Vec::with_capacity(n);
         for i in 0..n {
             let angle = -40.0 + 80.0 * i as f64 / (n - 1) as f64;
             let camera_in_world = self.camera_in_world(angle);
             let marker = self.marker_in_world(&camera_in_world);
-            let marker_in_localizer = self.track(&self.carm_spheres_in_marker_mm, &marker, loc_std, rng)?;
+            let marker_in_localizer =
+                self.track(&self.carm_spheres_in_marker_mm, &marker, loc_std, rng)?;
             let board_in_camera_true = camera_in_world.inverse() * self.board_in_world;
             views.push(CalibrationView {
                 marker_in_localizer,
@@ -413,8 +428,16 @@ impl Rig {
         needle_in_rcs: &Isometry3<f64>,
         rng: &mut Rng,
     ) -> Result<Located, TrialError> {
-        let loc_std = if cfg.sources.localizer { cfg.localizer_std_mm } else { 0.0 };
-        let px_std = if cfg.sources.triangulation { cfg.pixel_std_px } else { 0.0 };
+        let loc_std = if cfg.sources.localizer {
+            cfg.localizer_std_mm
+        } else {
+            0.0
+        };
+        let px_std = if cfg.sources.triangulation {
+            cfg.pixel_std_px
+        } else {
+            0.0
+        };
         let marker_true = needle_in_world_true * targeting::needle_in_marker().inverse();
         let spheres_world: Vec<Vector3<f64>> = targeting::ee_spheres_in_marker()
             .iter()
@@ -430,7 +453,8 @@ impl Rig {
                 loc_std,
                 rng,
             )?;
-            let camera_est = carm::camera_in_localizer(&marker_reading, &calibration.camera_in_marker);
+            let camera_est =
+                carm::camera_in_localizer(&marker_reading, &calibration.camera_in_marker);
             cams_true.push(carm::projection_in_world(&self.k, &camera_in_world));
             cams_est.push(carm::projection_in_world(&self.k, &camera_est));
         }
@@ -445,8 +469,11 @@ impl Rig {
                 }
                 uv[view] = u + Vector2::new(rng.normal(), rng.normal()) * px_std;
             }
-            let t = stereo::triangulate(&cams_est[0], &cams_est[1], &uv[0], &uv[1]).map_err(TrialError::Stereo)?;
-            max_reprojection_px = max_reprojection_px.max(t.reprojection_px[0]).max(t.reprojection_px[1]);
+            let t = stereo::triangulate(&cams_est[0], &cams_est[1], &uv[0], &uv[1])
+                .map_err(TrialError::Stereo)?;
+            max_reprojection_px = max_reprojection_px
+                .max(t.reprojection_px[0])
+                .max(t.reprojection_px[1]);
             Ok(t.point_mm)
         };
         let entry_est = see(entry_in_world_mm, rng)?;
@@ -458,14 +485,23 @@ impl Rig {
                 EeSource::Localizer => s + rng.normal3(loc_std),
             };
         }
-        let marker_in_world = targeting::marker_frame_from_spheres(&spheres_est).map_err(TrialError::Frame)?;
+        let marker_in_world =
+            targeting::marker_frame_from_spheres(&spheres_est).map_err(TrialError::Frame)?;
         let needle_in_world = marker_in_world * targeting::needle_in_marker();
         Ok(Located {
             entry_in_world_mm: entry_est,
             target_in_world_mm: target_est,
             marker_in_world,
-            entry_in_rcs_mm: targeting::world_point_in_rcs(needle_in_rcs, &needle_in_world, &entry_est),
-            target_in_rcs_mm: targeting::world_point_in_rcs(needle_in_rcs, &needle_in_world, &target_est),
+            entry_in_rcs_mm: targeting::world_point_in_rcs(
+                needle_in_rcs,
+                &needle_in_world,
+                &entry_est,
+            ),
+            target_in_rcs_mm: targeting::world_point_in_rcs(
+                needle_in_rcs,
+                &needle_in_world,
+                &target_est,
+            ),
             max_reprojection_px,
         })
     }
@@ -474,9 +510,18 @@ impl Rig {
     /// centre, direction within about 10 deg of [`APPROACH_IN_RCS`], depth
     /// 40-70 mm. Returns (entry, target) in RCS.
     pub fn sample_case(&self, rng: &mut Rng) -> (Vector3<f64>, Vector3<f64>) {
-        let entry = Vector3::from(TARGET_REGION_IN_RCS_MM) + Vector3::new(rng.range(-15.0, 15.0), rng.range(-15.0, 15.0), rng.range(-15.0, 15.0));
+        let entry = Vector3::from(TARGET_REGION_IN_RCS_MM)
+            + Vector3::new(
+                rng.range(-15.0, 15.0),
+                rng.range(-15.0, 15.0),
+                rng.range(-15.0, 15.0),
+            );
         let dir = (Vector3::from(APPROACH_IN_RCS).normalize()
-            + Vector3::new(rng.range(-0.15, 0.15), rng.range(-0.15, 0.15), rng.range(-0.15, 0.15)))
+            + Vector3::new(
+                rng.range(-0.15, 0.15),
+                rng.range(-0.15, 0.15),
+                rng.range(-0.15, 0.15),
+            ))
         .normalize();
         (entry, entry + dir * rng.range(40.0, 70.0))
     }
@@ -499,14 +544,47 @@ pub fn robot_error(cfg: &TrialConfig, rng: &mut Rng) -> Vector3<f64> {
 /// Checks a configuration before any trial runs.
 pub fn check_config(cfg: &TrialConfig) -> Result<(), TrialError> {
     for (what, value, ok) in [
-        ("baseline_deg", cfg.baseline_deg, cfg.baseline_deg > 0.0 && cfg.baseline_deg <= 80.0),
-        ("sphere_mm", cfg.sphere_mm, cfg.sphere_mm > 0.0 && cfg.sphere_mm <= 100.0),
-        ("trials", cfg.trials as f64, cfg.trials >= 1 && cfg.trials <= 10_000),
-        ("localizer_std_mm", cfg.localizer_std_mm, (0.0..=20.0).contains(&cfg.localizer_std_mm)),
-        ("pixel_std_px", cfg.pixel_std_px, (0.0..=20.0).contains(&cfg.pixel_std_px)),
-        ("board_pixel_std_px", cfg.board_pixel_std_px, (0.0..=20.0).contains(&cfg.board_pixel_std_px)),
-        ("robot_std_mm", cfg.robot_std_mm, (0.0..=20.0).contains(&cfg.robot_std_mm)),
-        ("calibration_images", cfg.calibration_images as f64, cfg.calibration_images >= carm::MIN_CALIBRATION_IMAGES && cfg.calibration_images <= 1000),
+        (
+            "baseline_deg",
+            cfg.baseline_deg,
+            cfg.baseline_deg > 0.0 && cfg.baseline_deg <= 80.0,
+        ),
+        (
+            "sphere_mm",
+            cfg.sphere_mm,
+            cfg.sphere_mm > 0.0 && cfg.sphere_mm <= 100.0,
+        ),
+        (
+            "trials",
+            cfg.trials as f64,
+            cfg.trials >= 1 && cfg.trials <= 10_000,
+        ),
+        (
+            "localizer_std_mm",
+            cfg.localizer_std_mm,
+            (0.0..=20.0).contains(&cfg.localizer_std_mm),
+        ),
+        (
+            "pixel_std_px",
+            cfg.pixel_std_px,
+            (0.0..=20.0).contains(&cfg.pixel_std_px),
+        ),
+        (
+            "board_pixel_std_px",
+            cfg.board_pixel_std_px,
+            (0.0..=20.0).contains(&cfg.board_pixel_std_px),
+        ),
+        (
+            "robot_std_mm",
+            cfg.robot_std_mm,
+            (0.0..=20.0).contains(&cfg.robot_std_mm),
+        ),
+        (
+            "calibration_images",
+            cfg.calibration_images as f64,
+            cfg.calibration_images >= carm::MIN_CALIBRATION_IMAGES
+                && cfg.calibration_images <= 1000,
+        ),
     ] {
         if !(value.is_finite() && ok) {
             return Err(TrialError::BadParameter { what, value });
@@ -599,10 +677,34 @@ pub fn error_budget(rig: &Rig, cfg: &TrialConfig) -> Result<Vec<BudgetLine>, Tri
     let only = |s: Sources| TrialConfig { sources: s, ..*cfg };
     let mut lines = Vec::new();
     for (source, s) in [
-        ("localizer", Sources { localizer: true, ..Sources::NONE }),
-        ("carm_calibration", Sources { carm_calibration: true, ..Sources::NONE }),
-        ("triangulation", Sources { triangulation: true, ..Sources::NONE }),
-        ("robot", Sources { robot: true, ..Sources::NONE }),
+        (
+            "localizer",
+            Sources {
+                localizer: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "carm_calibration",
+            Sources {
+                carm_calibration: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "triangulation",
+            Sources {
+                triangulation: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "robot",
+            Sources {
+                robot: true,
+                ..Sources::NONE
+            },
+        ),
         ("all", Sources::ALL),
     ] {
         let e = run_ideal_robot(rig, &only(s))?;

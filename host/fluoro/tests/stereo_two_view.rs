@@ -11,14 +11,22 @@ use navi_fluoro::trial::Rig;
 
 fn cameras(baseline_deg: f64) -> (Matrix3<f64>, Isometry3<f64>, Isometry3<f64>) {
     let rig = Rig::default();
-    (rig.k, rig.camera_in_world(-baseline_deg / 2.0), rig.camera_in_world(baseline_deg / 2.0))
+    (
+        rig.k,
+        rig.camera_in_world(-baseline_deg / 2.0),
+        rig.camera_in_world(baseline_deg / 2.0),
+    )
 }
 
 fn points() -> Vec<Vector3<f64>> {
     let mut v = Vec::new();
     for i in -2..=2 {
         for j in -2..=2 {
-            v.push(Vector3::new(25.0 * f64::from(i), 30.0 * f64::from(j), 11.0 * f64::from(i * j)));
+            v.push(Vector3::new(
+                25.0 * f64::from(i),
+                30.0 * f64::from(j),
+                11.0 * f64::from(i * j),
+            ));
         }
     }
     v
@@ -33,7 +41,11 @@ fn fundamental_matrix_satisfies_the_epipolar_constraint() {
     for x in points() {
         let (ua, ub) = (project(&pa, &x).unwrap(), project(&pb, &x).unwrap());
         let line = stereo::epipolar_line(&f, &ua).unwrap();
-        assert!(line.distance_px(&ub).abs() < 1e-6, "{}", line.distance_px(&ub));
+        assert!(
+            line.distance_px(&ub).abs() < 1e-6,
+            "{}",
+            line.distance_px(&ub)
+        );
         let [p, q] = line.clip([1290, 960]).expect("crosses image b");
         for e in [p, q] {
             assert!(line.distance_px(&e).abs() < 1e-6);
@@ -41,7 +53,11 @@ fn fundamental_matrix_satisfies_the_epipolar_constraint() {
         }
     }
     // A line that misses the image.
-    let off = stereo::ImageLine { a: 1.0, b: 0.0, c: 5000.0 };
+    let off = stereo::ImageLine {
+        a: 1.0,
+        b: 0.0,
+        c: 5000.0,
+    };
     assert!(off.clip([1290, 960]).is_none());
 }
 
@@ -68,7 +84,9 @@ fn refinement_does_not_raise_the_reprojection_error() {
     let (pa, pb) = (projection_in_world(&k, &a), projection_in_world(&k, &b));
     let mut s = 7u64;
     let mut noise = || {
-        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0
     };
     let mut improved = 0;
@@ -77,7 +95,8 @@ fn refinement_does_not_raise_the_reprojection_error() {
         let ub = project(&pb, &x).unwrap() + Vector2::new(noise(), noise());
         let t = stereo::triangulate(&pa, &pb, &ua, &ub).unwrap();
         let cost = |p: &Vector3<f64>| {
-            stereo::reprojection_error_px(&pa, p, &ua).powi(2) + stereo::reprojection_error_px(&pb, p, &ub).powi(2)
+            stereo::reprojection_error_px(&pa, p, &ua).powi(2)
+                + stereo::reprojection_error_px(&pb, p, &ub).powi(2)
         };
         assert!(cost(&t.point_mm) <= cost(&t.linear_mm) + 1e-12);
         if cost(&t.point_mm) < cost(&t.linear_mm) - 1e-9 {
@@ -86,9 +105,18 @@ fn refinement_does_not_raise_the_reprojection_error() {
         // The Sampson-corrected pixels satisfy the epipolar constraint to first order.
         let f = stereo::fundamental_matrix(&pa, &pb).unwrap();
         let (sa, sb) = stereo::sampson_correct(&f, &ua, &ub);
-        let before = stereo::epipolar_line(&f, &ua).unwrap().distance_px(&ub).abs();
-        let after = stereo::epipolar_line(&f, &sa).unwrap().distance_px(&sb).abs();
-        assert!(after < 1e-3 * before.max(1e-6) + 1e-6, "{before} -> {after}");
+        let before = stereo::epipolar_line(&f, &ua)
+            .unwrap()
+            .distance_px(&ub)
+            .abs();
+        let after = stereo::epipolar_line(&f, &sa)
+            .unwrap()
+            .distance_px(&sb)
+            .abs();
+        assert!(
+            after < 1e-3 * before.max(1e-6) + 1e-6,
+            "{before} -> {after}"
+        );
     }
     assert!(improved > 0, "refinement never helped");
 }
@@ -98,14 +126,26 @@ fn degenerate_baselines_are_refused() {
     let (k, a, _) = cameras(30.0);
     let pa = projection_in_world(&k, &a);
     // Same place, same direction.
-    assert!(matches!(stereo::fundamental_matrix(&pa, &pa), Err(StereoError::NoBaseline { .. })));
+    assert!(matches!(
+        stereo::fundamental_matrix(&pa, &pa),
+        Err(StereoError::NoBaseline { .. })
+    ));
     let u = Vector2::new(600.0, 500.0);
-    assert!(matches!(stereo::triangulate(&pa, &pa, &u, &u), Err(StereoError::NoBaseline { .. })));
+    assert!(matches!(
+        stereo::triangulate(&pa, &pa, &u, &u),
+        Err(StereoError::NoBaseline { .. })
+    ));
     // Tiny baseline (0.1 deg): rays nearly parallel.
     let (k, a, b) = cameras(0.1);
     let (pa, pb) = (projection_in_world(&k, &a), projection_in_world(&k, &b));
     let x = Vector3::new(10.0, 20.0, 5.0);
-    let e = stereo::triangulate(&pa, &pb, &project(&pa, &x).unwrap(), &project(&pb, &x).unwrap()).unwrap_err();
+    let e = stereo::triangulate(
+        &pa,
+        &pb,
+        &project(&pa, &x).unwrap(),
+        &project(&pb, &x).unwrap(),
+    )
+    .unwrap_err();
     assert!(matches!(e, StereoError::RaysNearlyParallel { .. }), "{e:?}");
     assert!(e.to_string().contains("wider angle"));
     // Non-finite pixels.

@@ -40,7 +40,11 @@ fn error_budget_prints() {
             for line in trial::error_budget(&rig, &cfg).unwrap() {
                 println!(
                     "{ee:?} {baseline} {:>18} mean {:.3} rms {:.3} max {:.3} hits {}",
-                    line.source, line.error_mm.mean, line.error_mm.rms, line.error_mm.max, line.hits
+                    line.source,
+                    line.error_mm.mean,
+                    line.error_mm.rms,
+                    line.error_mm.max,
+                    line.hits
                 );
             }
         }

@@ -21,7 +21,10 @@ use std::path::{Path, PathBuf};
 fn parse_uv(s: &str) -> Result<[f64; 2], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     if parts.len() != 2 {
-        return Err(format!("expected u,v (2 numbers), got {} values", parts.len()));
+        return Err(format!(
+            "expected u,v (2 numbers), got {} values",
+            parts.len()
+        ));
     }
     let mut out = [0.0; 2];
     for (o, p) in out.iter_mut().zip(parts) {
@@ -112,10 +115,15 @@ fn load_camera(path: &Path) -> anyhow::Result<LoadedCamera> {
     let k = Matrix3::from_fn(|r, col| c.k[r][col]);
     let cfw = Matrix4::from_fn(|r, col| cfw[r][col]);
     if !(k.iter().chain(cfw.iter()).all(|v| v.is_finite())) {
-        bail!("{}: K or camera_from_world has a non-finite entry", path.display());
+        bail!(
+            "{}: K or camera_from_world has a non-finite entry",
+            path.display()
+        );
     }
     let rotation = cfw.fixed_view::<3, 3>(0, 0).into_owned();
-    let orthonormal_error = (rotation.transpose() * rotation - Matrix3::identity()).abs().max();
+    let orthonormal_error = (rotation.transpose() * rotation - Matrix3::identity())
+        .abs()
+        .max();
     if orthonormal_error > 1e-6 || rotation.determinant() <= 0.0 {
         bail!(
             "{}: camera_from_world's rotation is not a rotation (|R^T R - I| = {orthonormal_error:.2e})",
@@ -364,14 +372,21 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
         Ok(JointVector(q))
     };
     let move_to = |arm: &mut crate::arm::Arm<InProcessArm>,
-                       from: &JointVector,
-                       plan: &targeting::NeedlePlan|
+                   from: &JointVector,
+                   plan: &targeting::NeedlePlan|
      -> anyhow::Result<JointVector> {
         let mv = targeting::joint_move(from, plan, &limits)?;
-        let report = arm.execute(&mv.q_rad.0, Some(mv.time_s()), navi_protocol::i2c::JointMode::Locked)?;
+        let report = arm.execute(
+            &mv.q_rad.0,
+            Some(mv.time_s()),
+            navi_protocol::i2c::JointMode::Locked,
+        )?;
         let mut q = [f64::NAN; 6];
         for a in &report.joints {
-            if let Some(slot) = usize::from(a.joint).checked_sub(1).and_then(|i| q.get_mut(i)) {
+            if let Some(slot) = usize::from(a.joint)
+                .checked_sub(1)
+                .and_then(|i| q.get_mut(i))
+            {
                 *slot = a.measured_rad;
             }
         }
@@ -386,8 +401,15 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
     let park_entry = parked.translation.vector;
     let park_axis = parked.rotation * nalgebra::Vector3::x();
     let mut q = encoders(&mut arm)?;
-    let park_plan = targeting::plan(&model, &park_entry, &(park_entry + park_axis * 50.0), &q, &limits, &opts)
-        .context("parking the needle near the targets")?;
+    let park_plan = targeting::plan(
+        &model,
+        &park_entry,
+        &(park_entry + park_axis * 50.0),
+        &q,
+        &limits,
+        &opts,
+    )
+    .context("parking the needle near the targets")?;
     q = move_to(&mut arm, &q, &park_plan)?;
 
     let mut records = Vec::with_capacity(cfg.trials);
@@ -419,7 +441,8 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
         q = move_to(&mut arm, &q, &plan).with_context(|| format!("trial {}: move", i + 1))?;
         let reached = model.tool_in_base(&q)?;
         let axis = reached.rotation.column(0).into_owned();
-        let tip = reached.translation_mm + axis * plan.depth_mm + trial::robot_error(&cfg, &mut rng);
+        let tip =
+            reached.translation_mm + axis * plan.depth_mm + trial::robot_error(&cfg, &mut rng);
         let error_mm = (tip - target_rcs).norm();
         records.push(TrialRecord {
             error_mm,
