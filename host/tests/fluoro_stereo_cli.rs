@@ -203,3 +203,102 @@ fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("baseline_deg"));
 }
+
+#[test]
+fn dlt_writes_a_camera_file_that_triangulates() {
+    let rig = Rig::default();
+    let (b, pb) = camera_file("dlt-b.json", 15.0);
+    let pa = projection_in_world(&rig.k, &rig.camera_in_world(-15.0));
+    let mut pts = Vec::new();
+    for i in 0..3 {
+        for j in 0..3 {
+            for l in 0..2 {
+                pts.push(Vector3::new(
+                    80.0 * f64::from(i) - 80.0,
+                    80.0 * f64::from(j) - 80.0,
+                    70.0 * f64::from(l) - 35.0 + 5.0 * f64::from(i),
+                ));
+            }
+        }
+    }
+    let px: Vec<[f64; 2]> = pts
+        .iter()
+        .map(|x| project(&pa, x).unwrap().into())
+        .collect();
+    let pts_json: Vec<[f64; 3]> = pts.iter().map(|p| [p.x, p.y, p.z]).collect();
+    let input = tmp("dlt-in.json");
+    std::fs::write(
+        &input,
+        serde_json::json!({"points_mm": pts_json, "pixels": px, "image_size": [1290, 960]})
+            .to_string(),
+    )
+    .unwrap();
+    let cam = tmp("dlt-a.json");
+    let v = json_of(&navi(&[
+        "--json",
+        "fluoro-stereo",
+        "dlt",
+        "--points",
+        input.to_str().unwrap(),
+        "--out",
+        cam.to_str().unwrap(),
+    ]));
+    assert!(v["reprojection_rms_px"].as_f64().unwrap() < 1e-6, "{v}");
+    let k = &v["K"];
+    assert!(
+        (k[0][0].as_f64().unwrap() - rig.k[(0, 0)]).abs() < 1e-6,
+        "{v}"
+    );
+    let x = Vector3::new(5.0, 10.0, -20.0);
+    let (ua, ub) = (project(&pa, &x).unwrap(), project(&pb, &x).unwrap());
+    let v = json_of(&navi(&[
+        "--json",
+        "fluoro-stereo",
+        "triangulate",
+        "--camera-a",
+        cam.to_str().unwrap(),
+        "--camera-b",
+        b.to_str().unwrap(),
+        "--uv-a",
+        &format!("{},{}", ua.x, ua.y),
+        "--uv-b",
+        &format!("{},{}", ub.x, ub.y),
+    ]));
+    let p: Vec<f64> = v["point_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_f64().unwrap())
+        .collect();
+    assert!((Vector3::new(p[0], p[1], p[2]) - x).norm() < 1e-6, "{v}");
+    // A planar object is refused with the reason, and no file is written.
+    let flat: Vec<[f64; 3]> = pts.iter().map(|p| [p.x, p.y, 0.0]).collect();
+    std::fs::write(
+        &input,
+        serde_json::json!({"points_mm": flat, "pixels": px}).to_string(),
+    )
+    .unwrap();
+    let out = tmp("dlt-flat.json");
+    let r = navi(&[
+        "fluoro-stereo",
+        "dlt",
+        "--points",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!r.status.success());
+    assert!(
+        String::from_utf8_lossy(&r.stderr).contains("coplanar"),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    assert!(!out.exists());
+    std::fs::write(
+        &input,
+        serde_json::json!({"points_mm": &pts_json[..5], "pixels": &px[..5]}).to_string(),
+    )
+    .unwrap();
+    let r = navi(&["fluoro-stereo", "dlt", "--points", input.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&r.stderr).contains("at least 6"));
+}

@@ -113,6 +113,11 @@ pub struct TrialConfig {
     /// Board circle centres in the calibration images, px.
     pub board_pixel_std_px: f64,
     pub calibration_images: usize,
+    /// Localizer frames averaged for the C-arm marker's pose at each
+    /// targeting view (the C-arm stands still while it images; the
+    /// localizer runs at video rate). Frames are taken as independent, so
+    /// the sphere noise drops by sqrt(N); 1 = one reading, as the thesis.
+    pub marker_readings: usize,
     /// Robot tip error, 3D RMS, mm.
     pub robot_std_mm: f64,
     pub ee_source: EeSource,
@@ -133,6 +138,7 @@ impl TrialConfig {
             pixel_std_px: 0.25,
             board_pixel_std_px: 0.05,
             calibration_images: 20,
+            marker_readings: 1,
             robot_std_mm: 0.4,
             ee_source: EeSource::Fluoro,
             sources: Sources::ALL,
@@ -450,7 +456,7 @@ impl Rig {
             let marker_reading = self.track(
                 &self.carm_spheres_in_marker_mm,
                 &self.marker_in_world(&camera_in_world),
-                loc_std,
+                loc_std / (cfg.marker_readings.max(1) as f64).sqrt(),
                 rng,
             )?;
             let camera_est =
@@ -584,6 +590,11 @@ pub fn check_config(cfg: &TrialConfig) -> Result<(), TrialError> {
             cfg.calibration_images as f64,
             cfg.calibration_images >= carm::MIN_CALIBRATION_IMAGES
                 && cfg.calibration_images <= 1000,
+        ),
+        (
+            "marker_readings",
+            cfg.marker_readings as f64,
+            (1..=10_000).contains(&cfg.marker_readings),
         ),
     ] {
         if !(value.is_finite() && ok) {

@@ -52,3 +52,32 @@ fn error_budget_prints() {
     let s = TrialSummary::of(&[1.0, 3.0], 4.0);
     assert_eq!(s.hits, 1);
 }
+
+#[test]
+fn averaging_marker_readings_shrinks_the_localizer_share() {
+    let rig = Rig::default();
+    let one = TrialConfig {
+        sources: Sources {
+            localizer: true,
+            ..Sources::NONE
+        },
+        ..TrialConfig::thesis(30.0, 4.0, 24, 2)
+    };
+    let many = TrialConfig {
+        marker_readings: 25,
+        ..one
+    };
+    let rms = |c: &TrialConfig| {
+        TrialSummary::of(&trial::run_ideal_robot(&rig, c).unwrap(), 4.0)
+            .error_mm
+            .rms
+    };
+    let (a, b) = (rms(&one), rms(&many));
+    // sqrt(25) = 5 times less noise on the marker: about 5 times less error.
+    assert!(b < a / 3.0, "1 reading {a} mm, 25 readings {b} mm");
+    assert!(trial::check_config(&TrialConfig {
+        marker_readings: 0,
+        ..one
+    })
+    .is_err());
+}

@@ -50,6 +50,103 @@ pub enum FluoroStereoCommand {
     Epiline(EpilineArgs),
     /// Triangulate a pixel pair picked in two views.
     Triangulate(TriangulateArgs),
+    /// Camera matrix from a 3D object (>= 6 known points and their pixels) by DLT.
+    Dlt(DltArgs),
+}
+
+/// Arguments of `dlt`.
+#[derive(Debug, clap::Args)]
+pub struct DltArgs {
+    /// JSON `{"points_mm": [[x, y, z], ...], "pixels": [[u, v], ...]}`
+    /// (ideal pixels; optional "image_size": [w, h]).
+    #[arg(long, value_name = "FILE.json")]
+    pub points: PathBuf,
+    /// Also write a camera file (K, camera_from_world, no distortion).
+    #[arg(long, value_name = "FILE.json")]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, serde::Deserialize)]
+struct DltInput {
+    points_mm: Vec<[f64; 3]>,
+    pixels: Vec<[f64; 2]>,
+    image_size: Option<[u32; 2]>,
+}
+
+fn dlt(args: &DltArgs, ctx: &Context) -> anyhow::Result<()> {
+    use nalgebra::Vector3;
+    use navi_fluoro::dlt;
+    let text = std::fs::read_to_string(&args.points)
+        .with_context(|| format!("cannot read {}", args.points.display()))?;
+    let input: DltInput = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "{}: expected {{\"points_mm\": [[x, y, z], ...], \"pixels\": [[u, v], ...]}}",
+            args.points.display()
+        )
+    })?;
+    let points: Vec<Vector3<f64>> = input.points_mm.iter().map(|p| Vector3::from(*p)).collect();
+    let pixels: Vec<Vector2<f64>> = input.pixels.iter().map(|p| Vector2::from(*p)).collect();
+    let p = dlt::dlt(&points, &pixels).with_context(|| format!("{}", args.points.display()))?;
+    let d = dlt::decompose(&p)?;
+    let rms_px = (points
+        .iter()
+        .zip(&pixels)
+        .map(|(x, u)| dlt::project(&p, x).map_or(f64::INFINITY, |q| (q - u).norm_squared()))
+        .sum::<f64>()
+        / points.len() as f64)
+        .sqrt();
+    let mut cfw = Matrix4::identity();
+    cfw.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&d.camera_from_world);
+    cfw.fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&(-d.camera_from_world * d.center_mm));
+    let k_rows: Vec<[f64; 3]> = (0..3)
+        .map(|r| [d.k[(r, 0)], d.k[(r, 1)], d.k[(r, 2)]])
+        .collect();
+    let cfw_rows: Vec<[f64; 4]> = (0..4)
+        .map(|r| [cfw[(r, 0)], cfw[(r, 1)], cfw[(r, 2)], cfw[(r, 3)]])
+        .collect();
+    let p_rows: Vec<[f64; 4]> = (0..3)
+        .map(|r| [p[(r, 0)], p[(r, 1)], p[(r, 2)], p[(r, 3)]])
+        .collect();
+    let camera = json!({
+        "image_size": input.image_size,
+        "K": k_rows,
+        "distortion": {"radial": [0.0, 0.0, 0.0], "tangential": [0.0, 0.0, 0.0, 0.0], "prism": [0.0, 0.0]},
+        "reprojection_rms_px": rms_px,
+        "camera_from_world": cfw_rows,
+    });
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{camera}\n"))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    let c = d.center_mm;
+    if ctx.json {
+        println!(
+            "{}",
+            json!({
+                "P": p_rows,
+                "K": k_rows,
+                "camera_from_world": cfw_rows,
+                "center_mm": [c.x, c.y, c.z],
+                "reprojection_rms_px": rms_px,
+                "points": points.len(),
+            })
+        );
+    } else {
+        println!("points:          {}", points.len());
+        println!(
+            "K:               fx {:.3} fy {:.3} skew {:.4} u0 {:.3} v0 {:.3}",
+            d.k[(0, 0)],
+            d.k[(1, 1)],
+            d.k[(0, 1)],
+            d.k[(0, 2)],
+            d.k[(1, 2)]
+        );
+        println!("centre_mm:       {:.3} {:.3} {:.3}", c.x, c.y, c.z);
+        println!("reprojection:    {rms_px:.4} px RMS");
+    }
+    Ok(())
 }
 
 /// Arguments of `epiline`.
@@ -140,6 +237,7 @@ pub fn run(args: &FluoroStereoArgs, ctx: &Context) -> anyhow::Result<()> {
     match &args.command {
         FluoroStereoCommand::Epiline(a) => epiline(a, ctx),
         FluoroStereoCommand::Triangulate(a) => triangulate(a, ctx),
+        FluoroStereoCommand::Dlt(a) => dlt(a, ctx),
     }
 }
 
@@ -243,6 +341,9 @@ pub struct TrialFluoroArgs {
     /// Robot tip error, 3D RMS, mm (thesis 6.7).
     #[arg(long, default_value_t = 0.4)]
     pub robot_std_mm: f64,
+    /// Localizer frames averaged for the C-arm marker at each targeting view.
+    #[arg(long, default_value_t = 1)]
+    pub marker_readings: usize,
     #[arg(long, value_enum, default_value_t = EeSourceArg::Fluoro)]
     pub ee_source: EeSourceArg,
     /// Also run the error budget (same trials, ideal robot, one source at a time).
@@ -308,6 +409,7 @@ fn config_of(args: &TrialFluoroArgs) -> TrialConfig {
         board_pixel_std_px: args.board_pixel_std_px,
         calibration_images: args.calibration_images,
         robot_std_mm: args.robot_std_mm,
+        marker_readings: args.marker_readings,
         ee_source: match args.ee_source {
             EeSourceArg::Fluoro => EeSource::Fluoro,
             EeSourceArg::Localizer => EeSource::Localizer,
