@@ -198,6 +198,52 @@ fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
         "0",
     ]));
     assert!(v["error_mm"]["max"].as_f64().unwrap() < 0.5, "{v}");
+    // The budget replays the same trials with an ideal robot: with the
+    // robot noise off, its "all" line is the arm run's target estimates.
+    let v = json_of(&navi(&[
+        "trial-fluoro",
+        "--trials",
+        "3",
+        "--seed",
+        "6",
+        "--json",
+        "--robot-std-mm",
+        "0",
+        "--budget",
+    ]));
+    let est_max = v["per_trial"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["target_estimate_error_mm"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    let all = v["budget"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["source"] == "all")
+        .expect("all line");
+    assert!(
+        (all["error_mm"]["max"].as_f64().unwrap() - est_max).abs() < 1e-9,
+        "{v}"
+    );
+    let sources: Vec<&str> = v["budget"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["source"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        sources,
+        [
+            "localizer",
+            "carm_calibration",
+            "triangulation",
+            "robot",
+            "all"
+        ]
+    );
+    assert!(v["arm_error_mm"]["max"].as_f64().unwrap() < 1.0, "{v}");
     // Refused parameters change nothing and say which.
     let out = navi(&["trial-fluoro", "--baseline-deg", "0"]);
     assert!(!out.status.success());

@@ -649,15 +649,30 @@ pub fn parked_needle_in_rcs() -> Isometry3<f64> {
 
 /// Trials with a robot that reaches its commanded pose exactly (plus the
 /// robot source's tip error): the needle tip ends at the estimated target.
-/// Returns the tip errors, mm.
+/// The needle starts each trial at [`parked_needle_in_rcs`]. Returns the tip
+/// errors, mm.
 pub fn run_ideal_robot(rig: &Rig, cfg: &TrialConfig) -> Result<Vec<f64>, TrialError> {
+    run_ideal_robot_from(rig, cfg, &[])
+}
+
+/// [`run_ideal_robot`] with the needle's starting pose of each trial given
+/// (the poses an arm run started from; missing ones: parked). Same seed and
+/// poses as an arm run: the same images, the same estimates.
+pub fn run_ideal_robot_from(
+    rig: &Rig,
+    cfg: &TrialConfig,
+    needle_in_rcs_per_trial: &[Isometry3<f64>],
+) -> Result<Vec<f64>, TrialError> {
     check_config(cfg)?;
     let mut rng = Rng::new(cfg.seed);
     let calibration = rig.calibrate(cfg, &mut rng)?;
-    let needle_in_rcs = parked_needle_in_rcs();
-    let needle_in_world = rig.rcs_in_world * needle_in_rcs;
     let mut errors = Vec::with_capacity(cfg.trials);
-    for _ in 0..cfg.trials {
+    for i in 0..cfg.trials {
+        let needle_in_rcs = needle_in_rcs_per_trial
+            .get(i)
+            .copied()
+            .unwrap_or_else(parked_needle_in_rcs);
+        let needle_in_world = rig.rcs_in_world * needle_in_rcs;
         let (entry_rcs, target_rcs) = rig.sample_case(&mut rng);
         let located = rig.locate(
             cfg,
@@ -682,9 +697,14 @@ pub struct BudgetLine {
     pub hits: usize,
 }
 
-/// The error budget: the same trials (same seed, ideal robot) with each
-/// source alone, then all together.
-pub fn error_budget(rig: &Rig, cfg: &TrialConfig) -> Result<Vec<BudgetLine>, TrialError> {
+/// The error budget: the same trials (same seed, ideal robot, the needle
+/// starting from `needle_in_rcs_per_trial`, see [`run_ideal_robot_from`])
+/// with each source alone, then all together.
+pub fn error_budget(
+    rig: &Rig,
+    cfg: &TrialConfig,
+    needle_in_rcs_per_trial: &[Isometry3<f64>],
+) -> Result<Vec<BudgetLine>, TrialError> {
     let only = |s: Sources| TrialConfig { sources: s, ..*cfg };
     let mut lines = Vec::new();
     for (source, s) in [
@@ -718,7 +738,7 @@ pub fn error_budget(rig: &Rig, cfg: &TrialConfig) -> Result<Vec<BudgetLine>, Tri
         ),
         ("all", Sources::ALL),
     ] {
-        let e = run_ideal_robot(rig, &only(s))?;
+        let e = run_ideal_robot_from(rig, &only(s), needle_in_rcs_per_trial)?;
         let summary = TrialSummary::of(&e, cfg.sphere_mm);
         lines.push(BudgetLine {
             source,

@@ -37,7 +37,7 @@ fn error_budget_prints() {
                 ee_source: ee,
                 ..TrialConfig::thesis(baseline, 4.0, 24, 1)
             };
-            for line in trial::error_budget(&rig, &cfg).unwrap() {
+            for line in trial::error_budget(&rig, &cfg, &[]).unwrap() {
                 println!(
                     "{ee:?} {baseline} {:>18} mean {:.3} rms {:.3} max {:.3} hits {}",
                     line.source,

@@ -428,6 +428,9 @@ struct TrialRecord {
     target_estimate_error_mm: f64,
     /// Reached needle tip at the entry vs the planned entry (the arm's part).
     entry_reached_error_mm: f64,
+    /// Tip (before the robot noise) vs the estimated target: what the
+    /// emulated arm adds (motor steps, encoder counts).
+    arm_tip_error_mm: f64,
     depth_mm: f64,
 }
 
@@ -515,11 +518,13 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
     q = move_to(&mut arm, &q, &park_plan)?;
 
     let mut records = Vec::with_capacity(cfg.trials);
+    let mut start_poses = Vec::with_capacity(cfg.trials);
     for i in 0..cfg.trials {
         let (entry_rcs, target_rcs) = rig.sample_case(&mut rng);
         // The encoders give the needle in RCS; the true pose is the same
         // (the emulated arm's model is the nominal one).
         let needle_in_rcs = iso_of(&model.tool_in_base(&q)?);
+        start_poses.push(needle_in_rcs);
         let located = rig
             .locate(
                 &cfg,
@@ -543,21 +548,24 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
         q = move_to(&mut arm, &q, &plan).with_context(|| format!("trial {}: move", i + 1))?;
         let reached = model.tool_in_base(&q)?;
         let axis = reached.rotation.column(0).into_owned();
-        let tip =
-            reached.translation_mm + axis * plan.depth_mm + trial::robot_error(&cfg, &mut rng);
+        let tip_commanded = reached.translation_mm + axis * plan.depth_mm;
+        let tip = tip_commanded + trial::robot_error(&cfg, &mut rng);
         let error_mm = (tip - target_rcs).norm();
         records.push(TrialRecord {
             error_mm,
             hit: error_mm <= cfg.sphere_mm / 2.0,
             target_estimate_error_mm: (located.target_in_rcs_mm - target_rcs).norm(),
             entry_reached_error_mm: (reached.translation_mm - located.entry_in_rcs_mm).norm(),
+            arm_tip_error_mm: (tip_commanded - located.target_in_rcs_mm).norm(),
             depth_mm: plan.depth_mm,
         });
     }
     let errors: Vec<f64> = records.iter().map(|r| r.error_mm).collect();
     let summary = TrialSummary::of(&errors, cfg.sphere_mm);
+    let arm_errors: Vec<f64> = records.iter().map(|r| r.arm_tip_error_mm).collect();
+    let arm_summary = TrialSummary::of(&arm_errors, cfg.sphere_mm).error_mm;
     let budget = if args.budget {
-        Some(trial::error_budget(&rig, &cfg)?)
+        Some(trial::error_budget(&rig, &cfg, &start_poses)?)
     } else {
         None
     };
@@ -581,6 +589,7 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
                 "error_mm": summary.error_mm,
                 "config": cfg,
                 "calibration": calib_json,
+                "arm_error_mm": arm_summary,
                 "per_trial": records,
                 "budget": budget,
             })
@@ -597,6 +606,10 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
         println!(
             "tip error: mean {:.3} mm, rms {:.3} mm, max {:.3} mm",
             summary.error_mm.mean, summary.error_mm.rms, summary.error_mm.max
+        );
+        println!(
+            "emulated arm's own tip error: mean {:.3} mm, max {:.3} mm",
+            arm_summary.mean, arm_summary.max
         );
         println!("C-arm calibration spread (Table 4): {calib_json}");
         if let Some(b) = &budget {
