@@ -99,6 +99,18 @@ fn refinement_does_not_raise_the_reprojection_error() {
                 + stereo::reprojection_error_px(&pb, p, &ub).powi(2)
         };
         assert!(cost(&t.point_mm) <= cost(&t.linear_mm) + 1e-12);
+        // The refined point minimises the reprojection cost (HZ's optimal
+        // triangulation's cost): no small step lowers it.
+        for axis in 0..3 {
+            for h in [-1e-4, 1e-4] {
+                let mut q = t.point_mm;
+                q[axis] += h;
+                assert!(
+                    cost(&t.point_mm) <= cost(&q) + 1e-12,
+                    "not a minimum along {axis}"
+                );
+            }
+        }
         if cost(&t.point_mm) < cost(&t.linear_mm) - 1e-9 {
             improved += 1;
         }
