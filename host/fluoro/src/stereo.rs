@@ -1,12 +1,13 @@
 //! Two-view geometry on known camera matrices (thesis 3.7-3.9): the
 //! fundamental matrix `F = [e']x P' P+` (eq. 54), the epipolar line of a
 //! picked point in the other view (and where it crosses the image), linear
-//! (DLT) triangulation, and its refinement: Sampson's first-order correction
-//! of the two pixels onto the epipolar constraint (Hartley-Zisserman 12.4),
-//! then Gauss-Newton on the point to minimise the sum of squared reprojection
-//! errors in both views, the cost of HZ's optimal triangulation (12.5), which
-//! it solves by a 6th-degree polynomial; here the cameras are known, so the
-//! 3-parameter minimisation reaches the same minimum directly.
+//! (DLT) triangulation, and its refinement: Hartley-Zisserman's optimal
+//! correction (HZ 12.5, Algorithm 12.1: the real roots of a 6th-degree
+//! polynomial give the pixel pair nearest the measured one that satisfies
+//! the epipolar constraint; Sampson's first-order correction, HZ 12.4, is
+//! the fall-back), the linear intersection of the corrected rays, then a
+//! Gauss-Newton polish of the point on the same cost (the sum of squared
+//! reprojection errors in both views).
 //!
 //! Pixels are ideal (undistorted): undistort picked pixels with the camera
 //! model first. Every function refuses, with a reason, two views from the
@@ -327,7 +328,10 @@ pub fn triangulate(
             min_deg: MIN_RAY_ANGLE_DEG,
         });
     }
-    let (sa, sb) = sampson_correct(&f, uv_a, uv_b);
+    // HZ's optimal correction (Sampson's if it fails), whose rays meet;
+    // then Gauss-Newton on the point polishes the last digits.
+    let (sa, sb) =
+        optimal_correction(&f, uv_a, uv_b).unwrap_or_else(|_| sampson_correct(&f, uv_a, uv_b));
     let mut x = triangulate_linear(camera_a, camera_b, &sa, &sb).unwrap_or(linear_mm);
     let cams = [camera_a, camera_b];
     let uvs = [uv_a, uv_b];
@@ -368,4 +372,167 @@ pub fn triangulate(
         ],
         ray_angle_deg: ray_angle_deg(&x),
     })
+}
+
+/// Polynomial product (coefficients lowest degree first).
+fn poly_mul(a: &[f64], b: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; a.len() + b.len() - 1];
+    for (i, x) in a.iter().enumerate() {
+        for (j, y) in b.iter().enumerate() {
+            out[i + j] += x * y;
+        }
+    }
+    out
+}
+
+fn poly_add(a: &[f64], b: &[f64], scale_b: f64) -> Vec<f64> {
+    let mut out = vec![0.0; a.len().max(b.len())];
+    for (i, x) in a.iter().enumerate() {
+        out[i] += x;
+    }
+    for (i, y) in b.iter().enumerate() {
+        out[i] += scale_b * y;
+    }
+    out
+}
+
+/// Real roots of a polynomial (lowest degree first) by the eigenvalues of
+/// its companion matrix; imaginary parts below `1e-6 |root|` count as real
+/// (the cost is evaluated at each candidate anyway).
+fn real_roots(coeffs: &[f64]) -> Vec<f64> {
+    let scale = coeffs.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    if !(scale > 0.0) {
+        return Vec::new();
+    }
+    let mut c: Vec<f64> = coeffs.iter().map(|v| v / scale).collect();
+    while c.len() > 1 && c.last().is_some_and(|v| v.abs() < 1e-14) {
+        c.pop();
+    }
+    let n = c.len() - 1;
+    if n == 0 {
+        return Vec::new();
+    }
+    let lead = c[n];
+    let mut m = nalgebra::DMatrix::<f64>::zeros(n, n);
+    for i in 1..n {
+        m[(i, i - 1)] = 1.0;
+    }
+    for i in 0..n {
+        m[(i, n - 1)] = -c[i] / lead;
+    }
+    let Some(schur) = nalgebra::linalg::Schur::try_new(m, 1e-14, 10_000) else {
+        return Vec::new();
+    };
+    schur
+        .complex_eigenvalues()
+        .iter()
+        .filter(|z| z.im.abs() <= 1e-6 * (1.0 + z.re.abs()))
+        .map(|z| z.re)
+        .collect()
+}
+
+/// Hartley-Zisserman's optimal triangulation correction (HZ Algorithm
+/// 12.1): the pixel pair closest (sum of squared image distances) to the
+/// measured one that satisfies `x_b^T F x_a = 0` exactly, from the real
+/// roots of a 6th-degree polynomial. The two corrected pixels' rays meet.
+pub fn optimal_correction(
+    f: &Matrix3<f64>,
+    uv_a: &Vector2<f64>,
+    uv_b: &Vector2<f64>,
+) -> Result<(Vector2<f64>, Vector2<f64>), StereoError> {
+    if !(f
+        .iter()
+        .chain(uv_a.iter())
+        .chain(uv_b.iter())
+        .all(|v| v.is_finite()))
+    {
+        return Err(StereoError::NonFinite);
+    }
+    // (i)-(ii): the measured pixels to the origin, F <- T_b^-T F T_a^-1.
+    let t_a_inv = Matrix3::new(1.0, 0.0, uv_a.x, 0.0, 1.0, uv_a.y, 0.0, 0.0, 1.0);
+    let t_b_inv = Matrix3::new(1.0, 0.0, uv_b.x, 0.0, 1.0, uv_b.y, 0.0, 0.0, 1.0);
+    let f1 = t_b_inv.transpose() * f * t_a_inv;
+    // (iii): epipoles, F e = 0 and e'^T F = 0, scaled so e1^2 + e2^2 = 1.
+    let svd = f1.svd(true, true);
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Err(StereoError::NoBaseline { baseline_mm: 0.0 });
+    };
+    let smallest = (0..3)
+        .min_by(|&i, &j| svd.singular_values[i].total_cmp(&svd.singular_values[j]))
+        .unwrap_or(2);
+    let e = v_t.row(smallest).transpose().into_owned();
+    let e_b = u.column(smallest).into_owned();
+    let (na, nb) = (e.x.hypot(e.y), e_b.x.hypot(e_b.y));
+    if !(na > 1e-300 && nb > 1e-300) {
+        // An epipole at the measured pixel itself: every line passes there.
+        return Err(StereoError::RaysNearlyParallel {
+            angle_deg: 0.0,
+            min_deg: MIN_RAY_ANGLE_DEG,
+        });
+    }
+    let e = e / na;
+    let e_b = e_b / nb;
+    // (iv)-(v): rotate the epipoles onto the x axis.
+    let r_a = Matrix3::new(e.x, e.y, 0.0, -e.y, e.x, 0.0, 0.0, 0.0, 1.0);
+    let r_b = Matrix3::new(e_b.x, e_b.y, 0.0, -e_b.y, e_b.x, 0.0, 0.0, 0.0, 1.0);
+    let f2 = r_b * f1 * r_a.transpose();
+    // (vi): F = [[f f' d, -f' c, -f' d], [-f b, a, b], [-f d, c, d]].
+    let (fa, fb) = (e.z, e_b.z);
+    let (a, b, c, d) = (f2[(1, 1)], f2[(1, 2)], f2[(2, 1)], f2[(2, 2)]);
+    // (vii): g(t) = t((at+b)^2 + f'^2(ct+d)^2)^2 - (ad-bc)(1+f^2t^2)^2(at+b)(ct+d).
+    let atb = [b, a];
+    let ctd = [d, c];
+    let q = poly_add(&poly_mul(&atb, &atb), &poly_mul(&ctd, &ctd), fb * fb);
+    let left = poly_mul(&[0.0, 1.0], &poly_mul(&q, &q));
+    let one_f = [1.0, 0.0, fa * fa];
+    let right = poly_mul(&poly_mul(&one_f, &one_f), &poly_mul(&atb, &ctd));
+    let g = poly_add(&left, &right, -(a * d - b * c));
+    // (viii)-(ix): the cost at each real root and at t = infinity.
+    let cost = |t: f64| {
+        let (l1, l2) = (a * t + b, c * t + d);
+        t * t / (1.0 + fa * fa * t * t) + l2 * l2 / (l1 * l1 + fb * fb * l2 * l2)
+    };
+    let mut best_t = f64::INFINITY;
+    let mut best_cost = if fa != 0.0 {
+        1.0 / (fa * fa) + c * c / (a * a + fb * fb * c * c)
+    } else {
+        f64::INFINITY
+    };
+    if !best_cost.is_finite() {
+        best_cost = f64::INFINITY;
+    }
+    for t in real_roots(&g) {
+        let s = cost(t);
+        if s.is_finite() && s < best_cost {
+            best_cost = s;
+            best_t = t;
+        }
+    }
+    // (x): the lines at t and their points closest to the origin.
+    let (la, lb) = if best_t.is_finite() {
+        let t = best_t;
+        (
+            Vector3::new(t * fa, 1.0, -t),
+            Vector3::new(-fb * (c * t + d), a * t + b, c * t + d),
+        )
+    } else {
+        // t = infinity: l = (f, 0, -1), l' = (-f' c, a, c).
+        (Vector3::new(fa, 0.0, -1.0), Vector3::new(-fb * c, a, c))
+    };
+    let closest = |l: Vector3<f64>| Vector3::new(-l.x * l.z, -l.y * l.z, l.x * l.x + l.y * l.y);
+    // (xi): back to pixels.
+    let xa = t_a_inv * r_a.transpose() * closest(la);
+    let xb = t_b_inv * r_b.transpose() * closest(lb);
+    if !(xa.z.abs() > 1e-300 && xb.z.abs() > 1e-300) {
+        return Err(StereoError::BehindCamera { view: 0 });
+    }
+    let (ca, cb) = (
+        Vector2::new(xa.x / xa.z, xa.y / xa.z),
+        Vector2::new(xb.x / xb.z, xb.y / xb.z),
+    );
+    if ca.iter().chain(cb.iter()).all(|v| v.is_finite()) {
+        Ok((ca, cb))
+    } else {
+        Err(StereoError::NonFinite)
+    }
 }

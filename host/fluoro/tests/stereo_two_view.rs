@@ -168,3 +168,47 @@ fn degenerate_baselines_are_refused() {
         Err(StereoError::NonFinite)
     );
 }
+
+#[test]
+fn hz_optimal_correction_is_the_reprojection_minimum() {
+    let (k, a, b) = cameras(25.0);
+    let (pa, pb) = (projection_in_world(&k, &a), projection_in_world(&k, &b));
+    let f = stereo::fundamental_matrix(&pa, &pb).unwrap();
+    let mut s = 3u64;
+    let mut noise = || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 3.0
+    };
+    for x in points() {
+        let ua = project(&pa, &x).unwrap() + Vector2::new(noise(), noise());
+        let ub = project(&pb, &x).unwrap() + Vector2::new(noise(), noise());
+        let (ca, cb) = stereo::optimal_correction(&f, &ua, &ub).unwrap();
+        // On the epipolar constraint exactly.
+        let d = stereo::epipolar_line(&f, &ca).unwrap().distance_px(&cb);
+        assert!(d.abs() < 1e-6, "{d}");
+        // The corrected rays meet at the minimiser of the reprojection cost.
+        let t = stereo::triangulate(&pa, &pb, &ua, &ub).unwrap();
+        let p = stereo::triangulate_linear(&pa, &pb, &ca, &cb).unwrap();
+        assert!(
+            (p - t.point_mm).norm() < 1e-6,
+            "{}",
+            (p - t.point_mm).norm()
+        );
+        let moved = (ca - ua).norm_squared() + (cb - ub).norm_squared();
+        let reproj = t.reprojection_px[0].powi(2) + t.reprojection_px[1].powi(2);
+        assert!(
+            (moved - reproj).abs() < 1e-9 * (1.0 + reproj),
+            "{moved} vs {reproj}"
+        );
+        // Sampson's is close but not better.
+        let (sa, sb) = stereo::sampson_correct(&f, &ua, &ub);
+        assert!((sa - ua).norm_squared() + (sb - ub).norm_squared() >= moved - 1e-6);
+    }
+    // Noise-free pixels need no correction.
+    let x = Vector3::new(5.0, 6.0, 7.0);
+    let (ua, ub) = (project(&pa, &x).unwrap(), project(&pb, &x).unwrap());
+    let (ca, cb) = stereo::optimal_correction(&f, &ua, &ub).unwrap();
+    assert!((ca - ua).norm() < 1e-6 && (cb - ub).norm() < 1e-6);
+}
