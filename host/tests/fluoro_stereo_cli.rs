@@ -198,6 +198,10 @@ fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
         "0",
     ]));
     assert!(v["error_mm"]["max"].as_f64().unwrap() < 0.5, "{v}");
+    assert!(
+        v["sphere_distance_error_mm"]["max"].as_f64().unwrap() < 1e-6,
+        "{v}"
+    );
     // The budget replays the same trials with an ideal robot: with the
     // robot noise off, its "all" line is the arm run's target estimates.
     let v = json_of(&navi(&[

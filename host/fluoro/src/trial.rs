@@ -283,6 +283,21 @@ pub struct Located {
     pub target_in_rcs_mm: Vector3<f64>,
     /// Largest reprojection error of the triangulated points, px.
     pub max_reprojection_px: f64,
+    /// Thesis eq. 64 (6.3): RMS over the 6 inter-sphere distances of the
+    /// end-effector marker of (measured - true), mm; Table 5's measure.
+    pub sphere_distance_rms_mm: f64,
+}
+
+/// Eq. 64: `sqrt(sum_i (d_i^M - d_i^T)^2 / 6)` over the 6 distances of 4 spheres.
+pub fn sphere_distance_rms_mm(measured: &[Vector3<f64>; 4], truth: &[Vector3<f64>; 4]) -> f64 {
+    let mut sum = 0.0;
+    for i in 0..4 {
+        for j in i + 1..4 {
+            let d = (measured[i] - measured[j]).norm() - (truth[i] - truth[j]).norm();
+            sum += d * d;
+        }
+    }
+    (sum / 6.0).sqrt()
 }
 
 impl Rig {
@@ -493,6 +508,12 @@ impl Rig {
         }
         let marker_in_world =
             targeting::marker_frame_from_spheres(&spheres_est).map_err(TrialError::Frame)?;
+        let truth: [Vector3<f64>; 4] = [
+            spheres_world[0],
+            spheres_world[1],
+            spheres_world[2],
+            spheres_world[3],
+        ];
         let needle_in_world = marker_in_world * targeting::needle_in_marker();
         Ok(Located {
             entry_in_world_mm: entry_est,
@@ -509,6 +530,7 @@ impl Rig {
                 &target_est,
             ),
             max_reprojection_px,
+            sphere_distance_rms_mm: sphere_distance_rms_mm(&spheres_est, &truth),
         })
     }
 

@@ -82,3 +82,23 @@ fn rigid_fit_recovers_a_pose_and_rcs_mapping_round_trips() {
     let tip_in_marker = targeting::needle_in_marker().translation.vector;
     assert_eq!(tip_in_marker, Vector3::new(-82.52, -11.58, -38.32));
 }
+
+#[test]
+fn eq_64_is_the_rms_of_the_six_distance_errors() {
+    let truth = targeting::ee_spheres_in_marker();
+    assert_eq!(
+        navi_fluoro::trial::sphere_distance_rms_mm(&truth, &truth),
+        0.0
+    );
+    // Scaled by 1 %: every distance 1 % longer.
+    let scaled = truth.map(|p| p * 1.01);
+    let mut sq = 0.0;
+    for i in 0..4 {
+        for j in i + 1..4 {
+            sq += ((truth[i] - truth[j]).norm() * 0.01).powi(2);
+        }
+    }
+    let expected = (sq / 6.0).sqrt();
+    let got = navi_fluoro::trial::sphere_distance_rms_mm(&scaled, &truth);
+    assert!((got - expected).abs() < 1e-12, "{got} vs {expected}");
+}

@@ -431,6 +431,8 @@ struct TrialRecord {
     /// Tip (before the robot noise) vs the estimated target: what the
     /// emulated arm adds (motor steps, encoder counts).
     arm_tip_error_mm: f64,
+    /// Eq. 64 on the end-effector spheres as reconstructed (Table 5's measure).
+    sphere_distance_rms_mm: f64,
     depth_mm: f64,
 }
 
@@ -557,12 +559,26 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
             target_estimate_error_mm: (located.target_in_rcs_mm - target_rcs).norm(),
             entry_reached_error_mm: (reached.translation_mm - located.entry_in_rcs_mm).norm(),
             arm_tip_error_mm: (tip_commanded - located.target_in_rcs_mm).norm(),
+            sphere_distance_rms_mm: located.sphere_distance_rms_mm,
             depth_mm: plan.depth_mm,
         });
     }
     let errors: Vec<f64> = records.iter().map(|r| r.error_mm).collect();
     let summary = TrialSummary::of(&errors, cfg.sphere_mm);
     let arm_errors: Vec<f64> = records.iter().map(|r| r.arm_tip_error_mm).collect();
+    // Table 5: eq. 64 over the poses: standard deviation, range, min, max.
+    let d: Vec<f64> = records.iter().map(|r| r.sphere_distance_rms_mm).collect();
+    let d_mean = d.iter().sum::<f64>() / d.len().max(1) as f64;
+    let d_min = d.iter().copied().fold(f64::INFINITY, f64::min);
+    let d_max = d.iter().copied().fold(0.0, f64::max);
+    let table5 = json!({
+        "std": (d.iter().map(|x| (x - d_mean).powi(2)).sum::<f64>() / d.len().max(1) as f64).sqrt(),
+        "mean": d_mean,
+        "min": d_min,
+        "max": d_max,
+        "range": d_max - d_min,
+        "poses": d.len(),
+    });
     let arm_summary = TrialSummary::of(&arm_errors, cfg.sphere_mm).error_mm;
     let budget = if args.budget {
         Some(trial::error_budget(&rig, &cfg, &start_poses)?)
@@ -590,6 +606,7 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
                 "config": cfg,
                 "calibration": calib_json,
                 "arm_error_mm": arm_summary,
+                "sphere_distance_error_mm": table5,
                 "per_trial": records,
                 "budget": budget,
             })
@@ -612,6 +629,7 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
             arm_summary.mean, arm_summary.max
         );
         println!("C-arm calibration spread (Table 4): {calib_json}");
+        println!("end-effector sphere distances, eq. 64 (Table 5): {table5}");
         if let Some(b) = &budget {
             println!("error budget (ideal robot, one source at a time):");
             for l in b {
