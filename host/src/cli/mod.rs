@@ -7,6 +7,7 @@ use std::path::PathBuf;
 mod arm;
 mod bus;
 mod ct_workflow;
+mod fluoro_stereo;
 mod handeye;
 mod igtl;
 mod kin;
@@ -111,6 +112,12 @@ pub enum Command {
     /// Paired-point registration of two marker lists (CT to robot), FRE,
     /// predicted TRE; `register patient-frame` for Pat_CS.
     Register(register::RegisterArgs),
+    /// Two-view fluoroscopy geometry (epiline, triangulate); moves under `navi fluoro`.
+    #[command(hide = true)]
+    FluoroStereo(fluoro_stereo::FluoroStereoArgs),
+    /// Fluoroscopy targeting trials on the emulated arm; becomes `navi trial fluoro`.
+    #[command(hide = true)]
+    TrialFluoro(fluoro_stereo::TrialFluoroArgs),
 }
 
 /// Options shared by every command.
@@ -157,6 +164,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
         Command::CtWorkflow(args) => ct_workflow::run(&args, &ctx),
         Command::Register(args) => register::run(&args, &ctx),
+        Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
+        Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
     }
 }
 
