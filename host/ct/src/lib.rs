@@ -7,6 +7,8 @@
 //! Slicer's RAS happens in one named place on the OpenIGTLink side.
 #![forbid(unsafe_code)]
 
+pub mod markers;
+pub mod phantom;
 pub mod volume;
 
 pub use volume::{Volume, VolumeError, VolumeGeometry};
