@@ -228,7 +228,7 @@ pub fn analyse_markers(
             voxels,
             reason,
         };
-        match judge(&cfg, volume, &sections, &centroid, threshold_hu) {
+        match judge(&cfg, volume, &sections, &centroid) {
             Ok(marker) => analysis.markers.push(marker),
             Err(reason) => analysis.rejected.push(reject(reason)),
         }
@@ -549,7 +549,6 @@ fn judge(
     volume: &Volume,
     sections: &[&Section],
     centroid: &Vector3<f64>,
-    threshold: f32,
 ) -> Result<Marker, Rejection> {
     let largest = sections.iter().map(|s| s.n).max().unwrap_or(0);
     // Fragments of a few pixels (noise at a cap) do not count as sections.
@@ -579,8 +578,12 @@ fn judge(
         return Err(Rejection::TooLong { extent_mm });
     }
     // Shape of the sections with enough pixels to have one.
-    let big_enough = |s: &&&Section| s.n >= 30 && s.n * 4 >= largest;
-    for s in main.iter().filter(big_enough) {
+    // Roundness on the near-equatorial sections only: a cap section of a
+    // thick slab is lopsided where the marker rests on tissue (air and tissue
+    // meet the threshold at different partial-volume fractions). An oblique
+    // tube or a rib is elongated in its largest sections too.
+    let equatorial = |s: &&&Section| s.n >= 30 && s.n * 5 >= largest * 4;
+    for s in main.iter().filter(equatorial) {
         let (major, minor) = s.moments();
         let roundness = ((minor - quant).max(0.0) / (major - quant).max(1e-12)).sqrt();
         if roundness < cfg.min_roundness {
@@ -588,7 +591,7 @@ fn judge(
         }
     }
     let mut shift_mm: f64 = 0.0;
-    for s in main.iter().filter(big_enough) {
+    for s in main.iter().filter(|s| s.n >= 30 && s.n * 2 >= largest) {
         let (x, y) = s.centroid();
         shift_mm = shift_mm.max(((x - centroid.x).powi(2) + (y - centroid.y).powi(2)).sqrt());
     }
@@ -605,7 +608,7 @@ fn judge(
             measured_diameter_mm: d_eq,
         });
     }
-    let fit = refine(cfg, volume, centroid, k_min, k_max, threshold).ok_or(Rejection::PoorFit {
+    let fit = refine(cfg, volume, centroid, k_min, k_max).ok_or(Rejection::PoorFit {
         rms_mm: f64::NAN,
         inlier_fraction: 0.0,
     })?;
@@ -692,7 +695,6 @@ fn refine(
     start: &Vector3<f64>,
     k_min: usize,
     k_max: usize,
-    threshold: f32,
 ) -> Option<SphereFit> {
     let s = cfg.s;
     let nz = cfg.dims[2];
@@ -700,27 +702,42 @@ fn refine(
     let mut fit = None;
     let n_rays = ((std::f64::consts::TAU * cfg.r / (0.5 * cfg.s_in_min)).ceil() as usize).clamp(32, 256);
     let step = 0.1 * cfg.s_in_min;
-    let r_max = cfg.r + 6.0 * cfg.s_in_max + 2.0;
+    // Sections can be no wider than the sphere plus this (the diameter
+    // tolerance); the background is sampled beyond that.
+    let r_big = cfg.r + 0.5 * cfg.tol;
+    let window = 1.5 * cfg.s_in_max;
+    let r_max = r_big + 2.0 * cfg.s_in_max + 1.0 + window;
     let n_steps = (r_max / step).ceil() as usize;
     let mut profile = Vec::with_capacity(n_steps + 1);
-    for _round in 0..2 {
+    for round in 0..2 {
         let core = core_level(volume, &s, &centre, 0.5 * cfg.r)
             .or_else(|| core_level(volume, &s, &centre, 0.8 * cfg.r))?;
+        // How far off the centre may still be: the first round starts from
+        // the thresholded centroid.
+        let slack = if round == 0 { 1.0 } else { 0.3 };
         let mut points = Vec::new();
         for k in k_min.saturating_sub(1)..=(k_max + 1).min(nz - 1) {
             let z = k as f64 * s[2];
+            // Widest section of the sphere within this slice's slab.
+            let gap = ((z - centre.z).abs() - 0.5 * s[2] - slack).max(0.0);
+            if gap >= r_big {
+                continue;
+            }
+            let widest = (r_big * r_big - gap * gap).sqrt();
+            let outside_from = widest + 0.5 * cfg.s_in_max + slack;
+            let outside_to = outside_from + window;
             for ray in 0..n_rays {
                 let phi = std::f64::consts::TAU * (ray as f64 + 0.5) / n_rays as f64;
                 let (dx, dy) = (phi.cos(), phi.sin());
                 profile.clear();
-                for q in 0..=n_steps {
+                for q in 0..=(outside_to / step).ceil() as usize {
                     let r = q as f64 * step;
                     match sample(volume, &s, k, centre.x + r * dx, centre.y + r * dy) {
                         Some(v) => profile.push(v),
                         None => break,
                     }
                 }
-                if let Some(r) = edge_on_ray(&profile, step, core, threshold, cfg.s_in_max) {
+                if let Some(r) = edge_on_ray(&profile, step, core, outside_from) {
                     points.push(Vector3::new(centre.x + r * dx, centre.y + r * dy, z));
                 }
             }
@@ -736,23 +753,22 @@ fn refine(
 }
 
 /// Distance along a sampled ray profile (HU at `step` mm spacing from the
-/// centre outwards) where it crosses half-way between `core` and the value
-/// just outside the edge. `None` if the ray has no usable edge.
-fn edge_on_ray(profile: &[f32], step: f64, core: f32, threshold: f32, voxel_mm: f64) -> Option<f64> {
-    let first_below = profile.iter().position(|&v| v < threshold)?;
-    // The background: 1.5 to 3 voxels beyond where the segmentation edge is.
-    let from = first_below + (1.5 * voxel_mm / step).ceil() as usize;
-    let to = first_below + (3.0 * voxel_mm / step).ceil() as usize;
-    if to >= profile.len() {
-        return None;
+/// centre outwards) where it crosses half-way between `core` and the mean
+/// value from `outside_from` mm to the profile's end (beyond any section of
+/// the sphere in this slab). `None` if the ray has no usable edge.
+fn edge_on_ray(profile: &[f32], step: f64, core: f32, outside_from: f64) -> Option<f64> {
+    let from = (outside_from / step).ceil() as usize;
+    if from + 2 >= profile.len() {
+        return None; // the ray left the slice
     }
-    let outside = profile[from..=to].iter().sum::<f32>() / (to - from + 1) as f32;
+    let tail = &profile[from..];
+    let outside = tail.iter().sum::<f32>() / tail.len() as f32;
     let contrast = core - outside;
     if contrast < 100.0 || profile[0] - outside < 0.6 * contrast {
         return None;
     }
     let level = outside + 0.5 * contrast;
-    let q = profile.iter().position(|&v| v < level)?;
+    let q = profile[..from].iter().position(|&v| v < level)?;
     if q == 0 {
         return None;
     }
