@@ -715,14 +715,24 @@ fn refine(
         // How far off the centre may still be: the first round starts from
         // the thresholded centroid.
         let slack = if round == 0 { 1.0 } else { 0.3 };
+        // Slabs wholly within the sphere: in a slab that holds a pole the
+        // section is a faint, shallow ramp whose edge noise and blur pull the
+        // fit (slab-phase dependent). Fall back to the nearest three.
+        let mut slabs: Vec<(usize, f64)> = (k_min.saturating_sub(1)..=(k_max + 1).min(nz - 1))
+            .map(|k| (k, (k as f64 * s[2] - centre.z).abs()))
+            .filter(|&(_, d)| d < cfg.r)
+            .collect();
+        slabs.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let inside = slabs
+            .iter()
+            .filter(|&&(_, d)| d + 0.5 * s[2] + slack <= cfg.r)
+            .count();
+        slabs.truncate(inside.max(3));
         let mut points = Vec::new();
-        for k in k_min.saturating_sub(1)..=(k_max + 1).min(nz - 1) {
+        for &(k, dz) in &slabs {
             let z = k as f64 * s[2];
             // Widest section of the sphere within this slice's slab.
-            let gap = ((z - centre.z).abs() - 0.5 * s[2] - slack).max(0.0);
-            if gap >= r_big {
-                continue;
-            }
+            let gap = (dz - 0.5 * s[2] - slack).max(0.0);
             let widest = (r_big * r_big - gap * gap).sqrt();
             let outside_from = widest + 0.5 * cfg.s_in_max + slack;
             let outside_to = outside_from + window;
@@ -742,7 +752,7 @@ fn refine(
                 }
             }
         }
-        let f = fit_sphere(&points, &centre, cfg.r, cfg.s_in_min)?;
+        let f = fit_sphere(&points, &centre, cfg.r, s[2], cfg.s_in_min)?;
         if (f.center - start).norm() > cfg.r {
             return None;
         }
@@ -776,53 +786,77 @@ fn edge_on_ray(profile: &[f32], step: f64, core: f32, outside_from: f64) -> Opti
     Some(((q - 1) as f64 + f64::from((a - level) / (a - b))) * step)
 }
 
-/// Robust (Tukey-weighted Gauss-Newton) least-squares sphere through `points`.
+/// Robust (Tukey-weighted Gauss-Newton) least-squares sphere through section
+/// edge points `points` (x, y at their slice's z), grid mm.
+///
+/// The model is the thesis's: the section at height z is a circle about the
+/// centre line of radius r(z)^2 = R^2 - (z - z0)^2, with one correction for
+/// slabs of thickness `slice_mm`: in the slab holding the equator (|z - z0| <
+/// slice/4) the half-way edge is at r^2 = R^2 - slice^2/16 whatever z0 is.
+/// Residuals are in-plane radial distances, which is how the edges are measured.
 fn fit_sphere(
     points: &[Vector3<f64>],
     start: &Vector3<f64>,
     radius: f64,
+    slice_mm: f64,
     voxel_mm: f64,
 ) -> Option<SphereFit> {
     if points.len() < 12 {
         return None;
     }
+    let plateau = slice_mm * slice_mm / 16.0;
+    // Residual and its gradient in (cx, cy, cz, R); None where the model
+    // section vanishes.
+    let model = |p: &Vector3<f64>, c: &Vector3<f64>, rho: f64| -> Option<(f64, Vector4<f64>)> {
+        let (dx, dy, d) = (p.x - c.x, p.y - c.y, p.z - c.z);
+        let r_xy = (dx * dx + dy * dy).sqrt().max(1e-9);
+        let g = (d * d).max(plateau);
+        let m2 = rho * rho - g;
+        if m2 <= 0.01 * rho * rho {
+            return None;
+        }
+        let m = m2.sqrt();
+        let dcz = if d * d > plateau { -d / m } else { 0.0 };
+        Some((r_xy - m, Vector4::new(-dx / r_xy, -dy / r_xy, dcz, -rho / m)))
+    };
     let mut c = *start;
     let mut rho = radius;
-    let mut resid = vec![0.0; points.len()];
+    let mut resid = vec![f64::NAN; points.len()];
     let mut scale = f64::INFINITY;
     let floor = 0.02 * voxel_mm;
-    for _ in 0..40 {
+    let fill = |resid: &mut [f64], c: &Vector3<f64>, rho: f64| {
         for (e, p) in resid.iter_mut().zip(points) {
-            *e = (p - c).norm() - rho;
+            *e = model(p, c, rho).map_or(f64::INFINITY, |(e, _)| e);
         }
+    };
+    for _ in 0..40 {
+        fill(&mut resid, &c, rho);
         scale = (1.4826 * median_abs_dev(&resid)).max(floor);
         let cut = 4.685 * scale;
         let mut ata = Matrix4::<f64>::zeros();
         let mut atb = Vector4::<f64>::zeros();
-        for (e, p) in resid.iter().zip(points) {
+        for p in points {
+            let Some((e, j)) = model(p, &c, rho) else {
+                continue;
+            };
             if e.abs() >= cut {
                 continue;
             }
             let w = (1.0 - (e / cut).powi(2)).powi(2);
-            let d = p - c;
-            let n = d.norm().max(1e-9);
-            let j = Vector4::new(-d.x / n, -d.y / n, -d.z / n, -1.0);
             ata += j * j.transpose() * w;
             atb -= j * (w * e);
         }
         let delta = ata.lu().solve(&atb)?;
         c += delta.xyz();
         rho += delta.w;
-        if !(rho.is_finite() && rho > 0.0) {
+        if !(rho.is_finite() && rho > 0.0 && c.iter().all(|v| v.is_finite())) {
             return None;
         }
         if delta.norm() < 1e-7 {
             break;
         }
     }
-    for (e, p) in resid.iter_mut().zip(points) {
-        *e = (p - c).norm() - rho;
-    }
+    fill(&mut resid, &c, rho);
     let band = (2.5 * scale).max(0.3 * voxel_mm);
     let inliers: Vec<f64> = resid.iter().copied().filter(|e| e.abs() <= band).collect();
     let rms = (inliers.iter().map(|e| e * e).sum::<f64>() / inliers.len().max(1) as f64).sqrt();
@@ -893,7 +927,7 @@ mod tests {
         for p in pts.iter_mut().take(15) {
             *p = c + (*p - c) * 0.6; // a "hole"
         }
-        let f = fit_sphere(&pts, &(c + Vector3::new(0.5, 0.5, -0.5)), 6.0, 1.0).unwrap();
+        let f = fit_sphere(&pts, &(c + Vector3::new(0.5, 0.5, -0.5)), 6.0, 0.0, 1.0).unwrap();
         assert!((f.center - c).norm() < 1e-6, "{:?}", f.center);
         assert!((f.radius - 6.0).abs() < 1e-6);
         assert!(f.inlier_fraction < 0.95 && f.inlier_fraction > 0.85);
