@@ -577,6 +577,9 @@ fn judge(
     if extent_mm > cfg.d + cfg.tol + 2.0 * cfg.s[2] {
         return Err(Rejection::TooLong { extent_mm });
     }
+    if sections.iter().any(|s| s.touches_edge) {
+        return Err(Rejection::CutByVolumeEdge);
+    }
     // Shape of the sections with enough pixels to have one.
     // Roundness on the near-equatorial sections only: a cap section of a
     // thick slab is lopsided where the marker rests on tissue (air and tissue
@@ -597,9 +600,6 @@ fn judge(
     }
     if shift_mm > (0.25 * cfg.d).max(2.0 * cfg.s_in_max) {
         return Err(Rejection::Drifting { shift_mm });
-    }
-    if sections.iter().any(|s| s.touches_edge) {
-        return Err(Rejection::CutByVolumeEdge);
     }
     let voxels: usize = sections.iter().map(|s| s.n).sum();
     let d_eq = (6.0 / std::f64::consts::PI * voxels as f64 * cfg.voxel_volume).cbrt();
@@ -642,6 +642,8 @@ struct SphereFit {
     radius: f64,
     rms: f64,
     inlier_fraction: f64,
+    /// Indices of the points beyond the Tukey cut-off (the probe hole, ...).
+    outliers: Vec<usize>,
 }
 
 /// Bilinear HU in slice `k` at grid mm (x, y); `None` outside the slice.
@@ -729,7 +731,9 @@ fn refine(
             .count();
         slabs.truncate(inside.max(3));
         let mut points = Vec::new();
-        for &(k, dz) in &slabs {
+        // (slab, ray) of each point, for widening the outlier sectors.
+        let mut tags = Vec::new();
+        for (slab, &(k, dz)) in slabs.iter().enumerate() {
             let z = k as f64 * s[2];
             // Widest section of the sphere within this slice's slab.
             let gap = (dz - 0.5 * s[2] - slack).max(0.0);
@@ -749,10 +753,31 @@ fn refine(
                 }
                 if let Some(r) = edge_on_ray(&profile, step, core, outside_from) {
                     points.push(Vector3::new(centre.x + r * dx, centre.y + r * dy, z));
+                    tags.push((slab, ray));
                 }
             }
         }
-        let f = fit_sphere(&points, &centre, cfg.r, s[2], cfg.s_in_min)?;
+        let mut use_point = vec![true; points.len()];
+        let first = fit_sphere(&points, &use_point, &centre, cfg.r, s[2], cfg.s_in_min)?;
+        // A probe hole or a skin contact is an angular sector of outliers in a
+        // slab; the rays that graze its rim are biased but not outliers. Drop
+        // the neighbours (about one voxel of arc each side) and fit again.
+        let widen = ((cfg.s_in_max / (0.5 * cfg.s_in_min)).ceil() as usize).max(1);
+        let outlier: std::collections::HashSet<(usize, usize)> = first
+            .outliers
+            .iter()
+            .map(|&i| tags[i])
+            .collect();
+        for (u, &(slab, ray)) in use_point.iter_mut().zip(&tags) {
+            *u = !(0..=2 * widen).any(|o| {
+                let r = (ray + n_rays + o - widen) % n_rays;
+                outlier.contains(&(slab, r))
+            });
+        }
+        let mut f = fit_sphere(&points, &use_point, &first.center, first.radius, s[2], cfg.s_in_min)?;
+        // Judge the shape on all points: the dropped ones count against it.
+        f.inlier_fraction = first.inlier_fraction;
+        f.rms = first.rms.max(f.rms);
         if (f.center - start).norm() > cfg.r {
             return None;
         }
@@ -777,7 +802,15 @@ fn edge_on_ray(profile: &[f32], step: f64, core: f32, outside_from: f64) -> Opti
     if contrast < 100.0 || profile[0] - outside < 0.6 * contrast {
         return None;
     }
-    let level = outside + 0.5 * contrast;
+    // A sliver of air between marker and skin, thinner than a voxel, shows
+    // as a dip below the tissue level just beyond the edge: the material the
+    // edge voxels mix with is that darker one.
+    let q0 = profile[..from].iter().position(|&v| v < outside + 0.5 * contrast)?;
+    let dip = profile[q0..]
+        .windows(3)
+        .map(|w| (w[0] + w[1] + w[2]) / 3.0)
+        .fold(outside, f32::min);
+    let level = dip + 0.5 * (core - dip);
     let q = profile[..from].iter().position(|&v| v < level)?;
     if q == 0 {
         return None;
@@ -796,12 +829,13 @@ fn edge_on_ray(profile: &[f32], step: f64, core: f32, outside_from: f64) -> Opti
 /// Residuals are in-plane radial distances, which is how the edges are measured.
 fn fit_sphere(
     points: &[Vector3<f64>],
+    use_point: &[bool],
     start: &Vector3<f64>,
     radius: f64,
     slice_mm: f64,
     voxel_mm: f64,
 ) -> Option<SphereFit> {
-    if points.len() < 12 {
+    if use_point.iter().filter(|&&u| u).count() < 12 {
         return None;
     }
     let plateau = slice_mm * slice_mm / 16.0;
@@ -825,8 +859,12 @@ fn fit_sphere(
     let mut scale = f64::INFINITY;
     let floor = 0.02 * voxel_mm;
     let fill = |resid: &mut [f64], c: &Vector3<f64>, rho: f64| {
-        for (e, p) in resid.iter_mut().zip(points) {
-            *e = model(p, c, rho).map_or(f64::INFINITY, |(e, _)| e);
+        for ((e, p), &u) in resid.iter_mut().zip(points).zip(use_point) {
+            *e = if u {
+                model(p, c, rho).map_or(f64::INFINITY, |(e, _)| e)
+            } else {
+                f64::NAN
+            };
         }
     };
     for _ in 0..40 {
@@ -835,7 +873,7 @@ fn fit_sphere(
         let cut = 4.685 * scale;
         let mut ata = Matrix4::<f64>::zeros();
         let mut atb = Vector4::<f64>::zeros();
-        for p in points {
+        for (p, _) in points.iter().zip(use_point).filter(|(_, &u)| u) {
             let Some((e, j)) = model(p, &c, rho) else {
                 continue;
             };
@@ -858,13 +896,21 @@ fn fit_sphere(
     }
     fill(&mut resid, &c, rho);
     let band = (2.5 * scale).max(0.3 * voxel_mm);
+    let used = use_point.iter().filter(|&&u| u).count();
     let inliers: Vec<f64> = resid.iter().copied().filter(|e| e.abs() <= band).collect();
     let rms = (inliers.iter().map(|e| e * e).sum::<f64>() / inliers.len().max(1) as f64).sqrt();
+    let outliers = resid
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.abs() > 4.685 * scale)
+        .map(|(i, _)| i)
+        .collect();
     Some(SphereFit {
         center: c,
         radius: rho,
         rms,
-        inlier_fraction: inliers.len() as f64 / points.len() as f64,
+        inlier_fraction: inliers.len() as f64 / used as f64,
+        outliers,
     })
 }
 
@@ -927,7 +973,7 @@ mod tests {
         for p in pts.iter_mut().take(15) {
             *p = c + (*p - c) * 0.6; // a "hole"
         }
-        let f = fit_sphere(&pts, &(c + Vector3::new(0.5, 0.5, -0.5)), 6.0, 0.0, 1.0).unwrap();
+        let f = fit_sphere(&pts, &vec![true; pts.len()], &(c + Vector3::new(0.5, 0.5, -0.5)), 6.0, 0.0, 1.0).unwrap();
         assert!((f.center - c).norm() < 1e-6, "{:?}", f.center);
         assert!((f.radius - 6.0).abs() < 1e-6);
         assert!(f.inlier_fraction < 0.95 && f.inlier_fraction > 0.85);
