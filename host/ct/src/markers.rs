@@ -501,7 +501,8 @@ fn segment(volume: &Volume, threshold: f32) -> Segmentation {
                 sec.sxx += x * x;
                 sec.syy += y * y;
                 sec.sxy += x * y;
-                sec.touches_edge |= i == 0 || j == 0 || i + 1 == nx || j + 1 == ny || k == 0 || k + 1 == nz;
+                sec.touches_edge |=
+                    i == 0 || j == 0 || i + 1 == nx || j + 1 == ny || k == 0 || k + 1 == nz;
             }
         }
     }
@@ -702,7 +703,8 @@ fn refine(
     let nz = cfg.dims[2];
     let mut centre = *start;
     let mut fit = None;
-    let n_rays = ((std::f64::consts::TAU * cfg.r / (0.5 * cfg.s_in_min)).ceil() as usize).clamp(32, 256);
+    let n_rays =
+        ((std::f64::consts::TAU * cfg.r / (0.5 * cfg.s_in_min)).ceil() as usize).clamp(32, 256);
     let step = 0.1 * cfg.s_in_min;
     // Sections can be no wider than the sphere plus this (the diameter
     // tolerance); the background is sampled beyond that.
@@ -763,18 +765,22 @@ fn refine(
         // slab; the rays that graze its rim are biased but not outliers. Drop
         // the neighbours (about one voxel of arc each side) and fit again.
         let widen = ((cfg.s_in_max / (0.5 * cfg.s_in_min)).ceil() as usize).max(1);
-        let outlier: std::collections::HashSet<(usize, usize)> = first
-            .outliers
-            .iter()
-            .map(|&i| tags[i])
-            .collect();
+        let outlier: std::collections::HashSet<(usize, usize)> =
+            first.outliers.iter().map(|&i| tags[i]).collect();
         for (u, &(slab, ray)) in use_point.iter_mut().zip(&tags) {
             *u = !(0..=2 * widen).any(|o| {
                 let r = (ray + n_rays + o - widen) % n_rays;
                 outlier.contains(&(slab, r))
             });
         }
-        let mut f = fit_sphere(&points, &use_point, &first.center, first.radius, s[2], cfg.s_in_min)?;
+        let mut f = fit_sphere(
+            &points,
+            &use_point,
+            &first.center,
+            first.radius,
+            s[2],
+            cfg.s_in_min,
+        )?;
         // Judge the shape on all points: the dropped ones count against it.
         f.inlier_fraction = first.inlier_fraction;
         f.rms = first.rms.max(f.rms);
@@ -805,7 +811,9 @@ fn edge_on_ray(profile: &[f32], step: f64, core: f32, outside_from: f64) -> Opti
     // A sliver of air between marker and skin, thinner than a voxel, shows
     // as a dip below the tissue level just beyond the edge: the material the
     // edge voxels mix with is that darker one.
-    let q0 = profile[..from].iter().position(|&v| v < outside + 0.5 * contrast)?;
+    let q0 = profile[..from]
+        .iter()
+        .position(|&v| v < outside + 0.5 * contrast)?;
     let dip = profile[q0..]
         .windows(3)
         .map(|w| (w[0] + w[1] + w[2]) / 3.0)
@@ -851,7 +859,10 @@ fn fit_sphere(
         }
         let m = m2.sqrt();
         let dcz = if d * d > plateau { -d / m } else { 0.0 };
-        Some((r_xy - m, Vector4::new(-dx / r_xy, -dy / r_xy, dcz, -rho / m)))
+        Some((
+            r_xy - m,
+            Vector4::new(-dx / r_xy, -dy / r_xy, dcz, -rho / m),
+        ))
     };
     let mut c = *start;
     let mut rho = radius;
@@ -973,7 +984,15 @@ mod tests {
         for p in pts.iter_mut().take(15) {
             *p = c + (*p - c) * 0.6; // a "hole"
         }
-        let f = fit_sphere(&pts, &vec![true; pts.len()], &(c + Vector3::new(0.5, 0.5, -0.5)), 6.0, 0.0, 1.0).unwrap();
+        let f = fit_sphere(
+            &pts,
+            &vec![true; pts.len()],
+            &(c + Vector3::new(0.5, 0.5, -0.5)),
+            6.0,
+            0.0,
+            1.0,
+        )
+        .unwrap();
         assert!((f.center - c).norm() < 1e-6, "{:?}", f.center);
         assert!((f.radius - 6.0).abs() < 1e-6);
         assert!(f.inlier_fraction < 0.95 && f.inlier_fraction > 0.85);
@@ -1007,7 +1026,10 @@ mod tests {
         ));
         let mut p = MarkerParams::new(6.0);
         p.min_roundness = 2.0;
-        assert!(matches!(find_markers(&v, &p), Err(MarkerError::BadParameter { .. })));
+        assert!(matches!(
+            find_markers(&v, &p),
+            Err(MarkerError::BadParameter { .. })
+        ));
         v.hu[100] = f32::NAN;
         assert_eq!(
             find_markers(&v, &MarkerParams::new(6.0)).unwrap_err(),

@@ -211,7 +211,10 @@ pub enum PhantomError {
     /// A size, HU or noise parameter is out of range.
     BadParameter { name: &'static str },
     /// A marker does not lie wholly inside the volume.
-    MarkerOutsideVolume { index: usize, center_lps_mm: [f64; 3] },
+    MarkerOutsideVolume {
+        index: usize,
+        center_lps_mm: [f64; 3],
+    },
 }
 
 impl std::fmt::Display for PhantomError {
@@ -282,9 +285,16 @@ impl SplitMix64 {
 #[derive(Debug, Clone)]
 enum Shape {
     /// Infinite along z; semi-axes a (x), b (y).
-    EllipticCylinderZ { c: Vector3<f64>, a: f64, b: f64 },
+    EllipticCylinderZ {
+        c: Vector3<f64>,
+        a: f64,
+        b: f64,
+    },
     /// Axis-aligned box (LPS axes).
-    Box { c: Vector3<f64>, half: Vector3<f64> },
+    Box {
+        c: Vector3<f64>,
+        half: Vector3<f64>,
+    },
     /// Ellipsoid; `axes` are its unit axes (columns of a rotation), `semi` the semi-axes.
     Ellipsoid {
         c: Vector3<f64>,
@@ -297,7 +307,10 @@ enum Shape {
         dir: Vector3<f64>,
         r: f64,
     },
-    Sphere { c: Vector3<f64>, r: f64 },
+    Sphere {
+        c: Vector3<f64>,
+        r: f64,
+    },
     /// A sphere with an optional hole along `n` (unit, outward).
     Marker {
         c: Vector3<f64>,
@@ -542,14 +555,24 @@ fn build_scene(
 }
 
 /// HU of the voxel centred at `p`: the top solid there, or the mean over the
-/// sub-samples `sub` when a surface passes within `half_diag` mm. Solids whose
-/// surface is not near are constant over the voxel, so only the near ones
-/// above the first far solid containing `p` are tested per sub-sample.
-fn voxel_value(solids: &[Solid], p: &Vector3<f64>, half_diag: f64, sub: &[Vector3<f64>]) -> f32 {
+/// sub-samples `sub` when a surface passes within `half_diag` mm. Only the
+/// solids `active` near the voxel's block are tested (`fallback`: the HU of
+/// the block's first far solid that contains it). Solids whose surface is not
+/// near are constant over the voxel, so only the near ones above the first
+/// far solid containing `p` are tested per sub-sample.
+fn voxel_value(
+    solids: &[Solid],
+    active: &[usize],
+    fallback: f32,
+    p: &Vector3<f64>,
+    half_diag: f64,
+    sub: &[Vector3<f64>],
+) -> f32 {
     let mut near = [0usize; 16];
     let mut n_near = 0;
-    let mut fallback = hu::AIR;
-    for (idx, s) in solids.iter().enumerate() {
+    let mut fallback = fallback;
+    for &idx in active {
+        let s = &solids[idx];
         if !s.bound.may_touch(p, half_diag) {
             continue;
         }
@@ -614,7 +637,8 @@ fn check_spec(spec: &PhantomSpec) -> Result<(), PhantomError> {
             name: "marker_hu / marker_embed_frac / center_lps_mm",
         });
     }
-    if !spec.target_diameters_mm.iter().all(|&d| finite_pos(d)) || !finite_pos(spec.vessel_diameter_mm)
+    if !spec.target_diameters_mm.iter().all(|&d| finite_pos(d))
+        || !finite_pos(spec.vessel_diameter_mm)
     {
         return Err(PhantomError::BadParameter {
             name: "target_diameters_mm / vessel_diameter_mm",
@@ -625,7 +649,9 @@ fn check_spec(spec: &PhantomSpec) -> Result<(), PhantomError> {
             || !finite_pos(h.depth_mm)
             || h.depth_mm >= spec.marker_diameter_mm
         {
-            return Err(PhantomError::BadParameter { name: "marker_hole" });
+            return Err(PhantomError::BadParameter {
+                name: "marker_hole",
+            });
         }
     }
     if let Orientation::Rotated {
@@ -701,11 +727,7 @@ pub fn generate(spec: &PhantomSpec) -> Result<(Volume, PhantomTruth), PhantomErr
     };
     let [sx, sy, sz] = spec.spacing_mm;
     let [nx, ny, nz] = spec.dims;
-    let dirs = [
-        rot * Vector3::x(),
-        rot * Vector3::y(),
-        rot * Vector3::z(),
-    ];
+    let dirs = [rot * Vector3::x(), rot * Vector3::y(), rot * Vector3::z()];
     let mut half_extent = [
         (nx as f64 - 1.0) / 2.0,
         (ny as f64 - 1.0) / 2.0,
@@ -760,13 +782,42 @@ pub fn generate(spec: &PhantomSpec) -> Result<(Volume, PhantomTruth), PhantomErr
         }
     }
     let mut hu_data = vec![0f32; nx * ny * nz];
-    for k in 0..nz {
-        for j in 0..ny {
-            let row = origin + dj * j as f64 + dk * k as f64;
-            let base = nx * (j + ny * k);
-            for i in 0..nx {
-                let p = row + di * i as f64;
-                hu_data[base + i] = voxel_value(&solids, &p, half_diag, &sub);
+    // Blocks of B^3 voxels: a solid whose surface is not near the block is
+    // constant over it, so each voxel only tests the few solids near its block.
+    const B: usize = 8;
+    let block_half_diag = 0.5 * (B as f64) * (sx * sx + sy * sy + sz * sz).sqrt() + half_diag;
+    let mut active = Vec::with_capacity(solids.len());
+    for bk in (0..nz).step_by(B) {
+        for bj in (0..ny).step_by(B) {
+            for bi in (0..nx).step_by(B) {
+                let centre = origin
+                    + di * (bi as f64 + (B as f64 - 1.0) / 2.0)
+                    + dj * (bj as f64 + (B as f64 - 1.0) / 2.0)
+                    + dk * (bk as f64 + (B as f64 - 1.0) / 2.0);
+                active.clear();
+                let mut block_fallback = hu::AIR;
+                for (idx, solid) in solids.iter().enumerate() {
+                    if !solid.bound.may_touch(&centre, block_half_diag) {
+                        continue;
+                    }
+                    if solid.shape.near(&centre, block_half_diag) {
+                        active.push(idx);
+                    } else if solid.shape.contains(&centre) {
+                        block_fallback = solid.hu;
+                        break;
+                    }
+                }
+                for k in bk..(bk + B).min(nz) {
+                    for j in bj..(bj + B).min(ny) {
+                        let row = origin + dj * j as f64 + dk * k as f64;
+                        let base = nx * (j + ny * k);
+                        for i in bi..(bi + B).min(nx) {
+                            let p = row + di * i as f64;
+                            hu_data[base + i] =
+                                voxel_value(&solids, &active, block_fallback, &p, half_diag, &sub);
+                        }
+                    }
+                }
             }
         }
     }
@@ -830,24 +881,74 @@ mod tests {
             assert!(v.get(i, j, k).unwrap() > 800.0);
         }
         let c = v.geometry.lps_to_voxel(&Vector3::from(s.center_lps_mm));
-        let centre = v
-            .get(c[0] as usize, c[1] as usize, c[2] as usize)
-            .unwrap();
+        let centre = v.get(c[0] as usize, c[1] as usize, c[2] as usize).unwrap();
         assert_eq!(centre, hu::SOFT_TISSUE);
         assert_eq!(v.get(0, 0, 0).unwrap(), hu::AIR);
+    }
+
+    #[test]
+    fn block_culling_gives_the_same_voxels_as_testing_every_solid() {
+        let mut spec = PhantomSpec::for_grid(
+            [40, 36, 20],
+            [1.5, 1.5, 2.5],
+            Orientation::Rotated {
+                axis_lps: [1.0, 0.5, 0.2],
+                angle_deg: 30.0,
+            },
+        );
+        spec.noise_std_hu = 0.0;
+        spec.supersampling = 3;
+        for m in &mut spec.markers {
+            m.z_mm = 0.0;
+        }
+        spec.markers[2].z_mm = 8.0;
+        spec.marker_diameter_mm = 8.0;
+        let (v, _) = generate(&spec).unwrap();
+        let (solids, _, _) = build_scene(&spec, &mut SplitMix64::new(spec.seed));
+        let g = &v.geometry;
+        let (di, dj, dk) = (
+            g.i_dir_lps * g.spacing_mm[0],
+            g.j_dir_lps * g.spacing_mm[1],
+            g.k_dir_lps * g.spacing_mm[2],
+        );
+        let o = [-1.0 / 3.0, 0.0, 1.0 / 3.0];
+        let sub: Vec<Vector3<f64>> = (0..27)
+            .map(|n| di * o[n % 3] + dj * o[(n / 3) % 3] + dk * o[n / 9])
+            .collect();
+        let half_diag = 0.5 * g.spacing_mm.iter().map(|s| s * s).sum::<f64>().sqrt();
+        let all: Vec<usize> = (0..solids.len()).collect();
+        let mut differ = 0;
+        for k in 0..v.dims[2] {
+            for j in 0..v.dims[1] {
+                for i in 0..v.dims[0] {
+                    let p = g.voxel_to_lps([i as f64, j as f64, k as f64]);
+                    let want = voxel_value(&solids, &all, hu::AIR, &p, half_diag, &sub);
+                    if (v.get(i, j, k).unwrap() - want).abs() > 1e-3 {
+                        differ += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(differ, 0);
     }
 
     #[test]
     fn refuses_bad_specs() {
         let mut s = small();
         s.markers.truncate(2);
-        assert!(matches!(generate(&s), Err(PhantomError::MarkerLayout { .. })));
+        assert!(matches!(
+            generate(&s),
+            Err(PhantomError::MarkerLayout { .. })
+        ));
         let mut s = small();
         s.jitter = false;
         for m in &mut s.markers {
             m.angle_deg = 0.0;
         }
-        assert!(matches!(generate(&s), Err(PhantomError::MarkerLayout { .. })));
+        assert!(matches!(
+            generate(&s),
+            Err(PhantomError::MarkerLayout { .. })
+        ));
         let mut s = small();
         s.markers[0].z_mm = 500.0;
         assert!(matches!(

@@ -7,9 +7,9 @@
 //! sweep prints its table with
 //! `cargo test -p navi-ct --release --test markers_accuracy -- --ignored --nocapture`.
 
+use nalgebra::Vector3;
 use navi_ct::markers::{analyse_markers, MarkerParams};
 use navi_ct::phantom::{generate, Orientation, PhantomSpec};
-use nalgebra::Vector3;
 
 struct Case {
     pixel_mm: f64,
@@ -25,7 +25,11 @@ fn errors(case: &Case) -> Vec<f64> {
     // 110 mm in-plane field of view; 60 mm across slices for an axial series,
     // 100 mm for an oblique one (the markers, up to 50 mm from the centre,
     // must stay inside the turned grid).
-    let fov_k = if case.orientation == Orientation::Axial { 60.0 } else { 100.0 };
+    let fov_k = if case.orientation == Orientation::Axial {
+        60.0
+    } else {
+        100.0
+    };
     let n_in = (110.0 / case.pixel_mm).round() as usize;
     let n_k = (fov_k / case.slice_mm).round() as usize;
     let mut spec = PhantomSpec::for_grid(
@@ -131,7 +135,10 @@ fn accuracy_sweep() {
                 worst = worst.max(max / pixel_mm);
                 println!(
                     "{pixel_mm:8} {slice_mm:8} {:<22} {:3} {mean:7.3} {max:7.3} {:6.3}",
-                    format!("{orientation:?}").chars().take(22).collect::<String>(),
+                    format!("{orientation:?}")
+                        .chars()
+                        .take(22)
+                        .collect::<String>(),
                     all.len(),
                     max / pixel_mm
                 );

@@ -15,10 +15,12 @@ const DENSE: f32 = 900.0;
 
 /// A small painter: a tissue block in air, with solids painted on top
 /// (supersampled 3 x 3 x 3 for partial volume), in an axial grid of 1 x 1 x 2 mm.
+type Inside = Box<dyn Fn(&Vector3<f64>) -> bool>;
+
 struct Scene {
     dims: [usize; 3],
     spacing: [f64; 3],
-    solids: Vec<(Box<dyn Fn(&Vector3<f64>) -> bool>, f32)>,
+    solids: Vec<(Inside, f32)>,
 }
 
 impl Scene {
@@ -64,7 +66,9 @@ impl Scene {
                             .map_or(base, |s| s.1);
                     }
                     // A little deterministic noise (uniform, +-15 HU).
-                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    state = state
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
                     let noise = ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 30.0;
                     hu[i + nx * (j + ny * k)] = sum / 27.0 + noise;
                 }
@@ -81,7 +85,9 @@ fn params() -> MarkerParams {
 
 #[test]
 fn a_marker_on_the_skin_is_found_at_its_centre() {
-    let v = Scene::new([64, 64, 20]).sphere([30.3, 15.6, 19.4], 12.0).volume();
+    let v = Scene::new([64, 64, 20])
+        .sphere([30.3, 15.6, 19.4], 12.0)
+        .volume();
     let found = find_markers(&v, &params()).unwrap();
     assert_eq!(found.len(), 1);
     let e = (found[0].center_lps_mm - Vector3::new(30.3, 15.6, 19.4)).norm();
@@ -115,11 +121,17 @@ fn a_holed_marker_gives_the_sphere_centre_not_the_centroid_of_the_holed_solid() 
 fn a_vessel_of_the_marker_diameter_is_refused_along_and_across_the_slices() {
     // Along the slice axis (a circle of the right size in every slice) ...
     let along = Scene::new([64, 64, 20])
-        .add(300.0, |p| ((p.x - 30.0).powi(2) + (p.y - 35.0).powi(2)).sqrt() <= 6.0)
+        .add(300.0, |p| {
+            ((p.x - 30.0).powi(2) + (p.y - 35.0).powi(2)).sqrt() <= 6.0
+        })
         .volume();
     let a = analyse_markers(&along, &params()).unwrap();
     assert!(a.markers.is_empty(), "{:?}", a.markers);
-    assert!(matches!(a.rejected[0].reason, Rejection::TooLong { .. }), "{:?}", a.rejected);
+    assert!(
+        matches!(a.rejected[0].reason, Rejection::TooLong { .. }),
+        "{:?}",
+        a.rejected
+    );
     // ... and tilted 60 degrees from it (elliptic, drifting sections).
     let tilted = Scene::new([64, 64, 20])
         .add(300.0, |p| {
@@ -151,15 +163,17 @@ fn the_table_and_a_bone_are_refused_but_a_marker_beside_them_is_found() {
     assert_eq!(a.markers.len(), 1, "{:?} / {:?}", a.markers, a.rejected);
     assert!((a.markers[0].center_lps_mm - Vector3::new(20.5, 13.8, 19.0)).norm() < 0.25);
     assert_eq!(a.rejected.len(), 2, "{:?}", a.rejected);
-    assert!(a
-        .rejected
-        .iter()
-        .any(|r| matches!(r.reason, Rejection::TooWide { .. } | Rejection::CutByVolumeEdge)));
+    assert!(a.rejected.iter().any(|r| matches!(
+        r.reason,
+        Rejection::TooWide { .. } | Rejection::CutByVolumeEdge
+    )));
 }
 
 #[test]
 fn a_sphere_of_another_diameter_is_refused_and_found_when_asked_for() {
-    let v = Scene::new([64, 64, 20]).sphere([30.0, 30.0, 19.0], 9.0).volume();
+    let v = Scene::new([64, 64, 20])
+        .sphere([30.0, 30.0, 19.0], 9.0)
+        .volume();
     let a = analyse_markers(&v, &params()).unwrap();
     assert!(a.markers.is_empty(), "{:?}", a.markers);
     assert!(
@@ -174,13 +188,17 @@ fn a_sphere_of_another_diameter_is_refused_and_found_when_asked_for() {
 #[test]
 fn a_marker_cut_by_the_volume_edge_is_refused_and_listed() {
     // Centre 3 mm inside the first slice's edge: the sphere sticks out.
-    let v = Scene::new([64, 64, 20]).sphere([30.0, 30.0, 3.0], 12.0).volume();
+    let v = Scene::new([64, 64, 20])
+        .sphere([30.0, 30.0, 3.0], 12.0)
+        .volume();
     let a = analyse_markers(&v, &params()).unwrap();
     assert!(a.markers.is_empty(), "{:?}", a.markers);
     assert_eq!(a.rejected.len(), 1);
     assert_eq!(a.rejected[0].reason, Rejection::CutByVolumeEdge);
     // Cut in-plane (i = 0) as well.
-    let v = Scene::new([64, 64, 20]).sphere([2.0, 30.0, 19.0], 12.0).volume();
+    let v = Scene::new([64, 64, 20])
+        .sphere([2.0, 30.0, 19.0], 12.0)
+        .volume();
     let a = analyse_markers(&v, &params()).unwrap();
     assert!(a.markers.is_empty());
     assert_eq!(a.rejected[0].reason, Rejection::CutByVolumeEdge);
