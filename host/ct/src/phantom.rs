@@ -179,6 +179,9 @@ pub struct MarkerTruth {
     pub diameter_mm: f64,
     /// Outward skin normal at the marker = the probe hole's axis (towards the opening).
     pub outward_normal_lps: [f64; 3],
+    /// Bottom of the probe hole (where a touch probe's tip rests), LPS mm;
+    /// `None` for a marker without a hole.
+    pub hole_bottom_lps_mm: Option<[f64; 3]>,
 }
 
 /// A target sphere on the board.
@@ -476,6 +479,10 @@ fn build_scene(
             center_lps_mm: centre.into(),
             diameter_mm: spec.marker_diameter_mm,
             outward_normal_lps: n.into(),
+            hole_bottom_lps_mm: spec
+                .marker_hole
+                .as_ref()
+                .map(|h| (centre + n * (rm - h.depth_mm)).into()),
         });
     }
     // The target board: a 4 mm acrylic plate (coronal) in the anterior half of
