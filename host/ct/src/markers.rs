@@ -16,18 +16,27 @@
 //!    slices than the sphere can, the section centroids do not drift (a tube
 //!    does), it does not touch the volume's edge (a cut marker's centre cannot
 //!    be trusted: it is refused and listed), and its volume fits the diameter.
-//! 2. **Sub-voxel centre.** In every slice through the object, rays from the
-//!    provisional centre find the section's edge where the HU crosses half-way
-//!    between the marker's core value and the value just outside that edge
-//!    (air on one side, skin or tissue on the other: each ray has its own
-//!    level, which is what makes the partial-volume edge unbiased on a marker
-//!    resting on the skin). In a slab whose thickness the sphere's radius
-//!    varies over monotonically, that half-way point is exactly the sphere's
-//!    section radius at the slice centre, r(z)^2 = R^2 - (z - z0)^2, so the
-//!    edge points of all slices lie on the sphere. A robust (Tukey-weighted)
-//!    least-squares sphere fit to them gives the centre and diameter; the probe
-//!    hole of a holed marker and the skin contact are outliers it ignores, so
-//!    the centre is the sphere's, not the centroid of the holed solid.
+//! 2. **Sub-voxel centre.** In every slice whose slab lies wholly within the
+//!    sphere, rays from the provisional centre find the section's edge where
+//!    the HU crosses half-way between the marker's core value (median within
+//!    R/2 of the centre) and the value beyond the widest section the slab can
+//!    hold, or a darker dip just past the edge (a sliver of air under the
+//!    marker). Each ray has its own level (air on one side, skin or tissue on
+//!    the other), which keeps the partial-volume edge unbiased on a marker
+//!    resting on the skin. Where the sphere's radius varies monotonically
+//!    through a slab, that half-way point is exactly the section radius at the
+//!    slice centre, so the thesis's model r(z)^2 = R^2 - (z - z0)^2 about the
+//!    centroid line holds for thick slices too (one correction: in the slab
+//!    holding the equator, |z - z0| < t/4, the edge sits at R^2 - t^2/16).
+//!    A robust (Tukey-weighted Gauss-Newton) fit of that model to all edge
+//!    points gives the centre (x0, y0, z0) and the diameter; the rays of the
+//!    probe hole and the skin contact are outliers, dropped with their
+//!    neighbours (the biased rays grazing the hole's rim) before a final fit,
+//!    so the centre is the sphere's, not the centroid of the holed solid.
+//!
+//! Accuracy (tests/markers_accuracy.rs, 576+ markers on noisy phantoms,
+//! 0.5-1 mm pixels, 1-3 mm slices, axial, coronal and oblique): mean centre
+//! error about 0.02 in-plane voxel, worst about 0.1 voxel.
 //!
 //! [`Marker::score`] (0..1) says how sphere-like the object is; see there.
 
@@ -102,7 +111,8 @@ pub enum Rejection {
     CutByVolumeEdge,
     /// Its size does not match the diameter asked for (another sphere, a fragment).
     SizeMismatch { measured_diameter_mm: f64 },
-    /// The edge points do not fit a sphere well (or too few of them).
+    /// The edge points do not fit a sphere well (`rms_mm` NaN: too few edge
+    /// points for a fit, or the fit left the object).
     PoorFit { rms_mm: f64, inlier_fraction: f64 },
 }
 
@@ -721,7 +731,9 @@ fn refine(
         let slack = if round == 0 { 1.0 } else { 0.3 };
         // Slabs wholly within the sphere: in a slab that holds a pole the
         // section is a faint, shallow ramp whose edge noise and blur pull the
-        // fit (slab-phase dependent). Fall back to the nearest three.
+        // fit (slab-phase dependent), and one that holds the skin contact
+        // mixes tissue and air across its thickness. Two slabs suffice (their
+        // radii give R and z0); fall back to the nearest two.
         let mut slabs: Vec<(usize, f64)> = (k_min.saturating_sub(1)..=(k_max + 1).min(nz - 1))
             .map(|k| (k, (k as f64 * s[2] - centre.z).abs()))
             .filter(|&(_, d)| d < cfg.r)
@@ -731,7 +743,7 @@ fn refine(
             .iter()
             .filter(|&&(_, d)| d + 0.5 * s[2] + slack <= cfg.r)
             .count();
-        slabs.truncate(inside.max(3));
+        slabs.truncate(inside.max(2));
         let mut points = Vec::new();
         // (slab, ray) of each point, for widening the outlier sectors.
         let mut tags = Vec::new();
@@ -781,6 +793,48 @@ fn refine(
             s[2],
             cfg.s_in_min,
         )?;
+        // A slab that holds the skin contact (the marker resting on tissue
+        // along the slice axis) mixes air and tissue across its thickness and
+        // breaks the model as a whole: drop the worst slab while its median
+        // residual stands out, keeping at least three.
+        let plateau = s[2] * s[2] / 16.0;
+        for _ in 0..2 {
+            let mut per_slab: Vec<(usize, f64)> = Vec::new();
+            for slab in 0..slabs.len() {
+                let mut r: Vec<f64> = points
+                    .iter()
+                    .zip(&tags)
+                    .zip(&use_point)
+                    .filter(|((_, t), &u)| u && t.0 == slab)
+                    .filter_map(|((p, _), _)| section_residual(p, &f.center, f.radius, plateau))
+                    .map(|(e, _)| e)
+                    .collect();
+                if r.len() >= 8 {
+                    let mid = r.len() / 2;
+                    per_slab.push((slab, *r.select_nth_unstable_by(mid, f64::total_cmp).1));
+                }
+            }
+            if per_slab.len() <= 3 {
+                break;
+            }
+            let Some(&(worst, med)) = per_slab
+                .iter()
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            else {
+                break;
+            };
+            if med.abs() <= (0.08 * cfg.s_in_min).max(3.0 * f.rms / (per_slab.len() as f64).sqrt())
+            {
+                break;
+            }
+            for (u, t) in use_point.iter_mut().zip(&tags) {
+                if t.0 == worst {
+                    *u = false;
+                }
+            }
+            f = fit_sphere(&points, &use_point, &f.center, f.radius, s[2], cfg.s_in_min)?;
+        }
+
         // Judge the shape on all points: the dropped ones count against it.
         f.inlier_fraction = first.inlier_fraction;
         f.rms = first.rms.max(f.rms);
@@ -827,6 +881,30 @@ fn edge_on_ray(profile: &[f32], step: f64, core: f32, outside_from: f64) -> Opti
     Some(((q - 1) as f64 + f64::from((a - level) / (a - b))) * step)
 }
 
+/// Radial residual of a section edge point `p` against the sphere (`c`, `rho`)
+/// and its gradient in (cx, cy, cz, R); `None` where the model section
+/// vanishes. `plateau` = slice^2/16 (see [`fit_sphere`]).
+fn section_residual(
+    p: &Vector3<f64>,
+    c: &Vector3<f64>,
+    rho: f64,
+    plateau: f64,
+) -> Option<(f64, Vector4<f64>)> {
+    let (dx, dy, d) = (p.x - c.x, p.y - c.y, p.z - c.z);
+    let r_xy = (dx * dx + dy * dy).sqrt().max(1e-9);
+    let g = (d * d).max(plateau);
+    let m2 = rho * rho - g;
+    if m2 <= 0.01 * rho * rho {
+        return None;
+    }
+    let m = m2.sqrt();
+    let dcz = if d * d > plateau { -d / m } else { 0.0 };
+    Some((
+        r_xy - m,
+        Vector4::new(-dx / r_xy, -dy / r_xy, dcz, -rho / m),
+    ))
+}
+
 /// Robust (Tukey-weighted Gauss-Newton) least-squares sphere through section
 /// edge points `points` (x, y at their slice's z), grid mm.
 ///
@@ -849,21 +927,7 @@ fn fit_sphere(
     let plateau = slice_mm * slice_mm / 16.0;
     // Residual and its gradient in (cx, cy, cz, R); None where the model
     // section vanishes.
-    let model = |p: &Vector3<f64>, c: &Vector3<f64>, rho: f64| -> Option<(f64, Vector4<f64>)> {
-        let (dx, dy, d) = (p.x - c.x, p.y - c.y, p.z - c.z);
-        let r_xy = (dx * dx + dy * dy).sqrt().max(1e-9);
-        let g = (d * d).max(plateau);
-        let m2 = rho * rho - g;
-        if m2 <= 0.01 * rho * rho {
-            return None;
-        }
-        let m = m2.sqrt();
-        let dcz = if d * d > plateau { -d / m } else { 0.0 };
-        Some((
-            r_xy - m,
-            Vector4::new(-dx / r_xy, -dy / r_xy, dcz, -rho / m),
-        ))
-    };
+    let model = |p: &Vector3<f64>, c: &Vector3<f64>, rho: f64| section_residual(p, c, rho, plateau);
     let mut c = *start;
     let mut rho = radius;
     let mut resid = vec![f64::NAN; points.len()];

@@ -83,6 +83,7 @@ fn orientations() -> Vec<Orientation> {
         oblique([1.0, 0.0, 0.0], 20.0),
         oblique([0.3, 1.0, 0.2], 35.0),
         oblique([1.0, 1.0, 1.0], 50.0),
+        oblique([1.0, 0.0, 0.0], 90.0), // coronal
     ]
 }
 
@@ -92,6 +93,8 @@ fn accuracy_bound_holds_on_fixed_seeds() {
         (1.0, 2.0, Orientation::Axial, 1),
         (1.0, 3.0, oblique([0.3, 1.0, 0.2], 35.0), 2),
         (0.7, 1.5, oblique([1.0, 1.0, 1.0], 50.0), 3),
+        // Coronal: the table lies in the slice planes.
+        (1.0, 2.0, oblique([1.0, 0.0, 0.0], 90.0), 4),
     ];
     for (pixel_mm, slice_mm, orientation, seed) in cases {
         let case = Case {
@@ -114,8 +117,9 @@ fn accuracy_bound_holds_on_fixed_seeds() {
 #[test]
 #[ignore = "sweep: run in release with --ignored --nocapture"]
 fn accuracy_sweep() {
-    println!("pixel_mm slice_mm orientation            n  mean_mm max_mm  max/pixel");
+    println!("pixel_mm slice_mm orientation                     n  mean_mm max_mm  max/pixel");
     let mut worst: f64 = 0.0;
+    let mut every = Vec::new();
     for &pixel_mm in &[0.5, 0.75, 1.0] {
         for &slice_mm in &[1.0, 2.0, 3.0] {
             for (o, orientation) in orientations().into_iter().enumerate() {
@@ -133,18 +137,26 @@ fn accuracy_sweep() {
                 let mean = all.iter().sum::<f64>() / all.len() as f64;
                 let max = all.iter().copied().fold(0.0, f64::max);
                 worst = worst.max(max / pixel_mm);
+                every.extend(all.iter().map(|e| e / pixel_mm));
                 println!(
-                    "{pixel_mm:8} {slice_mm:8} {:<22} {:3} {mean:7.3} {max:7.3} {:6.3}",
-                    format!("{orientation:?}")
-                        .chars()
-                        .take(22)
-                        .collect::<String>(),
+                    "{pixel_mm:8} {slice_mm:8} {:<30} {:3} {mean:7.3} {max:7.3} {:6.3}",
+                    match &orientation {
+                        Orientation::Axial => "axial".to_string(),
+                        Orientation::Rotated {
+                            axis_lps,
+                            angle_deg,
+                        } => format!("{angle_deg} deg about {axis_lps:?}"),
+                    },
                     all.len(),
                     max / pixel_mm
                 );
             }
         }
     }
-    println!("worst max error / pixel: {worst:.3}");
+    let mean = every.iter().sum::<f64>() / every.len() as f64;
+    println!(
+        "{} markers: mean error / pixel {mean:.3}, worst max error / pixel: {worst:.3}",
+        every.len()
+    );
     assert!(worst <= 0.25);
 }
