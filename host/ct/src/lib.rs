@@ -7,6 +7,7 @@
 //! Slicer's RAS happens in one named place on the OpenIGTLink side.
 #![forbid(unsafe_code)]
 
+pub mod dicom;
 pub mod volume;
 
 pub use volume::{Volume, VolumeError, VolumeGeometry};
