@@ -400,7 +400,7 @@ mod fuzz {
     use proptest::prelude::*;
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
         /// Random byte mutations (flips, truncation) of a valid slice never
         /// panic the loader: it loads or returns an error.
         #[test]

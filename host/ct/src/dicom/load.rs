@@ -8,12 +8,12 @@
 //! guessed: a misplaced voxel becomes a misplaced needle.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use dicom_core::{Tag, VR};
 use dicom_dictionary_std::tags;
 use dicom_encoding::transfer_syntax::TransferSyntaxIndex;
+use dicom_object::file::ReadPreamble;
 use dicom_object::{DefaultDicomObject, InMemDicomObject, OpenFileOptions};
 use dicom_pixeldata::{ConvertOptions, ModalityLutOption, PixelDecoder};
 use dicom_transfer_syntax_registry::TransferSyntaxRegistry;
@@ -167,20 +167,30 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> DicomError {
     }
 }
 
-/// Whether the file starts like a DICOM Part 10 file (128-byte preamble, `DICM`).
-fn is_part10(path: &Path) -> Result<bool, DicomError> {
-    let mut f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
-    let mut head = [0u8; 132];
-    let mut got = 0;
-    while got < head.len() {
-        match f.read(&mut head[got..]) {
-            Ok(0) => break,
-            Ok(n) => got += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(io_err(path, e)),
-        }
+/// The file's bytes if it is a DICOM Part 10 file (128-byte preamble,
+/// `DICM`), `None` for anything else.
+fn read_part10(path: &Path) -> Result<Option<Vec<u8>>, DicomError> {
+    let len = std::fs::metadata(path).map_err(|e| io_err(path, e))?.len();
+    if len > MAX_FILE_BYTES {
+        return Ok(None);
     }
-    Ok(got == 132 && &head[128..132] == b"DICM")
+    let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
+    Ok((bytes.len() >= 132 && &bytes[128..132] == b"DICM").then_some(bytes))
+}
+
+/// Parses a Part 10 file held in memory, after the length check of
+/// [`bounds`](super::bounds) (so a corrupt length cannot make dicom-rs
+/// allocate gigabytes); `header_only` stops before the pixel data.
+fn parse(path: &Path, bytes: &[u8], header_only: bool) -> Result<DefaultDicomObject, DicomError> {
+    super::bounds::check_part10(bytes).map_err(|reason| DicomError::Malformed {
+        path: path.to_path_buf(),
+        reason,
+    })?;
+    let mut options = OpenFileOptions::new().read_preamble(ReadPreamble::Always);
+    if header_only {
+        options = options.read_until(tags::PIXEL_DATA);
+    }
+    options.from_reader(bytes).map_err(|e| open_error(path, bytes, &e))
 }
 
 fn read_headers(dir: &Path) -> Result<(Vec<FileHeader>, usize), DicomError> {
@@ -198,21 +208,17 @@ fn read_headers(dir: &Path) -> Result<(Vec<FileHeader>, usize), DicomError> {
     let mut headers = Vec::new();
     let mut skipped = 0;
     for path in paths {
-        let len = std::fs::metadata(&path).map_err(|e| io_err(&path, e))?.len();
-        if len > MAX_FILE_BYTES || !is_part10(&path)? {
+        let Some(bytes) = read_part10(&path)? else {
             skipped += 1;
             continue;
-        }
-        headers.push(read_header(path)?);
+        };
+        headers.push(read_header(path, &bytes)?);
     }
     Ok((headers, skipped))
 }
 
-fn read_header(path: PathBuf) -> Result<FileHeader, DicomError> {
-    let obj = OpenFileOptions::new()
-        .read_until(tags::PIXEL_DATA)
-        .open_file(&path)
-        .map_err(|e| open_error(&path, &e))?;
+fn read_header(path: PathBuf, bytes: &[u8]) -> Result<FileHeader, DicomError> {
+    let obj = parse(&path, bytes, true)?;
     let series_uid = text(&obj, tags::SERIES_INSTANCE_UID);
     if series_uid.is_empty() {
         return Err(DicomError::BadAttribute {
@@ -241,8 +247,8 @@ fn read_header(path: PathBuf) -> Result<FileHeader, DicomError> {
 
 /// Turns an open failure into the reason: an unknown transfer syntax is
 /// named, everything else is a malformed file.
-fn open_error(path: &Path, e: &dicom_object::ReadError) -> DicomError {
-    if let Some(uid) = meta_transfer_syntax(path) {
+fn open_error(path: &Path, bytes: &[u8], e: &dicom_object::ReadError) -> DicomError {
+    if let Some(uid) = meta_transfer_syntax(bytes) {
         if TransferSyntaxRegistry.get(&uid).is_none() {
             return DicomError::UnsupportedTransferSyntax {
                 path: path.to_path_buf(),
@@ -258,11 +264,8 @@ fn open_error(path: &Path, e: &dicom_object::ReadError) -> DicomError {
 }
 
 /// The transfer syntax UID of the file meta group, if the meta group parses.
-fn meta_transfer_syntax(path: &Path) -> Option<String> {
-    let mut f = std::fs::File::open(path).ok()?;
-    let mut pre = [0u8; 128];
-    f.read_exact(&mut pre).ok()?;
-    let meta = dicom_object::meta::FileMetaTable::from_reader(std::io::BufReader::new(f)).ok()?;
+fn meta_transfer_syntax(bytes: &[u8]) -> Option<String> {
+    let meta = dicom_object::meta::FileMetaTable::from_reader(bytes.get(128..)?).ok()?;
     Some(meta.transfer_syntax().trim_end_matches('\0').to_string())
 }
 
@@ -607,9 +610,11 @@ fn check_stack(mut slices: Vec<SliceHeader>) -> Result<Stack, DicomError> {
 
 /// Decodes one slice's pixels and rescales them to HU.
 fn read_pixels(s: &SliceHeader) -> Result<Vec<f32>, DicomError> {
-    let obj = OpenFileOptions::new()
-        .open_file(&s.path)
-        .map_err(|e| open_error(&s.path, &e))?;
+    let bytes = read_part10(&s.path)?.ok_or_else(|| DicomError::Malformed {
+        path: s.path.clone(),
+        reason: "no longer a DICOM file (changed while loading?)".into(),
+    })?;
+    let obj = parse(&s.path, &bytes, false)?;
     let pixel_err = |reason: String| DicomError::PixelData {
         path: s.path.clone(),
         reason,

@@ -10,6 +10,7 @@
 //! (processes 1, 2/4, 14, 14 SV1). JPEG 2000, JPEG-LS, JPEG XL and the video
 //! syntaxes are refused with their name (JPEG 2000 would need openjpeg).
 
+pub mod bounds;
 pub mod error;
 pub mod load;
 pub mod receive;

@@ -26,6 +26,7 @@ use dicom_ul::association::server::ServerAssociationOptions;
 use dicom_ul::association::Association;
 use dicom_ul::pdu::{PDataValue, PDataValueType, Pdu};
 
+use super::bounds::{check_dataset, Encoding};
 use super::error::DicomError;
 use super::{decodable_transfer_syntaxes, CT_IMAGE_STORAGE, VERIFICATION};
 
@@ -401,6 +402,8 @@ impl Receiver {
                 format!("transfer syntax {ts_uid} unknown"),
             ));
         };
+        check_dataset(dataset, Encoding::of_transfer_syntax(&ts_uid))
+            .map_err(|e| (STATUS_CANNOT_UNDERSTAND, format!("data set is malformed: {e}")))?;
         let obj = InMemDicomObject::read_dataset_with_ts(Cursor::new(dataset), ts)
             .map_err(|e| (STATUS_CANNOT_UNDERSTAND, format!("data set does not parse: {e}")))?;
         let text = |tag| {
@@ -480,6 +483,8 @@ enum Command {
 }
 
 fn parse_command(bytes: &[u8], context_id: u8) -> Result<Command, String> {
+    check_dataset(bytes, Encoding::ImplicitLittle)
+        .map_err(|e| format!("command is malformed: {e}"))?;
     let ts = entries::IMPLICIT_VR_LITTLE_ENDIAN.erased();
     let obj = InMemDicomObject::read_dataset_with_ts(Cursor::new(bytes), &ts)
         .map_err(|e| format!("command does not parse: {e}"))?;
