@@ -269,12 +269,21 @@ fn meta_transfer_syntax(bytes: &[u8]) -> Option<String> {
     Some(meta.transfer_syntax().trim_end_matches('\0').to_string())
 }
 
+/// A text attribute that only identifies (UIDs, modality, description).
+/// Stored with VR UN its bytes are taken as the text they hold, as other
+/// readers do; geometry and pixel attributes never are (see [`numbers`]).
 fn text(obj: &InMemDicomObject, tag: Tag) -> String {
-    obj.element_opt(tag)
-        .ok()
-        .flatten()
-        .and_then(|e| e.to_str().ok().map(|s| s.trim().trim_end_matches('\0').to_string()))
-        .unwrap_or_default()
+    let Some(e) = obj.element_opt(tag).ok().flatten() else {
+        return String::new();
+    };
+    let s = if e.vr() == VR::UN {
+        e.to_bytes()
+            .map(|b| String::from_utf8_lossy(&b).into_owned())
+            .unwrap_or_default()
+    } else {
+        e.to_str().map(|s| s.into_owned()).unwrap_or_default()
+    };
+    s.trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_string()
 }
 
 fn summarise(headers: &[FileHeader]) -> Vec<SeriesSummary> {
@@ -388,21 +397,6 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
             modality: h.modality.clone(),
         });
     }
-    let ts_uid = h.obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
-    let Some(ts) = TransferSyntaxRegistry.get(&ts_uid) else {
-        return Err(DicomError::UnsupportedTransferSyntax {
-            path,
-            uid: ts_uid,
-            name: "unknown to this build".into(),
-        });
-    };
-    if !ts.can_decode_all() {
-        return Err(DicomError::UnsupportedTransferSyntax {
-            path,
-            name: ts.name().to_string(),
-            uid: ts_uid,
-        });
-    }
     if let Some(frames) = uint(h, tags::NUMBER_OF_FRAMES, "Number of Frames (0028,0008)")? {
         if frames > 1 {
             return Err(DicomError::EnhancedCt { path, frames });
@@ -451,6 +445,22 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
     let thickness_mm = numbers(h, tags::SLICE_THICKNESS, "Slice Thickness (0018,0050)", 1, false)?
         .map(|v| v[0])
         .filter(|t| *t > 0.0);
+    // After the geometry: a file with VR UN geometry is refused for that first.
+    let ts_uid = h.obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
+    let Some(ts) = TransferSyntaxRegistry.get(&ts_uid) else {
+        return Err(DicomError::UnsupportedTransferSyntax {
+            path,
+            uid: ts_uid,
+            name: "unknown to this build".into(),
+        });
+    };
+    if !ts.can_decode_all() {
+        return Err(DicomError::UnsupportedTransferSyntax {
+            path,
+            name: ts.name().to_string(),
+            uid: ts_uid,
+        });
+    }
     let mut iop = [0.0; 6];
     iop.copy_from_slice(&iop_v);
     Ok(SliceHeader {
