@@ -104,8 +104,7 @@ pub fn check_part10(bytes: &[u8]) -> Result<(), String> {
     if ts.is_empty() {
         return Err("meta group has no Transfer Syntax UID (0002,0010)".into());
     }
-    walk(&bytes[p..], 0, Encoding::of_transfer_syntax(&ts), 0)
-        .map(|_| ())
+    check_dataset(&bytes[p..], Encoding::of_transfer_syntax(&ts))
         .map_err(|e| format!("{e} (data set starts at byte {p})"))
 }
 

@@ -149,7 +149,7 @@ impl fmt::Display for DicomError {
             } => write!(f, "{}: {attribute}: {reason}", path.display()),
             Self::UnknownVr { path, attribute } => write!(
                 f,
-                "{}: {attribute} is stored with VR UN (unknown), refused rather than guessed; re-export the series with explicit VRs (e.g. dcmconv +te)",
+                "{}: {attribute} is stored with VR UN (unknown), refused rather than guessed; convert UN to the dictionary VR (dcmconv +uc in.dcm out.dcm) or re-export the series",
                 path.display()
             ),
             Self::UnsupportedTransferSyntax { path, uid, name } => write!(

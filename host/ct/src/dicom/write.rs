@@ -265,6 +265,8 @@ pub fn write_series(
         put_str(&mut o, tags::CONTENT_TIME, VR::TM, &meta.time);
         put_str(&mut o, tags::ACCESSION_NUMBER, VR::SH, "");
         put_str(&mut o, tags::MODALITY, VR::CS, "CT");
+        // Type 2C (paired body parts); empty: not a paired structure.
+        put_str(&mut o, tags::LATERALITY, VR::CS, "");
         put_str(&mut o, tags::MANUFACTURER, VR::LO, &meta.manufacturer);
         put_str(&mut o, tags::REFERRING_PHYSICIAN_NAME, VR::PN, "");
         put_str(&mut o, tags::STUDY_DESCRIPTION, VR::LO, &meta.study_description);
