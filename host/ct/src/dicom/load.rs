@@ -454,7 +454,7 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
             name: "unknown to this build".into(),
         });
     };
-    if !ts.can_decode_all() {
+    if !super::decodes(ts) {
         return Err(DicomError::UnsupportedTransferSyntax {
             path,
             name: ts.name().to_string(),

@@ -12,11 +12,13 @@
 
 pub mod bounds;
 pub mod error;
+pub mod info;
 pub mod load;
 pub mod receive;
 pub mod write;
 
 pub use error::{DicomError, SeriesSummary};
+pub use info::{folder_info, FolderInfo};
 pub use load::{load_series, load_series_report, scan_folder, FolderScan, LoadedSeries};
 pub use write::{write_series, SeriesMeta};
 
@@ -35,10 +37,23 @@ pub const EXPLICIT_VR_LITTLE_ENDIAN: &str = "1.2.840.10008.1.2.1";
 pub fn decodable_transfer_syntaxes() -> Vec<(&'static str, &'static str)> {
     let mut v: Vec<_> = dicom_transfer_syntax_registry::TransferSyntaxRegistry
         .iter()
-        .filter(|ts| ts.can_decode_all())
+        .filter(|ts| decodes(ts))
         .map(|ts| (ts.uid(), ts.name()))
         .collect();
     v.sort();
     v.dedup();
     v
+}
+
+/// JPIP syntaxes: the pixel data are referenced (elsewhere), not in the file.
+const JPIP_REFERENCED: [&str; 4] = [
+    "1.2.840.10008.1.2.4.94",
+    "1.2.840.10008.1.2.4.95",
+    "1.2.840.10008.1.2.4.204",
+    "1.2.840.10008.1.2.4.205",
+];
+
+/// Whether this build decodes both the data set and the pixel data of `ts`.
+pub(crate) fn decodes(ts: &dicom_encoding::TransferSyntax) -> bool {
+    ts.can_decode_all() && !JPIP_REFERENCED.contains(&ts.uid())
 }
