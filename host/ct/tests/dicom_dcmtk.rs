@@ -139,8 +139,18 @@ fn rle_and_jpeg_lossless_from_dcmtk_load_exactly_jpeg_ls_is_named() {
     let files = write_series(&v, &dir.join("raw"), &SeriesMeta::default()).unwrap();
     for (name, tool, args, ts) in [
         ("rle", "dcmcrle", vec![], "1.2.840.10008.1.2.5"),
-        ("jpeg-sv1", "dcmcjpeg", vec!["+e1"], "1.2.840.10008.1.2.4.70"),
-        ("jpeg-p14", "dcmcjpeg", vec!["+el"], "1.2.840.10008.1.2.4.57"),
+        (
+            "jpeg-sv1",
+            "dcmcjpeg",
+            vec!["+e1"],
+            "1.2.840.10008.1.2.4.70",
+        ),
+        (
+            "jpeg-p14",
+            "dcmcjpeg",
+            vec!["+el"],
+            "1.2.840.10008.1.2.4.57",
+        ),
         ("deflate", "dcmconv", vec!["+td"], "1.2.840.10008.1.2.1.99"),
         ("implicit", "dcmconv", vec!["+ti"], "1.2.840.10008.1.2"),
         ("big-endian", "dcmconv", vec!["+tb"], "1.2.840.10008.1.2.2"),
@@ -262,7 +272,10 @@ fn storescu_and_echoscu_against_the_receiver() {
     .unwrap();
     let rle = dir.join("rle");
     convert_all("dcmcrle", &[], &second, &rle);
-    let mut rle_files: Vec<PathBuf> = std::fs::read_dir(&rle).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut rle_files: Vec<PathBuf> = std::fs::read_dir(&rle)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     rle_files.sort();
     let out = dir.join("received");
     let r = start(&out);
@@ -284,7 +297,11 @@ fn storescu_and_echoscu_against_the_receiver() {
         .arg(r.addr.port().to_string())
         .output()
         .unwrap();
-    assert!(echo.status.success(), "{}", String::from_utf8_lossy(&echo.stderr));
+    assert!(
+        echo.status.success(),
+        "{}",
+        String::from_utf8_lossy(&echo.stderr)
+    );
     // Called AE title is checked: an association for another AE is rejected.
     let wrong = Command::new("echoscu")
         .args(["-aec", "OTHER"])
@@ -295,32 +312,48 @@ fn storescu_and_echoscu_against_the_receiver() {
     assert!(!wrong.status.success());
 
     let st = storescu(r.addr, &[], &sent);
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     // An MR image: the MR context is rejected at negotiation, nothing stored.
     let mr = dir.join("mr.dcm");
     std::fs::copy(&sent[0], &mr).unwrap();
-    run(Command::new("dcmodify").args([
-        "-nb",
-        "-m",
-        "(0008,0016)=1.2.840.10008.5.1.4.1.1.4",
-        "-m",
-        "(0008,0060)=MR",
-    ]).arg(&mr));
+    run(Command::new("dcmodify")
+        .args([
+            "-nb",
+            "-m",
+            "(0008,0016)=1.2.840.10008.5.1.4.1.1.4",
+            "-m",
+            "(0008,0060)=MR",
+        ])
+        .arg(&mr));
     let st_mr = storescu(r.addr, &[], std::slice::from_ref(&mr));
     let mr_log = String::from_utf8_lossy(&st_mr.stderr).into_owned();
     assert!(
-        mr_log.contains("No presentation context") || mr_log.contains("no presentation context") || !st_mr.status.success(),
+        mr_log.contains("No presentation context")
+            || mr_log.contains("no presentation context")
+            || !st_mr.status.success(),
         "{mr_log}"
     );
     // RLE instances are received in RLE (negotiated) and load the same.
     let st_rle = storescu(r.addr, &["-xr"], &rle_files);
-    assert!(st_rle.status.success(), "{}", String::from_utf8_lossy(&st_rle.stderr));
+    assert!(
+        st_rle.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st_rle.stderr)
+    );
 
     // Wait for the three storing associations to end.
     let mut ended = Vec::new();
     let mut rejected = 0;
     while ended.len() < 4 {
-        match r.events.recv_timeout(Duration::from_secs(20)).expect("receiver event") {
+        match r
+            .events
+            .recv_timeout(Duration::from_secs(20))
+            .expect("receiver event")
+        {
             ReceiveEvent::AssociationEnded(s) => ended.push(s),
             ReceiveEvent::Rejected { .. } => rejected += 1,
             _ => {}
@@ -328,7 +361,10 @@ fn storescu_and_echoscu_against_the_receiver() {
     }
     r.stop.store(true, Ordering::Relaxed);
     let summaries = r.thread.join().unwrap();
-    assert!(rejected >= 3, "garbage and the wrong AE title are rejected ({rejected})");
+    assert!(
+        rejected >= 3,
+        "garbage and the wrong AE title are rejected ({rejected})"
+    );
     let stored: Vec<usize> = ended.iter().map(|s| s.stored.len()).collect();
     // echo, CT series, MR (none), RLE series.
     assert_eq!(stored, vec![0, 6, 0, 6], "{ended:#?}");
@@ -355,7 +391,9 @@ fn storescu_and_echoscu_against_the_receiver() {
     let a = dicom_object::open_file(&sent[0]).unwrap();
     let name = format!(
         "{}.dcm",
-        a.meta().media_storage_sop_instance_uid().trim_end_matches('\0')
+        a.meta()
+            .media_storage_sop_instance_uid()
+            .trim_end_matches('\0')
     );
     let b = dicom_object::open_file(out.join(name)).unwrap();
     assert_eq!(a.into_inner(), b.into_inner());

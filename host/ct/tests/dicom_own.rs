@@ -53,7 +53,10 @@ fn oblique() -> VolumeGeometry {
 fn assert_same(a: &Volume, b: &Volume, slope: f32) {
     assert_eq!(a.dims, b.dims);
     let (ga, gb) = (&a.geometry, &b.geometry);
-    assert!((ga.origin_lps_mm - gb.origin_lps_mm).norm() < 1e-9, "{ga:?} vs {gb:?}");
+    assert!(
+        (ga.origin_lps_mm - gb.origin_lps_mm).norm() < 1e-9,
+        "{ga:?} vs {gb:?}"
+    );
     for (x, y) in [
         (ga.i_dir_lps, gb.i_dir_lps),
         (ga.j_dir_lps, gb.j_dir_lps),
@@ -64,12 +67,11 @@ fn assert_same(a: &Volume, b: &Volume, slope: f32) {
     for n in 0..3 {
         assert!((ga.spacing_mm[n] - gb.spacing_mm[n]).abs() < 1e-9);
     }
-    let worst = a
-        .hu
-        .iter()
-        .zip(&b.hu)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max);
+    let worst =
+        a.hu.iter()
+            .zip(&b.hu)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
     assert!(worst <= slope / 2.0 + 1e-3, "HU differ by {worst}");
 }
 
@@ -137,7 +139,10 @@ fn shuffled_names_and_junk_files_load_and_are_counted() {
     assert_eq!(l.skipped_non_dicom, 3);
     assert_eq!(
         l.transfer_syntaxes,
-        vec![("1.2.840.10008.1.2.1".into(), "Explicit VR Little Endian".into())]
+        vec![(
+            "1.2.840.10008.1.2.1".into(),
+            "Explicit VR Little Endian".into()
+        )]
     );
     assert_same(&v, &l.volume, 1.0);
     std::fs::remove_dir_all(&dir).unwrap();
@@ -171,7 +176,10 @@ fn two_series_are_listed_then_chosen() {
     assert!(series.iter().all(|s| s.slices == 6 && s.modality == "CT"));
     let second = series.iter().find(|s| s.description == "second").unwrap();
     let msg = err.to_string();
-    assert!(msg.contains(&second.series_uid) && msg.contains("--series"), "{msg}");
+    assert!(
+        msg.contains(&second.series_uid) && msg.contains("--series"),
+        "{msg}"
+    );
     let got = load_series(&dir, Some(&second.series_uid)).unwrap();
     assert_same(&b, &got, 1.0);
     assert!(matches!(
@@ -216,7 +224,10 @@ fn uneven_spacing_is_refused_with_the_gaps() {
     let DicomError::UnevenSpacing { gaps_mm } = &e else {
         panic!("{e}")
     };
-    assert!(gaps_mm.contains(&2.5) && gaps_mm.contains(&3.0), "{gaps_mm:?}");
+    assert!(
+        gaps_mm.contains(&2.5) && gaps_mm.contains(&3.0),
+        "{gaps_mm:?}"
+    );
 }
 
 #[test]
@@ -226,7 +237,11 @@ fn gantry_tilt_is_refused() {
             // y shifts 0.5 mm per 2.5 mm slice: 11.3 degrees.
             let y = 35.25 + 0.5 * k as f64;
             let z = -80.0 + 2.5 * k as f64;
-            set_ds(p, tags::IMAGE_POSITION_PATIENT, &format!("-120.5\\{y}\\{z}"));
+            set_ds(
+                p,
+                tags::IMAGE_POSITION_PATIENT,
+                &format!("-120.5\\{y}\\{z}"),
+            );
         }
     });
     let DicomError::GantryTilt { angle_deg } = e else {
@@ -320,7 +335,11 @@ fn mixed_sizes_orientations_and_other_classes_are_refused() {
                     VR::UI,
                     PrimitiveValue::from(navi_ct::dicom::ENHANCED_CT_IMAGE_STORAGE),
                 ));
-                o.put(DataElement::new(tags::NUMBER_OF_FRAMES, VR::IS, PrimitiveValue::from("6")));
+                o.put(DataElement::new(
+                    tags::NUMBER_OF_FRAMES,
+                    VR::IS,
+                    PrimitiveValue::from("6"),
+                ));
             });
         }
     });
@@ -391,7 +410,11 @@ fn writer_refuses_what_it_cannot_write() {
             Err(DicomError::BadMeta { .. })
         ));
     }
-    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "a refusal writes nothing");
+    assert_eq!(
+        std::fs::read_dir(&dir).unwrap().count(),
+        0,
+        "a refusal writes nothing"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -12,7 +12,11 @@ use navi_ct::dicom::{load_series, scan_folder, DicomError};
 use navi_ct::Volume;
 
 fn plastimatch() -> bool {
-    if Command::new("plastimatch").arg("--version").output().is_ok() {
+    if Command::new("plastimatch")
+        .arg("--version")
+        .output()
+        .is_ok()
+    {
         return true;
     }
     assert!(
@@ -61,7 +65,11 @@ fn synth(extra: &[&str]) -> std::process::Output {
         .args(extra)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     out
 }
 
@@ -93,8 +101,14 @@ fn sphere(v: &Volume) -> (Vector3<f64>, usize) {
 fn check_sphere(v: &Volume, what: &str) {
     let (c, n) = sphere(v);
     let want = Vector3::new(10.0, -5.0, 20.0);
-    println!("{what}: centroid {c:?} from {n} voxels, error {:.3} mm", (c - want).norm());
-    assert!((c - want).norm() < 0.3, "{what}: sphere at {c:?}, want {want:?}");
+    println!(
+        "{what}: centroid {c:?} from {n} voxels, error {:.3} mm",
+        (c - want).norm()
+    );
+    assert!(
+        (c - want).norm() < 0.3,
+        "{what}: sphere at {c:?}, want {want:?}"
+    );
     // 4/3 pi 8^3 mm^3 over 3 mm^3 voxels = 715 voxels.
     assert!((650..780).contains(&n), "{what}: {n} voxels");
     let lo = v.hu.iter().cloned().fold(f32::INFINITY, f32::min);
@@ -116,7 +130,10 @@ fn axial_sphere_lands_at_its_centre() {
     check_sphere(&v, "axial");
     // The folder holds three series: without --series the loader lists them.
     let e = load_series(&dir, None).unwrap_err();
-    assert!(matches!(&e, DicomError::SeveralSeries { series } if series.len() == 3), "{e}");
+    assert!(
+        matches!(&e, DicomError::SeveralSeries { series } if series.len() == 3),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -129,7 +146,12 @@ fn rotated_sphere_lands_at_its_centre() {
         // First pass: learn the axes; second: put the grid's centre on the
         // sphere so the rotated field of view holds all of it.
         let probe = scratch(preset);
-        synth(&["--direction-cosines", preset, "--output-dicom", probe.to_str().unwrap()]);
+        synth(&[
+            "--direction-cosines",
+            preset,
+            "--output-dicom",
+            probe.to_str().unwrap(),
+        ]);
         let g = load_ct(&probe).unwrap().geometry;
         std::fs::remove_dir_all(&probe).unwrap();
         let half = [39.0 / 2.0, 35.0 / 2.0, 29.0 / 2.0];

@@ -13,7 +13,10 @@ use navi_ct::dicom::{load_series, load_series_report, write_series, DicomError, 
 use navi_ct::{Volume, VolumeGeometry};
 use serde_json::Value;
 
-const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/dicom_reference.py");
+const SCRIPT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/python/dicom_reference.py"
+);
 
 fn python() -> String {
     std::env::var("NAVI_PYTHON").unwrap_or_else(|_| "python3".into())
@@ -36,7 +39,10 @@ fn data_dirs() -> Option<(PathBuf, Option<PathBuf>)> {
         return None;
     }
     let v: Value = serde_json::from_slice(&out.unwrap().stdout).unwrap();
-    let extra = v["pydicom_data"].as_str().filter(|s| !s.is_empty()).map(PathBuf::from);
+    let extra = v["pydicom_data"]
+        .as_str()
+        .filter(|s| !s.is_empty())
+        .map(PathBuf::from);
     if extra.is_none() {
         assert!(
             std::env::var("NAVI_REQUIRE_PYDICOM").as_deref() != Ok("1"),
@@ -50,7 +56,11 @@ fn pydicom_read(files: &[PathBuf]) -> Vec<Value> {
     let mut cmd = Command::new(python());
     cmd.args([SCRIPT, "read"]).args(files);
     let out = cmd.output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     v.as_array().unwrap().clone()
 }
@@ -100,13 +110,20 @@ fn assert_matches_pydicom(v: &Volume, files: &[PathBuf]) {
         assert_eq!(hu.len(), ours.len());
         for (n, (a, b)) in hu.iter().zip(ours).enumerate() {
             let a = a.as_f64().unwrap();
-            assert!((a - f64::from(*b)).abs() < 1e-3, "slice {k} pixel {n}: {a} vs {b}");
+            assert!(
+                (a - f64::from(*b)).abs() < 1e-3,
+                "slice {k} pixel {n}: {a} vs {b}"
+            );
         }
     }
 }
 
 fn variant(e: &DicomError) -> String {
-    format!("{e:?}").split([' ', '{', '(']).next().unwrap().to_string()
+    format!("{e:?}")
+        .split([' ', '{', '('])
+        .next()
+        .unwrap()
+        .to_string()
 }
 
 #[test]
@@ -116,7 +133,10 @@ fn real_ct_files_load_or_are_refused_precisely() {
     };
     let dd = py.join("dicomdirtests");
     let dir_files = |p: PathBuf| -> Vec<PathBuf> {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(p).unwrap().map(|e| e.unwrap().path()).collect();
+        let mut v: Vec<PathBuf> = std::fs::read_dir(p)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
         v.sort();
         v
     };
@@ -125,22 +145,46 @@ fn real_ct_files_load_or_are_refused_precisely() {
         ("CT_small", vec![py.join("CT_small.dcm")], "loads"),
         ("CT5N", dir_files(dd.join("98892001/CT5N")), "loads"),
         // Four slices: 1.25 mm apart but one gap of 202.5 mm (= 162 x 1.25).
-        ("CT2 uneven", dir_files(dd.join("77654033/CT2")), "MissingSlices"),
+        (
+            "CT2 uneven",
+            dir_files(dd.join("77654033/CT2")),
+            "MissingSlices",
+        ),
         // A sagittal and a coronal slice in one series.
-        ("CT2N", dir_files(dd.join("98892001/CT2N")), "MixedOrientation"),
+        (
+            "CT2N",
+            dir_files(dd.join("98892001/CT2N")),
+            "MixedOrientation",
+        ),
         ("MR_small_RLE", vec![py.join("MR_small_RLE.dcm")], "NotCt"),
         ("rtdose", vec![py.join("rtdose.dcm")], "NotCt"),
         ("JPEG2000 (NM)", vec![py.join("JPEG2000.dcm")], "NotCt"),
         ("no_meta", vec![py.join("no_meta.dcm")], "NoDicomFiles"),
-        ("693_J2KI", vec![py.join("693_J2KI.dcm")], "UnsupportedTransferSyntax"),
+        (
+            "693_J2KI",
+            vec![py.join("693_J2KI.dcm")],
+            "UnsupportedTransferSyntax",
+        ),
     ];
     if let Some(x) = &extra {
         cases.extend([
             ("693_UNCI", vec![x.join("693_UNCI.dcm")], "loads"),
             ("693_UNCR", vec![x.join("693_UNCR.dcm")], "loads"),
-            ("693_J2KR", vec![x.join("693_J2KR.dcm")], "UnsupportedTransferSyntax"),
-            ("explicit_VR-UN", vec![x.join("explicit_VR-UN.dcm")], "UnknownVr"),
-            ("eCT_Supplemental", vec![x.join("eCT_Supplemental.dcm")], "EnhancedCt"),
+            (
+                "693_J2KR",
+                vec![x.join("693_J2KR.dcm")],
+                "UnsupportedTransferSyntax",
+            ),
+            (
+                "explicit_VR-UN",
+                vec![x.join("explicit_VR-UN.dcm")],
+                "UnknownVr",
+            ),
+            (
+                "eCT_Supplemental",
+                vec![x.join("eCT_Supplemental.dcm")],
+                "EnhancedCt",
+            ),
             ("JPEG-LL (NM)", vec![x.join("JPEG-LL.dcm")], "NotCt"),
         ]);
     }
@@ -151,7 +195,10 @@ fn real_ct_files_load_or_are_refused_precisely() {
             Ok(l) => {
                 assert_eq!(*want, "loads", "{name} loaded: {:?}", l.volume.dims);
                 assert_matches_pydicom(&l.volume, &l.files);
-                table.push(format!("{name}: loads {:?} {:?}", l.volume.dims, l.volume.geometry.spacing_mm));
+                table.push(format!(
+                    "{name}: loads {:?} {:?}",
+                    l.volume.dims, l.volume.geometry.spacing_mm
+                ));
             }
             Err(e) => {
                 assert_eq!(variant(&e), *want, "{name}: {e}");
@@ -200,7 +247,10 @@ fn several_real_series_in_one_folder_are_listed() {
     counts.sort();
     assert_eq!(counts, vec![2, 5]);
     let five = series.iter().find(|s| s.slices == 5).unwrap();
-    assert_eq!(load_series(&dir, Some(&five.series_uid)).unwrap().dims, [16, 16, 5]);
+    assert_eq!(
+        load_series(&dir, Some(&five.series_uid)).unwrap().dims,
+        [16, 16, 5]
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -227,7 +277,12 @@ fn pydicom_reads_the_writers_files() {
     let files = write_series(&v, &dir, &SeriesMeta::default()).unwrap();
     let refs = pydicom_read(&files);
     for r in &refs {
-        assert_eq!(r["missing"].as_array().unwrap().len(), 0, "{}", r["missing"]);
+        assert_eq!(
+            r["missing"].as_array().unwrap().len(),
+            0,
+            "{}",
+            r["missing"]
+        );
         assert_eq!(r["sop_class"], navi_ct::dicom::CT_IMAGE_STORAGE);
     }
     // HU as pydicom decodes them: within the rescale quantisation (slope 1).

@@ -57,8 +57,19 @@ fn u32_at(b: &[u8], p: usize, big: bool) -> u32 {
 fn long_vr(vr: &[u8]) -> bool {
     matches!(
         vr,
-        b"OB" | b"OD" | b"OF" | b"OL" | b"OV" | b"OW" | b"SQ" | b"SV" | b"UC" | b"UN" | b"UR"
-            | b"UT" | b"UV"
+        b"OB"
+            | b"OD"
+            | b"OF"
+            | b"OL"
+            | b"OV"
+            | b"OW"
+            | b"SQ"
+            | b"SV"
+            | b"UC"
+            | b"UN"
+            | b"UR"
+            | b"UT"
+            | b"UV"
     )
 }
 
@@ -168,12 +179,15 @@ fn walk(b: &[u8], mut p: usize, enc: Encoding, depth: usize) -> Result<usize, St
         if len == UNDEFINED {
             p = walk(b, p, inner, depth + 1)?;
         } else {
-            p = p.checked_add(len as usize).filter(|e| *e <= b.len()).ok_or_else(|| {
-                format!(
-                    "element ({group:04X},{elem:04X}) claims {len} bytes, only {} left",
-                    b.len().saturating_sub(p)
-                )
-            })?;
+            p = p
+                .checked_add(len as usize)
+                .filter(|e| *e <= b.len())
+                .ok_or_else(|| {
+                    format!(
+                        "element ({group:04X},{elem:04X}) claims {len} bytes, only {} left",
+                        b.len().saturating_sub(p)
+                    )
+                })?;
         }
     }
 }
@@ -191,7 +205,9 @@ mod tests {
         long[6] = 40;
         assert!(check_dataset(&long, Encoding::ExplicitLittle).is_err());
         // (7FE0,0010) OW claiming 4 GiB - 2 in 4 bytes.
-        let huge = [0xE0, 0x7F, 0x10, 0, b'O', b'W', 0, 0, 0xFE, 0xFF, 0xFF, 0xFF, 1, 2, 3, 4];
+        let huge = [
+            0xE0, 0x7F, 0x10, 0, b'O', b'W', 0, 0, 0xFE, 0xFF, 0xFF, 0xFF, 1, 2, 3, 4,
+        ];
         let e = check_dataset(&huge, Encoding::ExplicitLittle).unwrap_err();
         assert!(e.contains("(7FE0,0010)"), "{e}");
         // Undefined-length sequence with one empty item and delimiters.

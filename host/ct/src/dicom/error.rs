@@ -79,7 +79,10 @@ pub enum DicomError {
     /// a sheared stack): the grid would not be rectangular.
     GantryTilt { angle_deg: f64 },
     /// Two slices sit at the same position.
-    DuplicateSlice { position_mm: f64, paths: [PathBuf; 2] },
+    DuplicateSlice {
+        position_mm: f64,
+        paths: [PathBuf; 2],
+    },
     /// A gap is a multiple of the usual spacing: slices are missing.
     MissingSlices {
         after_position_mm: f64,

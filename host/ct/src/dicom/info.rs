@@ -67,7 +67,9 @@ pub fn folder_info(dir: &Path, series_uid: Option<&str>) -> Result<FolderInfo, D
         .volume
         .hu
         .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(*v), hi.max(*v)));
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(*v), hi.max(*v))
+        });
     let axial = (g.i_dir_lps - nalgebra::Vector3::x()).norm() < 1e-6
         && (g.j_dir_lps - nalgebra::Vector3::y()).norm() < 1e-6;
     info.loaded = Some(LoadedInfo {
@@ -123,12 +125,12 @@ impl fmt::Display for FolderInfo {
             "  dims {} x {} x {} voxels (columns x rows x slices)",
             l.dims[0], l.dims[1], l.dims[2]
         )?;
+        writeln!(f, "  spacing {} mm (i, j, k)", v3(&l.spacing_mm))?;
         writeln!(
             f,
-            "  spacing {} mm (i, j, k)",
-            v3(&l.spacing_mm)
+            "  origin {} mm LPS (centre of voxel 0,0,0)",
+            v3(&l.origin_lps_mm)
         )?;
-        writeln!(f, "  origin {} mm LPS (centre of voxel 0,0,0)", v3(&l.origin_lps_mm))?;
         writeln!(
             f,
             "  orientation i {} j {} k {}{}",

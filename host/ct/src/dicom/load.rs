@@ -190,7 +190,9 @@ fn parse(path: &Path, bytes: &[u8], header_only: bool) -> Result<DefaultDicomObj
     if header_only {
         options = options.read_until(tags::PIXEL_DATA);
     }
-    options.from_reader(bytes).map_err(|e| open_error(path, bytes, &e))
+    options
+        .from_reader(bytes)
+        .map_err(|e| open_error(path, bytes, &e))
 }
 
 fn read_headers(dir: &Path) -> Result<(Vec<FileHeader>, usize), DicomError> {
@@ -230,7 +232,10 @@ fn read_header(path: PathBuf, bytes: &[u8]) -> Result<FileHeader, DicomError> {
     let sop_class = {
         let s = text(&obj, tags::SOP_CLASS_UID);
         if s.is_empty() {
-            obj.meta().media_storage_sop_class_uid().trim_end_matches('\0').to_string()
+            obj.meta()
+                .media_storage_sop_class_uid()
+                .trim_end_matches('\0')
+                .to_string()
         } else {
             s
         }
@@ -283,7 +288,8 @@ fn text(obj: &InMemDicomObject, tag: Tag) -> String {
     } else {
         e.to_str().map(|s| s.into_owned()).unwrap_or_default()
     };
-    s.trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_string()
+    s.trim_matches(|c: char| c == '\0' || c.is_whitespace())
+        .to_string()
 }
 
 fn summarise(headers: &[FileHeader]) -> Vec<SeriesSummary> {
@@ -346,7 +352,10 @@ fn numbers(
             attribute,
         });
     }
-    if e.value().primitive().is_some_and(|p| p.calculate_byte_len() == 0) {
+    if e.value()
+        .primitive()
+        .is_some_and(|p| p.calculate_byte_len() == 0)
+    {
         return if required {
             Err(bad("empty".into()))
         } else {
@@ -414,8 +423,14 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
     };
     let rows = dim(tags::ROWS, "Rows (0028,0010)")?;
     let cols = dim(tags::COLUMNS, "Columns (0028,0011)")?;
-    let ipp = numbers(h, tags::IMAGE_POSITION_PATIENT, "Image Position (Patient) (0020,0032)", 3, true)?
-        .unwrap_or_default();
+    let ipp = numbers(
+        h,
+        tags::IMAGE_POSITION_PATIENT,
+        "Image Position (Patient) (0020,0032)",
+        3,
+        true,
+    )?
+    .unwrap_or_default();
     let iop_v = numbers(
         h,
         tags::IMAGE_ORIENTATION_PATIENT,
@@ -424,7 +439,8 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
         true,
     )?
     .unwrap_or_default();
-    let sp = numbers(h, tags::PIXEL_SPACING, "Pixel Spacing (0028,0030)", 2, true)?.unwrap_or_default();
+    let sp =
+        numbers(h, tags::PIXEL_SPACING, "Pixel Spacing (0028,0030)", 2, true)?.unwrap_or_default();
     if !sp.iter().all(|s| *s > 0.0) {
         return Err(DicomError::BadAttribute {
             path,
@@ -432,9 +448,16 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
             reason: format!("{sp:?} mm is not positive"),
         });
     }
-    let slope = numbers(h, tags::RESCALE_SLOPE, "Rescale Slope (0028,1053)", 1, true)?.unwrap_or_default()[0];
-    let intercept =
-        numbers(h, tags::RESCALE_INTERCEPT, "Rescale Intercept (0028,1052)", 1, true)?.unwrap_or_default()[0];
+    let slope = numbers(h, tags::RESCALE_SLOPE, "Rescale Slope (0028,1053)", 1, true)?
+        .unwrap_or_default()[0];
+    let intercept = numbers(
+        h,
+        tags::RESCALE_INTERCEPT,
+        "Rescale Intercept (0028,1052)",
+        1,
+        true,
+    )?
+    .unwrap_or_default()[0];
     if slope == 0.0 {
         return Err(DicomError::BadAttribute {
             path,
@@ -442,11 +465,22 @@ fn slice_header(h: &FileHeader) -> Result<SliceHeader, DicomError> {
             reason: "is zero".into(),
         });
     }
-    let thickness_mm = numbers(h, tags::SLICE_THICKNESS, "Slice Thickness (0018,0050)", 1, false)?
-        .map(|v| v[0])
-        .filter(|t| *t > 0.0);
+    let thickness_mm = numbers(
+        h,
+        tags::SLICE_THICKNESS,
+        "Slice Thickness (0018,0050)",
+        1,
+        false,
+    )?
+    .map(|v| v[0])
+    .filter(|t| *t > 0.0);
     // After the geometry: a file with VR UN geometry is refused for that first.
-    let ts_uid = h.obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
+    let ts_uid = h
+        .obj
+        .meta()
+        .transfer_syntax()
+        .trim_end_matches('\0')
+        .to_string();
     let Some(ts) = TransferSyntaxRegistry.get(&ts_uid) else {
         return Err(DicomError::UnsupportedTransferSyntax {
             path,
@@ -583,7 +617,8 @@ fn check_stack(mut slices: Vec<SliceHeader>) -> Result<Stack, DicomError> {
         }
         let ratio = gap / usual;
         let m = ratio.round();
-        if m >= 2.0 && (gap - m * usual).abs() <= tol * m && sorted[sorted.len() / 2] <= usual + tol {
+        if m >= 2.0 && (gap - m * usual).abs() <= tol * m && sorted[sorted.len() / 2] <= usual + tol
+        {
             return Err(DicomError::MissingSlices {
                 after_position_mm: d[w],
                 gap_mm: *gap,
@@ -605,7 +640,11 @@ fn check_stack(mut slices: Vec<SliceHeader>) -> Result<Stack, DicomError> {
     for (k, dk) in d.iter().enumerate() {
         if (dk - (d[0] + k as f64 * spacing_k_mm)).abs() > tol {
             return Err(DicomError::UnevenSpacing {
-                gaps_mm: gaps.iter().map(|g| (g * 1000.0).round() / 1000.0).take(12).collect(),
+                gaps_mm: gaps
+                    .iter()
+                    .map(|g| (g * 1000.0).round() / 1000.0)
+                    .take(12)
+                    .collect(),
             });
         }
     }
@@ -650,7 +689,10 @@ fn read_pixels(s: &SliceHeader) -> Result<Vec<f32>, DicomError> {
         return Err(format_err(format!("photometric interpretation {pi}")));
     }
     if !matches!(decoded.bits_allocated(), 8 | 16 | 32) {
-        return Err(format_err(format!("{} bits allocated", decoded.bits_allocated())));
+        return Err(format_err(format!(
+            "{} bits allocated",
+            decoded.bits_allocated()
+        )));
     }
     if decoded.rows() as usize != s.rows || decoded.columns() as usize != s.cols {
         return Err(pixel_err(format!(

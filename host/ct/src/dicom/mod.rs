@@ -22,7 +22,6 @@ pub use info::{folder_info, FolderInfo};
 pub use load::{load_series, load_series_report, scan_folder, FolderScan, LoadedSeries};
 pub use write::{write_series, SeriesMeta};
 
-
 /// CT Image Storage SOP class.
 pub const CT_IMAGE_STORAGE: &str = "1.2.840.10008.5.1.4.1.1.2";
 /// Enhanced CT Image Storage SOP class (multi-frame; refused by the loader).

@@ -137,11 +137,17 @@ impl Receiver {
     pub fn bind(config: ReceiveConfig) -> Result<Self, DicomError> {
         if config.ae_title.is_empty()
             || config.ae_title.len() > 16
-            || !config.ae_title.bytes().all(|b| (0x20..0x7f).contains(&b) && b != b'\\')
+            || !config
+                .ae_title
+                .bytes()
+                .all(|b| (0x20..0x7f).contains(&b) && b != b'\\')
         {
             return Err(DicomError::BadMeta {
                 field: "ae_title",
-                reason: format!("{:?} must be 1..=16 printable ASCII characters", config.ae_title),
+                reason: format!(
+                    "{:?} must be 1..=16 printable ASCII characters",
+                    config.ae_title
+                ),
             });
         }
         if !(dicom_ul::pdu::MINIMUM_PDU_SIZE..=16 << 20).contains(&config.max_pdu_bytes) {
@@ -297,10 +303,7 @@ impl Receiver {
                                 match parse_command(&cmd, v.presentation_context_id) {
                                     Ok(Command::Echo { message_id }) => {
                                         summary.echoes += 1;
-                                        Some((
-                                            v.presentation_context_id,
-                                            echo_response(message_id),
-                                        ))
+                                        Some((v.presentation_context_id, echo_response(message_id)))
                                     }
                                     Ok(Command::Store(req)) => {
                                         pending = Some(req);
@@ -402,15 +405,28 @@ impl Receiver {
                 format!("transfer syntax {ts_uid} unknown"),
             ));
         };
-        check_dataset(dataset, Encoding::of_transfer_syntax(&ts_uid))
-            .map_err(|e| (STATUS_CANNOT_UNDERSTAND, format!("data set is malformed: {e}")))?;
-        let obj = InMemDicomObject::read_dataset_with_ts(Cursor::new(dataset), ts)
-            .map_err(|e| (STATUS_CANNOT_UNDERSTAND, format!("data set does not parse: {e}")))?;
+        check_dataset(dataset, Encoding::of_transfer_syntax(&ts_uid)).map_err(|e| {
+            (
+                STATUS_CANNOT_UNDERSTAND,
+                format!("data set is malformed: {e}"),
+            )
+        })?;
+        let obj =
+            InMemDicomObject::read_dataset_with_ts(Cursor::new(dataset), ts).map_err(|e| {
+                (
+                    STATUS_CANNOT_UNDERSTAND,
+                    format!("data set does not parse: {e}"),
+                )
+            })?;
         let text = |tag| {
             obj.element_opt(tag)
                 .ok()
                 .flatten()
-                .and_then(|e| e.to_str().ok().map(|s| s.trim_end_matches(['\0', ' ']).to_string()))
+                .and_then(|e| {
+                    e.to_str()
+                        .ok()
+                        .map(|s| s.trim_end_matches(['\0', ' ']).to_string())
+                })
                 .unwrap_or_default()
         };
         let (sop_class, sop_instance, series_uid) = (
@@ -462,9 +478,9 @@ fn file_name(uid: &str) -> String {
     if !uid.is_empty() && uid.len() <= 64 && uid.bytes().all(|b| b.is_ascii_digit() || b == b'.') {
         format!("{uid}.dcm")
     } else {
-        let h = uid
-            .bytes()
-            .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        let h = uid.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+        });
         format!("instance-{h:016x}.dcm")
     }
 }
@@ -498,7 +514,11 @@ fn parse_command(bytes: &[u8], context_id: u8) -> Result<Command, String> {
         obj.element_opt(tag)
             .ok()
             .flatten()
-            .and_then(|e| e.to_str().ok().map(|s| s.trim_end_matches(['\0', ' ']).to_string()))
+            .and_then(|e| {
+                e.to_str()
+                    .ok()
+                    .map(|s| s.trim_end_matches(['\0', ' ']).to_string())
+            })
             .unwrap_or_default()
     };
     let field = u16_of(tags::COMMAND_FIELD, "Command Field")?;
@@ -536,14 +556,22 @@ fn encode_command(elements: Vec<DataElement<InMemDicomObject>>) -> Vec<u8> {
 
 fn echo_response(message_id: u16) -> Vec<u8> {
     encode_command(vec![
-        DataElement::new(tags::AFFECTED_SOP_CLASS_UID, VR::UI, PrimitiveValue::from(VERIFICATION)),
+        DataElement::new(
+            tags::AFFECTED_SOP_CLASS_UID,
+            VR::UI,
+            PrimitiveValue::from(VERIFICATION),
+        ),
         DataElement::new(tags::COMMAND_FIELD, VR::US, PrimitiveValue::from(0x8030u16)),
         DataElement::new(
             tags::MESSAGE_ID_BEING_RESPONDED_TO,
             VR::US,
             PrimitiveValue::from(message_id),
         ),
-        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, PrimitiveValue::from(0x0101u16)),
+        DataElement::new(
+            tags::COMMAND_DATA_SET_TYPE,
+            VR::US,
+            PrimitiveValue::from(0x0101u16),
+        ),
         DataElement::new(tags::STATUS, VR::US, PrimitiveValue::from(STATUS_SUCCESS)),
     ])
 }
@@ -561,7 +589,11 @@ fn store_response(req: &StoreRequest, status: u16) -> Vec<u8> {
             VR::US,
             PrimitiveValue::from(req.message_id),
         ),
-        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, PrimitiveValue::from(0x0101u16)),
+        DataElement::new(
+            tags::COMMAND_DATA_SET_TYPE,
+            VR::US,
+            PrimitiveValue::from(0x0101u16),
+        ),
         DataElement::new(tags::STATUS, VR::US, PrimitiveValue::from(status)),
         DataElement::new(
             tags::AFFECTED_SOP_INSTANCE_UID,
@@ -595,9 +627,16 @@ mod tests {
         let bytes = store_response(&req, STATUS_SOP_CLASS_NOT_SUPPORTED);
         let ts = entries::IMPLICIT_VR_LITTLE_ENDIAN.erased();
         let obj = InMemDicomObject::read_dataset_with_ts(Cursor::new(&bytes), &ts).unwrap();
-        let gl = obj.element(tags::COMMAND_GROUP_LENGTH).unwrap().to_int::<u32>().unwrap();
+        let gl = obj
+            .element(tags::COMMAND_GROUP_LENGTH)
+            .unwrap()
+            .to_int::<u32>()
+            .unwrap();
         assert_eq!(gl as usize, bytes.len() - 12);
-        assert_eq!(obj.element(tags::STATUS).unwrap().to_int::<u16>().unwrap(), 0x0122);
+        assert_eq!(
+            obj.element(tags::STATUS).unwrap().to_int::<u16>().unwrap(),
+            0x0122
+        );
         assert!(parse_command(&bytes[..bytes.len() - 3], 1).is_err());
     }
 }

@@ -253,7 +253,12 @@ pub fn write_series(
         let ipp = g.voxel_to_lps([0.0, 0.0, k as f64]);
         let mut o = InMemDicomObject::new_empty();
         // SOP Common
-        put_str(&mut o, tags::IMAGE_TYPE, VR::CS, "DERIVED\\SECONDARY\\AXIAL");
+        put_str(
+            &mut o,
+            tags::IMAGE_TYPE,
+            VR::CS,
+            "DERIVED\\SECONDARY\\AXIAL",
+        );
         put_str(&mut o, tags::SOP_CLASS_UID, VR::UI, CT_IMAGE_STORAGE);
         put_str(&mut o, tags::SOP_INSTANCE_UID, VR::UI, &sop_uid);
         // General Study / Series / Image dates
@@ -269,8 +274,18 @@ pub fn write_series(
         put_str(&mut o, tags::LATERALITY, VR::CS, "");
         put_str(&mut o, tags::MANUFACTURER, VR::LO, &meta.manufacturer);
         put_str(&mut o, tags::REFERRING_PHYSICIAN_NAME, VR::PN, "");
-        put_str(&mut o, tags::STUDY_DESCRIPTION, VR::LO, &meta.study_description);
-        put_str(&mut o, tags::SERIES_DESCRIPTION, VR::LO, &meta.series_description);
+        put_str(
+            &mut o,
+            tags::STUDY_DESCRIPTION,
+            VR::LO,
+            &meta.study_description,
+        );
+        put_str(
+            &mut o,
+            tags::SERIES_DESCRIPTION,
+            VR::LO,
+            &meta.series_description,
+        );
         // Patient
         put_str(&mut o, tags::PATIENT_NAME, VR::PN, &meta.patient_name);
         put_str(&mut o, tags::PATIENT_ID, VR::LO, &meta.patient_id);
@@ -279,12 +294,22 @@ pub fn write_series(
         // CT Image / acquisition
         put_str(&mut o, tags::KVP, VR::DS, "");
         put_ds(&mut o, tags::SLICE_THICKNESS, &[g.spacing_mm[2]]);
-        put_str(&mut o, tags::PATIENT_POSITION, VR::CS, &meta.patient_position);
+        put_str(
+            &mut o,
+            tags::PATIENT_POSITION,
+            VR::CS,
+            &meta.patient_position,
+        );
         // Relationship and Image Plane
         put_str(&mut o, tags::STUDY_INSTANCE_UID, VR::UI, &study_uid);
         put_str(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, &series_uid);
         put_str(&mut o, tags::STUDY_ID, VR::SH, "1");
-        put_str(&mut o, tags::SERIES_NUMBER, VR::IS, &meta.series_number.to_string());
+        put_str(
+            &mut o,
+            tags::SERIES_NUMBER,
+            VR::IS,
+            &meta.series_number.to_string(),
+        );
         put_str(&mut o, tags::ACQUISITION_NUMBER, VR::IS, "1");
         put_str(&mut o, tags::INSTANCE_NUMBER, VR::IS, &(k + 1).to_string());
         put_ds(&mut o, tags::IMAGE_POSITION_PATIENT, &[ipp.x, ipp.y, ipp.z]);
@@ -294,11 +319,20 @@ pub fn write_series(
         put_ds(&mut o, tags::SLICE_LOCATION, &[ipp.dot(&normal)]);
         // Image Pixel
         put_us(&mut o, tags::SAMPLES_PER_PIXEL, 1);
-        put_str(&mut o, tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2");
+        put_str(
+            &mut o,
+            tags::PHOTOMETRIC_INTERPRETATION,
+            VR::CS,
+            "MONOCHROME2",
+        );
         put_us(&mut o, tags::ROWS, ny as u16);
         put_us(&mut o, tags::COLUMNS, nx as u16);
         // Pixel Spacing is [row spacing (along j), column spacing (along i)].
-        put_ds(&mut o, tags::PIXEL_SPACING, &[g.spacing_mm[1], g.spacing_mm[0]]);
+        put_ds(
+            &mut o,
+            tags::PIXEL_SPACING,
+            &[g.spacing_mm[1], g.spacing_mm[0]],
+        );
         put_us(&mut o, tags::BITS_ALLOCATED, 16);
         put_us(&mut o, tags::BITS_STORED, 16);
         put_us(&mut o, tags::HIGH_BIT, 15);
