@@ -84,11 +84,23 @@ pub struct StoredInstance {
     pub transfer_syntax: String,
 }
 
+/// The negotiation result of one proposed presentation context.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ContextResult {
+    pub id: u8,
+    pub abstract_syntax: String,
+    pub transfer_syntax: String,
+    /// `Acceptance`, `AbstractSyntaxNotSupported`, `TransferSyntaxesNotSupported`, ...
+    pub result: String,
+}
+
 /// What happened in one association.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
 pub struct AssociationSummary {
     pub peer: String,
     pub calling_ae: String,
+    /// Every proposed presentation context and its result.
+    pub contexts: Vec<ContextResult>,
     pub stored: Vec<StoredInstance>,
     /// C-STORE requests answered with a failure status.
     pub refused: usize,
@@ -261,6 +273,15 @@ impl Receiver {
             ..Default::default()
         };
         let contexts = assoc.presentation_contexts().to_vec();
+        summary.contexts = contexts
+            .iter()
+            .map(|p| ContextResult {
+                id: p.id,
+                abstract_syntax: p.abstract_syntax.trim_end_matches('\0').to_string(),
+                transfer_syntax: p.transfer_syntax.trim_end_matches('\0').to_string(),
+                result: format!("{:?}", p.reason),
+            })
+            .collect();
         let mut command: Vec<u8> = Vec::new();
         let mut data: Vec<u8> = Vec::new();
         let mut pending: Option<StoreRequest> = None;
