@@ -361,12 +361,12 @@ fn an_undecodable_transfer_syntax_is_named() {
         let obj = open_file(&f[0]).unwrap();
         let uid = obj.meta().media_storage_sop_instance_uid().to_string();
         let obj = obj.into_inner();
-        // Claims JPEG 2000: the header still parses, the pixel data would not.
+        // Claims JPEG-LS: the header still parses, the pixel data would not.
         obj.with_exact_meta(
             FileMetaTableBuilder::new()
                 .media_storage_sop_class_uid(navi_ct::dicom::CT_IMAGE_STORAGE)
                 .media_storage_sop_instance_uid(uid)
-                .transfer_syntax("1.2.840.10008.1.2.4.90")
+                .transfer_syntax("1.2.840.10008.1.2.4.80")
                 .build()
                 .unwrap(),
         )
@@ -376,9 +376,9 @@ fn an_undecodable_transfer_syntax_is_named() {
     let DicomError::UnsupportedTransferSyntax { uid, name, .. } = &e else {
         panic!("{e}")
     };
-    assert_eq!(uid, "1.2.840.10008.1.2.4.90");
-    assert!(name.contains("JPEG 2000"), "{name}");
-    assert!(e.to_string().contains("JPEG 2000"));
+    assert_eq!(uid, "1.2.840.10008.1.2.4.80");
+    assert!(name.contains("JPEG-LS"), "{name}");
+    assert!(e.to_string().contains("JPEG-LS"));
 }
 
 #[test]

@@ -118,6 +118,13 @@ fn assert_matches_pydicom(v: &Volume, files: &[PathBuf]) {
     }
 }
 
+/// Expected outcome of the JPEG 2000 files in this build.
+const J2K: &str = if cfg!(feature = "jpeg2000") {
+    "loads-j2k"
+} else {
+    "UnsupportedTransferSyntax"
+};
+
 fn variant(e: &DicomError) -> String {
     format!("{e:?}")
         .split([' ', '{', '('])
@@ -160,21 +167,13 @@ fn real_ct_files_load_or_are_refused_precisely() {
         ("rtdose", vec![py.join("rtdose.dcm")], "NotCt"),
         ("JPEG2000 (NM)", vec![py.join("JPEG2000.dcm")], "NotCt"),
         ("no_meta", vec![py.join("no_meta.dcm")], "NoDicomFiles"),
-        (
-            "693_J2KI",
-            vec![py.join("693_J2KI.dcm")],
-            "UnsupportedTransferSyntax",
-        ),
+        ("693_J2KI", vec![py.join("693_J2KI.dcm")], J2K),
     ];
     if let Some(x) = &extra {
         cases.extend([
             ("693_UNCI", vec![x.join("693_UNCI.dcm")], "loads"),
             ("693_UNCR", vec![x.join("693_UNCR.dcm")], "loads"),
-            (
-                "693_J2KR",
-                vec![x.join("693_J2KR.dcm")],
-                "UnsupportedTransferSyntax",
-            ),
+            ("693_J2KR", vec![x.join("693_J2KR.dcm")], J2K),
             (
                 "explicit_VR-UN",
                 vec![x.join("explicit_VR-UN.dcm")],
@@ -190,6 +189,15 @@ fn real_ct_files_load_or_are_refused_precisely() {
     }
     let mut table = Vec::new();
     for (name, files, want) in &cases {
+        if *want == "loads-j2k" {
+            // pydicom needs a plugin to decode JPEG 2000: compared with the
+            // uncompressed copies of the same slice below instead.
+            let dir = folder_of(name, files);
+            let l = load_series_report(&dir, None).unwrap_or_else(|e| panic!("{name}: {e}"));
+            table.push(format!("{name}: loads {:?} (JPEG 2000)", l.volume.dims));
+            std::fs::remove_dir_all(&dir).unwrap();
+            continue;
+        }
         let dir = folder_of(&name.replace(' ', "_"), files);
         match load_series_report(&dir, None) {
             Ok(l) => {
@@ -210,6 +218,45 @@ fn real_ct_files_load_or_are_refused_precisely() {
     for line in &table {
         println!("{line}");
     }
+}
+
+#[cfg(feature = "jpeg2000")]
+#[test]
+fn jpeg2000_slices_equal_their_uncompressed_copies() {
+    let Some((py, Some(x))) = data_dirs() else {
+        println!("skipped: pydicom-data missing");
+        return;
+    };
+    let load = |p: PathBuf| {
+        let d = folder_of(
+            &format!("j2k-{}", p.file_stem().unwrap().to_string_lossy()),
+            &[p],
+        );
+        let v = load_series(&d, None).unwrap();
+        std::fs::remove_dir_all(&d).unwrap();
+        v
+    };
+    let unc = load(x.join("693_UNCR.dcm"));
+    let lossless = load(x.join("693_J2KR.dcm"));
+    assert_eq!(lossless.geometry, unc.geometry);
+    assert_eq!(
+        lossless.hu, unc.hu,
+        "lossless JPEG 2000 must decode exactly"
+    );
+    let unci = load(x.join("693_UNCI.dcm"));
+    let lossy = load(py.join("693_J2KI.dcm"));
+    let mean_abs = lossy
+        .hu
+        .iter()
+        .zip(&unci.hu)
+        .map(|(a, b)| f64::from((a - b).abs()))
+        .sum::<f64>()
+        / lossy.hu.len() as f64;
+    println!("693_J2KI vs 693_UNCI: mean |HU difference| {mean_abs:.2}");
+    assert!(
+        mean_abs < 20.0,
+        "lossy JPEG 2000 off by {mean_abs} HU on average"
+    );
 }
 
 #[test]

@@ -27,7 +27,7 @@ use navi_ct::{Volume, VolumeGeometry};
 
 const MR: &str = "1.2.840.10008.5.1.4.1.1.4";
 const EXPLICIT: &str = "1.2.840.10008.1.2.1";
-const J2K: &str = "1.2.840.10008.1.2.4.90";
+const JPEG_LS: &str = "1.2.840.10008.1.2.4.80";
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("navi-ct-rx-{}-{name}", std::process::id()));
@@ -165,7 +165,7 @@ fn client(addr: SocketAddr) -> ClientAssociation<std::net::TcpStream> {
         .called_ae_title("NAVI")
         .with_presentation_context(CT_IMAGE_STORAGE, vec![EXPLICIT])
         .with_presentation_context(MR, vec![EXPLICIT])
-        .with_presentation_context(CT_IMAGE_STORAGE, vec![J2K])
+        .with_presentation_context(CT_IMAGE_STORAGE, vec![JPEG_LS])
         .read_timeout(Duration::from_secs(5))
         .establish(addr)
         .unwrap()

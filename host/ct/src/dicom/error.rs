@@ -157,7 +157,7 @@ impl fmt::Display for DicomError {
             ),
             Self::UnsupportedTransferSyntax { path, uid, name } => write!(
                 f,
-                "{}: transfer syntax {name} ({uid}) is not decoded by this build (uncompressed, deflate, RLE and JPEG lossless/baseline are); decompress it first (e.g. dcmdjpeg, dcmdrle, or gdcmconv --raw)",
+                "{}: transfer syntax {name} ({uid}) is not decoded by this build (uncompressed, deflate, RLE, JPEG baseline/lossless and JPEG 2000 are; `navi ct info --json` lists them); decompress it first (e.g. dcmdjpls, or gdcmconv --raw)",
                 path.display()
             ),
             Self::PixelData { path, reason } => {

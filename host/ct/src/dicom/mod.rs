@@ -7,8 +7,9 @@
 //! Transfer syntaxes decoded by this build ([`decodable_transfer_syntaxes`]):
 //! implicit and explicit VR little endian, explicit VR big endian, deflated
 //! explicit VR little endian, RLE lossless, JPEG baseline/extended/lossless
-//! (processes 1, 2/4, 14, 14 SV1). JPEG 2000, JPEG-LS, JPEG XL and the video
-//! syntaxes are refused with their name (JPEG 2000 would need openjpeg).
+//! (processes 1, 2/4, 14, 14 SV1), and with the default feature `jpeg2000`
+//! JPEG 2000 (lossless and lossy, through the pure-Rust openjp2). JPEG-LS,
+//! JPEG XL, HTJ2K, JPIP and the video syntaxes are refused with their name.
 
 pub mod bounds;
 pub mod error;
