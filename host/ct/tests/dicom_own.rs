@@ -423,7 +423,11 @@ mod fuzz {
     use proptest::prelude::*;
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig {
+            // NAVI_FUZZ_CASES=N for a longer run.
+            cases: std::env::var("NAVI_FUZZ_CASES").ok().and_then(|s| s.parse().ok()).unwrap_or(256),
+            ..ProptestConfig::default()
+        })]
         /// Random byte mutations (flips, truncation) of a valid slice never
         /// panic the loader: it loads or returns an error.
         #[test]

@@ -73,6 +73,48 @@ fn long_vr(vr: &[u8]) -> bool {
     )
 }
 
+/// Every VR of the standard (PS3.5 6.2): anything else in an explicit VR
+/// header is corruption, and readers disagree on its length field.
+fn known_vr(vr: &[u8]) -> bool {
+    matches!(
+        vr,
+        b"AE"
+            | b"AS"
+            | b"AT"
+            | b"CS"
+            | b"DA"
+            | b"DS"
+            | b"DT"
+            | b"FL"
+            | b"FD"
+            | b"IS"
+            | b"LO"
+            | b"LT"
+            | b"OB"
+            | b"OD"
+            | b"OF"
+            | b"OL"
+            | b"OV"
+            | b"OW"
+            | b"PN"
+            | b"SH"
+            | b"SL"
+            | b"SQ"
+            | b"SS"
+            | b"ST"
+            | b"SV"
+            | b"TM"
+            | b"UC"
+            | b"UI"
+            | b"UL"
+            | b"UN"
+            | b"UR"
+            | b"US"
+            | b"UT"
+            | b"UV"
+    )
+}
+
 /// Checks a data set (no preamble, no meta group) in `encoding`.
 pub fn check_dataset(bytes: &[u8], encoding: Encoding) -> Result<(), String> {
     if encoding == Encoding::Deflated {
@@ -89,9 +131,15 @@ pub fn check_part10(bytes: &[u8]) -> Result<(), String> {
     }
     let mut p = 132;
     let mut ts = String::new();
+    let mut group_length: Option<(usize, u32)> = None;
     while p + 8 <= bytes.len() && u16_at(bytes, p, false) == 0x0002 {
         let elem = u16_at(bytes, p + 2, false);
         let vr = &bytes[p + 4..p + 6];
+        if !known_vr(vr) {
+            return Err(format!(
+                "meta element (0002,{elem:04X}) at byte {p} has no valid VR"
+            ));
+        }
         let (len, head) = if long_vr(vr) {
             if p + 12 > bytes.len() {
                 return Err(format!("meta element header truncated at byte {p}"));
@@ -110,7 +158,19 @@ pub fn check_part10(bytes: &[u8]) -> Result<(), String> {
         if elem == 0x0010 {
             ts = String::from_utf8_lossy(&bytes[start..end]).into_owned();
         }
+        if elem == 0x0000 && end - start == 4 {
+            group_length = Some((end, u32_at(bytes, start, false)));
+        }
         p = end;
+    }
+    // Readers trust the group length to find the end of the meta group.
+    if let Some((from, len)) = group_length {
+        if from + len as usize != p {
+            return Err(format!(
+                "File Meta Information Group Length says {len} bytes, the group has {}",
+                p - from
+            ));
+        }
     }
     if ts.is_empty() {
         return Err("meta group has no Transfer Syntax UID (0002,0010)".into());
@@ -166,7 +226,7 @@ fn walk(b: &[u8], mut p: usize, enc: Encoding, depth: usize) -> Result<usize, St
                         enc
                     };
                     (u32_at(b, p + 8, big), 12, inner)
-                } else if vr.iter().all(|c| c.is_ascii_uppercase()) {
+                } else if known_vr(&vr) {
                     (u32::from(u16_at(b, p + 6, big)), 8, enc)
                 } else {
                     return Err(format!(
