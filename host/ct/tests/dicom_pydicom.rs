@@ -223,8 +223,11 @@ fn real_ct_files_load_or_are_refused_precisely() {
 #[cfg(feature = "jpeg2000")]
 #[test]
 fn jpeg2000_slices_equal_their_uncompressed_copies() {
-    let Some((py, Some(x))) = data_dirs() else {
-        println!("skipped: pydicom-data missing");
+    let Some((py, extra)) = data_dirs() else {
+        return;
+    };
+    let Some(x) = extra else {
+        println!("skipped: pydicom-data missing (python3 -m pip install pydicom-data)");
         return;
     };
     let load = |p: PathBuf| {
