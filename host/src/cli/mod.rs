@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod ct;
 mod ct_workflow;
 mod fluoro_stereo;
 mod handeye;
@@ -118,6 +119,8 @@ pub enum Command {
     /// Fluoroscopy targeting trials on the emulated arm; becomes `navi trial fluoro`.
     #[command(hide = true)]
     TrialFluoro(fluoro_stereo::TrialFluoroArgs),
+    /// CT images in (DICOM folders, C-STORE receiver).
+    Ct(ct::CtArgs),
 }
 
 /// Options shared by every command.
@@ -166,6 +169,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Register(args) => register::run(&args, &ctx),
         Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
         Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
+        Command::Ct(args) => ct::run(&args, &ctx),
     }
 }
 
