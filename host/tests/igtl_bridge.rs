@@ -34,16 +34,13 @@ impl Drop for Bridge {
 }
 
 fn bridge(rate_hz: &str) -> Bridge {
+    bridge_with(&["--rate-hz", rate_hz])
+}
+
+fn bridge_with(extra: &[&str]) -> Bridge {
     let mut child = Command::new(NAVI)
-        .args([
-            "igtl",
-            "serve",
-            "--emulated",
-            "--listen",
-            "127.0.0.1:0",
-            "--rate-hz",
-            rate_hz,
-        ])
+        .args(["igtl", "serve", "--emulated", "--listen", "127.0.0.1:0"])
+        .args(extra)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -574,5 +571,288 @@ fn attaches_to_a_running_navi_serve_and_stops_when_it_goes() {
         .read_to_string(&mut err)
         .unwrap();
     assert!(err.contains("the arm server at"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn refusal(p: &mut Peer) -> navi::igtl::Status {
+    loop {
+        if let Content::Status(st) = p.wait("Reply").content {
+            return st;
+        }
+    }
+}
+
+#[test]
+fn one_client_commands_at_a_time_and_any_client_may_estop() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let b = bridge("30");
+    let mut a = Peer::connect(&b.addr);
+    let mut c = Peer::connect(&b.addr);
+    let (q0, _) = pose_pair(&mut a);
+    let points = |p: &mut Peer| {
+        p.send(&Message::v1(
+            "Points",
+            0,
+            Content::Point(vec![
+                point("Entry", [1805.0, 5.0, 65.0]),
+                point("Target", [1847.4, 5.0, 107.4]),
+            ]),
+        ))
+    };
+    // Watching, STATS and GET_STATUS take no role.
+    let stats = c.stats();
+    assert!(stats.contains("commander=none"), "{stats}");
+    // The first client that sends a command holds the role.
+    points(&mut a);
+    let plan = a.wait_text("Plan", "plan-");
+    let id = plan.split_whitespace().next().unwrap().to_string();
+    let a_id = stat(&a.stats(), "you");
+    // The other is refused, told who holds it and how it is given up.
+    points(&mut c);
+    let st = refusal(&mut c);
+    assert_eq!(st.code, status_code::ACCESS_DENIED, "{}", st.status);
+    assert!(
+        st.status.contains(&format!("client {a_id} (127.0.0.1:")),
+        "{}",
+        st.status
+    );
+    assert!(st.status.contains("RELEASE"), "{}", st.status);
+    c.say(&format!("EXECUTE {id}"));
+    let r = c.wait_text("Reply", "refused: ");
+    assert!(r.contains("holds the commander role"), "{r}");
+    c.say("REGISTRATION /nonexistent.json");
+    let r = c.wait_text("Reply", "refused: ");
+    assert!(r.contains("holds the commander role"), "{r}");
+    // Refusals changed nothing: no plan for c, no motion, a still commands.
+    let stats = c.stats();
+    assert_eq!(stat(&stats, "plans"), 1, "{stats}");
+    assert_eq!(stat(&stats, "executions"), 0, "{stats}");
+    assert_eq!(stat(&stats, "commander"), a_id, "{stats}");
+    let (q1, _) = pose_pair(&mut c);
+    for (x, y) in q0.iter().zip(&q1) {
+        assert!((x - y).abs() < 1e-3, "a refused command moved the arm");
+    }
+    // RELEASE from a non-holder does nothing; from the holder frees the role.
+    c.say("RELEASE");
+    c.wait_text("Reply", "released: this client did not hold");
+    a.say("RELEASE");
+    a.wait_text("Reply", "released: another client may command");
+    points(&mut c);
+    c.wait_text("Plan", "plan-");
+    let c_id = stat(&c.stats(), "you");
+    points(&mut a);
+    let st = refusal(&mut a);
+    assert!(
+        st.status.contains(&format!("client {c_id} ")),
+        "{}",
+        st.status
+    );
+    // A holder that disconnects gives the role back.
+    drop(c);
+    let t = Instant::now();
+    loop {
+        let stats = a.stats();
+        if stats.contains("commander=none") {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(5), "{stats}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    points(&mut a);
+    a.wait_text("Plan", "plan-");
+    // Any client may E-stop, holder or not.
+    let mut w = Peer::connect(&b.addr);
+    w.say("ESTOP");
+    let r = w.wait_text("Reply", "estop");
+    assert!(r.contains("brakes locked"), "{r}");
+    let stats = w.stats();
+    assert_eq!(stat(&stats, "estops"), 1, "{stats}");
+    assert_eq!(stat(&stats, "commander"), a_id, "{stats}");
+}
+
+/// A registration with a real rotation: CT (LPS) to robot.
+fn test_registration() -> nalgebra::Isometry3<f64> {
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(1700.0, 20.0, 100.0),
+        nalgebra::UnitQuaternion::from_euler_angles(0.2, -0.1, 0.4),
+    )
+}
+
+fn write_registration(path: &std::path::Path, rcs_from_ct: &nalgebra::Isometry3<f64>) {
+    let m = rcs_from_ct.to_homogeneous();
+    let rows: Vec<Vec<f64>> = (0..4)
+        .map(|r| (0..4).map(|c| m[(r, c)]).collect())
+        .collect();
+    let text = serde_json::json!({
+        "fixed_from_moving": rows,
+        "fre_mm": 0.4,
+        "fle_mm": 0.5,
+        "fixed_frame": "RCS",
+        "moving_frame": "CT_LPS",
+        "moving_mm": [[0.0, 0.0, 0.0], [80.0, 0.0, 0.0], [0.0, 80.0, 0.0], [0.0, 0.0, 80.0]],
+    });
+    std::fs::write(path, text.to_string()).unwrap();
+}
+
+fn ras_of_robot_point(rcs_from_ct: &nalgebra::Isometry3<f64>, p: [f64; 3]) -> [f32; 3] {
+    let ct = rcs_from_ct.inverse_transform_point(&nalgebra::Point3::from(p));
+    [-ct.x as f32, -ct.y as f32, ct.z as f32]
+}
+
+/// The next NeedleToRobot/NeedleToImage pair with one timestamp.
+fn robot_image_pair(p: &mut Peer) -> ([[f32; 4]; 3], [[f32; 4]; 3]) {
+    let mut robot: Option<(u64, [[f32; 4]; 3])> = None;
+    loop {
+        let m = p.recv().expect("stream");
+        match (&m.content, m.device_name.as_str()) {
+            (Content::Transform(t), "NeedleToRobot") => robot = Some((m.timestamp, t.matrix)),
+            (Content::Transform(t), "NeedleToImage") => {
+                if let Some((ts, r)) = robot {
+                    if ts == m.timestamp {
+                        return (r, t.matrix);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+fn mat4(m: &[[f32; 4]; 3]) -> nalgebra::Matrix4<f64> {
+    nalgebra::Matrix4::from_fn(|r, c| {
+        if r < 3 {
+            f64::from(m[r][c])
+        } else if c == 3 {
+            1.0
+        } else {
+            0.0
+        }
+    })
+}
+
+#[test]
+fn with_a_registration_slicer_targets_in_ras_execute_converge_and_estop() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(format!("navi-igtl-reg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let reg_path = dir.join("reg.json");
+    let rcs_from_ct = test_registration();
+    write_registration(&reg_path, &rcs_from_ct);
+    let b = bridge_with(&["--registration", reg_path.to_str().unwrap()]);
+    let mut a = Peer::connect(&b.addr);
+    // NeedleToImage = ras_from_lps * inv(rcs_from_ct) * NeedleToRobot, written
+    // out here independently of the bridge's frames module.
+    let flip = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0));
+    let (robot, image) = robot_image_pair(&mut a);
+    let expected = flip * rcs_from_ct.inverse().to_homogeneous() * mat4(&robot);
+    let diff = (expected - mat4(&image)).abs();
+    assert!(
+        diff.fixed_view::<3, 3>(0, 0).max() < 1e-5,
+        "{expected} vs {image:?}"
+    );
+    assert!(diff.fixed_view::<3, 1>(0, 3).max() < 1e-2, "{diff}");
+
+    // Slicer-style: a point list in RAS, each markup point named.
+    let entry_robot = [1805.0, 5.0, 65.0];
+    let target_robot = [1847.4, 5.0, 107.4];
+    let entry_ras = ras_of_robot_point(&rcs_from_ct, entry_robot);
+    let target_ras = ras_of_robot_point(&rcs_from_ct, target_robot);
+    a.send(&Message::v1(
+        "F",
+        0,
+        Content::Point(vec![point("Target", target_ras), point("Entry", entry_ras)]),
+    ));
+    let plan = a.wait_text("Plan", "plan-");
+    assert!(plan.contains("frame=image_ras"), "{plan}");
+    let field = |k: &str| {
+        plan.split_whitespace()
+            .find_map(|w| w.strip_prefix(&format!("{k}=")))
+            .unwrap_or_else(|| panic!("no {k} in {plan}"))
+            .to_string()
+    };
+    let entry_mm: Vec<f64> = field("entry_mm")
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    for i in 0..3 {
+        assert!((entry_mm[i] - entry_robot[i]).abs() < 1e-2, "{plan}");
+    }
+    let tre: f64 = field("predicted_tre_mm").parse().expect("a predicted TRE");
+    assert!(tre > 0.0 && tre < 5.0, "{plan}");
+    let id = plan.split_whitespace().next().unwrap().to_string();
+    a.say(&format!("EXECUTE {id}"));
+    a.wait_text("Reply", &format!("done {id}"));
+    // The needle in the image converges to the planned pose: tip on the
+    // entry, axis along entry -> target, all in RAS.
+    let (_, image) = robot_image_pair(&mut a);
+    let e = nalgebra::Vector3::from(entry_ras.map(f64::from));
+    let t = nalgebra::Vector3::from(target_ras.map(f64::from));
+    let m = mat4(&image);
+    let tip = m.fixed_view::<3, 1>(0, 3).into_owned();
+    let axis = m.fixed_view::<3, 1>(0, 0).into_owned();
+    assert!((tip - e).norm() < 1.0, "tip {tip} vs entry {e}");
+    let angle_deg = axis.angle(&(t - e)).to_degrees();
+    assert!(angle_deg < 0.5, "axis off by {angle_deg} deg");
+    eprintln!(
+        "NeedleToImage after EXECUTE: tip {:.3} mm from the entry, axis {angle_deg:.4} deg off",
+        (tip - e).norm()
+    );
+    // E-stop: DISABLED to the client, and the arm ends locked.
+    a.say("ESTOP");
+    loop {
+        if let Content::Status(st) = a.wait("Arm").content {
+            if st.code == status_code::DISABLED {
+                break;
+            }
+        }
+    }
+    let sock = std::env::temp_dir().join(format!("navi-igtl-{}.sock", b.child.id()));
+    let mut c = navi::server::client::ServerClient::connect(&sock, "check").unwrap();
+    let status = c.call(serde_json::json!({"cmd": "status"})).unwrap();
+    let joints = status["joints"].as_array().unwrap();
+    assert_eq!(joints.len(), 6, "{status}");
+    for j in joints {
+        // Latched E-stop: brakes and clutches locked until clear-fault.
+        assert_eq!(j["brake"], "Locked", "{status}");
+        assert_eq!(j["clutch"], "Locked", "{status}");
+        assert_eq!(j["fault"], "Estop", "{status}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_registration_loads_over_the_link_and_a_bad_one_changes_nothing() {
+    let _one = ONE_ARM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(format!("navi-igtl-regcmd-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let reg_path = dir.join("reg.json");
+    write_registration(&reg_path, &test_registration());
+    let bad_path = dir.join("bad.json");
+    std::fs::write(
+        &bad_path,
+        r#"{"fixed_from_moving": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#,
+    )
+    .unwrap();
+    let b = bridge("30");
+    let mut a = Peer::connect(&b.addr);
+    pose_pair(&mut a);
+    a.say(&format!("REGISTRATION {}", bad_path.display()));
+    let r = a.wait_text("Reply", "refused: ");
+    assert!(r.contains("the registration is unchanged"), "{r}");
+    // Still no registration: robot-frame points.
+    a.send(&Message::v1(
+        "Points",
+        0,
+        Content::Point(vec![
+            point("Entry", [1805.0, 5.0, 65.0]),
+            point("Target", [1847.4, 5.0, 107.4]),
+        ]),
+    ));
+    let plan = a.wait_text("Plan", "plan-");
+    assert!(plan.contains("frame=robot"), "{plan}");
+    a.say(&format!("REGISTRATION {}", reg_path.display()));
+    a.wait_text("Reply", "registration ");
+    let (_, image) = robot_image_pair(&mut a);
+    assert!(image[2][3].is_finite());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -26,6 +26,31 @@ pub enum IgtlCommand {
     /// NeedleToRobot and JointAngles, plans Entry/Target points, executes a
     /// plan on `EXECUTE plan-N`, E-stops on `ESTOP`; prints `listen ADDR` first.
     Serve(IgtlServeArgs),
+    /// OpenIGTLink client of a tracker server (PlusServer: TRANSFORM per
+    /// tool): prints or records the samples in navi-register's tracker CSV
+    /// (`t_s,name,qw,qx,qy,qz,x_mm,y_mm,z_mm,valid`); stops cleanly when the
+    /// server goes away (exit 1), does not reconnect.
+    Track(IgtlTrackArgs),
+}
+
+/// Arguments of `navi igtl track`.
+#[derive(Debug, clap::Args)]
+pub struct IgtlTrackArgs {
+    /// Tracker server, HOST:PORT (PlusServer's default port is 18944).
+    #[arg(long)]
+    pub connect: String,
+    /// Device names to take, comma-separated (default: every TRANSFORM).
+    #[arg(long, value_delimiter = ',')]
+    pub names: Vec<String>,
+    /// Write the CSV here instead of stdout.
+    #[arg(long)]
+    pub out: Option<std::path::PathBuf>,
+    /// Stop after this many samples (default: until the server stops or SIGINT).
+    #[arg(long)]
+    pub count: Option<u64>,
+    /// Longest wait for a sample, s; then the command fails (a silent tracker).
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout_s: f64,
 }
 
 /// Arguments of `navi igtl serve`.
@@ -44,12 +69,18 @@ pub struct IgtlServeArgs {
     /// Seed of the emulated arm.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// CT-to-robot registration (`navi register --json` output,
+    /// fixed_from_moving = rcs_from_ct, CT in DICOM LPS): streams
+    /// NeedleToImage (RAS) and reads Entry/Target as RAS image points.
+    #[arg(long)]
+    pub registration: Option<std::path::PathBuf>,
 }
 
 /// Runs `navi igtl ...`.
 pub fn run(args: &IgtlArgs, ctx: &Context) -> anyhow::Result<()> {
     match &args.command {
         IgtlCommand::Serve(a) => serve(a, ctx),
+        IgtlCommand::Track(a) => track(a),
     }
 }
 
@@ -57,6 +88,13 @@ fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
     if !(args.rate_hz.is_finite() && (1.0..=1000.0).contains(&args.rate_hz)) {
         anyhow::bail!("--rate-hz {} is outside 1..=1000", args.rate_hz);
     }
+    let registration = match &args.registration {
+        Some(p) => Some(
+            crate::workflow::ct::Registration::load(p)
+                .map_err(|e| anyhow::anyhow!("--registration: {e}"))?,
+        ),
+        None => None,
+    };
     let arm_config = crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?;
     let limits = JointLimits::from_arm_config(&arm_config);
     let stop = super::stop_on_signals("navi-igtl-signals")?;
@@ -108,6 +146,7 @@ fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
             server: server_path,
             model: NaviModel::nominal(),
             limits,
+            registration,
             stop: stop.clone(),
         },
         |addr| {
@@ -123,4 +162,55 @@ fn serve(args: &IgtlServeArgs, ctx: &Context) -> anyhow::Result<()> {
     let counters = result?;
     eprintln!("igtl: stopped; {counters}");
     Ok(())
+}
+
+fn track(args: &IgtlTrackArgs) -> anyhow::Result<()> {
+    use crate::igtl::tracker::IgtlTracker;
+    use navi_register::tracker::{to_csv, TrackerSource, TRACKER_CSV_HEADER};
+    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0 && args.timeout_s <= 3600.0) {
+        anyhow::bail!("--timeout-s {} is outside (0, 3600]", args.timeout_s);
+    }
+    let stop = super::stop_on_signals("navi-igtl-track-signals")?;
+    let mut source = IgtlTracker::connect(
+        &args.connect,
+        &args.names,
+        Duration::from_secs_f64(args.timeout_s),
+    )?
+    .with_stop(stop);
+    let mut out: Box<dyn Write> = match &args.out {
+        Some(p) => Box::new(std::io::BufWriter::new(
+            std::fs::File::create(p)
+                .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?,
+        )),
+        None => Box::new(std::io::stdout().lock()),
+    };
+    writeln!(out, "{TRACKER_CSV_HEADER}")?;
+    out.flush()?;
+    eprintln!("track: connected to {}", args.connect);
+    let result = loop {
+        if args.count.is_some_and(|n| source.counters().samples >= n) {
+            break Ok(());
+        }
+        let next = source.next_sample();
+        if let Some(why) = source.take_refusal() {
+            eprintln!("track: refused: {why}");
+        }
+        match next {
+            Ok(Some(sample)) => {
+                // navi-register's own writer: the row CsvTracker reads back.
+                let csv = to_csv(std::slice::from_ref(&sample));
+                if let Some(row) = csv.lines().nth(1) {
+                    writeln!(out, "{row}")?;
+                }
+                if args.out.is_none() {
+                    out.flush()?;
+                }
+            }
+            Ok(None) => break Ok(()),
+            Err(e) => break Err(e),
+        }
+    };
+    out.flush()?;
+    eprintln!("track: stopped; {}", source.counters());
+    result.map_err(|e| anyhow::anyhow!("{e}"))
 }

@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use nalgebra::Vector3;
+use nalgebra::{Isometry3, Vector3};
 use navi_protocol::i2c::JointMode;
 use serde_json::{json, Value};
 
@@ -25,14 +25,18 @@ use super::codec::{
     status_code, timestamp_from_secs, Content, Header, IgtlError, Message, Status, StringMsg,
     Transform, HEADER_SIZE,
 };
+use super::frames;
 use crate::kinematics::ik::IkOptions;
 use crate::kinematics::targeting::{self, NeedlePlan};
 use crate::kinematics::{JointLimits, JointVector, NaviModel, JOINTS};
 use crate::server::client::ServerClient;
 use crate::server::API_VERSION;
+use crate::workflow::ct::{plan_from_ct, PredictedError, Registration};
 
 /// Device names (host/docs/IGTL.md).
 pub const DEVICE_NEEDLE: &str = "NeedleToRobot";
+/// The needle in the image (Slicer RAS), streamed once a registration is loaded.
+pub const DEVICE_NEEDLE_IMAGE: &str = "NeedleToImage";
 pub const DEVICE_ANGLES: &str = "JointAngles";
 pub const DEVICE_ARM_STATUS: &str = "Arm";
 pub const DEVICE_PLAN: &str = "Plan";
@@ -58,6 +62,10 @@ pub struct BridgeOptions {
     pub server: PathBuf,
     pub model: NaviModel,
     pub limits: JointLimits,
+    /// CT-to-robot registration (`rcs_from_ct`, CT in DICOM LPS): with it
+    /// the bridge streams `NeedleToImage` and reads Entry/Target as image
+    /// (RAS) points; without, they are robot-frame points.
+    pub registration: Option<Registration>,
     /// Set to stop.
     pub stop: Arc<AtomicBool>,
 }
@@ -109,6 +117,7 @@ struct ArmView {
 
 struct Client {
     id: u64,
+    peer: SocketAddr,
     stream: TcpStream,
 }
 
@@ -121,6 +130,10 @@ struct Shared {
     plans: Mutex<BTreeMap<u64, NeedlePlan>>,
     next_plan: AtomicU64,
     executing: AtomicBool,
+    registration: Mutex<Option<Arc<Registration>>>,
+    /// The client that holds the commander role (host/docs/IGTL.md), and
+    /// its address (for the refusal text).
+    commander: Mutex<Option<(u64, SocketAddr)>>,
     estop_client: Mutex<Option<ServerClient>>,
     counters: Counters,
     stop: Arc<AtomicBool>,
@@ -184,12 +197,38 @@ pub fn needle_transform(model: &NaviModel, q_rad: &[f64]) -> Option<Transform> {
     Some(Transform { matrix })
 }
 
-/// The plan text of STRING `Plan` (host/docs/IGTL.md).
+/// TRANSFORM `NeedleToImage` for joint angles: the needle in the image,
+/// Slicer's RAS, mm (`frames::needle_in_image_ras`).
+pub fn needle_image_transform(
+    model: &NaviModel,
+    rcs_from_ct: &Isometry3<f64>,
+    q_rad: &[f64],
+) -> Option<Transform> {
+    let q = JointVector(<[f64; JOINTS]>::try_from(q_rad).ok()?);
+    let pose = model.tool_in_base(&q).ok()?;
+    Some(frames::to_wire(&frames::needle_in_image_ras(
+        rcs_from_ct,
+        &frames::pose_matrix(&pose),
+    )))
+}
+
+/// Entry/target as Slicer sent them, when a registration maps them (RAS,
+/// mm), and the error predicted at the target.
+pub struct ImagePoints<'a> {
+    pub entry_ras_mm: &'a Vector3<f64>,
+    pub target_ras_mm: &'a Vector3<f64>,
+    pub predicted: &'a PredictedError,
+}
+
+/// The plan text of STRING `Plan` (host/docs/IGTL.md): `entry_mm` and
+/// `target_mm` are robot-frame points; `image` is there when the points
+/// came in image coordinates through a registration.
 pub fn plan_text(
     id: u64,
     plan: &NeedlePlan,
     entry_mm: &Vector3<f64>,
     target_mm: &Vector3<f64>,
+    image: Option<&ImagePoints<'_>>,
 ) -> String {
     let list = |v: &[f64]| {
         v.iter()
@@ -197,7 +236,7 @@ pub fn plan_text(
             .collect::<Vec<_>>()
             .join(",")
     };
-    format!(
+    let mut text = format!(
         "plan-{id} q_rad={} depth_mm={:.4} entry_error_mm={:.6} target_error_mm={:.6} axis_error_deg={:.6} entry_mm={} target_mm={}",
         list(&plan.q_rad.0),
         plan.depth_mm,
@@ -206,7 +245,24 @@ pub fn plan_text(
         plan.axis_error_deg,
         list(entry_mm.as_slice()),
         list(target_mm.as_slice())
-    )
+    );
+    match image {
+        None => text.push_str(" frame=robot predicted_tre_mm=unknown"),
+        Some(i) => {
+            text.push_str(&format!(
+                " frame=image_ras entry_ras_mm={} target_ras_mm={}",
+                list(i.entry_ras_mm.as_slice()),
+                list(i.target_ras_mm.as_slice())
+            ));
+            match i.predicted {
+                PredictedError::Tre { tre_mm, .. } => {
+                    text.push_str(&format!(" predicted_tre_mm={tre_mm:.3}"))
+                }
+                _ => text.push_str(" predicted_tre_mm=unknown"),
+            }
+        }
+    }
+    text
 }
 
 impl Shared {
@@ -214,7 +270,14 @@ impl Shared {
         let Ok(bytes) = msg.encode() else { return };
         let mut clients = lock(&self.clients);
         let before = clients.len();
-        clients.retain_mut(|c| c.stream.write_all(&bytes).is_ok());
+        clients.retain_mut(|c| {
+            let ok = c.stream.write_all(&bytes).is_ok();
+            if !ok {
+                // Ends its reader too, which gives back the commander role.
+                let _ = c.stream.shutdown(std::net::Shutdown::Both);
+            }
+            ok
+        });
         let dropped = before - clients.len();
         if dropped > 0 {
             self.counters
@@ -263,6 +326,48 @@ impl Shared {
         (fresh && !arm.angles_rad.is_empty()).then(|| arm.angles_rad.clone())
     }
 
+    /// The commander rule (host/docs/IGTL.md): the first client that sends
+    /// a command takes the role and holds it until RELEASE or disconnect;
+    /// `Err` names the holder for the refusal.
+    fn take_commander(&self, id: u64) -> Result<(), String> {
+        let peer = lock(&self.clients)
+            .iter()
+            .find(|c| c.id == id)
+            .map(|c| c.peer);
+        let mut slot = lock(&self.commander);
+        match *slot {
+            Some((holder, _)) if holder == id => Ok(()),
+            Some((holder, addr)) => Err(format!(
+                "client {holder} ({addr}) holds the commander role: it sends RELEASE or \
+                 disconnects to give it up (any client may ESTOP)"
+            )),
+            None => {
+                let Some(peer) = peer else {
+                    return Err("this connection is closing".into());
+                };
+                *slot = Some((id, peer));
+                eprintln!("igtl: client {id} ({peer}) is the commander");
+                Ok(())
+            }
+        }
+    }
+
+    /// Gives the role back if `id` holds it; true if it did.
+    fn release_commander(&self, id: u64) -> bool {
+        let mut slot = lock(&self.commander);
+        if slot.is_some_and(|(holder, _)| holder == id) {
+            *slot = None;
+            eprintln!("igtl: client {id} released the commander role");
+            true
+        } else {
+            false
+        }
+    }
+
+    fn registration(&self) -> Option<Arc<Registration>> {
+        lock(&self.registration).clone()
+    }
+
     fn estop(&self) -> Result<(), String> {
         self.counters.estops.fetch_add(1, Ordering::Relaxed);
         let mut slot = lock(&self.estop_client);
@@ -304,6 +409,8 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
         plans: Mutex::new(BTreeMap::new()),
         next_plan: AtomicU64::new(1),
         executing: AtomicBool::new(false),
+        registration: Mutex::new(opts.registration.map(Arc::new)),
+        commander: Mutex::new(None),
         estop_client: Mutex::new(ServerClient::connect(&opts.server, "navi igtl (estop)").ok()),
         counters: Counters::default(),
         stop: opts.stop.clone(),
@@ -343,7 +450,11 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
                 let Ok(writer) = stream.try_clone() else {
                     continue;
                 };
-                lock(&shared.clients).push(Client { id, stream: writer });
+                lock(&shared.clients).push(Client {
+                    id,
+                    peer,
+                    stream: writer,
+                });
                 shared.send_to(id, &shared.arm_status_msg());
                 let s = shared.clone();
                 let _ = std::thread::Builder::new()
@@ -351,6 +462,7 @@ pub fn serve(opts: BridgeOptions, on_listening: impl FnOnce(SocketAddr)) -> anyh
                     .spawn(move || {
                         read_client(&s, id, stream);
                         lock(&s.clients).retain(|c| c.id != id);
+                        s.release_commander(id);
                         eprintln!("igtl: client {id} ({peer}) left");
                     });
                 eprintln!("igtl: client {id} ({peer}) connected");
@@ -488,6 +600,15 @@ fn stream(s: &Shared, period: Duration) {
             if let Some(t) = needle_transform(&s.opts_model, &q) {
                 s.broadcast(&Message::v1(DEVICE_NEEDLE, stamp, Content::Transform(t)));
             }
+            if let Some(reg) = s.registration() {
+                if let Some(t) = needle_image_transform(&s.opts_model, &reg.rcs_from_ct, &q) {
+                    s.broadcast(&Message::v1(
+                        DEVICE_NEEDLE_IMAGE,
+                        stamp,
+                        Content::Transform(t),
+                    ));
+                }
+            }
             s.counters.ticks.fetch_add(1, Ordering::Relaxed);
         }
         next += period;
@@ -569,6 +690,19 @@ fn f32x3(v: [f32; 3]) -> Vector3<f64> {
 }
 
 fn handle(s: &Arc<Shared>, id: u64, m: &Message, input: &mut PlanInput) {
+    // Points are a command (they make a plan): only the commander's count.
+    let names_a_point = match &m.content {
+        Content::Point(points) => {
+            is_plan_name(&m.device_name) || points.iter().any(|p| is_plan_name(&p.name))
+        }
+        Content::Transform(_) | Content::Position(_) => is_plan_name(&m.device_name),
+        _ => false,
+    };
+    if names_a_point {
+        if let Err(why) = s.take_commander(id) {
+            return s.refuse(id, status_code::ACCESS_DENIED, &why);
+        }
+    }
     let mut point_seen = false;
     let mut set = |name: &str, p: Vector3<f64>| {
         if name.eq_ignore_ascii_case("entry") {
@@ -624,6 +758,9 @@ fn is_plan_name(n: &str) -> bool {
     n.eq_ignore_ascii_case("entry") || n.eq_ignore_ascii_case("target")
 }
 
+/// Plans from the points as the client sent them: robot-frame points
+/// without a registration; with one, RAS image points, converted to LPS and
+/// mapped into the robot frame by `rcs_from_ct` (`workflow::ct::plan_from_ct`).
 fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
     // The plan starts from the live pose (eqs. 74-77): no angles, no plan.
     let Some(from) = s
@@ -636,15 +773,32 @@ fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
             "no live joint angles from the arm server yet; send the points again in a moment",
         );
     };
-    match targeting::plan(
-        &s.opts_model,
-        entry,
-        target,
-        &JointVector(from),
-        &s.limits,
-        &IkOptions::default(),
-    ) {
-        Ok(p) => {
+    let from = JointVector(from);
+    let planned = match s.registration() {
+        None => targeting::plan(
+            &s.opts_model,
+            entry,
+            target,
+            &from,
+            &s.limits,
+            &IkOptions::default(),
+        )
+        .map(|p| (p, *entry, *target, None))
+        .map_err(|e| e.to_string()),
+        Some(reg) => plan_from_ct(
+            &reg.rcs_from_ct,
+            &frames::lps_from_ras_point(entry),
+            &frames::lps_from_ras_point(target),
+            &s.opts_model,
+            &s.limits,
+            &from,
+            Some(&reg.accuracy),
+        )
+        .map(|c| (c.needle, c.entry_rcs_mm, c.target_rcs_mm, Some(c.predicted)))
+        .map_err(|e| format!("{e} (Entry/Target read as RAS image points)")),
+    };
+    match planned {
+        Ok((p, entry_rcs, target_rcs, predicted)) => {
             let n = s.next_plan.fetch_add(1, Ordering::Relaxed);
             {
                 let mut plans = lock(&s.plans);
@@ -654,9 +808,18 @@ fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
                 }
             }
             s.counters.plans.fetch_add(1, Ordering::Relaxed);
+            let image = predicted.as_ref().map(|predicted| ImagePoints {
+                entry_ras_mm: entry,
+                target_ras_mm: target,
+                predicted,
+            });
             s.send_to(
                 id,
-                &string_msg(DEVICE_PLAN, &plan_text(n, &p, entry, target), now_stamp()),
+                &string_msg(
+                    DEVICE_PLAN,
+                    &plan_text(n, &p, &entry_rcs, &target_rcs, image.as_ref()),
+                    now_stamp(),
+                ),
             );
         }
         Err(e) => {
@@ -671,12 +834,22 @@ fn plan(s: &Arc<Shared>, id: u64, entry: &Vector3<f64>, target: &Vector3<f64>) {
     }
 }
 
-/// STRING commands (host/docs/IGTL.md): ESTOP, EXECUTE plan-N, STATS.
+/// The command list, for refusals.
+const COMMANDS: &str = "ESTOP, EXECUTE plan-N, STATS, RELEASE, REGISTRATION PATH";
+
+/// STRING commands (host/docs/IGTL.md): ESTOP and STATS from anyone;
+/// EXECUTE and REGISTRATION from the commander; RELEASE.
 fn command(s: &Arc<Shared>, id: u64, text: &str) {
     let mut words = text.split_whitespace();
     let verb = words.next().unwrap_or("").to_ascii_uppercase();
     let arg = words.next();
     let extra = words.next();
+    let commanding = matches!(verb.as_str(), "EXECUTE" | "REGISTRATION");
+    if commanding {
+        if let Err(why) = s.take_commander(id) {
+            return s.refuse(id, status_code::ACCESS_DENIED, &why);
+        }
+    }
     match (verb.as_str(), arg, extra) {
         ("ESTOP", None, None) => match s.estop() {
             Ok(()) => {
@@ -692,13 +865,62 @@ fn command(s: &Arc<Shared>, id: u64, text: &str) {
         },
         ("STATS", None, None) => {
             let n = lock(&s.clients).len();
-            s.reply(id, &format!("stats {}", s.counters.text(n)));
+            let holder = lock(&s.commander).map_or("none".to_string(), |(c, _)| c.to_string());
+            s.reply(
+                id,
+                &format!("stats {} commander={holder} you={id}", s.counters.text(n)),
+            );
+        }
+        ("RELEASE", None, None) => {
+            if s.release_commander(id) {
+                s.reply(id, "released: another client may command now");
+            } else {
+                s.reply(id, "released: this client did not hold the commander role");
+            }
         }
         ("EXECUTE", Some(plan_id), None) => execute(s, id, plan_id),
+        ("REGISTRATION", Some(_), _) => {
+            // The rest of the text is the path (it may hold spaces).
+            let path = text.trim_start()[verb.len()..].trim();
+            load_registration(s, id, path);
+        }
         _ => s.refuse(
             id,
             status_code::UNKNOWN_INSTRUCTION,
-            &format!("unknown command {text:?}; the commands are ESTOP, EXECUTE plan-N, STATS"),
+            &format!("unknown command {text:?}; the commands are {COMMANDS}"),
+        ),
+    }
+}
+
+/// `REGISTRATION PATH` (a file on the bridge's machine, as `navi register
+/// --json` writes it) or `REGISTRATION NONE`: from now on Entry/Target are
+/// read as image (RAS) points through it and `NeedleToImage` is streamed.
+/// A file that does not load changes nothing.
+fn load_registration(s: &Arc<Shared>, id: u64, path: &str) {
+    if path.eq_ignore_ascii_case("none") {
+        *lock(&s.registration) = None;
+        s.broadcast(&string_msg(
+            DEVICE_REPLY,
+            "registration none: Entry/Target are robot-frame points, no NeedleToImage",
+            now_stamp(),
+        ));
+        return;
+    }
+    match Registration::load(std::path::Path::new(path)) {
+        Ok(reg) => {
+            *lock(&s.registration) = Some(Arc::new(reg));
+            s.broadcast(&string_msg(
+                DEVICE_REPLY,
+                &format!(
+                    "registration {path}: Entry/Target are RAS image points; NeedleToImage streams"
+                ),
+                now_stamp(),
+            ));
+        }
+        Err(e) => s.refuse(
+            id,
+            status_code::CONFIG_ERROR,
+            &format!("{e}; the registration is unchanged"),
         ),
     }
 }
