@@ -6,7 +6,11 @@ Checks, against a running bridge on an emulated arm:
 2. a POINT message with Entry and Target gets the Plan STRING;
 3. garbage on other connections (bad version, bad CRC, random bytes) is
    refused and counted, and this client keeps receiving the stream.
-Usage: python3 igtl_pyigtl_client.py --port PORT --navi PATH_TO_NAVI
+With --registration REG.json (the bridge runs with the same file):
+NeedleToImage equals ras_from_lps @ inv(rcs_from_ct) @ fk(q) at the angles of
+the same timestamp (computed here with numpy from `navi fk`), and the
+Entry/Target points are sent in RAS image coordinates.
+Usage: python3 igtl_pyigtl_client.py --port PORT --navi PATH_TO_NAVI [--registration REG.json]
 Prints one line per check and `N passed, N failed` last; exits 1 on failure.
 """
 import argparse
@@ -24,7 +28,13 @@ import pyigtl
 ap = argparse.ArgumentParser()
 ap.add_argument("--port", type=int, required=True)
 ap.add_argument("--navi", required=True)
+ap.add_argument("--registration")
 args = ap.parse_args()
+RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+rcs_from_ct = None
+if args.registration:
+    with open(args.registration) as f:
+        rcs_from_ct = np.array(json.load(f)["fixed_from_moving"])
 
 passed = 0
 failed = 0
@@ -85,15 +95,42 @@ check("NeedleToRobot matches navi fk at the JointAngles",
       np.allclose(m[:3, :3], expected[:3, :3], atol=1e-5) and np.allclose(m[:3, 3], expected[:3, 3], atol=1e-2),
       f"\n{m}\nvs\n{expected}")
 
+if rcs_from_ct is not None:
+    deadline = time.time() + 10
+    latest, pair = {}, None
+    while pair is None and time.time() < deadline:
+        for msg in client.get_latest_messages():
+            latest[msg.device_name] = msg
+        a, img = latest.get("JointAngles"), latest.get("NeedleToImage")
+        if a is not None and img is not None and a.timestamp == img.timestamp:
+            pair = ([float(w) for w in a.string.split()[1:]], np.array(img.matrix))
+        time.sleep(0.005)
+    check("NeedleToImage streams with a registration", pair is not None, "no NeedleToImage")
+    if pair is not None:
+        expected = RAS_FROM_LPS @ np.linalg.inv(rcs_from_ct) @ fk(pair[0])
+        check("NeedleToImage = ras_from_lps inv(rcs_from_ct) fk(q)",
+              np.allclose(pair[1][:3, :3], expected[:3, :3], atol=1e-5)
+              and np.allclose(pair[1][:3, 3], expected[:3, 3], atol=1e-2), f"\n{pair[1]}\nvs\n{expected}")
+
+
+def to_sent(p):
+    """Robot point as the client sends it: RAS image coordinates with a registration."""
+    if rcs_from_ct is None:
+        return p
+    return list((RAS_FROM_LPS @ np.linalg.inv(rcs_from_ct) @ np.array([*p, 1.0]))[:3])
+
+
 # 2. Entry/Target -> Plan.
 entry, target = [1805.0, 5.0, 65.0], [1847.4, 5.0, 107.4]
-client.send_message(pyigtl.PointMessage(positions=[entry, target], names=["Entry", "Target"],
-                                        device_name="Points"))
+client.send_message(pyigtl.PointMessage(positions=[to_sent(entry), to_sent(target)],
+                                        names=["Entry", "Target"], device_name="Points"))
 plan = client.wait_for_message("Plan", timeout=10)
 check("Entry/Target POINT gets a Plan STRING", plan is not None and plan.string.startswith("plan-"),
       plan.string if plan else "no Plan message")
 if plan is not None and plan.string.startswith("plan-"):
     fields = dict(w.split("=") for w in plan.string.split()[1:])
+    check("the plan names the frame of the points",
+          fields["frame"] == ("robot" if rcs_from_ct is None else "image_ras"), plan.string)
     qp = [float(x) for x in fields["q_rad"].split(",")]
     tip = fk(qp)[:3, 3]
     check("the plan puts the needle tip at the entry point", np.allclose(tip, entry, atol=1e-2), f"{tip}")
