@@ -93,3 +93,89 @@ fn cpp_reference_client_receives_the_stream_and_gets_a_plan() {
         assert!((m[r * 4 + 3] - pose.translation_mm[r]).abs() < 1e-3, "t{r}");
     }
 }
+
+/// The C++ library as a tracker server (tests/igtl/cpp_tracker_server.cpp)
+/// for `navi igtl track`: its TRANSFORMs and (sec, frac) timestamps come out
+/// exactly in the CSV, the corrupted one is refused, the close ends the command.
+#[test]
+fn cpp_reference_tracker_server_feeds_navi_igtl_track() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/igtl/cpp_tracker_server.cpp");
+    let exe = std::env::temp_dir().join(format!("navi-igtl-cpp-tracker-{}", std::process::id()));
+    let built = Path::new(INCLUDE).join("igtlServerSocket.h").exists()
+        && Command::new("g++")
+            .arg(format!("-I{INCLUDE}"))
+            .arg(&src)
+            .args(["-lOpenIGTLink", "-o"])
+            .arg(&exe)
+            .status()
+            .is_ok_and(|s| s.success());
+    if !built {
+        assert!(
+            std::env::var("NAVI_REQUIRE_LIBOPENIGTLINK").as_deref() != Ok("1"),
+            "NAVI_REQUIRE_LIBOPENIGTLINK=1 but tests/igtl/cpp_tracker_server.cpp does not build: apt-get install g++ libopenigtlink-dev"
+        );
+        println!("skipped: libopenigtlink-dev missing (apt-get install g++ libopenigtlink-dev)");
+        return;
+    }
+    let mut server = Command::new(&exe)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(server.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let port = line
+        .strip_prefix("port ")
+        .unwrap_or_else(|| panic!("{line:?}"))
+        .trim()
+        .to_string();
+    let track = Command::new(NAVI)
+        .args(["igtl", "track", "--connect", &format!("127.0.0.1:{port}")])
+        .output()
+        .unwrap();
+    let _ = server.kill();
+    let _ = server.wait();
+    let _ = std::fs::remove_file(&exe);
+    let err = String::from_utf8_lossy(&track.stderr);
+    let csv = String::from_utf8_lossy(&track.stdout);
+    println!("{csv}{err}");
+    assert!(
+        !track.status.success(),
+        "the server closing ends the command"
+    );
+    assert!(
+        err.contains("samples=3 invalid=0 bad_input=1 ignored=0"),
+        "{err}"
+    );
+    assert!(err.contains("CRC-64 mismatch"), "{err}");
+    // Exact: time stamps and translations; the quaternion to the last ulp.
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(
+        rows[0].join(","),
+        navi_register::tracker::TRACKER_CSV_HEADER
+    );
+    let expect = [
+        [
+            "2000.25",
+            "MarkerToTracker",
+            "12.5",
+            "-30.25",
+            "1500.125",
+            "1",
+        ],
+        ["2000.5", "PatientToTracker", "-100", "0.5", "2000", "1"],
+        ["2001", "PatientToTracker", "-100", "0.5", "2000", "1"],
+    ];
+    assert_eq!(rows.len(), 4, "{csv}");
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    let quats = [[h, 0.0, 0.0, h], [1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]];
+    for ((row, e), q) in rows[1..].iter().zip(expect).zip(quats) {
+        assert_eq!([row[0], row[1], row[6], row[7], row[8], row[9]], e, "{csv}");
+        for (k, qk) in q.iter().enumerate() {
+            let v: f64 = row[2 + k].parse().unwrap();
+            assert!((v - qk).abs() < 1e-15, "{csv}");
+        }
+    }
+}
