@@ -137,3 +137,91 @@ fn connecting_to_nothing_says_what_to_check() {
     );
     assert!(IgtlTracker::connect("no-port", &[], Duration::from_millis(100)).is_err());
 }
+
+/// The live source feeds registration strategy II exactly as a recording
+/// does, and hand-eye through `HandEyeTracker`, which skips the poses queued
+/// before the robot's stop.
+#[test]
+fn strategy_two_and_hand_eye_read_the_live_tracker() {
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    use navi::igtl::frames::to_wire;
+    use navi::igtl::tracker::HandEyeTracker;
+    use navi_handeye::collect::TrackerSource as HandEyeSource;
+    use navi_register::{StrategyTwoInput, TrackerReading};
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap().to_string();
+    let names = [
+        "MarkerToTracker".to_string(),
+        "PatientToTracker".to_string(),
+    ];
+    let mut src = IgtlTracker::connect(&addr, &names, Duration::from_secs(2)).unwrap();
+    let (mut server, _) = l.accept().unwrap();
+    let marker = Isometry3::from_parts(
+        Translation3::new(10.0, 20.0, 1500.0),
+        UnitQuaternion::from_scaled_axis(Vector3::new(0.1, 0.2, 0.3)),
+    );
+    let patient = Isometry3::from_parts(
+        Translation3::new(-50.0, 5.0, 1700.0),
+        UnitQuaternion::from_scaled_axis(Vector3::new(-0.2, 0.05, 1.0)),
+    );
+    let wire = |iso: &Isometry3<f64>| to_wire(&iso.to_homogeneous()).matrix;
+    let mut t = 10.0;
+    let mut frame = move |server: &mut TcpStream, m: &Isometry3<f64>, p: &Isometry3<f64>| {
+        t += 0.02;
+        server
+            .write_all(&transform("MarkerToTracker", t, wire(m)))
+            .unwrap();
+        server
+            .write_all(&transform("PatientToTracker", t, wire(p)))
+            .unwrap();
+    };
+    for _ in 0..5 {
+        frame(&mut server, &marker, &patient);
+    }
+    let reading = TrackerReading {
+        marker_tool: "MarkerToTracker",
+        patient_tool: "PatientToTracker",
+        samples: 5,
+    };
+    let input = StrategyTwoInput::from_tracker(
+        &mut src,
+        &reading,
+        Isometry3::identity(),
+        Isometry3::identity(),
+        Isometry3::identity(),
+    )
+    .unwrap();
+    // f32 on the wire: 1e-4 mm at 1.7 m.
+    assert!((input.loc_from_m.translation.vector - marker.translation.vector).norm() < 1e-3);
+    assert!(input.loc_from_m.rotation.angle_to(&marker.rotation) < 1e-6);
+    assert!((input.loc_from_pat.translation.vector - patient.translation.vector).norm() < 1e-3);
+
+    // Hand-eye: poses queued during a "motion" are skipped; the ones sent
+    // after the stop are averaged, relative to the reference tool.
+    for _ in 0..20 {
+        frame(&mut server, &Isometry3::identity(), &patient); // stale
+    }
+    std::thread::sleep(Duration::from_millis(100)); // they reach the socket
+    let mut he = HandEyeTracker {
+        source: src,
+        tool: "MarkerToTracker".into(),
+        reference: Some("PatientToTracker".into()),
+        samples: 3,
+    };
+    let writer = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(200));
+        for _ in 0..3 {
+            frame(&mut server, &marker, &patient);
+        }
+        server
+    });
+    let pose = he.tool_in_ref(&Isometry3::identity()).unwrap();
+    let expected = patient.inverse() * marker;
+    assert!(
+        (pose.translation.vector - expected.translation.vector).norm() < 1e-3,
+        "{pose} vs {expected}"
+    );
+    assert!(pose.rotation.angle_to(&expected.rotation) < 1e-6);
+    assert_eq!(he.source.counters().discarded, 40);
+    drop(writer.join().unwrap());
+}

@@ -16,7 +16,8 @@
 //! closed. When the server goes away the source **stops cleanly**: one
 //! [`TrackerError::Disconnected`], then `Ok(None)` (end of stream); it does
 //! not reconnect, so a registration never silently mixes two tracker
-//! sessions. Host/docs/IGTL.md documents the command.
+//! sessions. [`HandEyeTracker`] adapts it to navi-handeye's tracker trait.
+//! host/docs/IGTL.md documents the command.
 
 use std::io::Read;
 use std::net::{TcpStream, ToSocketAddrs};
@@ -44,14 +45,16 @@ pub struct TrackCounters {
     pub bad_input: u64,
     /// Well-formed messages not taken (other types or device names).
     pub ignored: u64,
+    /// Messages thrown away unread as stale ([`IgtlTracker::discard_buffered`]).
+    pub discarded: u64,
 }
 
 impl std::fmt::Display for TrackCounters {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "samples={} invalid={} bad_input={} ignored={}",
-            self.samples, self.invalid, self.bad_input, self.ignored
+            "samples={} invalid={} bad_input={} ignored={} discarded={}",
+            self.samples, self.invalid, self.bad_input, self.ignored, self.discarded
         )
     }
 }
@@ -125,6 +128,41 @@ impl IgtlTracker {
     /// The reason of the last refusal, taken (each is reported once).
     pub fn take_refusal(&mut self) -> Option<String> {
         self.last_refusal.take()
+    }
+
+    /// Throws away what the server sent so far and is not read yet (whole
+    /// messages; a partial one is kept), so the next sample is one sent
+    /// after this call: what a caller wants after the robot moved, since
+    /// the socket queues the poses of the motion. Never blocks.
+    pub fn discard_buffered(&mut self) {
+        if let Some(stream) = self.stream.as_mut() {
+            let mut chunk = vec![0u8; 64 * 1024];
+            if stream.set_nonblocking(true).is_ok() {
+                // Bounded: at most 16 MiB of stale data per call.
+                for _ in 0..256 {
+                    match stream.read(&mut chunk) {
+                        Ok(0) => break, // closed: next_sample reports it
+                        Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
+                        Err(_) => break, // WouldBlock: nothing more queued
+                    }
+                }
+                let _ = stream.set_nonblocking(false);
+            }
+        }
+        let mut used = 0;
+        while self.buf.len() >= used + HEADER_SIZE {
+            // A bad header is left for next_sample to report.
+            let Ok(h) = Header::decode(&self.buf[used..used + HEADER_SIZE]) else {
+                break;
+            };
+            let end = used + HEADER_SIZE + h.body_len();
+            if self.buf.len() < end {
+                break;
+            }
+            used = end;
+            self.counters.discarded += 1;
+        }
+        self.buf.drain(..used);
     }
 
     fn refuse(&mut self, why: String) {
@@ -263,5 +301,61 @@ impl TrackerSource for IgtlTracker {
                 Err(e) => return Err(self.close(format!("read failed: {e}"))),
             }
         }
+    }
+}
+
+/// navi-handeye's tracker input over OpenIGTLink: the tool's pose in the
+/// tracker's reference frame at each robot stop, as the mean of `samples`
+/// valid readings sent after the robot reported the stop (older, queued
+/// poses of the motion are discarded). With `reference`, the pose is
+/// `inv(reference_in_tracker) * tool_in_tracker`, each the mean of its own
+/// readings (both tools stand still meanwhile); without, `tool_in_tracker`
+/// (PlusServer's `ToolToReference` already is).
+pub struct HandEyeTracker {
+    pub source: IgtlTracker,
+    pub tool: String,
+    pub reference: Option<String>,
+    pub samples: usize,
+}
+
+impl HandEyeTracker {
+    fn read(&mut self) -> Result<Isometry3<f64>, TrackerError> {
+        let need = self.samples.max(1);
+        self.source.discard_buffered();
+        let mut tool = Vec::with_capacity(need);
+        let mut reference = Vec::with_capacity(need);
+        let ref_need = if self.reference.is_some() { need } else { 0 };
+        while tool.len() < need || reference.len() < ref_need {
+            let Some(s) = self.source.next_sample()? else {
+                return Err(TrackerError::NotEnoughSamples {
+                    name: self.tool.clone(),
+                    got: tool.len(),
+                    need,
+                });
+            };
+            if !s.valid {
+                continue;
+            }
+            if s.name == self.tool && tool.len() < need {
+                tool.push(s.tool_in_tracker);
+            } else if self.reference.as_deref() == Some(s.name.as_str()) && reference.len() < need {
+                reference.push(s.tool_in_tracker);
+            }
+        }
+        let tool_in_tracker = navi_register::tracker::mean_of(&tool);
+        Ok(if self.reference.is_some() {
+            navi_register::tracker::mean_of(&reference).inverse() * tool_in_tracker
+        } else {
+            tool_in_tracker
+        })
+    }
+}
+
+impl navi_handeye::collect::TrackerSource for HandEyeTracker {
+    fn tool_in_ref(
+        &mut self,
+        _robot_ee_in_base: &Isometry3<f64>,
+    ) -> Result<Isometry3<f64>, String> {
+        self.read().map_err(|e| e.to_string())
     }
 }
