@@ -98,7 +98,7 @@ impl IgtlTracker {
             .ok_or_else(|| disconnected(format!("{addr} resolves to no address")))?;
         let stream = TcpStream::connect_timeout(&sock, Duration::from_secs(5)).map_err(|e| {
             disconnected(format!(
-                "cannot connect to the tracker server at {addr}: {e}; is PlusServer running there?"
+                "cannot connect to the tracker server at {addr}: {e} (is PlusServer running there?)"
             ))
         })?;
         let _ = stream.set_nodelay(true);
