@@ -1,6 +1,6 @@
 //! Issue 11, strategy I and plan and place, on the emulated arm as a user
 //! runs it: `navi serve --emulated`, `navi mode passive`, `navi sim hand`
-//! (the simulated hand), `navi ct-workflow touch` and `plan --execute`,
+//! (the simulated hand), `navi ct touch` and `plan --execute`,
 //! each its own process. Every test has its own socket and emulated arm.
 
 use std::io::{BufRead, BufReader};
@@ -192,7 +192,7 @@ fn a_hand_moves_the_passive_arm_and_touch_records_the_marker_centre() {
         &[
             "--arm-config",
             &cfg_s,
-            "ct-workflow",
+            "ct",
             "touch",
             "--out",
             &csv_s,
@@ -249,7 +249,7 @@ fn a_hand_moves_the_passive_arm_and_touch_records_the_marker_centre() {
         &[
             "--arm-config",
             &cfg_s,
-            "ct-workflow",
+            "ct",
             "touch",
             "--out",
             &csv_s,
@@ -278,10 +278,7 @@ fn touch_and_hand_are_refused_on_a_locked_arm_and_change_nothing() {
     assert!(modes(&before).iter().all(|m| m == "locked"), "{before}");
 
     let csv = dir.join("touched.csv");
-    let out = navi(
-        &sock,
-        &["ct-workflow", "touch", "--out", &csv.display().to_string()],
-    );
+    let out = navi(&sock, &["ct", "touch", "--out", &csv.display().to_string()]);
     refused(&out, "navi mode passive");
     assert!(!csv.exists(), "a refused touch wrote {}", csv.display());
 
@@ -364,7 +361,7 @@ fn plan_from_ct_executes_through_the_server_and_leaves_the_arm_locked() {
     let (_server, sock) = serve(&dir, &[]);
     let (e_s, t_s) = (p_text(&e_ct), p_text(&t_ct));
     let args = [
-        "ct-workflow",
+        "ct",
         "plan",
         "--registration",
         &reg_s,
@@ -472,7 +469,7 @@ fn a_bad_registration_is_refused_with_a_reason_and_nothing_moves() {
         let out = navi(
             &sock,
             &[
-                "ct-workflow",
+                "ct",
                 "plan",
                 "--registration",
                 &path.display().to_string(),
@@ -620,10 +617,7 @@ fn touch_is_refused_while_the_arm_moves() {
         .expect("navi sim hand");
     std::thread::sleep(std::time::Duration::from_millis(500));
     let csv = dir.join("touched.csv");
-    let out = navi(
-        &sock,
-        &["ct-workflow", "touch", "--out", &csv.display().to_string()],
-    );
+    let out = navi(&sock, &["ct", "touch", "--out", &csv.display().to_string()]);
     refused(&out, "joint 1 moved");
     refused(&out, "hold the probe still");
     assert!(!csv.exists());

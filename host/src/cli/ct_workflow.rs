@@ -1,8 +1,8 @@
 //! `navi ct touch` and `navi ct plan` (issue 11, sections 3 and 4): the
 //! touch probe of registration strategy I and plan and place from CT
-//! coordinates, a thin layer over [`crate::workflow::ct`]. The lead wires
+//! coordinates, a thin layer over [`crate::workflow::ct`]. `navi ct` wires
 //! [`TouchArgs`]/[`run_touch`] and [`PlanArgs`]/[`run_plan`] under
-//! `navi ct`; until then they run as the hidden `navi ct-workflow touch|plan`.
+//! `navi ct` (host/src/cli/ct.rs).
 
 use std::path::PathBuf;
 
@@ -229,27 +229,4 @@ pub fn run_plan(args: &PlanArgs, ctx: &Context) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// The hidden `navi ct-workflow` until the lead moves these under `navi ct`.
-#[derive(Debug, clap::Subcommand)]
-pub enum CtWorkflowCommand {
-    /// Record the marker centre under the probe (passive arm).
-    Touch(TouchArgs),
-    /// Plan (and with --execute place) the needle from CT coordinates.
-    Plan(PlanArgs),
-}
-
-/// Arguments of `navi ct-workflow`.
-#[derive(Debug, clap::Args)]
-pub struct CtWorkflowArgs {
-    #[command(subcommand)]
-    pub command: CtWorkflowCommand,
-}
-
-pub fn run(args: &CtWorkflowArgs, ctx: &Context) -> anyhow::Result<()> {
-    match &args.command {
-        CtWorkflowCommand::Touch(a) => run_touch(a, ctx),
-        CtWorkflowCommand::Plan(a) => run_plan(a, ctx),
-    }
 }

@@ -107,9 +107,6 @@ pub enum Command {
     Handeye(handeye::HandeyeArgs),
     /// Pivot calibration of a tracked pointer from a pose CSV.
     Pivot(handeye::PivotArgs),
-    /// CT workflow, arm side (touch probe, plan and place); moves under `navi ct`.
-    #[command(hide = true)]
-    CtWorkflow(ct_workflow::CtWorkflowArgs),
     /// Paired-point registration of two marker lists (CT to robot), FRE,
     /// predicted TRE; `register patient-frame` for Pat_CS.
     Register(register::RegisterArgs),
@@ -165,7 +162,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Igtl(args) => igtl::run(&args, &ctx),
         Command::Handeye(args) => handeye::run(&args, &ctx),
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
-        Command::CtWorkflow(args) => ct_workflow::run(&args, &ctx),
         Command::Register(args) => register::run(&args, &ctx),
         Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
         Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
