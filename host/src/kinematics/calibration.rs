@@ -124,6 +124,14 @@ pub enum CalibrationError {
         /// Fewest distinct poses that can reach `expected_rank`.
         needed_poses: usize,
     },
+    /// The needle data cannot identify what its kind identifies (tip
+    /// positions: dn1..dn3; full poses: dn1..dn6).
+    NeedleRankDeficient {
+        rank: usize,
+        expected_rank: usize,
+        /// Bit `n - 1` set for each unidentified dn`n`.
+        unidentified_mask: u8,
+    },
 }
 
 impl CalibrationError {
@@ -164,6 +172,23 @@ impl fmt::Display for CalibrationError {
                 f,
                 "positions look like metres; give millimetres (every position is within {max_mm:.3} mm of the base origin, the arm reaches {reach_mm:.0} mm)"
             ),
+            Self::NeedleRankDeficient {
+                rank,
+                expected_rank,
+                unidentified_mask,
+            } => {
+                let names: Vec<String> = (0..6)
+                    .filter(|i| unidentified_mask & (1 << i) != 0)
+                    .map(|i| format!("dn{}", i + 1))
+                    .collect();
+                write!(
+                    f,
+                    "the needle poses cannot identify {}: rank {rank} where {expected_rank} is needed; \
+                     place the needle tip at poses spread over every joint's range (at least 3 \
+                     distinct orientations)",
+                    names.join(", ")
+                )
+            }
             Self::RankDeficient {
                 rank,
                 expected_rank,
@@ -266,7 +291,7 @@ fn linearise(
 /// Picks the identifiable columns of a column-normalised Jacobian: greedy
 /// column-pivoted Gram-Schmidt, stopping when the largest remaining column
 /// norm falls below `tol`. Returns the chosen columns in pivot order.
-fn select_columns(scaled: &DMatrix<f64>, candidates: &[usize], tol: f64) -> Vec<usize> {
+pub(crate) fn select_columns(scaled: &DMatrix<f64>, candidates: &[usize], tol: f64) -> Vec<usize> {
     let mut remaining: Vec<(usize, DVector<f64>)> = candidates
         .iter()
         .map(|&c| (c, scaled.column(c).into_owned()))
@@ -371,12 +396,12 @@ fn check_rank(
     })
 }
 
-/// Identifies the error parameters from `measurements`, starting at `initial`.
-pub fn calibrate(
+/// The checks every calibration makes before using its data: finite
+/// numbers, orthonormal rotations, millimetres (not metres).
+pub(crate) fn validate_measurements(
     measurements: &[Measurement],
-    initial: &ErrorParams,
-    opts: &CalibrationOptions,
-) -> Result<CalibrationReport, CalibrationError> {
+    reach_mm: f64,
+) -> Result<(), CalibrationError> {
     for (index, m) in measurements.iter().enumerate() {
         let finite = m.q_rad.0.iter().all(|v| v.is_finite())
             && m.position_mm.iter().all(|v| v.is_finite())
@@ -393,7 +418,6 @@ pub fn calibrate(
             }
         }
     }
-    let reach_mm = NaviModel::new(initial).reach_mm();
     let max_mm = measurements
         .iter()
         .map(|m| m.position_mm.norm())
@@ -401,6 +425,16 @@ pub fn calibrate(
     if !measurements.is_empty() && max_mm < METRES_FRACTION_OF_REACH * reach_mm {
         return Err(CalibrationError::PositionsLookLikeMetres { max_mm, reach_mm });
     }
+    Ok(())
+}
+
+/// Identifies the error parameters from `measurements`, starting at `initial`.
+pub fn calibrate(
+    measurements: &[Measurement],
+    initial: &ErrorParams,
+    opts: &CalibrationOptions,
+) -> Result<CalibrationReport, CalibrationError> {
+    validate_measurements(measurements, NaviModel::new(initial).reach_mm())?;
     let w = opts.rotation_weight_mm_per_rad;
     let before = ResidualStats::of(&position_errors_mm(initial, measurements)?);
     let (mut r, jac) = linearise(initial, measurements, w, true)?;

@@ -315,30 +315,38 @@ fn residual(target: &Pose, actual: &Pose, w: f64) -> (SVector<f64, 6>, f64, f64)
 }
 
 /// Solves `a x = b` for a symmetric positive definite 6x6 `a` by an
-/// unrolled Cholesky factorisation (the LM step; nalgebra's generic one
+/// unrolled LDL^T factorisation (the LM step; nalgebra's generic Cholesky
 /// costs about twice as much at this size). `None` if `a` is not positive
-/// definite.
+/// definite. Reads only the lower triangle of `a`.
 // Index loops read like the textbook factorisation; iterators would not.
 #[allow(clippy::needless_range_loop)]
 #[inline]
 fn solve_spd6(a: &SMatrix<f64, 6, 6>, b: &SVector<f64, 6>) -> Option<SVector<f64, 6>> {
+    // LDL^T with the reciprocal pivots kept: 6 divisions and no square
+    // root, where L L^T with divisions in both substitutions put 6 sqrt and
+    // 18 divisions on one dependency chain (a fifth of the refinement).
     const N: usize = 6;
     let mut l = [[0.0f64; N]; N];
+    let mut dd = [0.0f64; N];
+    let mut inv_d = [0.0f64; N];
+    // ld[k] = l[j][k] * d[k] for the current row j.
     for j in 0..N {
+        let mut ld = [0.0f64; N];
         let mut d = a[(j, j)];
         for k in 0..j {
-            d -= l[j][k] * l[j][k];
+            ld[k] = l[j][k] * dd[k];
+            d -= l[j][k] * ld[k];
         }
         if d.is_nan() || d <= 0.0 {
             return None;
         }
-        let d = d.sqrt();
-        l[j][j] = d;
         let inv = 1.0 / d;
+        dd[j] = d;
+        inv_d[j] = inv;
         for i in j + 1..N {
             let mut v = a[(i, j)];
             for k in 0..j {
-                v -= l[i][k] * l[j][k];
+                v -= l[i][k] * ld[k];
             }
             l[i][j] = v * inv;
         }
@@ -349,17 +357,48 @@ fn solve_spd6(a: &SMatrix<f64, 6, 6>, b: &SVector<f64, 6>) -> Option<SVector<f64
         for k in 0..i {
             v -= l[i][k] * y[k];
         }
-        y[i] = v / l[i][i];
+        y[i] = v;
     }
     let mut x = SVector::<f64, 6>::zeros();
     for i in (0..N).rev() {
-        let mut v = y[i];
+        let mut v = y[i] * inv_d[i];
         for k in i + 1..N {
             v -= l[k][i] * x[k];
         }
-        x[i] = v / l[i][i];
+        x[i] = v;
     }
     Some(x)
+}
+
+/// The Gauss-Newton normal equations `(Jw^T Jw, Jw^T e)` of the weighted
+/// Jacobian `Jw` (rotation rows times `w`; `e` is weighted already), lower
+/// triangle only (all [`solve_spd6`] reads): half the products of nalgebra's
+/// `jt * jw`, which was a fifth of the refinement's time.
+// Index loops read like the sums they compute.
+#[allow(clippy::needless_range_loop)]
+#[inline]
+fn normal_equations(
+    jac: &SMatrix<f64, 6, 6>,
+    e: &SVector<f64, 6>,
+    w: f64,
+) -> (SMatrix<f64, 6, 6>, SVector<f64, 6>) {
+    let w2 = w * w;
+    let mut a = SMatrix::<f64, 6, 6>::zeros();
+    let mut g = SVector::<f64, 6>::zeros();
+    for i in 0..JOINTS {
+        let ci = jac.column(i);
+        for j in 0..=i {
+            let cj = jac.column(j);
+            let lin = ci[0] * cj[0] + ci[1] * cj[1] + ci[2] * cj[2];
+            let ang = ci[3] * cj[3] + ci[4] * cj[4] + ci[5] * cj[5];
+            a[(i, j)] = lin + w2 * ang;
+        }
+        g[i] = ci[0] * e[0]
+            + ci[1] * e[1]
+            + ci[2] * e[2]
+            + w * (ci[3] * e[3] + ci[4] * e[4] + ci[5] * e[5]);
+    }
+    (a, g)
 }
 
 /// Refines `seed` onto the model by Levenberg-Marquardt. Always returns the best
@@ -399,19 +438,11 @@ pub fn refine(
         }
         history[iterations % STALL_WINDOW] = cost;
         iterations += 1;
-        let mut jw: SMatrix<f64, 6, 6> = jac;
-        for c in 0..JOINTS {
-            for r in 3..6 {
-                jw[(r, c)] *= w;
-            }
-        }
-        let jt = jw.transpose();
-        let mut a = jt * jw;
+        let (mut a, g) = normal_equations(&jac, &e, w);
         let scale = a.diagonal().max().max(1.0);
         for i in 0..JOINTS {
             a[(i, i)] += lambda * scale;
         }
-        let g = jt * e;
         let Some(dq) = solve_spd6(&a, &g) else {
             lambda *= 10.0;
             continue;
@@ -457,7 +488,7 @@ pub fn refine(
 }
 
 /// Iterations over which a refinement must make progress.
-const STALL_WINDOW: usize = 7;
+const STALL_WINDOW: usize = 5;
 /// Progress required over [`STALL_WINDOW`] iterations while the residual is
 /// above acceptance: the cost must fall below this fraction (converging
 /// refinements fall by orders of magnitude).
@@ -495,6 +526,8 @@ struct Collector {
 }
 
 impl Collector {
+    /// Refines `seed`; returns the refined configuration when it reaches
+    /// the pose (inside the limits or not).
     fn try_seed(
         &mut self,
         model: &NaviModel,
@@ -503,7 +536,7 @@ impl Collector {
         seed_exact: bool,
         limits: &JointLimits,
         opts: &IkOptions,
-    ) {
+    ) -> Option<JointVector> {
         // The error parameters move a solution by far less than this, so a
         // seed this far outside the limits cannot refine into them (a
         // clamped seed says nothing about the limits: the pose is out of reach).
@@ -512,10 +545,10 @@ impl Collector {
             if seed_exact {
                 note_violation(&mut self.limit_violation, v, limits);
             }
-            return;
+            return None;
         }
         let Ok(mut s) = refine(model, tool_in_base, seed, opts) else {
-            return;
+            return None;
         };
         // The refinement wraps to (-pi, pi]; bring each angle by a whole
         // turn into its range where the joint has one (q6 = pi is -pi).
@@ -527,11 +560,11 @@ impl Collector {
             {
                 self.best_residual = Some(s);
             }
-            return;
+            return None;
         }
         if let Some(v) = limits.violation(&s.q_rad) {
             note_violation(&mut self.solution_violation, v, limits);
-            return;
+            return Some(s.q_rad);
         }
         // Within the rounding slack of a limit: put it exactly inside.
         s.q_rad = limits.clamp(&s.q_rad);
@@ -545,6 +578,7 @@ impl Collector {
         if !duplicate {
             self.found.push(s);
         }
+        Some(s.q_rad)
     }
 }
 
@@ -648,6 +682,7 @@ fn solve_seeds(
         }
         order.sort_by(|&a, &b| margin[b].total_cmp(&margin[a]));
     }
+    let mut refined: [Option<JointVector>; MAX_BRANCHES] = [None; MAX_BRANCHES];
     for &i in order.iter() {
         if !live[i] {
             if let Some(v) = skipped[i] {
@@ -661,20 +696,38 @@ fn solve_seeds(
         // millimetres, enough to send a near-straight elbow to the wrong
         // branch without this. Only the seed's own branch is recomputed,
         // and only when the seed is about to be refined.
-        let corrected = model
-            .tool_in_base(&seeds[i])
-            .ok()
-            .and_then(|p| {
-                let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
-                // Same branch layout (same number of q1 branches): same index.
-                closed_form_branch(&x, g, ELBOW_SEED_MIN_RAD, i, n_q1)
-            })
-            .or_else(|| closed_form_branch(tool_in_base, g, ELBOW_SEED_MIN_RAD, i, n_q1));
-        if let Some((q, corrected_exact)) = corrected {
+        // The other wrist branch of a refined solution: the calibrated
+        // solution flipped at the wrist (q4 + pi, pi - q5, q6 + pi) is as
+        // close to it as the corrected nominal seed, without its FK and
+        // closed form (a fifth of `solve`'s time).
+        let flipped = (i % 2 == 1).then(|| refined[i - 1]).flatten().map(|q| {
+            JointVector([
+                q.0[0],
+                q.0[1],
+                q.0[2],
+                wrap_angle_rad(q.0[3] + PI),
+                wrap_angle_rad(PI - q.0[4]),
+                wrap_angle_rad(q.0[5] + PI),
+            ])
+        });
+        if let Some(q) = flipped {
             seeds[i] = q;
-            exact[i] = exact[i] || corrected_exact;
+        } else {
+            let corrected = model
+                .tool_in_base(&seeds[i])
+                .ok()
+                .and_then(|p| {
+                    let x = tool_in_base.then(&p.inverse()).then(tool_in_base);
+                    // Same branch layout (same number of q1 branches): same index.
+                    closed_form_branch(&x, g, ELBOW_SEED_MIN_RAD, i, n_q1)
+                })
+                .or_else(|| closed_form_branch(tool_in_base, g, ELBOW_SEED_MIN_RAD, i, n_q1));
+            if let Some((q, corrected_exact)) = corrected {
+                seeds[i] = q;
+                exact[i] = exact[i] || corrected_exact;
+            }
         }
-        acc.try_seed(model, tool_in_base, &seeds[i], exact[i], limits, opts);
+        refined[i] = acc.try_seed(model, tool_in_base, &seeds[i], exact[i], limits, opts);
         if first_only && !acc.found.is_empty() {
             break;
         }
@@ -750,7 +803,10 @@ pub const ROLL_GRID_STEPS: usize = 36;
 /// A needle alignment: tool pose, roll chosen about the needle axis and its IK solution.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NeedleAlignment {
+    /// The tool pose the solution reaches.
     pub tool_in_base: Pose,
+    /// The needle pose (equal to `tool_in_base` for the nominal needle).
+    pub needle_in_base: Pose,
     /// Rotation about the needle (tool x) axis applied to `needle_in_base`.
     pub roll_rad: f64,
     pub solution: IkSolution,
@@ -767,8 +823,30 @@ pub fn align_needle(
     limits: &JointLimits,
     opts: &IkOptions,
 ) -> Result<NeedleAlignment, IkError> {
+    align_needle_with(
+        model,
+        &Pose::IDENTITY,
+        needle_rotation_in_base,
+        tip_mm,
+        limits,
+        opts,
+    )
+}
+
+/// [`align_needle`] for a needle frame that is not the tool frame:
+/// `tool_in_needle` (from [`super::needle::NeedleParams::tool_in_needle`])
+/// maps each candidate needle pose to the tool pose the IK must reach.
+pub fn align_needle_with(
+    model: &NaviModel,
+    tool_in_needle: &Pose,
+    needle_rotation_in_base: &Matrix3<f64>,
+    tip_mm: &Vector3<f64>,
+    limits: &JointLimits,
+    opts: &IkOptions,
+) -> Result<NeedleAlignment, IkError> {
     let g = model.geometry();
-    let pose_at = |roll: f64| Pose::new(needle_rotation_in_base * rot_x(roll), *tip_mm);
+    let needle_at = |roll: f64| Pose::new(needle_rotation_in_base * rot_x(roll), *tip_mm);
+    let pose_at = |roll: f64| needle_at(roll).then(tool_in_needle);
     let best_margin = |roll: f64| -> f64 {
         closed_form_nominal(&pose_at(roll), g, limits)
             .iter()
@@ -810,6 +888,7 @@ pub fn align_needle(
             Ok(solution) => {
                 return Ok(NeedleAlignment {
                     tool_in_base: target,
+                    needle_in_base: needle_at(roll),
                     roll_rad: wrap_angle_rad(roll),
                     solution,
                 })

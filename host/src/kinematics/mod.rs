@@ -15,7 +15,10 @@
 //! - [`dh`]: generic standard-DH chain, [`dh::UR5`];
 //! - [`calibration`] and [`dataset`]: identification with rank detection, and
 //!   the seeded thesis-like data generator;
-//! - [`targeting`]: eqs. 69-79, entry/target to needle pose and joints.
+//! - [`needle`]: the needle end-effector's six parameters dn1..dn6, their
+//!   calibration with the arm fixed and the identifiability report;
+//! - [`targeting`]: eqs. 69-79, entry/target to needle pose and joints, and
+//!   the approach along the needle axis.
 //!
 //! ```
 //! use navi::kinematics::{ik, JointLimits, JointVector, NaviModel};
@@ -32,9 +35,11 @@ pub mod dataset;
 pub mod dh;
 pub mod ik;
 pub mod model;
+pub mod needle;
 pub mod targeting;
 pub mod types;
 
+pub use needle::{NeedleParams, NEEDLE_PARAMS};
 pub use model::{four_bar, FourBar, KinematicsError, NaviModel, NominalGeometry, NAVI_GEOMETRY};
 pub use types::{
     rotation_angle_rad, ErrorParams, JointLimits, JointVector, ParamKind, Pose, ERROR_PARAMS,

@@ -4,6 +4,7 @@
 
 use super::ik::{self, IkError, IkOptions};
 use super::model::{KinematicsError, NaviModel};
+use super::needle::{needle_in_base, NeedleParams};
 use super::types::{rot_x, rot_y, JointLimits, JointVector, Pose, JOINTS};
 use crate::arm_config::RAD_PER_COUNT;
 use core::fmt;
@@ -30,8 +31,10 @@ pub const MAX_MOVE_TIME_S: f64 = u16::MAX as f64 / 1000.0;
 /// A planned needle placement.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NeedlePlan {
-    /// Needle (tool) frame with the tip at E and +x along E->T (NCS convention).
+    /// Needle frame with the tip at E and +x along E->T (NCS convention).
     pub needle_in_rcs: Pose,
+    /// The tool frame there (equal to `needle_in_rcs` for the nominal needle).
+    pub tool_in_rcs: Pose,
     /// Insertion depth |ET|.
     pub depth_mm: f64,
     /// Eq. 74: tip translation from the initial needle pose.
@@ -185,9 +188,33 @@ pub fn phi_theta(direction_in_needle: &Vector3<f64>) -> (f64, f64) {
 }
 
 /// Plans the needle placement from entry `entry_mm` to `target_mm` (RCS),
-/// starting from the configuration `initial_q`.
+/// starting from the configuration `initial_q`, for the nominal needle
+/// end-effector (needle frame = tool frame).
 pub fn plan(
     model: &NaviModel,
+    entry_mm: &Vector3<f64>,
+    target_mm: &Vector3<f64>,
+    initial_q: &JointVector,
+    limits: &JointLimits,
+    opts: &IkOptions,
+) -> Result<NeedlePlan, TargetError> {
+    plan_with_needle(
+        model,
+        &NeedleParams::NOMINAL,
+        entry_mm,
+        target_mm,
+        initial_q,
+        limits,
+        opts,
+    )
+}
+
+/// [`plan`] with the needle end-effector's calibrated parameters: the
+/// needle tip (not the tool origin) goes to the entry point and the needle
+/// axis (not tool x) along the path; every predicted error is the needle's.
+pub fn plan_with_needle(
+    model: &NaviModel,
+    needle: &NeedleParams,
     entry_mm: &Vector3<f64>,
     target_mm: &Vector3<f64>,
     initial_q: &JointVector,
@@ -224,18 +251,22 @@ pub fn plan(
         });
     }
     let axis = path / depth_mm;
-    let initial_needle_in_rcs = model
-        .tool_in_base(initial_q)
-        .map_err(TargetError::Kinematics)?;
+    let initial_needle_in_rcs =
+        needle_in_base(model, needle, initial_q).map_err(TargetError::Kinematics)?;
     let translation_mm = entry_mm - initial_needle_in_rcs.translation_mm;
     let (phi_rad, theta_rad) = phi_theta(&(initial_needle_in_rcs.rotation.transpose() * axis));
     let adjusted = initial_needle_in_rcs.rotation * rot_x(phi_rad) * rot_y(theta_rad);
-    let alignment = ik::align_needle(model, &adjusted, entry_mm, limits, opts)?;
+    let alignment = ik::align_needle_with(
+        model,
+        &needle.tool_in_needle(),
+        &adjusted,
+        entry_mm,
+        limits,
+        opts,
+    )?;
     let q_rad = alignment.solution.q_rad;
     // Predicted errors (eq. 79 terms) from the calibrated model at q.
-    let reached = model
-        .tool_in_base(&q_rad)
-        .map_err(TargetError::Kinematics)?;
+    let reached = needle_in_base(model, needle, &q_rad).map_err(TargetError::Kinematics)?;
     let reached_axis = reached.rotation.column(0).into_owned();
     let entry_error_mm = (reached.translation_mm - entry_mm).norm();
     let target_error_mm = (reached.translation_mm + reached_axis * depth_mm - target_mm).norm();
@@ -272,7 +303,8 @@ pub fn plan(
         });
     }
     Ok(NeedlePlan {
-        needle_in_rcs: alignment.tool_in_base,
+        needle_in_rcs: alignment.needle_in_base,
+        tool_in_rcs: alignment.tool_in_base,
         depth_mm,
         translation_mm,
         phi_rad,

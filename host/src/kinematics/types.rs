@@ -107,13 +107,15 @@ pub fn rotation_log(r: &Matrix3<f64>) -> Vector3<f64> {
     ) * 0.5;
     let c = ((r.trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
     let s = v.norm();
+    if c > 0.0 && s <= 1e-6 {
+        // Near identity: angle / sin(angle) = 1 + angle^2 / 6 with angle =
+        // s to 1e-12 relative, without the atan2 (every converging IK
+        // iteration ends here).
+        return v * (1.0 + s * s / 6.0);
+    }
     let angle = s.atan2(c);
     if s > 1e-6 {
         return v * (angle / s);
-    }
-    if c > 0.0 {
-        // Near identity: angle / sin(angle) = 1 + angle^2 / 6.
-        return v * (1.0 + angle * angle / 6.0);
     }
     // Near a half turn: the axis from the symmetric part (1 - c) a a^T.
     let m = (r + r.transpose()) * 0.5 - Matrix3::identity() * c;
