@@ -39,8 +39,8 @@ pub mod needle;
 pub mod targeting;
 pub mod types;
 
-pub use needle::{NeedleParams, NEEDLE_PARAMS};
 pub use model::{four_bar, FourBar, KinematicsError, NaviModel, NominalGeometry, NAVI_GEOMETRY};
+pub use needle::{NeedleParams, NEEDLE_PARAMS};
 pub use types::{
     rotation_angle_rad, ErrorParams, JointLimits, JointVector, ParamKind, Pose, ERROR_PARAMS,
     JOINTS, PARAM_KINDS,

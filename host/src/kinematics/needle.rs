@@ -446,7 +446,9 @@ pub fn identifiability(model: &NaviModel, full_pose: bool) -> NeedleObservabilit
         .map(|c| c - super::types::ERROR_PARAMS + 1)
         .collect();
     identified.sort_unstable();
-    let needle_block = jac.columns(super::types::ERROR_PARAMS, NEEDLE_PARAMS).into_owned();
+    let needle_block = jac
+        .columns(super::types::ERROR_PARAMS, NEEDLE_PARAMS)
+        .into_owned();
     let svd = needle_block.svd(false, true);
     let smax = svd.singular_values.max();
     let mut unobservable = Vec::new();
