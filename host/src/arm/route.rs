@@ -75,3 +75,52 @@ pub fn execute(
         }
     }
 }
+
+/// Runs `segments` (joint targets, duration) one after the other through
+/// one session (one server connection, holding its motion lease, or one
+/// port session): the arm stays active between segments and is left in
+/// `then` after the last. Each segment is a synchronised move that starts
+/// and ends at rest: the joints' planner has no moving start (PREPARE_MOVE
+/// carries a target and a duration, the ramp starts and ends at zero
+/// speed), so a path of moves stops at every waypoint.
+///
+/// A segment that fails leaves the arm locked (the move code E-stops a
+/// move that fails once started; a refused one moved nothing, and the lock
+/// here keeps the arm from hanging active mid-path). Returns every
+/// segment's report.
+pub fn execute_path(
+    route: &Route,
+    segments: &[(Vec<f64>, f64)],
+    then: JointMode,
+) -> Result<Vec<MoveReport>, ArmError> {
+    let last = segments.len().saturating_sub(1);
+    let mode_after = |i: usize| if i == last { then } else { JointMode::Active };
+    let mut reports = Vec::with_capacity(segments.len());
+    match route.resolve()? {
+        Target::Server(path) => {
+            let mut c = ServerClient::connect(&path, "execute path")?;
+            for (i, (q, t)) in segments.iter().enumerate() {
+                match c.execute(q, Some(*t), mode_after(i)) {
+                    Ok(r) => reports.push(r),
+                    Err(e) => {
+                        let _ = c.status_call(serde_json::json!({"cmd": "mode", "mode": "locked"}));
+                        return Err(e);
+                    }
+                }
+            }
+        }
+        Target::Port(path) => {
+            let mut arm = open_port(&path, route.arm_config(), ConfigWrite::Write)?;
+            for (i, (q, t)) in segments.iter().enumerate() {
+                match arm.execute(q, Some(*t), mode_after(i)) {
+                    Ok(r) => reports.push(r),
+                    Err(e) => {
+                        let _ = arm.set_mode(JointMode::Locked);
+                        return Err(e);
+                    }
+                }
+            }
+        }
+    }
+    Ok(reports)
+}

@@ -5,8 +5,12 @@ use super::Context;
 use crate::arm_config::ArmConfig;
 use crate::kinematics::calibration::{calibrate, CalibrationOptions, Measurement, ResidualStats};
 use crate::kinematics::ik::{self, IkOptions};
+use crate::kinematics::approach::{self, Approach};
 use crate::kinematics::targeting;
-use crate::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, Pose, ERROR_PARAMS};
+use crate::kinematics::{
+    ErrorParams, JointLimits, JointVector, NaviModel, NeedleParams, Pose, ERROR_PARAMS,
+    NEEDLE_PARAMS,
+};
 use anyhow::{bail, Context as _};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde_json::json;
@@ -57,6 +61,41 @@ impl ParamsArg {
             Some(p) => read_params(p),
         }
     }
+
+    /// The needle end-effector's `"needle": [dn1..dn6]` of the same file
+    /// (nominal when absent).
+    fn load_needle(&self) -> anyhow::Result<NeedleParams> {
+        match &self.params {
+            None => Ok(NeedleParams::NOMINAL),
+            Some(p) => read_needle(p),
+        }
+    }
+}
+
+/// Reads the optional `"needle": [6 numbers]` (mm, mm, mm, rad, rad, rad)
+/// of a parameter file; nominal when the key is absent.
+pub fn read_needle(path: &Path) -> anyhow::Result<NeedleParams> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read parameter file {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    let Some(n) = v.get("needle") else {
+        return Ok(NeedleParams::NOMINAL);
+    };
+    let Some(list) = n.as_array().filter(|l| l.len() == NEEDLE_PARAMS) else {
+        bail!(
+            "{}: \"needle\" must be an array of {NEEDLE_PARAMS} numbers (dn1..dn6: mm, mm, mm, rad, rad, rad)",
+            path.display()
+        );
+    };
+    let mut dn = [0.0; NEEDLE_PARAMS];
+    for (i, (o, x)) in dn.iter_mut().zip(list).enumerate() {
+        match x.as_f64() {
+            Some(f) if f.is_finite() => *o = f,
+            _ => bail!("{}: dn{} is not a finite number", path.display(), i + 1),
+        }
+    }
+    Ok(NeedleParams(dn))
 }
 
 /// Reads a parameter file `{"dk": [36 numbers]}`.
@@ -136,6 +175,11 @@ pub struct TargetArgs {
     /// master), lock it and report the pose reached according to the encoders.
     #[arg(long)]
     pub execute: bool,
+    /// Stand-off before the entry point, mm: a joint-space move to the
+    /// needle pose this far back along the insertion axis, then the final
+    /// motion along the axis; 0 = one direct move.
+    #[arg(long, default_value_t = approach::DEFAULT_APPROACH_MM, allow_hyphen_values = true)]
+    pub approach_mm: f64,
     #[command(flatten)]
     pub params: ParamsArg,
 }
@@ -263,6 +307,7 @@ pub fn ik(args: &IkArgs, ctx: &Context) -> anyhow::Result<()> {
 
 pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
     let model = NaviModel::new(&args.params.load()?);
+    let needle = args.params.load_needle()?;
     let limits = limits(ctx)?;
     if let Some((j, v)) = args
         .from_q_rad
@@ -275,8 +320,9 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
             limits.upper_rad[j]
         );
     }
-    let plan = targeting::plan(
+    let plan = targeting::plan_with_needle(
         &model,
+        &needle,
         &Vector3::from(args.entry_mm),
         &Vector3::from(args.target_mm),
         &JointVector(args.from_q_rad.unwrap_or([0.0; 6])),
@@ -284,11 +330,28 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
         &IkOptions::default(),
     )
     .context("target refused")?;
+    let approach = approach::plan_approach(
+        &model,
+        &needle,
+        &plan,
+        args.approach_mm,
+        &limits,
+        &IkOptions::default(),
+    )
+    .context("target refused")?;
     let reached = if args.execute {
-        Some(execute(&model, &plan, &limits, ctx)?)
+        Some(execute(&model, &needle, &plan, &approach, &limits, ctx)?)
     } else {
         None
     };
+    let approach_json = json!({
+        "standoff_mm": args.approach_mm,
+        "waypoints_q_rad": approach.waypoints.iter().map(|w| w.q_rad.0).collect::<Vec<_>>(),
+        "waypoints_standoff_mm": approach.waypoints.iter().map(|w| w.standoff_mm).collect::<Vec<_>>(),
+        "max_axis_distance_mm": approach.max_axis_distance_mm,
+        "axis_tolerance_mm": approach::AXIS_TOLERANCE_MM,
+        "stops_between_segments": true,
+    });
     let p = plan.needle_in_rcs.translation_mm;
     if ctx.json {
         let reached = reached.as_ref().map(|r| {
@@ -299,6 +362,7 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
                 "entry_error_mm": r.entry_error_mm,
                 "axis_error_deg": r.axis_error_deg,
                 "move_time_s": r.move_time_s,
+                "segments": r.segments,
             })
         });
         println!(
@@ -316,6 +380,7 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
                 "translation_mm": [plan.translation_mm.x, plan.translation_mm.y, plan.translation_mm.z],
                 "needle_position_mm": [p.x, p.y, p.z],
                 "needle_rotation": rows(&plan.needle_in_rcs.rotation),
+                "approach": approach_json,
             })
         );
     } else {
@@ -329,6 +394,15 @@ pub fn target(args: &TargetArgs, ctx: &Context) -> anyhow::Result<()> {
             "predicted:      entry {:.2e} mm, target {:.2e} mm, axis {:.2e} deg",
             plan.entry_error_mm, plan.target_error_mm, plan.axis_error_deg
         );
+        if approach.waypoints.len() > 1 {
+            println!(
+                "approach:       {} mm along the axis in {} segments (tip within {:.3} mm of the axis on the model, tolerance {} mm)",
+                args.approach_mm,
+                approach.waypoints.len() - 1,
+                approach.max_axis_distance_mm,
+                approach::AXIS_TOLERANCE_MM
+            );
+        }
         if let Some(r) = &reached {
             println!(
                 "reached q_rad:  {} in {:.2} s",
@@ -351,17 +425,24 @@ struct Reached {
     entry_error_mm: f64,
     axis_error_deg: f64,
     move_time_s: f64,
+    /// Moves run: the joint-space move, then one per approach segment.
+    segments: usize,
 }
 
-/// Moves the arm to the plan through one synchronised move (a running
-/// `navi serve`, else `--port` or the detected master), leaves it locked
-/// and reads back the encoders. The joint targets come from
-/// [`targeting::joint_move`] (the library: count-exact limits, travel the
-/// way the joint really turns); the move goes through [`super::arm::execute`],
-/// which checks it against the joints' limits before anything moves.
+/// Moves the arm to the plan (a running `navi serve`, else `--port` or the
+/// detected master), leaves it locked and reads back the encoders. With a
+/// stand-off: a joint-space move to the stand-off pose, then the approach
+/// segments along the axis, all in one session; without: one synchronised
+/// move. The first move's targets come from [`targeting::joint_move`]
+/// (count-exact limits, travel the way the joint really turns); every move
+/// is checked against the joints' limits before anything moves. The
+/// segments stop at each waypoint: a joint move starts and ends at rest
+/// (see [`crate::arm::route::execute_path`]).
 fn execute(
     model: &NaviModel,
+    needle: &NeedleParams,
     plan: &targeting::NeedlePlan,
+    approach: &Approach,
     limits: &JointLimits,
     ctx: &Context,
 ) -> anyhow::Result<Reached> {
@@ -370,9 +451,26 @@ fn execute(
         JointVector(<[f64; 6]>::try_from(from.as_slice()).map_err(|_| {
             anyhow::anyhow!("the arm reports {} joints, the model has 6", from.len())
         })?);
-    let joint_move = targeting::joint_move(&from, plan, limits).context("target refused")?;
-    let move_time_s = joint_move.time_s();
-    let report = super::arm::execute(ctx, &joint_move.q_rad.0, Some(move_time_s))?;
+    let first = targeting::NeedlePlan {
+        q_rad: approach.standoff_q(),
+        ..*plan
+    };
+    let joint_move = targeting::joint_move(&from, &first, limits).context("target refused")?;
+    let mut move_time_s = joint_move.time_s();
+    let mut segments = vec![(joint_move.q_rad.0.to_vec(), joint_move.time_s())];
+    for w in approach.waypoints.windows(2) {
+        let t = approach::segment_time_s(&w[0].q_rad, &w[1].q_rad);
+        move_time_s += t;
+        segments.push((w[1].q_rad.0.to_vec(), t));
+    }
+    let reports = crate::arm::route::execute_path(
+        &super::arm::route(ctx),
+        &segments,
+        navi_protocol::i2c::JointMode::Locked,
+    )?;
+    let Some(report) = reports.last() else {
+        bail!("no move was run");
+    };
     let mut q = [f64::NAN; 6];
     for a in &report.joints {
         if let Some(slot) = usize::from(a.joint)
@@ -386,7 +484,7 @@ fn execute(
         bail!("the move ran but not every joint reported its angle; run navi status");
     }
     let q_rad = JointVector(q);
-    let tool_in_base = model.tool_in_base(&q_rad)?;
+    let tool_in_base = crate::kinematics::needle::needle_in_base(model, needle, &q_rad)?;
     let entry = plan.needle_in_rcs.translation_mm;
     let axis = plan.needle_in_rcs.rotation.column(0).into_owned();
     Ok(Reached {
@@ -401,6 +499,7 @@ fn execute(
             .acos()
             .to_degrees(),
         move_time_s,
+        segments: reports.len(),
     })
 }
 

@@ -30,6 +30,7 @@
 //! assert!(solutions.iter().any(|s| s.q_rad.0.iter().zip(q.0).all(|(a, b)| (a - b).abs() < 1e-6)));
 //! ```
 
+pub mod approach;
 pub mod calibration;
 pub mod dataset;
 pub mod dh;
