@@ -3,9 +3,9 @@
 
 use super::Context;
 use crate::arm_config::ArmConfig;
+use crate::kinematics::approach::{self, Approach};
 use crate::kinematics::calibration::{calibrate, CalibrationOptions, Measurement, ResidualStats};
 use crate::kinematics::ik::{self, IkOptions};
-use crate::kinematics::approach::{self, Approach};
 use crate::kinematics::targeting;
 use crate::kinematics::{
     ErrorParams, JointLimits, JointVector, NaviModel, NeedleParams, Pose, ERROR_PARAMS,

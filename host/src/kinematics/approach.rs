@@ -141,9 +141,8 @@ pub fn plan_approach(
     let tool_in_needle = needle.tool_in_needle();
     let axis = plan.needle_in_rcs.rotation.column(0).into_owned();
     let entry_mm = plan.needle_in_rcs.translation_mm;
-    let tool_at = |s: f64| {
-        Pose::new(plan.needle_in_rcs.rotation, entry_mm - axis * s).then(&tool_in_needle)
-    };
+    let tool_at =
+        |s: f64| Pose::new(plan.needle_in_rcs.rotation, entry_mm - axis * s).then(&tool_in_needle);
     // IK of the pose `s` back, seeded by the neighbour `seed` (Newton from
     // there stays on its branch); the full solve, nearest solution, if not.
     let solve_at = |s: f64, seed: &JointVector| -> Result<JointVector, ApproachError> {
@@ -158,15 +157,16 @@ pub fn plan_approach(
         if let Some(r) = near {
             return Ok(limits.clamp(&r.q_rad));
         }
-        let all = ik::solve(model, &target, limits, opts).map_err(|error| {
-            ApproachError::Waypoint {
+        let all =
+            ik::solve(model, &target, limits, opts).map_err(|error| ApproachError::Waypoint {
                 standoff_mm: s,
                 error,
-            }
-        })?;
+            })?;
         Ok(all
             .iter()
-            .min_by(|a, b| joint_distance(&a.q_rad, seed).total_cmp(&joint_distance(&b.q_rad, seed)))
+            .min_by(|a, b| {
+                joint_distance(&a.q_rad, seed).total_cmp(&joint_distance(&b.q_rad, seed))
+            })
             .map(|s| s.q_rad)
             .unwrap_or(*seed))
     };
@@ -215,7 +215,8 @@ pub fn plan_approach(
 }
 
 fn reaches(s: &IkSolution, opts: &IkOptions) -> bool {
-    s.position_error_mm <= opts.accept_position_mm && s.rotation_error_rad <= opts.accept_rotation_rad
+    s.position_error_mm <= opts.accept_position_mm
+        && s.rotation_error_rad <= opts.accept_rotation_rad
 }
 
 fn joint_distance(a: &JointVector, b: &JointVector) -> f64 {
