@@ -12,10 +12,11 @@
 //! (only the per-call report: `... -- ik_per_call`)
 
 use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
-use navi::kinematics::calibration::{calibrate, CalibrationOptions};
+use navi::kinematics::calibration::{calibrate, CalibrationOptions, Measurement};
 use navi::kinematics::dataset::{generate, random_params, DatasetSpec, SplitMix64};
 use navi::kinematics::ik::{self, IkOptions};
-use navi::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, Pose};
+use navi::kinematics::needle::{calibrate_needle, needle_in_base};
+use navi::kinematics::{ErrorParams, JointLimits, JointVector, NaviModel, NeedleParams, Pose};
 use std::time::Instant;
 
 fn calibrated_model() -> NaviModel {
@@ -206,6 +207,39 @@ fn calibration(c: &mut Criterion) {
             BatchSize::LargeInput,
         )
     });
+    // The needle end-effector's six with the arm fixed (issue 17: at most
+    // 20 ms for 180 poses): tip positions, and full poses.
+    let arm = calibrated_model();
+    let needle = NeedleParams([0.8, -1.1, 0.6, 0.009, -0.007, 0.012]);
+    let needle_data = |full: bool| -> Vec<Measurement> {
+        random_qs(180, 21)
+            .iter()
+            .filter_map(|q| {
+                let p = needle_in_base(&arm, &needle, q).ok()?;
+                Some(Measurement {
+                    q_rad: *q,
+                    position_mm: p.translation_mm,
+                    rotation: full.then_some(p.rotation),
+                })
+            })
+            .collect()
+    };
+    for (name, full) in [
+        ("needle_6_params_180_positions", false),
+        ("needle_6_params_180_full_poses", true),
+    ] {
+        let m = needle_data(full);
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                calibrate_needle(
+                    &arm,
+                    black_box(&m),
+                    &NeedleParams::NOMINAL,
+                    &CalibrationOptions::default(),
+                )
+            })
+        });
+    }
     group.finish();
 }
 

@@ -563,3 +563,63 @@ fn target_plans_inside_the_arm_configuration_limits() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent.toml"));
 }
+
+#[test]
+fn target_plans_the_approach_and_reads_the_needle_parameters() {
+    let base = [
+        "--json",
+        "target",
+        "--entry-mm",
+        "1700,-50,150",
+        "--target-mm",
+        "1760,-40,200",
+    ];
+    let v = json_of(&navi(&base));
+    let ap = &v["approach"];
+    assert_eq!(f(&ap["standoff_mm"]), 30.0, "{ap}");
+    let n = ap["waypoints_q_rad"].as_array().unwrap().len();
+    assert!(n >= 3, "{ap}");
+    assert_eq!(f(&ap["waypoints_standoff_mm"][0]), 30.0);
+    assert!(f(&ap["max_axis_distance_mm"]) <= f(&ap["axis_tolerance_mm"]));
+    assert_eq!(ap["waypoints_q_rad"][n - 1], v["q_rad"]);
+    let mut direct = base.to_vec();
+    direct.extend(["--approach-mm", "0"]);
+    let v0 = json_of(&navi(&direct));
+    assert_eq!(v0["approach"]["waypoints_q_rad"].as_array().unwrap().len(), 1);
+    let mut bad = base.to_vec();
+    bad.extend(["--approach-mm", "-5"]);
+    let out = navi(&bad);
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("--approach-mm -5") && e.contains("0 (direct move)"), "{e}");
+
+    // A needle 2 mm off along tool y: the plan moves the tool so the needle
+    // tip (not the tool origin) is at the entry point.
+    let path = tmp("needle.json");
+    std::fs::write(
+        &path,
+        serde_json::json!({"dk": vec![0.0; 36], "needle": [0.0, 2.0, 0.0, 0.0, 0.0, 0.0]})
+            .to_string(),
+    )
+    .unwrap();
+    let mut with = base.to_vec();
+    with.extend(["--params", path.to_str().unwrap()]);
+    let vn = json_of(&navi(&with));
+    assert_eq!(vn["needle_position_mm"], v["needle_position_mm"]);
+    assert_ne!(vn["q_rad"], v["q_rad"]);
+    let q: Vec<f64> = vn["q_rad"].as_array().unwrap().iter().map(f).collect();
+    let tool = NaviModel::nominal()
+        .tool_in_base(&JointVector(<[f64; 6]>::try_from(q.as_slice()).unwrap()))
+        .unwrap();
+    let entry = nalgebra::Vector3::new(1700.0, -50.0, 150.0);
+    assert!(((tool.translation_mm - entry).norm() - 2.0).abs() < 1e-3);
+    std::fs::write(
+        &path,
+        serde_json::json!({"dk": vec![0.0; 36], "needle": [1, 2]}).to_string(),
+    )
+    .unwrap();
+    let out = navi(&with);
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("\"needle\" must be an array of 6 numbers"), "{e}");
+}

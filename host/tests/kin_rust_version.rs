@@ -36,7 +36,10 @@ fn declared_rust_version_covers_every_dependency() {
         .and_then(|p| p["rust_version"].as_str())
         .expect("navi declares rust-version");
     // Every member inherits the workspace value.
-    for p in packages.iter().filter(|p| members.contains(&p["id"].as_str().unwrap_or(""))) {
+    for p in packages
+        .iter()
+        .filter(|p| members.contains(&p["id"].as_str().unwrap_or("")))
+    {
         assert_eq!(p["rust_version"].as_str(), Some(declared), "{}", p["name"]);
     }
     let (needed, by) = packages
