@@ -585,13 +585,19 @@ fn target_plans_the_approach_and_reads_the_needle_parameters() {
     let mut direct = base.to_vec();
     direct.extend(["--approach-mm", "0"]);
     let v0 = json_of(&navi(&direct));
-    assert_eq!(v0["approach"]["waypoints_q_rad"].as_array().unwrap().len(), 1);
+    assert_eq!(
+        v0["approach"]["waypoints_q_rad"].as_array().unwrap().len(),
+        1
+    );
     let mut bad = base.to_vec();
     bad.extend(["--approach-mm", "-5"]);
     let out = navi(&bad);
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("--approach-mm -5") && e.contains("0 (direct move)"), "{e}");
+    assert!(
+        e.contains("--approach-mm -5") && e.contains("0 (direct move)"),
+        "{e}"
+    );
 
     // A needle 2 mm off along tool y: the plan moves the tool so the needle
     // tip (not the tool origin) is at the entry point.
@@ -621,5 +627,61 @@ fn target_plans_the_approach_and_reads_the_needle_parameters() {
     let out = navi(&with);
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("\"needle\" must be an array of 6 numbers"), "{e}");
+    assert!(
+        e.contains("\"needle\" must be an array of 6 numbers"),
+        "{e}"
+    );
+}
+
+#[test]
+fn calibrate_needle_identifies_the_needle_with_the_arm_fixed() {
+    use navi::kinematics::needle::needle_in_base;
+    use navi::kinematics::NeedleParams;
+    let truth = NeedleParams([0.5, -0.3, 0.8, 0.004, 0.006, -0.002]);
+    let d = generate(
+        &DatasetSpec {
+            seed: 12,
+            ..Default::default()
+        },
+        &JointLimits::default(),
+    );
+    let model = NaviModel::nominal();
+    let m: Vec<_> = d
+        .measurements
+        .iter()
+        .map(|x| {
+            let n = needle_in_base(&model, &truth, &x.q_rad).unwrap();
+            navi::kinematics::calibration::Measurement {
+                q_rad: x.q_rad,
+                position_mm: n.translation_mm,
+                rotation: Some(n.rotation),
+            }
+        })
+        .collect();
+    let csv = tmp("needle.csv");
+    let out = tmp("needle-out.json");
+    std::fs::write(&csv, to_csv(&m)).unwrap();
+    let v = json_of(&navi(&[
+        "--json",
+        "calibrate",
+        "--needle",
+        "--poses",
+        csv.to_str().unwrap(),
+        "--params-out",
+        out.to_str().unwrap(),
+    ]));
+    assert_eq!(v["identified_dn"], serde_json::json!([1, 2, 3, 4, 5, 6]));
+    assert!(
+        v["identifiability"]
+            .as_str()
+            .unwrap()
+            .starts_with("full poses: identifies dn1, dn2, dn3, dn4, dn5, dn6"),
+        "{v}"
+    );
+    let written: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(written["dk"].as_array().unwrap().len(), 36);
+    for (i, x) in written["needle"].as_array().unwrap().iter().enumerate() {
+        // The CSV carries rotations as quaternions to limited digits.
+        assert!((f(x) - truth.0[i]).abs() < 1e-4, "dn{}: {x}", i + 1);
+    }
 }

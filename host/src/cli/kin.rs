@@ -196,6 +196,12 @@ pub struct CalibrateArgs {
     /// Starting parameters (default all zero); unidentifiable ones keep these values.
     #[command(flatten)]
     pub params: ParamsArg,
+    /// Identify the needle end-effector's dn1..dn6 instead, with the arm's
+    /// dk1..dk36 of --params held fixed (the poses are then needle-tip
+    /// positions, and needle-frame orientations if given); writes the dk of
+    /// --params with the identified "needle".
+    #[arg(long)]
+    pub needle: bool,
 }
 
 fn rows(r: &Matrix3<f64>) -> [[f64; 3]; 3] {
@@ -593,6 +599,9 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
         .with_context(|| format!("cannot read {}", args.poses.display()))?;
     let measurements =
         read_poses_csv(&text).with_context(|| format!("{}", args.poses.display()))?;
+    if args.needle {
+        return run_calibrate_needle(args, ctx, &initial, &measurements);
+    }
     let report = calibrate(&measurements, &initial, &CalibrationOptions::default())?;
     std::fs::write(
         &args.params_out,
@@ -629,6 +638,74 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
         );
         println!(
             "after:  mean {:.4} mm, std {:.4} mm, max {:.4} mm",
+            a.mean_mm, a.std_mm, a.max_mm
+        );
+        println!("parameters written to {}", args.params_out.display());
+    }
+    Ok(())
+}
+
+/// `navi calibrate --needle`: the second stage of the thesis's calibration.
+fn run_calibrate_needle(
+    args: &CalibrateArgs,
+    ctx: &Context,
+    arm: &ErrorParams,
+    measurements: &[Measurement],
+) -> anyhow::Result<()> {
+    use crate::kinematics::needle::{calibrate_needle, identifiability};
+    let model = NaviModel::new(arm);
+    let initial = args.params.load_needle()?;
+    let report = calibrate_needle(
+        &model,
+        measurements,
+        &initial,
+        &CalibrationOptions::default(),
+    )?;
+    std::fs::write(
+        &args.params_out,
+        format!(
+            "{}\n",
+            json!({ "dk": arm.0.to_vec(), "needle": report.params.0.to_vec() })
+        ),
+    )
+    .with_context(|| format!("cannot write {}", args.params_out.display()))?;
+    let full = measurements.iter().all(|m| m.rotation.is_some());
+    let seen = identifiability(&model, full);
+    if ctx.json {
+        println!(
+            "{}",
+            json!({
+                "needle": report.params.0,
+                "identified_dn": report.identified,
+                "fixed_dn": report.fixed,
+                "rank": report.rank,
+                "condition": report.condition,
+                "iterations": report.iterations,
+                "poses": measurements.len(),
+                "before": stats_json(&report.before),
+                "after": stats_json(&report.after),
+                "identifiability": seen.to_string(),
+            })
+        );
+    } else {
+        println!(
+            "needle poses: {}, rank {}, condition {:.3e}",
+            measurements.len(),
+            report.rank,
+            report.condition
+        );
+        println!(
+            "dn1..dn6: {:?} (fixed: {:?})",
+            report.params.0, report.fixed
+        );
+        println!("{seen}");
+        let (b, a) = (report.before, report.after);
+        println!(
+            "tip before: mean {:.4} mm, std {:.4} mm, max {:.4} mm",
+            b.mean_mm, b.std_mm, b.max_mm
+        );
+        println!(
+            "tip after:  mean {:.4} mm, std {:.4} mm, max {:.4} mm",
             a.mean_mm, a.std_mm, a.max_mm
         );
         println!("parameters written to {}", args.params_out.display());
