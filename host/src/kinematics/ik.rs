@@ -2,7 +2,7 @@
 //! Levenberg-Marquardt refinement on the calibrated model seeded by it, and the
 //! 5-DoF needle alignment that picks the free roll about the needle axis.
 
-use super::model::{KinematicsError, NaviModel, NominalGeometry};
+use super::model::{KinematicsError, NaviModel, NominalGeometry, NAVI_GEOMETRY};
 use super::types::{
     rot_x, rot_y, rot_z, rotation_log, wrap_angle_rad, JointLimits, JointVector, Pose, JOINTS,
 };
@@ -47,7 +47,10 @@ impl Default for IkOptions {
         Self {
             max_iterations: 60,
             stop_position_mm: 1e-7,
-            stop_rotation_rad: 1e-10,
+            // The position stop in rotation: 1e-9 rad at the 100 mm
+            // rotation weight is 1e-7 mm (1e-10 cost an iteration in 1 of
+            // 3 solves for nothing a joint can resolve).
+            stop_rotation_rad: 1e-9,
             accept_position_mm: 1e-3,
             accept_rotation_rad: 1e-6,
             rotation_weight_mm_per_rad: 100.0,
@@ -134,8 +137,18 @@ struct WristStage {
     height_exact: bool,
 }
 
+/// Frame 6 in the tool frame: for Table 1's geometry computed once (its
+/// sin/cos and inverse were a few percent of every closed-form stage).
+fn frame6_in_tool(g: &NominalGeometry) -> Pose {
+    static NAVI: std::sync::OnceLock<Pose> = std::sync::OnceLock::new();
+    if *g == NAVI_GEOMETRY {
+        return *NAVI.get_or_init(|| tool_in_frame6(&NAVI_GEOMETRY).inverse());
+    }
+    tool_in_frame6(g).inverse()
+}
+
 fn wrist_stage(tool_in_base: &Pose, g: &NominalGeometry, clamp: bool) -> Option<WristStage> {
-    let frame6_in_base = tool_in_base.then(&tool_in_frame6(g).inverse());
+    let frame6_in_base = tool_in_base.then(&frame6_in_tool(g));
     let w = frame6_in_base.translation_mm;
     // Wrist-centre height depends on q1 only (the coupler translates on a circle).
     let mut s1 = (w.z - (g.d0_mm - g.l2_mm - g.d4_mm)) / g.l1_mm;
