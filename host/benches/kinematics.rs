@@ -6,7 +6,10 @@
 //! random poses and prints the per-call distribution (median, p99, p99.9,
 //! max) and how many converged to 1e-6 mm: a tail hides in batch means.
 //! Issue 17's goals: `solve` median <= 5 us, p99.9 <= 20 us, 10 000 of
-//! 10 000 converged; `solve_best` median <= 3 us.
+//! 10 000 converged; `solve_best` median <= 3 us; calibration (the arm's 36
+//! from 180 full poses, and the needle end-effector's 6 from 180 tip
+//! positions or full poses) <= 20 ms. On a shared machine criterion's batch
+//! means include preemption; the per-call minimum of 3 passes does not.
 //!
 //! `cargo bench -p navi --bench kinematics -- --quick`
 //! (only the per-call report: `... -- ik_per_call`)
