@@ -167,6 +167,7 @@ fn identifiability_says_what_each_kind_of_data_sees() {
             "{o}"
         );
     }
+    eprintln!("{pos}\n{full}");
     let text = pos.to_string();
     assert!(
         text.starts_with("tip positions: identifies dn1, dn2, dn3"),
