@@ -113,7 +113,7 @@ pub const fn decode_frame(frame: [u8; FRAME_BYTES]) -> Result<u16, EncoderError>
         return Err(EncoderError::Stuck);
     }
     let ones = frame[0].count_ones() + frame[1].count_ones() + frame[2].count_ones();
-    if ones % 2 != 0 {
+    if !ones.is_multiple_of(2) {
         return Err(EncoderError::Parity);
     }
     if frame[2] & ERR_BIT != 0 || frame[2] & RDY_BIT == 0 {

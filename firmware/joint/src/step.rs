@@ -949,7 +949,7 @@ mod tests {
                 }
                 self.now_ms += 1;
                 let now = Ticks::from_ms(self.now_ms);
-                if self.now_ms % 50 == 0 {
+                if self.now_ms.is_multiple_of(50) {
                     self.command(JointCommand::ReadStatus); // watchdog
                 }
                 self.ctrl.poll(now);

@@ -297,7 +297,7 @@ impl Geometry {
     fn of<F: NorFlash>(flash: &F) -> Result<Self, StoreError<F::Error>> {
         let page_len = F::ERASE_SIZE;
         let word = F::WRITE_SIZE.max(F::READ_SIZE).max(1);
-        if page_len == 0 || page_len % SLOT_LEN != 0 || SLOT_LEN % word != 0 {
+        if page_len == 0 || !page_len.is_multiple_of(SLOT_LEN) || !SLOT_LEN.is_multiple_of(word) {
             return Err(StoreError::Geometry);
         }
         let pages = flash.capacity() / page_len;

@@ -107,7 +107,7 @@ impl<const SIZE: usize, const PAGE: usize> Default for RamFlash<SIZE, PAGE> {
 
 impl<const SIZE: usize, const PAGE: usize> RamFlash<SIZE, PAGE> {
     const GEOMETRY_OK: () = assert!(
-        PAGE > 0 && PAGE % WORD_SIZE == 0 && SIZE % PAGE == 0,
+        PAGE > 0 && PAGE.is_multiple_of(WORD_SIZE) && SIZE.is_multiple_of(PAGE),
         "RamFlash: SIZE must be a multiple of PAGE, PAGE a multiple of 4"
     );
 
@@ -305,7 +305,7 @@ impl<const SIZE: usize, const PAGE: usize> NorFlash for RamFlash<SIZE, PAGE> {
 
     fn write(&mut self, offset: u32, bytes: &[u8]) -> Result<(), Self::Error> {
         let start = offset as usize;
-        if start % WORD_SIZE != 0 || bytes.len() % WORD_SIZE != 0 {
+        if !start.is_multiple_of(WORD_SIZE) || !bytes.len().is_multiple_of(WORD_SIZE) {
             return Err(RamFlashError::NotAligned);
         }
         if start.checked_add(bytes.len()).is_none_or(|e| e > SIZE) {

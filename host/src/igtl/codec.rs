@@ -581,7 +581,7 @@ fn decode_content(type_name: &str, b: &[u8]) -> Result<Content, IgtlError> {
             })
         }
         "POINT" => {
-            if b.len() % POINT_ELEMENT_SIZE != 0 {
+            if !b.len().is_multiple_of(POINT_ELEMENT_SIZE) {
                 return Err(malformed(
                     "POINT",
                     format!(

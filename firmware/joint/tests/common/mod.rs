@@ -320,7 +320,7 @@ impl Rig {
         self.plant.borrow_mut().advance_ms();
         let now = self.now();
         if let Some(k) = self.keepalive_ms {
-            if now.as_us() / 1000 % k == 0 {
+            if (now.as_us() / 1000).is_multiple_of(k) {
                 self.command(JointCommand::ReadStatus);
             }
         }
