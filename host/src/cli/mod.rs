@@ -10,6 +10,7 @@ mod handeye;
 mod igtl;
 mod kin;
 mod sim;
+mod ur5;
 mod web;
 
 /// Command-line interface of the Navi-Robot host.
@@ -103,6 +104,10 @@ pub enum Command {
     Handeye(handeye::HandeyeArgs),
     /// Pivot calibration of a tracked pointer from a pose CSV.
     Pivot(handeye::PivotArgs),
+
+    // UR5 (issue 15): RTDE/URScript client and the emulated controller.
+    /// UR5 over RTDE (30004) and URScript (30002): state, movej, stop; `sim` emulates the controller.
+    Ur5(ur5::Ur5Args),
 }
 
 /// Options shared by every command.
@@ -147,6 +152,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Igtl(args) => igtl::run(&args, &ctx),
         Command::Handeye(args) => handeye::run(&args, &ctx),
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
+        Command::Ur5(args) => ur5::run(&args, &ctx),
     }
 }
 
