@@ -353,6 +353,7 @@ pub fn inverse(flange_in_base: &Pose, q6_ref_rad: f64) -> IkBranches {
         }); 8];
     }
     let phi = (D4 / rho).min(1.0).acos();
+    let shoulder_mm = (rho * rho - D4 * D4).max(0.0).sqrt();
     let psi = o5.y.atan2(o5.x);
     let mut out: IkBranches = [Err(IkError::NotFinite); 8];
     for (si, shoulder_sign) in [(0usize, 1.0f64), (1, -1.0)] {
@@ -397,10 +398,20 @@ pub fn inverse(flange_in_base: &Pose, q6_ref_rad: f64) -> IkBranches {
                 let q4 = q234 - q2 - q3;
                 let q_rad = [wrap(q1), wrap(q2), q3, wrap(q4), q5, wrap(q6)];
                 let idx = si * 4 + wi * 2 + ei;
+                // The measures from quantities at hand (no further trig):
+                // the wrist point's horizontal reach is sqrt(rho^2 - d4^2).
+                let (wrist_sin, elbow_sin) = (s5.abs(), s3.abs());
                 out[idx] = Ok(IkSolution {
                     q_rad,
                     branch: Branch::ALL[idx],
-                    singularities: Singularities::of(&q_rad),
+                    singularities: Singularities {
+                        wrist_sin,
+                        elbow_sin,
+                        shoulder_mm,
+                        wrist: wrist_sin < WRIST_SINGULAR_SIN,
+                        elbow: elbow_sin < ELBOW_SINGULAR_SIN,
+                        shoulder: shoulder_mm < SHOULDER_SINGULAR_MM,
+                    },
                 });
             }
         }
@@ -540,6 +551,10 @@ mod tests {
             for s in sols.iter().flatten() {
                 let (dp, dr) = flange_in_base(&s.q_rad).distance_to(&pose);
                 assert!(dp < 1e-9 && dr < 1e-9, "{dp} {dr} {s:?}");
+                let m = Singularities::of(&s.q_rad);
+                assert!((m.shoulder_mm - s.singularities.shoulder_mm).abs() < 1e-6);
+                assert!((m.wrist_sin - s.singularities.wrist_sin).abs() < 1e-9);
+                assert!((m.elbow_sin - s.singularities.elbow_sin).abs() < 1e-9);
                 let diff: f64 = (0..6).map(|j| wrap(s.q_rad[j] - q[j]).abs()).sum();
                 found_original |= diff < 1e-7;
             }

@@ -300,30 +300,23 @@ pub fn run(
         };
         let received = Instant::now();
         last_state = Some(state);
-        for m in script.poll_messages() {
-            match m {
-                Ok(PrimaryMessage::RuntimeException { text, .. }) => {
-                    return finish(
-                        script,
-                        &config,
-                        StopReason::Program(text),
-                        cycles,
-                        last_state,
-                        start,
-                    )
+        let refusal = script.poll_messages().into_iter().find_map(|m| match m {
+            Ok(PrimaryMessage::RuntimeException { text, .. }) => Some(text),
+            Ok(_) => None,
+            Err(e) => Some(e),
+        });
+        if let Some(text) = refusal {
+            // A command sent just after a safety stop comes back refused
+            // before the state package showing the stop: name the cause.
+            let reason = match rtde.latest_state(config.state_timeout) {
+                Ok(s) => {
+                    last_state = Some(s);
+                    s.safety_event()
+                        .map_or(StopReason::Program(text), StopReason::Safety)
                 }
-                Ok(_) => {}
-                Err(e) => {
-                    return finish(
-                        script,
-                        &config,
-                        StopReason::Program(e),
-                        cycles,
-                        last_state,
-                        start,
-                    )
-                }
-            }
+                Err(_) => StopReason::Program(text),
+            };
+            break reason;
         }
         if source.finished() {
             break StopReason::Finished;

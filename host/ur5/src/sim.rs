@@ -668,8 +668,13 @@ impl Default for SimConfig {
 
 pub(crate) struct Published {
     pub tick: u64,
-    pub snapshot: Snapshot,
+    /// The newest ticks (oldest first): a session that fell behind sends
+    /// every package in order, as the controller's output buffer would.
+    pub recent: VecDeque<(u64, Snapshot)>,
 }
+
+/// Ticks kept for sessions that fell behind (0.5 s at 500 Hz).
+const RECENT_TICKS: usize = 250;
 
 /// State shared by the emulator's threads.
 pub(crate) struct Shared {
@@ -685,16 +690,21 @@ pub(crate) struct Shared {
 }
 
 impl Shared {
-    /// Waits for a tick after `after` (bounded), returns it and its snapshot.
-    pub fn wait_tick(&self, after: u64, timeout: Duration) -> Option<(u64, Snapshot)> {
-        let g = self.published.lock().ok()?;
-        let (g, _) = self
-            .tick
-            .wait_timeout_while(g, timeout, |p| {
-                p.tick <= after && !self.stop.load(Ordering::Relaxed)
-            })
-            .ok()?;
-        (g.tick > after).then_some((g.tick, g.snapshot))
+    /// Waits (bounded) for ticks after `after`; returns those still kept, oldest first.
+    pub fn wait_ticks(&self, after: u64, timeout: Duration) -> Vec<(u64, Snapshot)> {
+        let Ok(g) = self.published.lock() else {
+            return Vec::new();
+        };
+        let Ok((g, _)) = self.tick.wait_timeout_while(g, timeout, |p| {
+            p.tick <= after && !self.stop.load(Ordering::Relaxed)
+        }) else {
+            return Vec::new();
+        };
+        g.recent
+            .iter()
+            .filter(|(t, _)| *t > after)
+            .copied()
+            .collect()
     }
 }
 
@@ -716,7 +726,10 @@ impl Sim {
         let snapshot = ctl.snapshot();
         let shared = Arc::new(Shared {
             ctl: Mutex::new(ctl),
-            published: Mutex::new(Published { tick: 0, snapshot }),
+            published: Mutex::new(Published {
+                tick: 0,
+                recent: VecDeque::from([(0, snapshot)]),
+            }),
             tick: Condvar::new(),
             stop: AtomicBool::new(false),
             drop_generation: AtomicU64::new(0),
@@ -834,7 +847,11 @@ fn integrate(shared: &Shared) {
             };
             let mut p = shared.published.lock().unwrap_or_else(|p| p.into_inner());
             p.tick += 1;
-            p.snapshot = snap;
+            let t = p.tick;
+            if p.recent.len() == RECENT_TICKS {
+                p.recent.pop_front();
+            }
+            p.recent.push_back((t, snap));
             drop(p);
             shared.tick.notify_all();
             next += period;
@@ -1052,6 +1069,55 @@ mod tests {
         // The running program is untouched by the refused one.
         run(&mut c, 0.5);
         assert!(c.qd[0] > 0.09);
+    }
+
+    #[test]
+    fn speedl_moves_the_tool_at_the_commanded_speed() {
+        let q0 = SimConfig::default().initial_q_rad;
+        let mut c = Controller::new(q0);
+        let p0 = kinematics::flange_in_base(&q0).translation_mm;
+        c.submit_script("speedl([0.05, 0, 0, 0, 0, 0], a=0.5, t=1.0)")
+            .unwrap();
+        run(&mut c, 0.5);
+        let p1 = kinematics::flange_in_base(&c.q).translation_mm;
+        run(&mut c, 0.2);
+        let p2 = kinematics::flange_in_base(&c.q).translation_mm;
+        // 50 mm/s along x after the 0.1 s ramp.
+        assert!(((p2.x - p1.x) / 0.2 - 50.0).abs() < 0.5, "{p0} {p1} {p2}");
+        assert!((p2.y - p1.y).abs() < 0.1 && (p2.z - p1.z).abs() < 0.1);
+        run(&mut c, 1.0);
+        assert!(max_abs(&c.qd) < 1e-9);
+    }
+
+    #[test]
+    fn servoj_tracks_its_target_and_movej_takes_poses() {
+        let mut c = Controller::new([0.0, -1.5, 1.5, -1.5, -1.5, 0.0]);
+        c.submit_script("servoj([0.05, -1.5, 1.5, -1.5, -1.5, 0.0], t=0.1)")
+            .unwrap();
+        run(&mut c, 0.1);
+        assert!((c.q[0] - 0.05).abs() < 0.01, "{:?}", c.q);
+        let goal_q = [0.4, -1.3, 1.2, -1.5, -1.4, 0.3];
+        let v = kinematics::flange_in_base(&goal_q).to_ur_vector();
+        c.submit_script(&format!(
+            "def p():\n movej(p[{}, {}, {}, {}, {}, {}], a=3, v=2)\nend\n",
+            v[0], v[1], v[2], v[3], v[4], v[5]
+        ))
+        .unwrap();
+        run(&mut c, 4.0);
+        let (dp, dr) = kinematics::flange_in_base(&c.q).distance_to(&Pose::from_ur_vector(&v));
+        assert!(dp < 1e-4 && dr < 1e-6, "{dp} {dr}");
+    }
+
+    #[test]
+    fn unreachable_movel_aborts_with_a_runtime_exception() {
+        let mut c = Controller::new(SimConfig::default().initial_q_rad);
+        c.submit_script("movel(p[2.0, 0, 0.3, 0, 3.14, 0], a=1, v=0.5)")
+            .unwrap();
+        run(&mut c, 3.0);
+        let ev = c.take_events();
+        assert!(ev.iter().any(|e| matches!(e, ControllerEvent::RuntimeException { text } if text.starts_with("movel"))), "{ev:?}");
+        assert!(max_abs(&c.qd) < 1e-9);
+        assert_eq!(c.runtime_state, RuntimeState::Stopped);
     }
 
     #[test]

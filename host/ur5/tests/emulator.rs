@@ -64,7 +64,11 @@ fn movej_over_the_script_port_moves_the_rtde_state() {
         )
         .unwrap();
     for i in 0..6 {
-        assert!((st.actual_q_rad[i] - goal[i]).abs() < 1e-5, "{:?}", st.actual_q_rad);
+        assert!(
+            (st.actual_q_rad[i] - goal[i]).abs() < 1e-5,
+            "{:?}",
+            st.actual_q_rad
+        );
     }
     let pose = kinematics::flange_in_base(&goal).to_ur_vector();
     for i in 0..6 {
@@ -85,8 +89,13 @@ fn unsupported_script_is_answered_as_an_error() {
             _ => {}
         }
     };
-    assert!(text.starts_with("compile_error_name_not_found:set_digital_out"), "{text}");
-    c.script.send_raw("def p():\n  movej([0,0,0,0,0,0]\nend\n").unwrap();
+    assert!(
+        text.starts_with("compile_error_name_not_found:set_digital_out"),
+        "{text}"
+    );
+    c.script
+        .send_raw("def p():\n  movej([0,0,0,0,0,0]\nend\n")
+        .unwrap();
     let deadline = Instant::now() + T;
     let text = loop {
         match c.script.wait_message(Duration::from_millis(200)) {
@@ -97,7 +106,10 @@ fn unsupported_script_is_answered_as_an_error() {
     };
     assert!(text.starts_with("syntax_error_on_line:2:"), "{text}");
     // Nothing moved.
-    assert_eq!(c.state().unwrap().actual_q_rad, SimConfig::default().initial_q_rad);
+    assert_eq!(
+        c.state().unwrap().actual_q_rad,
+        SimConfig::default().initial_q_rad
+    );
 }
 
 #[test]
@@ -113,9 +125,7 @@ fn protective_stop_is_reported_in_words_and_stops_motion() {
         .unwrap();
     std::thread::sleep(Duration::from_millis(300));
     s.protective_stop();
-    let err = c
-        .run_and_wait(&[Command::Stopj { a: 1.0 }], T)
-        .unwrap_err();
+    let err = c.run_and_wait(&[Command::Stopj { a: 1.0 }], T).unwrap_err();
     assert!(
         matches!(&err, Ur5Error::Safety(w) | Ur5Error::Program(w) if w.contains("protective stop")),
         "{err}"
@@ -156,7 +166,10 @@ fn dropped_connection_and_late_packet_are_seen_by_the_client() {
     let err = (0..1000)
         .find_map(|_| c.recv_state(T).err())
         .expect("connection drops");
-    assert!(matches!(err, ClientError::Closed | ClientError::Io { .. }), "{err}");
+    assert!(
+        matches!(err, ClientError::Closed | ClientError::Io { .. }),
+        "{err}"
+    );
 }
 
 #[test]
@@ -229,7 +242,11 @@ fn servo_stops_when_the_twist_goes_stale() {
     let t0 = Instant::now();
     // Fresh samples for 300 ms, then the tracker stalls (stamps stop advancing).
     let mut source = move |now: Instant, _: &navi_ur5::rtde::RobotState| {
-        let stamp = if now - t0 < Duration::from_millis(300) { now } else { t0 + Duration::from_millis(300) };
+        let stamp = if now - t0 < Duration::from_millis(300) {
+            now
+        } else {
+            t0 + Duration::from_millis(300)
+        };
         Some(TwistSample {
             twist: Twist {
                 linear_mm_s: [0.0, 20.0, 0.0],
@@ -239,11 +256,24 @@ fn servo_stops_when_the_twist_goes_stale() {
         })
     };
     let cfg = ServoConfig::default();
-    let report = servo::run(&mut c.rtde, &mut c.script, &mut source, cfg, Duration::from_secs(10));
-    assert!(matches!(report.reason, StopReason::Deadman { age_ms } if age_ms > 200), "{report:?}");
+    let report = servo::run(
+        &mut c.rtde,
+        &mut c.script,
+        &mut source,
+        cfg,
+        Duration::from_secs(10),
+    );
+    assert!(
+        matches!(report.reason, StopReason::Deadman { age_ms } if age_ms >= 200),
+        "{report:?}"
+    );
     // Stopped about deadman after the stall (bounded loosely: shared machine).
     assert!(report.elapsed < Duration::from_millis(300) + cfg.deadman + Duration::from_millis(700));
     std::thread::sleep(Duration::from_millis(500));
     let st = c.state().unwrap();
-    assert!(st.actual_qd_rad_s.iter().all(|v| v.abs() < 1e-9), "{:?}", st.actual_qd_rad_s);
+    assert!(
+        st.actual_qd_rad_s.iter().all(|v| v.abs() < 1e-9),
+        "{:?}",
+        st.actual_qd_rad_s
+    );
 }

@@ -289,7 +289,7 @@ fn fail(w: &Mutex<TcpStream>, stream: &TcpStream, e: codec::RtdeError) {
 fn publish(w: &Mutex<TcpStream>, st: &Session, shared: &Shared, closer: TcpStream) {
     let generation = shared.drop_generation.load(Ordering::SeqCst);
     let mut late_seen = shared.late.lock().map(|g| g.0).unwrap_or(0);
-    let mut last = 0u64;
+    let mut last = shared.published.lock().map(|p| p.tick).unwrap_or(0);
     while !st.closed.load(Ordering::SeqCst) {
         if shared.stop.load(Ordering::Relaxed)
             || shared.drop_generation.load(Ordering::SeqCst) != generation
@@ -297,42 +297,40 @@ fn publish(w: &Mutex<TcpStream>, st: &Session, shared: &Shared, closer: TcpStrea
             let _ = closer.shutdown(Shutdown::Both);
             return;
         }
-        let Some((tick, snap)) = shared.wait_tick(last, Duration::from_millis(50)) else {
-            continue;
-        };
-        last = tick;
-        if !st.started.load(Ordering::SeqCst) {
-            continue;
-        }
-        let packet = {
-            let g = st.recipe.lock().unwrap_or_else(|p| p.into_inner());
-            let Some(r) = g.as_ref() else { continue };
-            if tick % r.divisor != 0 {
+        for (tick, snap) in shared.wait_ticks(last, Duration::from_millis(50)) {
+            last = tick;
+            if !st.started.load(Ordering::SeqCst) {
                 continue;
             }
-            let mut payload = Vec::with_capacity(r.names.len() * 48);
-            for n in &r.names {
-                if let Some(v) = value(n, &snap) {
-                    v.encode(&mut payload);
+            let packet = {
+                let g = st.recipe.lock().unwrap_or_else(|p| p.into_inner());
+                let Some(r) = g.as_ref() else { continue };
+                if tick % r.divisor != 0 {
+                    continue;
                 }
+                let mut payload = Vec::with_capacity(r.names.len() * 48);
+                for n in &r.names {
+                    if let Some(v) = value(n, &snap) {
+                        v.encode(&mut payload);
+                    }
+                }
+                ControllerMessage::Data {
+                    recipe_id: r.id,
+                    payload,
+                }
+            };
+            let (late_gen, delay) = *shared.late.lock().unwrap_or_else(|p| p.into_inner());
+            if late_gen != late_seen {
+                late_seen = late_gen;
+                std::thread::sleep(delay);
             }
-            ControllerMessage::Data {
-                recipe_id: r.id,
-                payload,
+            if !send(w, &packet) {
+                let _ = closer.shutdown(Shutdown::Both);
+                return;
             }
-        };
-        let (late_gen, delay) = *shared.late.lock().unwrap_or_else(|p| p.into_inner());
-        if late_gen != late_seen {
-            late_seen = late_gen;
-            std::thread::sleep(delay);
-        }
-        if !send(w, &packet) {
-            let _ = closer.shutdown(Shutdown::Both);
-            return;
         }
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
