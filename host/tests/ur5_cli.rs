@@ -53,7 +53,16 @@ fn start_sim() -> SimProc {
 }
 
 fn navi(sim: &SimProc, args: &[&str]) -> std::process::Output {
-    let mut a = vec!["--json", "ur5", "--host", "127.0.0.1", "--rtde-port", &sim.rtde, "--script-port", &sim.script];
+    let mut a = vec![
+        "--json",
+        "ur5",
+        "--host",
+        "127.0.0.1",
+        "--rtde-port",
+        &sim.rtde,
+        "--script-port",
+        &sim.script,
+    ];
     a.extend_from_slice(args);
     Command::new(NAVI).args(&a).output().expect("navi runs")
 }
@@ -62,16 +71,40 @@ fn navi(sim: &SimProc, args: &[&str]) -> std::process::Output {
 fn state_movej_and_protective_stop_through_the_cli() {
     let mut sim = start_sim();
     let out = navi(&sim, &["state"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["robot_mode"], "running");
     assert_eq!(v["safety_mode"], "normal");
     assert_eq!(v["controller_version"][0], 5);
 
-    let out = navi(&sim, &["movej", "--q-rad", "0.2,-1.4,1.3,-1.5,-1.5,0.1", "--a", "3", "--v", "2"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = navi(
+        &sim,
+        &[
+            "movej",
+            "--q-rad",
+            "0.2,-1.4,1.3,-1.5,-1.5,0.1",
+            "--a",
+            "3",
+            "--v",
+            "2",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let q: Vec<f64> = v["actual_q_rad"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let q: Vec<f64> = v["actual_q_rad"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     for (a, b) in q.iter().zip([0.2, -1.4, 1.3, -1.5, -1.5, 0.1]) {
         assert!((a - b).abs() < 1e-5, "{q:?}");
     }

@@ -5,7 +5,7 @@
 
 use navi::kinematics::dh::UR5;
 use navi::kinematics::JointVector;
-use navi_ur5::kinematics::{self, DH_A_MM, DH_ALPHA_RAD, DH_D_MM};
+use navi_ur5::kinematics::{self, DH_ALPHA_RAD, DH_A_MM, DH_D_MM};
 
 fn lcg(seed: &mut u64) -> f64 {
     *seed = seed
@@ -28,7 +28,8 @@ fn same_table_as_the_generic_dh_model() {
 fn fk_and_jacobian_equal_the_generic_dh_chain() {
     let mut seed = 3;
     for _ in 0..2000 {
-        let q: [f64; 6] = core::array::from_fn(|_| (lcg(&mut seed) * 2.0 - 1.0) * 2.0 * std::f64::consts::PI);
+        let q: [f64; 6] =
+            core::array::from_fn(|_| (lcg(&mut seed) * 2.0 - 1.0) * 2.0 * std::f64::consts::PI);
         let mine = kinematics::flange_in_base(&q);
         let (generic, jac_generic) = UR5.jacobian(&JointVector(q));
         assert!((mine.rotation - generic.rotation).amax() < 1e-12);
@@ -43,7 +44,8 @@ fn ik_matches_fk_on_10000_random_poses() {
     let mut seed = 99;
     let (mut worst_mm, mut worst_rad, mut solutions) = (0.0f64, 0.0f64, 0usize);
     for _ in 0..10_000 {
-        let q: [f64; 6] = core::array::from_fn(|_| (lcg(&mut seed) * 2.0 - 1.0) * std::f64::consts::PI);
+        let q: [f64; 6] =
+            core::array::from_fn(|_| (lcg(&mut seed) * 2.0 - 1.0) * std::f64::consts::PI);
         let pose = UR5.flange_in_base(&JointVector(q));
         let target = kinematics::Pose {
             rotation: pose.rotation,

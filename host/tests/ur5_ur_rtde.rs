@@ -37,10 +37,23 @@ fn ur_rtde_receive_interface_reads_the_commanded_motion() {
     }
     match TcpListener::bind("127.0.0.1:30004") {
         Ok(l) => drop(l),
-        Err(e) => return skip(&format!("127.0.0.1:30004 is taken ({e}): a controller or emulator runs")),
+        Err(e) => {
+            return skip(&format!(
+                "127.0.0.1:30004 is taken ({e}): a controller or emulator runs"
+            ))
+        }
     }
     let mut sim = Command::new(NAVI)
-        .args(["ur5", "sim", "--listen", "127.0.0.1", "--rtde-port", "30004", "--script-port", "0"])
+        .args([
+            "ur5",
+            "sim",
+            "--listen",
+            "127.0.0.1",
+            "--rtde-port",
+            "30004",
+            "--script-port",
+            "0",
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
@@ -51,7 +64,10 @@ fn ur_rtde_receive_interface_reads_the_commanded_motion() {
     let mut line = String::new();
     while script_port.is_none() {
         line.clear();
-        assert!(out.read_line(&mut line).unwrap() > 0, "navi ur5 sim exited before listening");
+        assert!(
+            out.read_line(&mut line).unwrap() > 0,
+            "navi ur5 sim exited before listening"
+        );
         if let Some(a) = line.strip_prefix("script ") {
             script_port = Some(a.trim().rsplit(':').next().unwrap().to_string());
         }

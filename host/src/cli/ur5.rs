@@ -50,7 +50,12 @@ pub enum Ur5Command {
 #[derive(Debug, clap::Args)]
 pub struct MovejArgs {
     /// Six joint angles, rad, comma-separated.
-    #[arg(long, value_delimiter = ',', num_args = 6, allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
     pub q_rad: Vec<f64>,
     /// Joint acceleration, rad/s^2.
     #[arg(long, default_value_t = 1.4)]
@@ -112,8 +117,18 @@ pub fn run(args: &Ur5Args, ctx: &Context) -> anyhow::Result<()> {
                     })
                 );
             } else {
-                println!("controller {}.{}.{} (build {}), RTDE {} Hz", v[0], v[1], v[2], v[3], c.rtde.frequency_hz());
-                println!("q (deg)      {}", fmt6(&s.actual_q_rad.map(f64::to_degrees)));
+                println!(
+                    "controller {}.{}.{} (build {}), RTDE {} Hz",
+                    v[0],
+                    v[1],
+                    v[2],
+                    v[3],
+                    c.rtde.frequency_hz()
+                );
+                println!(
+                    "q (deg)      {}",
+                    fmt6(&s.actual_q_rad.map(f64::to_degrees))
+                );
                 println!("TCP (m, rad) {}", fmt6(&s.actual_tcp_pose));
                 println!("robot mode   {}", s.robot_mode);
                 println!("safety mode  {}", s.safety_mode);
@@ -124,7 +139,11 @@ pub fn run(args: &Ur5Args, ctx: &Context) -> anyhow::Result<()> {
             }
         }
         Ur5Command::Movej(m) => {
-            let q: [f64; 6] = m.q_rad.as_slice().try_into().context("--q-rad needs 6 values")?;
+            let q: [f64; 6] = m
+                .q_rad
+                .as_slice()
+                .try_into()
+                .context("--q-rad needs 6 values")?;
             let s = c.run_and_wait(
                 &[Command::Movej {
                     target: Target::Joints(q),
@@ -136,7 +155,10 @@ pub fn run(args: &Ur5Args, ctx: &Context) -> anyhow::Result<()> {
                 Duration::from_secs_f64(m.timeout_s),
             )?;
             if ctx.json {
-                println!("{}", json!({ "actual_q_rad": s.actual_q_rad, "safety_mode": s.safety_mode.words() }));
+                println!(
+                    "{}",
+                    json!({ "actual_q_rad": s.actual_q_rad, "safety_mode": s.safety_mode.words() })
+                );
             } else {
                 println!("at q (deg) {}", fmt6(&s.actual_q_rad.map(f64::to_degrees)));
             }
@@ -151,7 +173,10 @@ pub fn run(args: &Ur5Args, ctx: &Context) -> anyhow::Result<()> {
 }
 
 fn fmt6(v: &[f64; 6]) -> String {
-    v.iter().map(|x| format!("{x:9.4}")).collect::<Vec<_>>().join(" ")
+    v.iter()
+        .map(|x| format!("{x:9.4}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
@@ -191,9 +216,11 @@ fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
     });
     let start = Instant::now();
     let mut pending = [
-        args.protective_stop_after_s.map(|t| (t, "pstop".to_string())),
+        args.protective_stop_after_s
+            .map(|t| (t, "pstop".to_string())),
         args.drop_after_s.map(|t| (t, "drop".to_string())),
-        args.late_packet_after_s.map(|t| (t, format!("late {}", args.late_ms))),
+        args.late_packet_after_s
+            .map(|t| (t, format!("late {}", args.late_ms))),
     ];
     while !stop.load(Ordering::Relaxed) {
         let mut cmds: Vec<String> = rx.try_iter().collect();
@@ -210,8 +237,22 @@ fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
             match words.as_slice() {
                 ["pstop"] => sim.protective_stop(),
                 ["estop"] => sim.emergency_stop(),
-                ["unlock"] => println!("unlock: {}", if sim.unlock_protective_stop() { "ok" } else { "refused (not in protective stop, or still moving)" }),
-                ["power-on"] => println!("power-on: {}", if sim.power_on() { "ok" } else { "refused (still moving)" }),
+                ["unlock"] => println!(
+                    "unlock: {}",
+                    if sim.unlock_protective_stop() {
+                        "ok"
+                    } else {
+                        "refused (not in protective stop, or still moving)"
+                    }
+                ),
+                ["power-on"] => println!(
+                    "power-on: {}",
+                    if sim.power_on() {
+                        "ok"
+                    } else {
+                        "refused (still moving)"
+                    }
+                ),
                 ["drop"] => sim.drop_connections(),
                 ["late", ms] => match ms.parse::<u64>() {
                     Ok(ms) => sim.late_packet(Duration::from_millis(ms)),
@@ -219,7 +260,9 @@ fn run_sim(args: &SimArgs, _ctx: &Context) -> anyhow::Result<()> {
                 },
                 ["quit"] => return Ok(()),
                 [] => {}
-                _ => eprintln!("unknown command `{c}`: pstop, estop, unlock, power-on, drop, late MS, quit"),
+                _ => eprintln!(
+                    "unknown command `{c}`: pstop, estop, unlock, power-on, drop, late MS, quit"
+                ),
             }
             println!("ok {c}");
         }

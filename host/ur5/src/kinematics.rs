@@ -438,8 +438,7 @@ impl Default for JointLimits {
 impl JointLimits {
     /// The first joint outside the limits.
     pub fn check(&self, q_rad: &[f64; JOINTS]) -> Result<(), IkError> {
-        for j in 0..JOINTS {
-            let v = q_rad[j];
+        for (j, &v) in q_rad.iter().enumerate() {
             if !(self.lower_rad[j]..=self.upper_rad[j]).contains(&v) {
                 return Err(IkError::JointLimit { joint: j, q_rad: v });
             }

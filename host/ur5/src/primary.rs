@@ -164,7 +164,10 @@ impl core::fmt::Display for PrimaryError {
 impl std::error::Error for PrimaryError {}
 
 /// Splits one primary packet off `buf`: `(type, body after the type byte, used)`.
-pub fn split_primary(buf: &[u8]) -> Result<Option<(u8, &[u8], usize)>, PrimaryError> {
+/// One packet split off a buffer: type, body, bytes consumed.
+pub type SplitPacket<'a> = Option<(u8, &'a [u8], usize)>;
+
+pub fn split_primary(buf: &[u8]) -> Result<SplitPacket<'_>, PrimaryError> {
     if buf.len() < 4 {
         return Ok(None);
     }

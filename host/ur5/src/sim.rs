@@ -10,13 +10,13 @@
 //! every joint at the hard limit and refuses new programs until cleared
 //! ([`Controller::unlock_protective_stop`], [`Controller::power_on`]).
 
-use crate::kinematics::{self, JointLimits, Pose, JOINTS};
+use crate::kinematics::{self, JointLimits, Pose};
 use crate::primary::PrimaryMessage;
 use crate::rtde::{RobotMode, RuntimeState, SafetyMode};
 use crate::urscript::{self, Command, Target};
 use nalgebra::{Matrix6, Vector6};
 use std::collections::VecDeque;
-use std::f64::consts::PI;
+use std::f64::consts::{FRAC_PI_2, PI};
 use std::io::{self, Read, Write};
 use std::net::{IpAddr, SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -590,10 +590,10 @@ impl Controller {
             &desired,
             accel_limit.min(MAX_JOINT_ACCEL_RAD_S2) * dt,
         );
-        for i in 0..JOINTS {
-            self.qdd[i] = (new_qd[i] - self.qd[i]) / dt;
+        for (i, &v) in new_qd.iter().enumerate() {
+            self.qdd[i] = (v - self.qd[i]) / dt;
             // Explicit in the new speed: an unclamped position command is met exactly.
-            self.q[i] += new_qd[i] * dt;
+            self.q[i] += v * dt;
         }
         self.qd = new_qd;
         self.target_qd = desired;
@@ -659,7 +659,7 @@ impl Default for SimConfig {
             rtde_port: crate::rtde::RTDE_PORT,
             script_port: crate::primary::SCRIPT_PORT,
             // A typical home pose, away from the singularities.
-            initial_q_rad: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0],
+            initial_q_rad: [0.0, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0],
             version: CONTROLLER_VERSION,
             log: false,
         }

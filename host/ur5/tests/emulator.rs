@@ -2,6 +2,7 @@
 //! in parallel): RTDE negotiation and rate, URScript motion, refusals,
 //! fault injection, and the servo loop converging, stopping on a
 //! protective stop and on a stale twist source.
+#![allow(clippy::needless_range_loop)]
 
 use navi_ur5::client::{Ur5Client, Ur5Error};
 use navi_ur5::kinematics::{self, Twist};

@@ -291,9 +291,12 @@ pub enum ControllerMessage {
     },
 }
 
+/// One packet split off a buffer: type code, payload, bytes consumed.
+pub type SplitPacket<'a> = Option<(u8, &'a [u8], usize)>;
+
 /// Splits one packet off the front of `buf`: `Ok(None)` when more bytes are
 /// needed, else the type code, the payload and the bytes consumed.
-pub fn split_packet(buf: &[u8]) -> Result<Option<(u8, &[u8], usize)>, RtdeError> {
+pub fn split_packet(buf: &[u8]) -> Result<SplitPacket<'_>, RtdeError> {
     if buf.len() < 2 {
         return Ok(None);
     }
