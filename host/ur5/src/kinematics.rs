@@ -73,7 +73,7 @@ impl Pose {
     /// The UR controller's pose vector `[x, y, z, rx, ry, rz]` (metres, and
     /// the rotation vector in rad), as in `actual_TCP_pose` and `p[...]`.
     pub fn to_ur_vector(&self) -> [f64; 6] {
-        let rv = Rotation3::from_matrix_unchecked(self.rotation).scaled_axis();
+        let rv = rotation_vector(&self.rotation);
         let t = self.translation_mm / 1000.0;
         [t.x, t.y, t.z, rv.x, rv.y, rv.z]
     }
@@ -101,6 +101,43 @@ impl Pose {
             / 2.0;
         (dp, s.atan2(c))
     }
+}
+
+/// The rotation vector (axis times angle in [0, pi]) of a rotation matrix,
+/// exact at and near 180 degrees too, where the skew part vanishes (a UR's
+/// usual tool-down poses are there; nalgebra's `scaled_axis` returns zero).
+pub fn rotation_vector(r: &Matrix3<f64>) -> Vector3<f64> {
+    let c = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let skew = Vector3::new(
+        r[(2, 1)] - r[(1, 2)],
+        r[(0, 2)] - r[(2, 0)],
+        r[(1, 0)] - r[(0, 1)],
+    ) / 2.0;
+    let s = skew.norm();
+    let angle = s.atan2(c);
+    if c > 0.0 {
+        // Small to 90 degrees: the skew part is well conditioned.
+        if s < 1e-300 {
+            return Vector3::zeros();
+        }
+        return skew * (angle / s);
+    }
+    // Beyond 90 degrees: the axis from the symmetric part
+    // (R + R^T)/2 - c I = (1 - c) a a^T, sign from the skew part.
+    let sym = (r + r.transpose()) / 2.0 - Matrix3::identity() * c;
+    let k = (0..3)
+        .max_by(|&i, &j| sym[(i, i)].total_cmp(&sym[(j, j)]))
+        .unwrap_or(0);
+    let mut axis = sym.column(k).into_owned();
+    let n = axis.norm();
+    if n < 1e-300 {
+        return Vector3::zeros();
+    }
+    axis /= n;
+    if axis.dot(&skew) < 0.0 {
+        axis = -axis;
+    }
+    axis * angle
 }
 
 /// `link_in_previous` of DH link `i` at joint angle `theta_rad`
@@ -366,14 +403,18 @@ pub fn inverse(flange_in_base: &Pose, q6_ref_rad: f64) -> IkBranches {
         let ny6 = s1 * y6.x - c1 * y6.y; // = -s5 s6
         for (wi, wrist_sign) in [(0usize, 1.0f64), (1, -1.0)] {
             let q5 = wrist_sign * q5_abs;
-            let s5 = q5.sin();
-            let q6 = if nx6.hypot(ny6) < 1e-12 {
-                q6_ref_rad
+            // sin(+-acos(c5)) without another sine.
+            let s5 = wrist_sign * (1.0 - c5 * c5).max(0.0).sqrt();
+            let h6 = nx6.hypot(ny6);
+            let (q6, s6, c6) = if h6 < 1e-12 {
+                let (s, c) = q6_ref_rad.sin_cos();
+                (q6_ref_rad, s, c)
             } else {
-                // atan2(-ny6 / s5, nx6 / s5) without the division.
-                (-ny6 * wrist_sign).atan2(nx6 * wrist_sign)
+                // atan2(-ny6 / s5, nx6 / s5) without the division; its sine
+                // and cosine by normalisation.
+                let (y, x) = (-ny6 * wrist_sign, nx6 * wrist_sign);
+                (y.atan2(x), y / h6, x / h6)
             };
-            let (s6, c6) = q6.sin_cos();
             // y5 = s6 x6 + c6 y6 = -z4; frame 4's origin is d5 back along z4.
             let y5 = x6 * s6 + y6 * c6;
             let o4 = o5 + y5 * D5;
@@ -389,12 +430,14 @@ pub fn inverse(flange_in_base: &Pose, q6_ref_rad: f64) -> IkBranches {
                 }
                 continue;
             }
-            let q3_abs = c3.clamp(-1.0, 1.0).acos();
+            let c3 = c3.clamp(-1.0, 1.0);
+            let q3_abs = c3.acos();
+            let s3_abs = (1.0 - c3 * c3).max(0.0).sqrt();
+            let wrist_dir = py.atan2(px);
             for (ei, elbow_sign) in [(0usize, 1.0f64), (1, -1.0)] {
                 let q3 = elbow_sign * q3_abs;
-                let s3 = q3.sin();
-                let c3 = c3.clamp(-1.0, 1.0);
-                let q2 = py.atan2(px) - (A3 * s3).atan2(A2 + A3 * c3);
+                let s3 = elbow_sign * s3_abs;
+                let q2 = wrist_dir - (A3 * s3).atan2(A2 + A3 * c3);
                 let q4 = q234 - q2 - q3;
                 let q_rad = [wrap(q1), wrap(q2), q3, wrap(q4), q5, wrap(q6)];
                 let idx = si * 4 + wi * 2 + ei;
@@ -663,9 +706,29 @@ mod tests {
 
     #[test]
     fn ur_vector_round_trip() {
-        let pose = flange_in_base(&[0.3, -1.1, 1.4, -0.6, 0.9, 0.2]);
-        let back = Pose::from_ur_vector(&pose.to_ur_vector());
-        let (dp, dr) = back.distance_to(&pose);
-        assert!(dp < 1e-9 && dr < 1e-12);
+        let h = FRAC_PI_2;
+        // The home pose is a 180 degree rotation: the skew part is zero there.
+        for q in [
+            [0.3, -1.1, 1.4, -0.6, 0.9, 0.2],
+            [0.0, -h, h, -h, -h, 0.0],
+            [0.0, -h, h, -h, -h, 1e-9],
+            [0.1, -1.0, 1.0, -1.0, -1.2, 3.0],
+        ] {
+            let pose = flange_in_base(&q);
+            let back = Pose::from_ur_vector(&pose.to_ur_vector());
+            let (dp, dr) = back.distance_to(&pose);
+            assert!(dp < 1e-9 && dr < 1e-9, "{q:?}: {dp} {dr}");
+        }
+        let mut seed = 5;
+        for _ in 0..2000 {
+            let v = Vector3::new(
+                lcg(&mut seed) - 0.5,
+                lcg(&mut seed) - 0.5,
+                lcg(&mut seed) - 0.5,
+            );
+            let rv = v.normalize() * (lcg(&mut seed) * PI);
+            let back = rotation_vector(Rotation3::new(rv).matrix());
+            assert!((back - rv).norm() < 1e-9, "{rv} {back}");
+        }
     }
 }

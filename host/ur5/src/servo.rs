@@ -18,7 +18,7 @@ use crate::rtde::client::RtdeClient;
 use crate::rtde::RobotState;
 use crate::sim::dls_solve;
 use crate::urscript::Command;
-use nalgebra::{Rotation3, Vector6};
+use nalgebra::Vector6;
 use std::time::{Duration, Instant};
 
 /// Servo limits and bounds.
@@ -115,8 +115,8 @@ impl PoseTarget {
         let t = &self.target_flange_in_base;
         let dp = t.translation_mm - flange_in_base.translation_mm;
         let r_rel =
-            Rotation3::from_matrix_unchecked(flange_in_base.rotation.transpose() * t.rotation);
-        let axis_angle_in_base = flange_in_base.rotation * r_rel.scaled_axis();
+            kinematics::rotation_vector(&(flange_in_base.rotation.transpose() * t.rotation));
+        let axis_angle_in_base = flange_in_base.rotation * r_rel;
         let mut v = dp * self.gain_per_s;
         if v.norm() > self.max_linear_mm_s {
             v *= self.max_linear_mm_s / v.norm();
@@ -424,6 +424,27 @@ mod tests {
                 d => panic!("{d:?}"),
             }
         }
+    }
+
+    #[test]
+    fn pose_target_twist_follows_algorithm_5() {
+        // Home is a 180 degree rotation: the error is still taken exactly.
+        let h = std::f64::consts::FRAC_PI_2;
+        let here = kinematics::flange_in_base(&[0.0, -h, h, -h, -h, 0.0]);
+        let mut target = here;
+        target.translation_mm.x += 10.0;
+        target.rotation = here.rotation
+            * nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), 0.1).matrix();
+        let src = PoseTarget::new(target);
+        let (tw, done) = src.twist_for(&here);
+        assert!(!done);
+        assert!((tw.linear_mm_s[0] - 20.0).abs() < 1e-9, "{tw:?}");
+        // 0.1 rad about the flange z, in base, times the gain 2.
+        let w = here.rotation * nalgebra::Vector3::new(0.0, 0.0, 0.2);
+        for i in 0..3 {
+            assert!((tw.angular_rad_s[i] - w[i]).abs() < 1e-9, "{tw:?}");
+        }
+        assert!(src.twist_for(&target).1);
     }
 
     #[test]

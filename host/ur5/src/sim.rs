@@ -512,11 +512,10 @@ impl Controller {
                 t0_s,
             } => {
                 let s = profile.fraction(now + dt - *t0_s);
-                let rel = nalgebra::Rotation3::from_matrix_unchecked(
-                    start.rotation.transpose() * goal.rotation,
-                );
+                let rel =
+                    kinematics::rotation_vector(&(start.rotation.transpose() * goal.rotation));
                 let pose = Pose {
-                    rotation: start.rotation * rel.powf(s).matrix(),
+                    rotation: start.rotation * nalgebra::Rotation3::new(rel * s).matrix(),
                     translation_mm: start.translation_mm
                         + (goal.translation_mm - start.translation_mm) * s,
                 };
@@ -1055,6 +1054,27 @@ mod tests {
     }
 
     #[test]
+    fn emergency_stop_powers_off_until_reset() {
+        let mut c = Controller::new([0.0; 6]);
+        c.submit_script("speedj([0.5,0,0,0,0,0], 5)").unwrap();
+        run(&mut c, 0.3);
+        c.emergency_stop();
+        let snap = c.snapshot();
+        assert_eq!(snap.robot_mode, RobotMode::PowerOff);
+        assert_eq!(snap.safety_mode, SafetyMode::RobotEmergencyStop);
+        assert!(!c.power_on(), "refused while still moving");
+        let (_, amax) = run(&mut c, 0.2);
+        assert!(amax <= MAX_JOINT_ACCEL_RAD_S2 + 1e-6);
+        assert_eq!(max_abs(&c.qd), 0.0);
+        assert!(matches!(
+            c.submit_script("stopj(1)"),
+            Err(ControllerEvent::Refused { ref reason }) if reason.contains("emergency stop")
+        ));
+        assert!(c.power_on());
+        c.submit_script("stopj(1)").unwrap();
+    }
+
+    #[test]
     fn syntax_errors_are_reported_not_ignored() {
         let mut c = Controller::new([0.0; 6]);
         c.submit_script("speedj([0.1,0,0,0,0,0], 1)").unwrap();
@@ -1144,7 +1164,7 @@ mod tests {
             );
         }
         let (dp, _) = kinematics::flange_in_base(&c.q).distance_to(&goal);
-        assert!(dp < 1e-3, "{dp}");
+        assert!(dp < 1e-3, "{dp} {:?} {:?}", c.take_events(), c.q);
         assert!(off_line < 0.01, "{off_line}");
     }
 }
