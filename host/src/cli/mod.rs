@@ -14,6 +14,7 @@ mod igtl;
 mod kin;
 mod register;
 mod sim;
+mod ur5;
 mod web;
 
 /// Command-line interface of the Navi-Robot host.
@@ -118,6 +119,10 @@ pub enum Command {
     TrialFluoro(fluoro_stereo::TrialFluoroArgs),
     /// CT images in (DICOM folders, C-STORE receiver).
     Ct(ct::CtArgs),
+
+    // UR5 (issue 15): RTDE/URScript client and the emulated controller.
+    /// UR5 over RTDE (30004) and URScript (30002): state, movej, stop; `sim` emulates the controller.
+    Ur5(ur5::Ur5Args),
 }
 
 /// Options shared by every command.
@@ -166,6 +171,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
         Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
         Command::Ct(args) => ct::run(&args, &ctx),
+        Command::Ur5(args) => ur5::run(&args, &ctx),
     }
 }
 
