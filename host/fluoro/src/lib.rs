@@ -5,3 +5,9 @@
 //! (fundamental matrix, epipolar lines, triangulation) and the calibration of
 //! a C-arm tracked by an optical localizer.
 #![forbid(unsafe_code)]
+
+pub mod camera;
+pub mod distortion;
+
+pub use camera::{Camera, CameraError};
+pub use distortion::Distortion;
