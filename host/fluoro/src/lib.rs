@@ -11,3 +11,12 @@ pub mod distortion;
 
 pub use camera::{Camera, CameraError};
 pub use distortion::Distortion;
+pub mod board;
+pub mod calib;
+pub mod circles;
+pub mod grid;
+pub mod image;
+pub mod lm;
+pub mod refine;
+pub mod render;
+pub mod zhang;
