@@ -237,6 +237,132 @@ impl GreyImage {
     }
 }
 
+/// Cubic B-spline interpolation of an image (Unser's prefilter, mirrored
+/// borders): exact at the pixel centres, smooth (C2), and far closer to the
+/// band-limited signal between them than Catmull-Rom on sharp, lightly
+/// blurred edges; the control-point refinement reads the raw image with it.
+#[derive(Debug, Clone)]
+pub struct SplineImage {
+    pub width: usize,
+    pub height: usize,
+    coef: Vec<f64>,
+}
+
+fn prefilter(line: &mut [f64]) {
+    let n = line.len();
+    if n < 2 {
+        return;
+    }
+    let z = 3f64.sqrt() - 2.0;
+    for v in line.iter_mut() {
+        *v *= 6.0;
+    }
+    // Causal initialisation, mirrored signal, truncated where z^k < 1e-12.
+    let horizon = n.min(24);
+    let (mut sum, mut zk) = (line[0], z);
+    for v in line.iter().take(horizon).skip(1) {
+        sum += zk * v;
+        zk *= z;
+    }
+    line[0] = sum;
+    for k in 1..n {
+        line[k] += z * line[k - 1];
+    }
+    line[n - 1] = (z / (z * z - 1.0)) * (line[n - 1] + z * line[n - 2]);
+    for k in (0..n - 1).rev() {
+        line[k] = z * (line[k + 1] - line[k]);
+    }
+}
+
+fn bspline(t: f64) -> [f64; 4] {
+    let u = 1.0 - t;
+    let t2 = t * t;
+    let t3 = t2 * t;
+    [
+        u * u * u / 6.0,
+        (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+        t3 / 6.0,
+    ]
+}
+
+fn bspline_d(t: f64) -> [f64; 4] {
+    let u = 1.0 - t;
+    [
+        -u * u / 2.0,
+        (3.0 * t * t - 4.0 * t) / 2.0,
+        (-3.0 * t * t + 2.0 * t + 1.0) / 2.0,
+        t * t / 2.0,
+    ]
+}
+
+impl SplineImage {
+    /// The spline coefficients of an image.
+    pub fn new(img: &GreyImage) -> SplineImage {
+        let (w, h) = (img.width, img.height);
+        let mut coef: Vec<f64> = img.data.iter().map(|&v| v as f64).collect();
+        for y in 0..h {
+            prefilter(&mut coef[y * w..(y + 1) * w]);
+        }
+        let mut col = vec![0.0; h];
+        for x in 0..w {
+            for y in 0..h {
+                col[y] = coef[x + w * y];
+            }
+            prefilter(&mut col);
+            for y in 0..h {
+                coef[x + w * y] = col[y];
+            }
+        }
+        SplineImage {
+            width: w,
+            height: h,
+            coef,
+        }
+    }
+
+    #[inline]
+    fn c(&self, x: isize, y: isize) -> f64 {
+        let mirror = |i: isize, n: usize| -> usize {
+            let n = n as isize;
+            if n == 1 {
+                return 0;
+            }
+            let period = 2 * (n - 1);
+            let m = i.rem_euclid(period);
+            (if m < n { m } else { period - m }) as usize
+        };
+        self.coef[mirror(x, self.width) + self.width * mirror(y, self.height)]
+    }
+
+    /// Value and gradient `(d/dx, d/dy)` at `(x, y)` (pixel centres at integers).
+    pub fn sample_grad(&self, x: f64, y: f64) -> (f64, f64, f64) {
+        if !(x.is_finite() && y.is_finite()) {
+            return (0.0, 0.0, 0.0);
+        }
+        let x = x.clamp(-1.0, self.width as f64);
+        let y = y.clamp(-1.0, self.height as f64);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (tx, ty) = (x - x0, y - y0);
+        let (xi, yi) = (x0 as isize, y0 as isize);
+        let (wx, dwx) = (bspline(tx), bspline_d(tx));
+        let (wy, dwy) = (bspline(ty), bspline_d(ty));
+        let (mut v, mut gx, mut gy) = (0.0, 0.0, 0.0);
+        for j in 0..4 {
+            let (mut row, mut drow) = (0.0, 0.0);
+            for i in 0..4 {
+                let p = self.c(xi + i as isize - 1, yi + j as isize - 1);
+                row += wx[i] * p;
+                drow += dwx[i] * p;
+            }
+            v += wy[j] * row;
+            gx += wy[j] * drow;
+            gy += dwy[j] * row;
+        }
+        (v, gx, gy)
+    }
+}
+
 fn catmull_rom_d(t: f64) -> [f64; 4] {
     let t2 = t * t;
     [
@@ -302,6 +428,33 @@ mod tests {
         }
         let e = GreyImage::decode_png(&out, "rgb.png").unwrap_err();
         assert!(matches!(e, ImageError::Unsupported { .. }), "{e}");
+    }
+
+    #[test]
+    fn spline_interpolates_pixels_and_ramps() {
+        let mut img = GreyImage::filled(12, 9, 0.0);
+        for y in 0..9 {
+            for x in 0..12 {
+                img.data[x + 12 * y] = ((x * 7 + y * 3) % 5) as f32 * 0.2;
+            }
+        }
+        let sp = SplineImage::new(&img);
+        for y in 0..9 {
+            for x in 0..12 {
+                let v = sp.sample_grad(x as f64, y as f64).0;
+                assert!((v - img.data[x + 12 * y] as f64).abs() < 1e-6, "({x},{y})");
+            }
+        }
+        let mut ramp = GreyImage::filled(12, 9, 0.0);
+        for y in 0..9 {
+            for x in 0..12 {
+                ramp.data[x + 12 * y] = 0.05 * x as f32 + 0.02 * y as f32;
+            }
+        }
+        let sp = SplineImage::new(&ramp);
+        let (v, gx, gy) = sp.sample_grad(5.3, 4.6);
+        assert!((v - (0.05 * 5.3 + 0.02 * 4.6)).abs() < 1e-5);
+        assert!((gx - 0.05).abs() < 1e-5 && (gy - 0.02).abs() < 1e-5);
     }
 
     #[test]

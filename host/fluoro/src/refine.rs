@@ -14,7 +14,7 @@
 use crate::board::{pose_from_array, Pattern};
 use crate::calib::ViewPoints;
 use crate::camera::Camera;
-use crate::image::GreyImage;
+use crate::image::{GreyImage, SplineImage};
 use crate::render::project_board_point;
 use nalgebra::{Isometry3, SMatrix, SVector};
 
@@ -29,7 +29,7 @@ const HALF_WINDOW_PITCH: f64 = 0.45;
 struct Frontal<'a> {
     cam: &'a Camera,
     pose: Isometry3<f64>,
-    raw: &'a GreyImage,
+    raw: SplineImage,
 }
 
 impl Frontal<'_> {
@@ -61,7 +61,7 @@ impl Frontal<'_> {
     /// window costs Newton-Raphson a little speed, not accuracy).
     fn sample(&self, x_mm: f64, y_mm: f64, j: &[[f64; 2]; 2]) -> Option<(f64, f64, f64)> {
         let px = self.pixel(x_mm, y_mm)?;
-        let (v, gu, gv) = self.raw.bicubic_grad(px[0], px[1]);
+        let (v, gu, gv) = self.raw.sample_grad(px[0], px[1]);
         Some((v, gu * j[0][0] + gv * j[1][0], gu * j[0][1] + gv * j[1][1]))
     }
 }
@@ -114,7 +114,7 @@ fn correlate(
     }
     // p = [u, v, ux, uy, vx, vy, a, b].
     let mut p = SVector::<f64, 8>::from([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, a0, b0]);
-    for it in 0..50 {
+    for _ in 0..50 {
         let mut jtj = SMatrix::<f64, 8, 8>::zeros();
         let mut jtr = SVector::<f64, 8>::zeros();
         for &(dx, dy, f) in &samples {
@@ -223,7 +223,14 @@ pub fn refine_points(
             let pose = cam.board_in_camera.get(v).map(pose_from_array)?;
             // About one template sample per raw pixel.
             let step_mm = pattern.pitch_mm / mean_step_px(&view.points_px, pattern).max(1.0);
-            Some((Frontal { cam, pose, raw }, step_mm))
+            Some((
+                Frontal {
+                    cam,
+                    pose,
+                    raw: SplineImage::new(raw),
+                },
+                step_mm,
+            ))
         })
         .collect();
     // One radius for the board: the median over a spread of circles.

@@ -7,7 +7,7 @@
 //! a Gaussian (optics), noise is added (sensor) and it is quantised when
 //! saved. Everything is seeded: the same seed gives the same images.
 
-use crate::board::{pose_from_params, pose_to_array, Pattern};
+use crate::board::{pose_to_array, Pattern};
 use crate::camera::Camera;
 use crate::distortion::Distortion;
 use crate::image::{GreyImage, ImageError};
@@ -229,7 +229,6 @@ fn draw_pose(
             return Ok(pose);
         }
     }
-    let _ = pose_from_params;
     Err(RenderError::NoPose { view })
 }
 
@@ -310,25 +309,32 @@ pub fn render_view(cfg: &RenderConfig, pose: &Isometry3<f64>) -> GreyImage {
             } else if d < -1.5 * reach {
                 1.0
             } else {
+                // Sub-samples by bilinear interpolation of the corners' board
+                // coordinates: the map is smooth on a pixel's scale (its
+                // curvature moves a sub-sample by far less than 1/n).
+                let [c00, c10, c01, c11] = [
+                    c00,
+                    quad[1].unwrap_or(c00),
+                    quad[2].unwrap_or(c00),
+                    quad[3].unwrap_or(c00),
+                ];
                 let mut inside = 0usize;
-                let mut total = 0usize;
                 for sy in 0..n {
+                    let fy = (sy as f64 + 0.5) / n as f64;
                     for sx in 0..n {
-                        let u = x as f64 - 0.5 + (sx as f64 + 0.5) / n as f64;
-                        let v = y as f64 - 0.5 + (sy as f64 + 0.5) / n as f64;
-                        if let Some(b) = board_of_pixel(cam, &inv, u, v) {
-                            total += 1;
-                            if edge_distance(&cfg.pattern, cfg.radius_mm, b) < 0.0 {
-                                inside += 1;
-                            }
+                        let fx = (sx as f64 + 0.5) / n as f64;
+                        let b = [
+                            (1.0 - fy) * ((1.0 - fx) * c00[0] + fx * c10[0])
+                                + fy * ((1.0 - fx) * c01[0] + fx * c11[0]),
+                            (1.0 - fy) * ((1.0 - fx) * c00[1] + fx * c10[1])
+                                + fy * ((1.0 - fx) * c01[1] + fx * c11[1]),
+                        ];
+                        if edge_distance(&cfg.pattern, cfg.radius_mm, b) < 0.0 {
+                            inside += 1;
                         }
                     }
                 }
-                if total == 0 {
-                    0.0
-                } else {
-                    inside as f64 / total as f64
-                }
+                inside as f64 / (n * n) as f64
             };
             img.data[x + w * y] = (cfg.light + (cfg.dark - cfg.light) * coverage_dark) as f32;
         }

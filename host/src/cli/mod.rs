@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 mod arm;
 mod bus;
+mod fluoro;
 mod igtl;
 mod kin;
 mod sim;
@@ -92,6 +93,8 @@ pub enum Command {
     CalibDataset(kin::DatasetArgs),
     /// OpenIGTLink bridge for 3D Slicer and other navigation software.
     Igtl(igtl::IgtlArgs),
+    /// Fluoroscopy: camera calibration from board images, synthetic renders.
+    Fluoro(fluoro::FluoroArgs),
 }
 
 /// Options shared by every command.
@@ -133,6 +136,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => kin::run_calibrate(&args, &ctx),
         Command::CalibDataset(args) => kin::dataset(&args, &ctx),
         Command::Igtl(args) => igtl::run(&args, &ctx),
+        Command::Fluoro(args) => fluoro::run(&args, &ctx),
     }
 }
 
