@@ -348,10 +348,17 @@ impl SplineImage {
         let (wx, dwx) = (bspline(tx), bspline_d(tx));
         let (wy, dwy) = (bspline(ty), bspline_d(ty));
         let (mut v, mut gx, mut gy) = (0.0, 0.0, 0.0);
+        let interior =
+            xi >= 1 && yi >= 1 && xi + 2 < self.width as isize && yi + 2 < self.height as isize;
         for j in 0..4 {
             let (mut row, mut drow) = (0.0, 0.0);
             for i in 0..4 {
-                let p = self.c(xi + i as isize - 1, yi + j as isize - 1);
+                let p = if interior {
+                    self.coef[(xi + i as isize - 1) as usize
+                        + self.width * (yi + j as isize - 1) as usize]
+                } else {
+                    self.c(xi + i as isize - 1, yi + j as isize - 1)
+                };
                 row += wx[i] * p;
                 drow += dwx[i] * p;
             }

@@ -14,6 +14,7 @@ pub use distortion::Distortion;
 pub mod board;
 pub mod calib;
 pub mod circles;
+pub mod eval;
 pub mod grid;
 pub mod image;
 pub mod lm;

@@ -26,16 +26,53 @@ const HALF_WINDOW_PITCH: f64 = 0.45;
 /// the warped template points, rather than resampled into a frontal image
 /// and interpolated again: the second interpolation of a sharp edge biases
 /// the centre by a few hundredths of a pixel).
-struct Frontal<'a> {
-    cam: &'a Camera,
+struct Frontal {
+    proj: BoardProjector,
     pose: Isometry3<f64>,
     raw: SplineImage,
 }
 
-impl Frontal<'_> {
+/// Board point (mm) to observed pixel with plain arithmetic (the hot path).
+struct BoardProjector {
+    r: [[f64; 3]; 3],
+    t: [f64; 3],
+    k: [[f64; 3]; 3],
+    dist: crate::distortion::Distortion,
+}
+
+impl BoardProjector {
+    fn new(cam: &Camera, pose: &Isometry3<f64>) -> BoardProjector {
+        let m = pose.to_homogeneous();
+        BoardProjector {
+            r: std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)])),
+            t: [m[(0, 3)], m[(1, 3)], m[(2, 3)]],
+            k: cam.K,
+            dist: cam.distortion,
+        }
+    }
+
+    #[inline]
+    fn project(&self, x: f64, y: f64) -> Option<[f64; 2]> {
+        let r = &self.r;
+        let qx = r[0][0] * x + r[0][1] * y + self.t[0];
+        let qy = r[1][0] * x + r[1][1] * y + self.t[1];
+        let qz = r[2][0] * x + r[2][1] * y + self.t[2];
+        if qz <= 0.0 {
+            return None;
+        }
+        let [xd, yd] = self.dist.apply(qx / qz, qy / qz);
+        let k = &self.k;
+        Some([
+            k[0][0] * xd + k[0][1] * yd + k[0][2],
+            k[1][1] * yd + k[1][2],
+        ])
+    }
+}
+
+impl Frontal {
     /// Raw pixel of a board point, `None` outside the image.
     fn pixel(&self, x_mm: f64, y_mm: f64) -> Option<[f64; 2]> {
-        let px = project_board_point(self.cam, &self.pose, [x_mm, y_mm])?;
+        let px = self.proj.project(x_mm, y_mm)?;
         let inside = px[0] >= 1.0
             && px[1] >= 1.0
             && px[0] <= self.raw.width as f64 - 2.0
@@ -112,36 +149,47 @@ fn correlate(
     if a0 <= 0.0 {
         return None;
     }
-    // p = [u, v, ux, uy, vx, vy, a, b].
-    let mut p = SVector::<f64, 8>::from([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, a0, b0]);
+    // p = [u, v, ux, uy, vx, vy, a, b]. Plain arrays: this is the hot loop.
+    let mut p = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, a0, b0];
     for _ in 0..50 {
-        let mut jtj = SMatrix::<f64, 8, 8>::zeros();
-        let mut jtr = SVector::<f64, 8>::zeros();
+        let mut jtj = [[0.0f64; 8]; 8];
+        let mut jtr = [0.0f64; 8];
         for &(dx, dy, f) in &samples {
             let xp = centre_mm[0] + dx + p[0] + p[2] * dx + p[3] * dy;
             let yp = centre_mm[1] + dy + p[1] + p[4] * dx + p[5] * dy;
             let (g, gx, gy) = fr.sample(xp, yp, &jac)?;
             let r = p[6] * f + p[7] - g;
-            let jr =
-                SVector::<f64, 8>::from([-gx, -gy, -gx * dx, -gx * dy, -gy * dx, -gy * dy, f, 1.0]);
-            jtj += jr * jr.transpose();
-            jtr += jr * r;
+            let jr = [-gx, -gy, -gx * dx, -gx * dy, -gy * dx, -gy * dy, f, 1.0];
+            for a in 0..8 {
+                for b in a..8 {
+                    jtj[a][b] += jr[a] * jr[b];
+                }
+                jtr[a] += jr[a] * r;
+            }
+        }
+        for a in 0..8 {
+            for b in 0..a {
+                jtj[a][b] = jtj[b][a];
+            }
         }
         // A disc is symmetric under rotation, so the rotation part of the
         // shape terms, uy - vx, is not measurable and Newton-Raphson cycles
         // along it: a penalty residual sqrt(rho) (uy - vx) holds it at zero
         // (rho of the size of the shape terms' curvature). It does not
         // bias (u, v), whose curvature it does not touch.
-        let rho = 0.25 * (jtj[(2, 2)] + jtj[(3, 3)] + jtj[(4, 4)] + jtj[(5, 5)]);
+        let rho = 0.25 * (jtj[2][2] + jtj[3][3] + jtj[4][4] + jtj[5][5]);
         let rot = p[3] - p[4];
-        jtj[(3, 3)] += rho;
-        jtj[(4, 4)] += rho;
-        jtj[(3, 4)] -= rho;
-        jtj[(4, 3)] -= rho;
+        jtj[3][3] += rho;
+        jtj[4][4] += rho;
+        jtj[3][4] -= rho;
+        jtj[4][3] -= rho;
         jtr[3] += rho * rot;
         jtr[4] -= rho * rot;
-        let step = jtj.cholesky()?.solve(&(-jtr));
-        p += step;
+        let a = SMatrix::<f64, 8, 8>::from_fn(|r, c| jtj[r][c]);
+        let step = a.cholesky()?.solve(&(-SVector::<f64, 8>::from(jtr)));
+        for (pi, si) in p.iter_mut().zip(step.iter()) {
+            *pi += si;
+        }
         if !p.iter().all(|v| v.is_finite())
             || p[0].abs() > 0.25 * pitch_mm
             || p[1].abs() > 0.25 * pitch_mm
@@ -149,7 +197,8 @@ fn correlate(
         {
             return None;
         }
-        if step[0].abs() < 1e-7 * pitch_mm && step[1].abs() < 1e-7 * pitch_mm {
+        // 2e-6 of the pitch is well under 1e-4 px.
+        if step[0].abs() < 2e-6 * pitch_mm && step[1].abs() < 2e-6 * pitch_mm {
             return Some([p[0], p[1]]);
         }
     }
@@ -225,7 +274,7 @@ pub fn refine_points(
             let step_mm = pattern.pitch_mm / mean_step_px(&view.points_px, pattern).max(1.0);
             Some((
                 Frontal {
-                    cam,
+                    proj: BoardProjector::new(cam, &pose),
                     pose,
                     raw: SplineImage::new(raw),
                 },
