@@ -29,6 +29,29 @@ pub struct CalibOptions {
     pub refine_passes: usize,
     /// Estimate the skew `K[0][1]` (else it stays 0).
     pub fit_skew: bool,
+    /// Estimate the `r^2` terms of the decentring distortion, `p2, p3`
+    /// (else they stay 0: the model is then OpenCV's k1 k2 k3 p1 p2 s1 s3).
+    pub fit_tangential_r2: bool,
+}
+
+impl CalibOptions {
+    /// Whether intrinsic parameter `i` (see [`intrinsic_params`]) is estimated.
+    pub fn fits(&self, i: usize) -> bool {
+        match i {
+            2 => self.fit_skew,
+            10 | 11 => self.fit_tangential_r2,
+            _ => true,
+        }
+    }
+
+    /// The restricted model of the OpenCV comparison: no skew, no `p2, p3`.
+    pub fn opencv_equivalent() -> CalibOptions {
+        CalibOptions {
+            fit_skew: false,
+            fit_tangential_r2: false,
+            ..CalibOptions::default()
+        }
+    }
 }
 
 impl Default for CalibOptions {
@@ -36,6 +59,7 @@ impl Default for CalibOptions {
         CalibOptions {
             refine_passes: 3,
             fit_skew: true,
+            fit_tangential_r2: true,
         }
     }
 }
@@ -173,7 +197,7 @@ fn bundle(
     params: &mut DVector<f64>,
     board: &[[f64; 2]],
     views: &[ViewPoints],
-    fit_skew: bool,
+    fit: &CalibOptions,
 ) -> Result<f64, CalibError> {
     let nv = views.len();
     let np = board.len();
@@ -205,7 +229,7 @@ fn bundle(
             let mut intr: Vec<f64> = p.as_slice()[..N_INTRINSIC].to_vec();
             let mut pose: Vec<f64> = p.as_slice()[base..base + 6].to_vec();
             for c in 0..N_INTRINSIC + 6 {
-                if c == 2 && !fit_skew {
+                if c < N_INTRINSIC && !fit.fits(c) {
                     continue;
                 }
                 let col = if c < N_INTRINSIC {
@@ -287,17 +311,22 @@ pub fn calibrate_points(
                 p[N_INTRINSIC + 6 * v..N_INTRINSIC + 6 * v + 6]
                     .copy_from_slice(&pose_to_params(&pose));
             }
-            if opts.fit_skew {
-                // First without skew, the usual staging: the skew is weakly
-                // determined and wanders from a far start.
-                bundle(&mut params, &board, views, false)?;
-            }
+            // First without skew and p2, p3, the usual staging: weakly
+            // determined terms wander from a far start.
+            bundle(
+                &mut params,
+                &board,
+                views,
+                &CalibOptions::opencv_equivalent(),
+            )?;
         }
     }
-    if !opts.fit_skew {
-        params[2] = 0.0;
+    for i in 0..N_INTRINSIC {
+        if !opts.fits(i) {
+            params[i] = 0.0;
+        }
     }
-    let rms = bundle(&mut params, &board, views, opts.fit_skew)?;
+    let rms = bundle(&mut params, &board, views, opts)?;
     let mut cam = camera_of(params.as_slice(), image_size);
     cam.reprojection_rms_px = rms;
     let np = board.len();

@@ -45,6 +45,10 @@ pub struct CalibrateArgs {
     /// Keep the skew at 0 instead of estimating it.
     #[arg(long)]
     pub no_skew: bool,
+    /// Keep the r^2 decentring terms p2, p3 at 0 (with --no-skew: OpenCV's
+    /// k1 k2 k3 p1 p2 s1 s3 model, better conditioned with few views).
+    #[arg(long)]
+    pub no_tangential_r2: bool,
 }
 
 /// Arguments of `navi fluoro render`.
@@ -91,6 +95,7 @@ fn calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> {
     let opts = CalibOptions {
         refine_passes: args.refine_passes,
         fit_skew: !args.no_skew,
+        fit_tangential_r2: !args.no_tangential_r2,
     };
     let cal = calibrate_dir(&args.images, &args.pattern, &opts)?;
     if let Some(out) = &args.out {
