@@ -178,8 +178,14 @@ pub fn find_grid(blobs: &[Blob], pattern: &Pattern) -> Result<Vec<[f64; 2]>, Gri
         pattern.cols.min(pattern.rows),
     ];
     if sorted_found != sorted_want || at.len() != ni * nj {
+        // Reported in the pattern's order (long side first if its is).
+        let found = if (pattern.cols >= pattern.rows) == (ni >= nj) {
+            [ni, nj]
+        } else {
+            [nj, ni]
+        };
         return Err(GridError::WrongSize {
-            found: [ni, nj],
+            found,
             expected: [pattern.cols, pattern.rows],
         });
     }

@@ -257,13 +257,27 @@ fn prefilter(line: &mut [f64]) {
     for v in line.iter_mut() {
         *v *= 6.0;
     }
-    // Causal initialisation, mirrored signal, truncated where z^k < 1e-12.
-    let horizon = n.min(24);
-    let (mut sum, mut zk) = (line[0], z);
-    for v in line.iter().take(horizon).skip(1) {
-        sum += zk * v;
-        zk *= z;
-    }
+    // Causal initialisation for the mirrored signal: exact for short lines,
+    // truncated where z^k < 1e-14 for long ones.
+    let sum = if n <= 28 {
+        let z2n = z.powi(2 * n as i32 - 2);
+        let (mut zk, mut acc) = (z, line[0] + z.powi(n as i32 - 1) * line[n - 1]);
+        let iz = 1.0 / z;
+        let mut z2 = z2n * iz;
+        for v in line.iter().take(n - 1).skip(1) {
+            acc += (zk + z2) * v;
+            zk *= z;
+            z2 *= iz;
+        }
+        acc / (1.0 - z2n)
+    } else {
+        let (mut acc, mut zk) = (line[0], z);
+        for v in line.iter().take(28).skip(1) {
+            acc += zk * v;
+            zk *= z;
+        }
+        acc
+    };
     line[0] = sum;
     for k in 1..n {
         line[k] += z * line[k - 1];
@@ -452,16 +466,17 @@ mod tests {
                 assert!((v - img.data[x + 12 * y] as f64).abs() < 1e-6, "({x},{y})");
             }
         }
-        let mut ramp = GreyImage::filled(12, 9, 0.0);
-        for y in 0..9 {
-            for x in 0..12 {
-                ramp.data[x + 12 * y] = 0.05 * x as f32 + 0.02 * y as f32;
+        // A ramp far from the (mirrored) borders.
+        let mut ramp = GreyImage::filled(40, 30, 0.0);
+        for y in 0..30 {
+            for x in 0..40 {
+                ramp.data[x + 40 * y] = 0.01 * x as f32 + 0.02 * y as f32;
             }
         }
         let sp = SplineImage::new(&ramp);
-        let (v, gx, gy) = sp.sample_grad(5.3, 4.6);
-        assert!((v - (0.05 * 5.3 + 0.02 * 4.6)).abs() < 1e-5);
-        assert!((gx - 0.05).abs() < 1e-5 && (gy - 0.02).abs() < 1e-5);
+        let (v, gx, gy) = sp.sample_grad(20.3, 14.6);
+        assert!((v - (0.01 * 20.3 + 0.02 * 14.6)).abs() < 1e-5);
+        assert!((gx - 0.01).abs() < 1e-5 && (gy - 0.02).abs() < 1e-5);
     }
 
     #[test]
