@@ -167,9 +167,10 @@ fn correlate(
                 jtr[a] += jr[a] * r;
             }
         }
-        for a in 0..8 {
-            for b in 0..a {
-                jtj[a][b] = jtj[b][a];
+        let jtj_upper = jtj;
+        for (a, row) in jtj.iter_mut().enumerate() {
+            for (b, v) in row.iter_mut().enumerate().take(a) {
+                *v = jtj_upper[b][a];
             }
         }
         // A disc is symmetric under rotation, so the rotation part of the
