@@ -91,7 +91,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn fits_rosenbrock_like_curve() {
+    fn fits_an_exponential_curve() {
         // y = a exp(b x) sampled without noise.
         let xs: Vec<f64> = (0..20).map(|i| i as f64 * 0.1).collect();
         let ys: Vec<f64> = xs.iter().map(|x| 2.5 * (-1.3 * x).exp()).collect();
