@@ -1,5 +1,5 @@
-//! `navi fluoro-stereo triangulate | epiline` on camera files and `navi
-//! trial-fluoro` end to end on the in-process emulated arm.
+//! `navi fluoro triangulate | epiline` on camera files and `navi
+//! trial fluoro` end to end on the in-process emulated arm.
 
 use nalgebra::{Vector3, Vector4};
 use navi_fluoro::carm::projection_in_world;
@@ -64,7 +64,7 @@ fn triangulate_and_epiline_on_camera_files() {
     let (sa, sb) = (format!("{},{}", ua.x, ua.y), format!("{},{}", ub.x, ub.y));
     let v = json_of(&navi(&[
         "--json",
-        "fluoro-stereo",
+        "fluoro",
         "triangulate",
         "--camera-a",
         a.to_str().unwrap(),
@@ -93,7 +93,7 @@ fn triangulate_and_epiline_on_camera_files() {
 
     let v = json_of(&navi(&[
         "--json",
-        "fluoro-stereo",
+        "fluoro",
         "epiline",
         "--camera-a",
         a.to_str().unwrap(),
@@ -113,7 +113,7 @@ fn triangulate_and_epiline_on_camera_files() {
 
     // Same view twice: refused with the reason.
     let out = navi(&[
-        "fluoro-stereo",
+        "fluoro",
         "triangulate",
         "--camera-a",
         a.to_str().unwrap(),
@@ -132,9 +132,15 @@ fn triangulate_and_epiline_on_camera_files() {
     );
     // A camera file without a pose.
     let bad = tmp("nopose.json");
-    std::fs::write(&bad, r#"{"K": [[1000,0,640],[0,1000,480],[0,0,1]]}"#).unwrap();
+    std::fs::write(
+        &bad,
+        r#"{"image_size": [1280, 960], "K": [[1000,0,640],[0,1000,480],[0,0,1]],
+            "distortion": {"radial": [0,0,0], "tangential": [0,0,0,0], "prism": [0,0]},
+            "reprojection_rms_px": 0.1}"#,
+    )
+    .unwrap();
     let out = navi(&[
-        "fluoro-stereo",
+        "fluoro",
         "epiline",
         "--camera-a",
         bad.to_str().unwrap(),
@@ -151,7 +157,8 @@ fn triangulate_and_epiline_on_camera_files() {
 #[test]
 fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
     let v = json_of(&navi(&[
-        "trial-fluoro",
+        "trial",
+        "fluoro",
         "--baseline-deg",
         "40",
         "--sphere-mm",
@@ -182,7 +189,8 @@ fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
     }
     // Noise-free (except the arm itself): the tip lands on the target.
     let v = json_of(&navi(&[
-        "trial-fluoro",
+        "trial",
+        "fluoro",
         "--trials",
         "2",
         "--seed",
@@ -205,7 +213,8 @@ fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
     // The budget replays the same trials with an ideal robot: with the
     // robot noise off, its "all" line is the arm run's target estimates.
     let v = json_of(&navi(&[
-        "trial-fluoro",
+        "trial",
+        "fluoro",
         "--trials",
         "3",
         "--seed",
@@ -249,7 +258,7 @@ fn trial_fluoro_runs_end_to_end_on_the_emulated_arm() {
     );
     assert!(v["arm_error_mm"]["max"].as_f64().unwrap() < 1.0, "{v}");
     // Refused parameters change nothing and say which.
-    let out = navi(&["trial-fluoro", "--baseline-deg", "0"]);
+    let out = navi(&["trial", "fluoro", "--baseline-deg", "0"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("baseline_deg"));
 }
@@ -286,7 +295,7 @@ fn dlt_writes_a_camera_file_that_triangulates() {
     let cam = tmp("dlt-a.json");
     let v = json_of(&navi(&[
         "--json",
-        "fluoro-stereo",
+        "fluoro",
         "dlt",
         "--points",
         input.to_str().unwrap(),
@@ -303,7 +312,7 @@ fn dlt_writes_a_camera_file_that_triangulates() {
     let (ua, ub) = (project(&pa, &x).unwrap(), project(&pb, &x).unwrap());
     let v = json_of(&navi(&[
         "--json",
-        "fluoro-stereo",
+        "fluoro",
         "triangulate",
         "--camera-a",
         cam.to_str().unwrap(),
@@ -330,7 +339,7 @@ fn dlt_writes_a_camera_file_that_triangulates() {
     .unwrap();
     let out = tmp("dlt-flat.json");
     let r = navi(&[
-        "fluoro-stereo",
+        "fluoro",
         "dlt",
         "--points",
         input.to_str().unwrap(),
@@ -349,6 +358,6 @@ fn dlt_writes_a_camera_file_that_triangulates() {
         serde_json::json!({"points_mm": &pts_json[..5], "pixels": &px[..5]}).to_string(),
     )
     .unwrap();
-    let r = navi(&["fluoro-stereo", "dlt", "--points", input.to_str().unwrap()]);
+    let r = navi(&["fluoro", "dlt", "--points", input.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&r.stderr).contains("at least 6"));
 }

@@ -11,3 +11,19 @@ pub mod quat_mean;
 pub mod stereo;
 pub mod targeting;
 pub mod trial;
+
+pub mod camera;
+pub mod distortion;
+
+pub use camera::{Camera, CameraError};
+pub use distortion::Distortion;
+pub mod board;
+pub mod calib;
+pub mod circles;
+pub mod eval;
+pub mod grid;
+pub mod image;
+pub mod lm;
+pub mod refine;
+pub mod render;
+pub mod zhang;

@@ -11,7 +11,7 @@
 
 use super::Context;
 use anyhow::{bail, Context as _};
-use nalgebra::{Isometry3, Matrix3, Matrix3x4, Matrix4, UnitQuaternion, Vector2};
+use nalgebra::{Isometry3, Matrix3x4, Matrix4, UnitQuaternion, Vector2};
 use navi_fluoro::stereo;
 use navi_fluoro::trial::{self, EeSource, Rig, Rng, Sources, TrialConfig, TrialSummary};
 use serde_json::json;
@@ -37,23 +37,6 @@ fn parse_uv(s: &str) -> Result<[f64; 2], String> {
     Ok(out)
 }
 
-/// `navi fluoro-stereo ...`.
-#[derive(Debug, clap::Args)]
-pub struct FluoroStereoArgs {
-    #[command(subcommand)]
-    pub command: FluoroStereoCommand,
-}
-
-#[derive(Debug, clap::Subcommand)]
-pub enum FluoroStereoCommand {
-    /// The epipolar line in view b of a pixel picked in view a.
-    Epiline(EpilineArgs),
-    /// Triangulate a pixel pair picked in two views.
-    Triangulate(TriangulateArgs),
-    /// Camera matrix from a 3D object (>= 6 known points and their pixels) by DLT.
-    Dlt(DltArgs),
-}
-
 /// Arguments of `dlt`.
 #[derive(Debug, clap::Args)]
 pub struct DltArgs {
@@ -73,7 +56,7 @@ struct DltInput {
     image_size: Option<[u32; 2]>,
 }
 
-fn dlt(args: &DltArgs, ctx: &Context) -> anyhow::Result<()> {
+pub(crate) fn dlt(args: &DltArgs, ctx: &Context) -> anyhow::Result<()> {
     use nalgebra::Vector3;
     use navi_fluoro::dlt;
     let text = std::fs::read_to_string(&args.points)
@@ -178,74 +161,51 @@ pub struct TriangulateArgs {
     pub uv_b: [f64; 2],
 }
 
-/// The part of the camera file this command needs.
-// lead: use Camera::undistort_px -- this private reader ignores the
-// distortion: picked pixels are taken as ideal (undistorted) pixels.
-#[derive(Debug, serde::Deserialize)]
-struct CameraFile {
-    #[serde(rename = "K")]
-    k: [[f64; 3]; 3],
-    camera_from_world: Option<[[f64; 4]; 4]>,
-    image_size: Option<[u32; 2]>,
-}
-
+/// A camera file (`navi fluoro calibrate --out`, `navi fluoro dlt --out`)
+/// with the pose of its view: the projection matrix for ideal pixels, and
+/// the camera itself to undistort picked pixels.
 struct LoadedCamera {
     projection: Matrix3x4<f64>,
     image_size: Option<[u32; 2]>,
+    camera: navi_fluoro::camera::Camera,
 }
 
 fn load_camera(path: &Path) -> anyhow::Result<LoadedCamera> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read camera file {}", path.display()))?;
-    let c: CameraFile = serde_json::from_str(&text).with_context(|| {
-        format!(
-            "{}: expected a camera file with \"K\" (3x3) and \"camera_from_world\" (4x4)",
-            path.display()
-        )
-    })?;
-    let Some(cfw) = c.camera_from_world else {
+    let camera = navi_fluoro::camera::Camera::load(path)?;
+    let Some(projection) = camera.projection_matrix() else {
         bail!(
             "{}: no \"camera_from_world\": the camera's pose is unknown; calibrate the C-arm (or give the pose of this view)",
             path.display()
         );
     };
-    let k = Matrix3::from_fn(|r, col| c.k[r][col]);
-    let cfw = Matrix4::from_fn(|r, col| cfw[r][col]);
-    if !(k.iter().chain(cfw.iter()).all(|v| v.is_finite())) {
+    if !projection.iter().all(|v| v.is_finite()) {
         bail!(
             "{}: K or camera_from_world has a non-finite entry",
             path.display()
         );
     }
-    let rotation = cfw.fixed_view::<3, 3>(0, 0).into_owned();
-    let orthonormal_error = (rotation.transpose() * rotation - Matrix3::identity())
-        .abs()
-        .max();
-    if orthonormal_error > 1e-6 || rotation.determinant() <= 0.0 {
-        bail!(
-            "{}: camera_from_world's rotation is not a rotation (|R^T R - I| = {orthonormal_error:.2e})",
-            path.display()
-        );
-    }
     Ok(LoadedCamera {
-        projection: k * cfw.fixed_view::<3, 4>(0, 0),
-        image_size: c.image_size,
+        projection,
+        image_size: Some(camera.image_size),
+        camera,
     })
 }
 
-pub fn run(args: &FluoroStereoArgs, ctx: &Context) -> anyhow::Result<()> {
-    match &args.command {
-        FluoroStereoCommand::Epiline(a) => epiline(a, ctx),
-        FluoroStereoCommand::Triangulate(a) => triangulate(a, ctx),
-        FluoroStereoCommand::Dlt(a) => dlt(a, ctx),
+impl LoadedCamera {
+    /// A picked (observed, distorted) pixel as the ideal pixel the
+    /// projection matrix speaks of.
+    fn ideal(&self, observed: [f64; 2]) -> anyhow::Result<Vector2<f64>> {
+        Ok(Vector2::from(self.camera.undistort_px(observed)?))
     }
 }
 
-fn epiline(args: &EpilineArgs, ctx: &Context) -> anyhow::Result<()> {
+pub(crate) fn epiline(args: &EpilineArgs, ctx: &Context) -> anyhow::Result<()> {
     let a = load_camera(&args.camera_a)?;
     let b = load_camera(&args.camera_b)?;
     let f = stereo::fundamental_matrix(&a.projection, &b.projection)?;
-    let line = stereo::epipolar_line(&f, &Vector2::from(args.uv_a))?;
+    // The line is straight in ideal pixels (in the raw, distorted image it
+    // bends slightly with the lens distortion).
+    let line = stereo::epipolar_line(&f, &a.ideal(args.uv_a)?)?;
     let crossing = b.image_size.and_then(|s| line.clip(s));
     let crossing_json = crossing.map(|[p, q]| vec![[p.x, p.y], [q.x, q.y]]);
     if ctx.json {
@@ -274,14 +234,14 @@ fn epiline(args: &EpilineArgs, ctx: &Context) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn triangulate(args: &TriangulateArgs, ctx: &Context) -> anyhow::Result<()> {
+pub(crate) fn triangulate(args: &TriangulateArgs, ctx: &Context) -> anyhow::Result<()> {
     let a = load_camera(&args.camera_a)?;
     let b = load_camera(&args.camera_b)?;
     let t = stereo::triangulate(
         &a.projection,
         &b.projection,
-        &Vector2::from(args.uv_a),
-        &Vector2::from(args.uv_b),
+        &a.ideal(args.uv_a)?,
+        &b.ideal(args.uv_b)?,
     )?;
     let p = t.point_mm;
     if ctx.json {

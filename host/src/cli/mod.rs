@@ -8,6 +8,7 @@ mod arm;
 mod bus;
 mod ct;
 mod ct_workflow;
+mod fluoro;
 mod fluoro_stereo;
 mod handeye;
 mod igtl;
@@ -42,6 +43,21 @@ pub struct Cli {
     pub json: bool,
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// Arguments of `navi trial`.
+#[derive(Debug, clap::Args)]
+pub struct TrialArgs {
+    #[command(subcommand)]
+    pub command: TrialCommand,
+}
+
+/// `navi trial` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum TrialCommand {
+    /// Stereo fluoroscopy targeting (chapters 3-4, Table 6): C-arm
+    /// calibration, two views, triangulation, needle placement.
+    Fluoro(fluoro_stereo::TrialFluoroArgs),
 }
 
 /// Every `navi` subcommand.
@@ -111,18 +127,17 @@ pub enum Command {
     /// Paired-point registration of two marker lists (CT to robot), FRE,
     /// predicted TRE; `register patient-frame` for Pat_CS.
     Register(register::RegisterArgs),
-    /// Two-view fluoroscopy geometry (epiline, triangulate); moves under `navi fluoro`.
-    #[command(hide = true)]
-    FluoroStereo(fluoro_stereo::FluoroStereoArgs),
-    /// Fluoroscopy targeting trials on the emulated arm; becomes `navi trial fluoro`.
-    #[command(hide = true)]
-    TrialFluoro(fluoro_stereo::TrialFluoroArgs),
+    /// Trials of a whole workflow on the emulated arm, like the thesis's
+    /// Tables 6-7: `navi trial fluoro`, `navi trial ct`.
+    Trial(TrialArgs),
     /// CT images in (DICOM folders, C-STORE receiver).
     Ct(ct::CtArgs),
 
     // UR5 (issue 15): RTDE/URScript client and the emulated controller.
     /// UR5 over RTDE (30004) and URScript (30002): state, movej, stop; `sim` emulates the controller.
     Ur5(ur5::Ur5Args),
+    /// Fluoroscopy: camera calibration from board images, synthetic renders.
+    Fluoro(fluoro::FluoroArgs),
 }
 
 /// Options shared by every command.
@@ -168,10 +183,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Handeye(args) => handeye::run(&args, &ctx),
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
         Command::Register(args) => register::run(&args, &ctx),
-        Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
-        Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
+        Command::Trial(args) => match &args.command {
+            TrialCommand::Fluoro(a) => fluoro_stereo::run_trial(a, &ctx),
+        },
         Command::Ct(args) => ct::run(&args, &ctx),
         Command::Ur5(args) => ur5::run(&args, &ctx),
+        Command::Fluoro(args) => fluoro::run(&args, &ctx),
     }
 }
 
