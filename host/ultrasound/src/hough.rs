@@ -1,0 +1,312 @@
+//! Circle Hough transform over a radius interval (thesis 2.6.4, Algorithm 3).
+//!
+//! Every edge pixel (gradient magnitude above [`HoughParams::edge_factor`]
+//! times the mean magnitude) votes, weighted by its magnitude, at distance
+//! `r` along and against its gradient direction for every radius of the
+//! interval (the gradient-directed form of "drawing circles": the same
+//! maxima, without the votes that cannot be a centre). Votes are split
+//! bilinearly so the accumulator keeps sub-pixel information; all radii add
+//! into one image, as in the thesis. The accumulator is Gaussian smoothed
+//! (sigma 1), its maximum is the centre, refined to sub-pixel by a parabola
+//! through the maximum and its neighbours in each axis. The radius is then
+//! the peak of a histogram of the distances of the edge pixels whose gradient
+//! points at that centre, and the *support* (the fraction of 32 angular
+//! sectors holding such an edge at that radius) says whether a circle is
+//! there at all.
+
+use crate::gaussian;
+use crate::gradient::Gradient;
+
+/// Number of angular sectors for the support measure.
+pub const SUPPORT_SECTORS: usize = 32;
+
+/// Parameters of one circle search.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HoughParams {
+    /// Radius interval searched (pixels), `r_min_px <= r_max_px`.
+    pub r_min_px: f64,
+    pub r_max_px: f64,
+    /// Radius step of the votes (pixels).
+    pub r_step_px: f64,
+    /// Edge pixels: magnitude above this factor times the mean magnitude.
+    pub edge_factor: f32,
+    /// Sigma of the accumulator smoothing (pixels).
+    pub accumulator_sigma_px: f32,
+    /// Minimum fraction of sectors with a supporting edge for a detection.
+    pub min_support: f64,
+}
+
+impl Default for HoughParams {
+    fn default() -> Self {
+        Self {
+            r_min_px: 10.0,
+            r_max_px: 20.0,
+            r_step_px: 1.0,
+            edge_factor: 2.0,
+            accumulator_sigma_px: 1.0,
+            min_support: 0.5,
+        }
+    }
+}
+
+/// A circle found by [`detect`], in the searched image's pixel frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Circle {
+    pub center_px: [f64; 2],
+    pub radius_px: f64,
+    /// Fraction of angular sectors with a supporting edge (0..=1).
+    pub support: f64,
+    /// Smoothed accumulator maximum (vote weight).
+    pub peak: f64,
+}
+
+/// Buffers reused between frames (no allocation per frame once warm).
+#[derive(Debug, Default)]
+pub struct Workspace {
+    acc: Vec<f32>,
+    scratch: Vec<f32>,
+    candidates: Vec<(f32, u8, f32)>,
+    kernel: Vec<f32>,
+    kernel_sigma: f32,
+}
+
+/// Searches the gradient image `g` (`w` x `h`) for the strongest circle.
+/// Returns the best candidate even when its support is low (the caller
+/// decides with `min_support`); `None` only when there is no edge at all.
+pub fn detect(
+    g: &Gradient,
+    w: usize,
+    h: usize,
+    p: &HoughParams,
+    ws: &mut Workspace,
+) -> Option<Circle> {
+    let n = w * h;
+    if n == 0 || g.mag.len() != n || w < 3 || h < 3 {
+        return None;
+    }
+    let mean_mag = g.mag.iter().sum::<f32>() / n as f32;
+    let edge_thr = mean_mag * p.edge_factor;
+    if !(mean_mag > 0.0) {
+        return None;
+    }
+    ws.acc.clear();
+    ws.acc.resize(n, 0.0);
+    let radii: Vec<f32> = {
+        let step = p.r_step_px.max(0.25);
+        let count = ((p.r_max_px - p.r_min_px) / step).floor().max(0.0) as usize + 1;
+        (0..count)
+            .map(|k| (p.r_min_px + k as f64 * step) as f32)
+            .collect()
+    };
+    let (wf, hf) = ((w - 1) as f32, (h - 1) as f32);
+    let acc = &mut ws.acc;
+    for v in 1..h - 1 {
+        for u in 1..w - 1 {
+            let i = u + w * v;
+            let m = g.mag[i];
+            if m <= edge_thr {
+                continue;
+            }
+            let (dx, dy) = (g.gx[i] / m, g.gy[i] / m);
+            for &r in &radii {
+                for s in [r, -r] {
+                    let x = u as f32 + s * dx;
+                    let y = v as f32 + s * dy;
+                    if !(x >= 0.0 && y >= 0.0 && x < wf && y < hf) {
+                        continue;
+                    }
+                    let (x0, y0) = (x as usize, y as usize);
+                    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+                    let j = x0 + w * y0;
+                    acc[j] += m * (1.0 - fx) * (1.0 - fy);
+                    acc[j + 1] += m * fx * (1.0 - fy);
+                    acc[j + w] += m * (1.0 - fx) * fy;
+                    acc[j + w + 1] += m * fx * fy;
+                }
+            }
+        }
+    }
+    if ws.kernel.is_empty() || ws.kernel_sigma != p.accumulator_sigma_px {
+        ws.kernel = gaussian::kernel(p.accumulator_sigma_px);
+        ws.kernel_sigma = p.accumulator_sigma_px;
+    }
+    gaussian::blur(acc, w, h, &ws.kernel, &mut ws.scratch);
+    let (imax, &peak) = acc
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))?;
+    if !(peak > 0.0) {
+        return None;
+    }
+    let (um, vm) = (imax % w, imax / w);
+    let refine = |lo: f32, c: f32, hi: f32| -> f64 {
+        let den = lo - 2.0 * c + hi;
+        if den < 0.0 {
+            f64::from((0.5 * (lo - hi) / den).clamp(-0.5, 0.5))
+        } else {
+            0.0
+        }
+    };
+    let du = if um > 0 && um + 1 < w {
+        refine(acc[imax - 1], peak, acc[imax + 1])
+    } else {
+        0.0
+    };
+    let dv = if vm > 0 && vm + 1 < h {
+        refine(acc[imax - w], peak, acc[imax + w])
+    } else {
+        0.0
+    };
+    let (cu, cv) = (um as f64 + du, vm as f64 + dv);
+    let (radius_px, support) = radius_and_support(g, w, h, edge_thr, [cu, cv], p, ws);
+    Some(Circle {
+        center_px: [cu, cv],
+        radius_px,
+        support,
+        peak: f64::from(peak),
+    })
+}
+
+/// Histogram of the distances of the edges whose gradient is radial with
+/// respect to `c` (|cos| > 0.9), peak refined by a parabola; then the
+/// fraction of sectors holding such an edge within 1.5 px of that radius.
+fn radius_and_support(
+    g: &Gradient,
+    w: usize,
+    h: usize,
+    edge_thr: f32,
+    c: [f64; 2],
+    p: &HoughParams,
+    ws: &mut Workspace,
+) -> (f64, f64) {
+    const BIN_PX: f64 = 0.5;
+    let (rlo, rhi) = (p.r_min_px - 1.0, p.r_max_px + 1.0);
+    let nbins = ((rhi - rlo) / BIN_PX).ceil() as usize + 1;
+    let mut hist = vec![0.0f64; nbins];
+    ws.candidates.clear();
+    let u_lo = (c[0] - rhi).floor().max(1.0) as usize;
+    let u_hi = ((c[0] + rhi).ceil() as usize).min(w - 2);
+    let v_lo = (c[1] - rhi).floor().max(1.0) as usize;
+    let v_hi = ((c[1] + rhi).ceil() as usize).min(h - 2);
+    for v in v_lo..=v_hi {
+        for u in u_lo..=u_hi {
+            let i = u + w * v;
+            let m = g.mag[i];
+            if m <= edge_thr {
+                continue;
+            }
+            let (ru, rv) = (u as f64 - c[0], v as f64 - c[1]);
+            let d = (ru * ru + rv * rv).sqrt();
+            if d < rlo || d > rhi || d == 0.0 {
+                continue;
+            }
+            let cos = (f64::from(g.gx[i]) * ru + f64::from(g.gy[i]) * rv) / (f64::from(m) * d);
+            if cos.abs() < 0.9 {
+                continue;
+            }
+            let b = ((d - rlo) / BIN_PX).round() as usize;
+            hist[b.min(nbins - 1)] += f64::from(m);
+            let angle = rv.atan2(ru) + std::f64::consts::PI;
+            let sector = ((angle / std::f64::consts::TAU * SUPPORT_SECTORS as f64) as usize)
+                .min(SUPPORT_SECTORS - 1);
+            ws.candidates.push((d as f32, sector as u8, m));
+        }
+    }
+    let Some((bmax, _)) = hist
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+    else {
+        return (p.r_min_px, 0.0);
+    };
+    let mut r = rlo + bmax as f64 * BIN_PX;
+    if bmax > 0 && bmax + 1 < nbins {
+        let (lo, c0, hi) = (hist[bmax - 1], hist[bmax], hist[bmax + 1]);
+        let den = lo - 2.0 * c0 + hi;
+        if den < 0.0 {
+            r += BIN_PX * (0.5 * (lo - hi) / den).clamp(-0.5, 0.5);
+        }
+    }
+    let r = r.clamp(p.r_min_px, p.r_max_px);
+    let mut covered = [false; SUPPORT_SECTORS];
+    for &(d, s, _) in &ws.candidates {
+        if (f64::from(d) - r).abs() <= 1.5 {
+            covered[usize::from(s)] = true;
+        }
+    }
+    let support = covered.iter().filter(|&&x| x).count() as f64 / SUPPORT_SECTORS as f64;
+    (r, support)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A disc of value 200 on 20 with an anti-aliased edge (coverage by
+    /// 8x8 supersampling), smoothed with sigma 1 as the pipeline does.
+    fn disc(w: usize, h: usize, c: [f64; 2], r: f64) -> Gradient {
+        let mut img = vec![0.0f32; w * h];
+        for v in 0..h {
+            for u in 0..w {
+                let mut inside = 0;
+                for a in 0..8 {
+                    for b in 0..8 {
+                        let x = u as f64 + (a as f64 + 0.5) / 8.0 - 0.5 - c[0];
+                        let y = v as f64 + (b as f64 + 0.5) / 8.0 - 0.5 - c[1];
+                        inside += i32::from(x * x + y * y <= r * r);
+                    }
+                }
+                img[u + w * v] = 20.0 + 180.0 * inside as f32 / 64.0;
+            }
+        }
+        let mut s = Vec::new();
+        gaussian::blur(&mut img, w, h, &gaussian::kernel(1.0), &mut s);
+        let mut g = Gradient::default();
+        g.compute(&img, w, h);
+        g
+    }
+
+    #[test]
+    fn exact_circles_are_found_to_sub_pixel() {
+        let p = HoughParams {
+            r_min_px: 12.0,
+            r_max_px: 22.0,
+            ..HoughParams::default()
+        };
+        let mut ws = Workspace::default();
+        let mut worst: f64 = 0.0;
+        for (k, (cu, cv, r)) in [
+            (40.3, 35.7, 15.0),
+            (31.55, 44.2, 18.4),
+            (45.9, 30.05, 13.2),
+            (38.0, 38.0, 20.0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let g = disc(80, 72, [cu, cv], r);
+            let c = detect(&g, 80, 72, &p, &mut ws).expect("circle");
+            let err = (c.center_px[0] - cu).hypot(c.center_px[1] - cv);
+            worst = worst.max(err);
+            assert!(err < 0.15, "case {k}: centre {:?} vs ({cu}, {cv})", c.center_px);
+            assert!((c.radius_px - r).abs() < 0.5, "case {k}: radius {}", c.radius_px);
+            assert!(c.support > 0.95, "case {k}: support {}", c.support);
+        }
+        println!("worst sub-pixel centre error {worst:.3} px");
+    }
+
+    #[test]
+    fn a_flat_image_has_no_circle_and_a_line_has_low_support() {
+        let p = HoughParams::default();
+        let mut ws = Workspace::default();
+        let mut g = Gradient::default();
+        g.compute(&vec![7.0; 50 * 50], 50, 50);
+        assert!(detect(&g, 50, 50, &p, &mut ws).is_none());
+        let step: Vec<f32> = (0..50 * 50)
+            .map(|i| if i % 50 < 25 { 10.0 } else { 200.0 })
+            .collect();
+        g.compute(&step, 50, 50);
+        let c = detect(&g, 50, 50, &p, &mut ws).expect("an edge gives a candidate");
+        assert!(c.support < p.min_support, "support {}", c.support);
+    }
+}
