@@ -12,6 +12,7 @@ mod igtl;
 mod kin;
 mod register;
 mod sim;
+mod us;
 mod web;
 
 /// Command-line interface of the Navi-Robot host.
@@ -111,6 +112,9 @@ pub enum Command {
     /// Paired-point registration of two marker lists (CT to robot), FRE,
     /// predicted TRE; `register patient-frame` for Pat_CS.
     Register(register::RegisterArgs),
+    /// Ultrasound circle tracking (Hough + Kalman) over PNG frames, and
+    /// synthetic B-mode sequences with ground truth.
+    Us(us::UsArgs),
 }
 
 /// Options shared by every command.
@@ -157,6 +161,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Pivot(args) => handeye::run_pivot(&args, &ctx),
         Command::CtWorkflow(args) => ct_workflow::run(&args, &ctx),
         Command::Register(args) => register::run(&args, &ctx),
+        Command::Us(args) => us::run(&args, &ctx),
     }
 }
 

@@ -10,9 +10,11 @@
 //! (sigma 1), its maximum is the centre, refined to sub-pixel by a parabola
 //! through the maximum and its neighbours in each axis. The radius is then
 //! the peak of a histogram of the distances of the edge pixels whose gradient
-//! points at that centre, and the *support* (the fraction of 32 angular
-//! sectors holding such an edge at that radius) says whether a circle is
-//! there at all.
+//! points at that centre; centre and radius are refined by a weighted
+//! least-squares circle fit to those edges (an addition to the thesis: it
+//! averages every edge of the circle instead of trusting one accumulator
+//! cell), and the *support* (the fraction of 32 angular sectors holding such
+//! an edge at that radius) says whether a circle is there at all.
 
 use crate::gaussian;
 use crate::gradient::Gradient;
@@ -65,7 +67,7 @@ pub struct Circle {
 pub struct Workspace {
     acc: Vec<f32>,
     scratch: Vec<f32>,
-    candidates: Vec<(f32, u8, f32)>,
+    edges: Vec<Edge>,
     kernel: Vec<f32>,
     kernel_sigma: f32,
 }
@@ -158,18 +160,53 @@ pub fn detect(
         0.0
     };
     let (cu, cv) = (um as f64 + du, vm as f64 + dv);
-    let (radius_px, support) = radius_and_support(g, w, h, edge_thr, [cu, cv], p, ws);
+    let (center_px, radius_px, support) =
+        radius_and_support(g, w, h, edge_thr, [cu, cv], p, ws);
     Some(Circle {
-        center_px: [cu, cv],
+        center_px,
         radius_px,
         support,
         peak: f64::from(peak),
     })
 }
 
-/// Histogram of the distances of the edges whose gradient is radial with
-/// respect to `c` (|cos| > 0.9), peak refined by a parabola; then the
-/// fraction of sectors holding such an edge within 1.5 px of that radius.
+/// An edge pixel near the candidate circle.
+#[derive(Debug, Clone, Copy)]
+struct Edge {
+    u: f64,
+    v: f64,
+    gx: f64,
+    gy: f64,
+    m: f64,
+}
+
+/// Distance to `c` and the cosine of the angle between gradient and radius
+/// (positive: brighter outside, as at a dark lumen's edge).
+fn radial(e: &Edge, c: [f64; 2]) -> (f64, f64) {
+    let (ru, rv) = (e.u - c[0], e.v - c[1]);
+    let d = ru.hypot(rv);
+    if d == 0.0 {
+        return (0.0, 0.0);
+    }
+    (d, (e.gx * ru + e.gy * rv) / (e.m * d))
+}
+
+/// Radial edges: gradient within ~25 degrees of the radius direction.
+const RADIAL_COS: f64 = 0.9;
+/// Half-width of the band around the radius that counts as the circle (px).
+const BAND_PX: f64 = 1.5;
+
+/// Radius, refined centre and support around the Hough centre `c`:
+/// 1. radius: peak (parabola-refined) of a histogram of the distances of
+///    the radial edges, weighted by magnitude, one histogram per polarity
+///    (dark inside or bright inside); the stronger polarity is the circle's
+///    and only its edges count from here on (speckle edges of the other
+///    polarity in the band would bias the fit);
+/// 2. centre and radius refined by a weighted least-squares circle fit
+///    (Kasa) to the radial edges within the band, twice (the accumulator
+///    peak is quantised by the votes' spread; the fit averages every edge
+///    of the circle), kept only if it stays within 2 px of the peak;
+/// 3. support: the fraction of sectors holding a band edge.
 fn radius_and_support(
     g: &Gradient,
     w: usize,
@@ -178,47 +215,50 @@ fn radius_and_support(
     c: [f64; 2],
     p: &HoughParams,
     ws: &mut Workspace,
-) -> (f64, f64) {
+) -> ([f64; 2], f64, f64) {
     const BIN_PX: f64 = 0.5;
     let (rlo, rhi) = (p.r_min_px - 1.0, p.r_max_px + 1.0);
-    let nbins = ((rhi - rlo) / BIN_PX).ceil() as usize + 1;
-    let mut hist = vec![0.0f64; nbins];
-    ws.candidates.clear();
-    let u_lo = (c[0] - rhi).floor().max(1.0) as usize;
-    let u_hi = ((c[0] + rhi).ceil() as usize).min(w - 2);
-    let v_lo = (c[1] - rhi).floor().max(1.0) as usize;
-    let v_hi = ((c[1] + rhi).ceil() as usize).min(h - 2);
+    let reach = rhi + 2.0;
+    ws.edges.clear();
+    let u_lo = (c[0] - reach).floor().max(1.0) as usize;
+    let u_hi = ((c[0] + reach).ceil() as usize).min(w - 2);
+    let v_lo = (c[1] - reach).floor().max(1.0) as usize;
+    let v_hi = ((c[1] + reach).ceil() as usize).min(h - 2);
     for v in v_lo..=v_hi {
         for u in u_lo..=u_hi {
             let i = u + w * v;
-            let m = g.mag[i];
-            if m <= edge_thr {
-                continue;
+            if g.mag[i] > edge_thr {
+                ws.edges.push(Edge {
+                    u: u as f64,
+                    v: v as f64,
+                    gx: f64::from(g.gx[i]),
+                    gy: f64::from(g.gy[i]),
+                    m: f64::from(g.mag[i]),
+                });
             }
-            let (ru, rv) = (u as f64 - c[0], v as f64 - c[1]);
-            let d = (ru * ru + rv * rv).sqrt();
-            if d < rlo || d > rhi || d == 0.0 {
-                continue;
-            }
-            let cos = (f64::from(g.gx[i]) * ru + f64::from(g.gy[i]) * rv) / (f64::from(m) * d);
-            if cos.abs() < 0.9 {
-                continue;
-            }
-            let b = ((d - rlo) / BIN_PX).round() as usize;
-            hist[b.min(nbins - 1)] += f64::from(m);
-            let angle = rv.atan2(ru) + std::f64::consts::PI;
-            let sector = ((angle / std::f64::consts::TAU * SUPPORT_SECTORS as f64) as usize)
-                .min(SUPPORT_SECTORS - 1);
-            ws.candidates.push((d as f32, sector as u8, m));
         }
     }
-    let Some((bmax, _)) = hist
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(b.1))
-    else {
-        return (p.r_min_px, 0.0);
+    let nbins = ((rhi - rlo) / BIN_PX).ceil() as usize + 1;
+    let mut hists = [vec![0.0f64; nbins], vec![0.0f64; nbins]];
+    for e in &ws.edges {
+        let (d, cos) = radial(e, c);
+        if d >= rlo && d <= rhi && cos.abs() >= RADIAL_COS {
+            hists[usize::from(cos < 0.0)][(((d - rlo) / BIN_PX).round() as usize).min(nbins - 1)] +=
+                e.m;
+        }
+    }
+    let peak_of = |h: &[f64]| h.iter().cloned().fold(0.0, f64::max);
+    let (hist, polarity) = if peak_of(&hists[0]) >= peak_of(&hists[1]) {
+        (&hists[0], 1.0)
+    } else {
+        (&hists[1], -1.0)
     };
+    let Some((bmax, &hmax)) = hist.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)) else {
+        return (c, p.r_min_px, 0.0);
+    };
+    if !(hmax > 0.0) {
+        return (c, p.r_min_px, 0.0);
+    }
     let mut r = rlo + bmax as f64 * BIN_PX;
     if bmax > 0 && bmax + 1 < nbins {
         let (lo, c0, hi) = (hist[bmax - 1], hist[bmax], hist[bmax + 1]);
@@ -227,15 +267,55 @@ fn radius_and_support(
             r += BIN_PX * (0.5 * (lo - hi) / den).clamp(-0.5, 0.5);
         }
     }
+    let mut centre = c;
+    for _ in 0..2 {
+        match fit_circle(&ws.edges, centre, r, polarity) {
+            Some((fc, fr)) if (fc[0] - c[0]).hypot(fc[1] - c[1]) <= 2.0 => {
+                centre = fc;
+                r = fr;
+            }
+            _ => break,
+        }
+    }
     let r = r.clamp(p.r_min_px, p.r_max_px);
     let mut covered = [false; SUPPORT_SECTORS];
-    for &(d, s, _) in &ws.candidates {
-        if (f64::from(d) - r).abs() <= 1.5 {
-            covered[usize::from(s)] = true;
+    for e in &ws.edges {
+        let (d, cos) = radial(e, centre);
+        if (d - r).abs() <= BAND_PX && cos * polarity >= RADIAL_COS {
+            let angle = (e.v - centre[1]).atan2(e.u - centre[0]) + std::f64::consts::PI;
+            let s = ((angle / std::f64::consts::TAU * SUPPORT_SECTORS as f64) as usize)
+                .min(SUPPORT_SECTORS - 1);
+            covered[s] = true;
         }
     }
     let support = covered.iter().filter(|&&x| x).count() as f64 / SUPPORT_SECTORS as f64;
-    (r, support)
+    (centre, r, support)
+}
+
+/// Weighted Kasa fit (minimise sum w (x^2 + y^2 + D x + E y + F)^2) to the
+/// radial edges of `polarity` within the band around (`c`, `r`); coordinates relative to
+/// `c` for conditioning. `None` with fewer than 8 edges or a singular system.
+fn fit_circle(edges: &[Edge], c: [f64; 2], r: f64, polarity: f64) -> Option<([f64; 2], f64)> {
+    use nalgebra::{Matrix3, Vector3};
+    let (mut a, mut b, mut n) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros(), 0usize);
+    for e in edges {
+        let (d, cos) = radial(e, c);
+        if (d - r).abs() > BAND_PX || cos * polarity < RADIAL_COS {
+            continue;
+        }
+        let (x, y) = (e.u - c[0], e.v - c[1]);
+        let row = Vector3::new(x, y, 1.0);
+        a += e.m * row * row.transpose();
+        b += e.m * row * -(x * x + y * y);
+        n += 1;
+    }
+    if n < 8 {
+        return None;
+    }
+    let s = a.lu().solve(&b)?;
+    let (cx, cy) = (-s[0] / 2.0, -s[1] / 2.0);
+    let r2 = cx * cx + cy * cy - s[2];
+    (r2 > 0.0 && cx.is_finite() && cy.is_finite()).then(|| ([c[0] + cx, c[1] + cy], r2.sqrt()))
 }
 
 #[cfg(test)]

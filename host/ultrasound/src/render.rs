@@ -44,7 +44,7 @@ impl Default for RenderParams {
             wall_mm: 0.8,
             frame_period_s: 0.1,
             dropout_probability: 0.05,
-            attenuation_db_per_mm: 0.15,
+            attenuation_db_per_mm: 0.25,
             dynamic_range_db: 40.0,
         }
     }
@@ -130,7 +130,7 @@ pub fn render_sequence(p: &RenderParams) -> Result<(Vec<GreyImage>, Truth), Imag
             (
                 rng.uniform() * p.height as f64,
                 2.0 + rng.uniform() * 6.0,
-                0.5 + rng.uniform() * 1.5,
+                0.3 + rng.uniform() * 2.5,
             )
         })
         .collect();
@@ -198,14 +198,15 @@ fn render_frame(
             im[u + w * v] = (b * s) as f32;
         }
     }
-    let ku = gaussian::kernel(1.2);
-    let kv = gaussian::kernel(0.7);
+    let ku = gaussian::kernel(1.8);
+    let kv = gaussian::kernel(0.9);
     let mut scratch = Vec::new();
     gaussian::blur_xy(&mut re, w, h, &ku, &kv, &mut scratch);
     gaussian::blur_xy(&mut im, w, h, &ku, &kv, &mut scratch);
-    // Envelope of a unit-echogenicity region has this RMS; 3x it is 0 dB.
+    // Envelope of a unit-echogenicity region has this RMS; 0 dB is 6x it,
+    // so tissue sits mid-grey and the wall near white.
     let gain: f32 = ku.iter().map(|x| x * x).sum::<f32>() * kv.iter().map(|x| x * x).sum::<f32>();
-    let reference = 3.0 * gain.sqrt() as f64;
+    let reference = 6.0 * gain.sqrt() as f64;
     let dr = p.dynamic_range_db;
     let mut px = Vec::with_capacity(w * h);
     for v in 0..h {
