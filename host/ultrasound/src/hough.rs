@@ -4,9 +4,9 @@
 //! times the mean magnitude) votes, weighted by its magnitude, at distance
 //! `r` along and against its gradient direction for every radius of the
 //! interval (the gradient-directed form of "drawing circles": the same
-//! maxima, without the votes that cannot be a centre). Votes are split
-//! bilinearly so the accumulator keeps sub-pixel information; all radii add
-//! into one image, as in the thesis. The accumulator is Gaussian smoothed
+//! maxima, without the votes that cannot be a centre); edges are thinned by
+//! non-maximum suppression along the gradient first (as Canny, and so
+//! OpenCV, do); all radii add into one image, as in the thesis. The accumulator is Gaussian smoothed
 //! (sigma 1), its maximum is the centre, refined to sub-pixel by a parabola
 //! through the maximum and its neighbours in each axis. The radius is then
 //! the peak of a histogram of the distances of the edge pixels whose gradient
@@ -105,10 +105,10 @@ pub fn detect(
     for v in 1..h - 1 {
         for u in 1..w - 1 {
             let i = u + w * v;
-            let m = g.mag[i];
-            if m <= edge_thr {
+            if !is_edge(g, w, i, edge_thr) {
                 continue;
             }
+            let m = g.mag[i];
             let (dx, dy) = (g.gx[i] / m, g.gy[i] / m);
             for &r in &radii {
                 for s in [r, -r] {
@@ -117,13 +117,10 @@ pub fn detect(
                     if !(x >= 0.0 && y >= 0.0 && x < wf && y < hf) {
                         continue;
                     }
-                    let (x0, y0) = (x as usize, y as usize);
-                    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-                    let j = x0 + w * y0;
-                    acc[j] += m * (1.0 - fx) * (1.0 - fy);
-                    acc[j + 1] += m * fx * (1.0 - fy);
-                    acc[j + w] += m * (1.0 - fx) * fy;
-                    acc[j + w + 1] += m * fx * fy;
+                    // Nearest cell: the accumulator is smoothed and the
+                    // centre refined by the circle fit, so splitting votes
+                    // bilinearly (4 writes) buys nothing measurable.
+                    acc[(x + 0.5) as usize + w * (y + 0.5) as usize] += m;
                 }
             }
         }
@@ -168,6 +165,30 @@ pub fn detect(
         support,
         peak: f64::from(peak),
     })
+}
+
+/// Edge pixel test: magnitude above `thr` and a local maximum along the
+/// gradient direction (quantised to 0, 45, 90, 135 degrees), the
+/// non-maximum suppression of Canny: edges one pixel thin, a third of the
+/// votes of a thick edge band, the same centre. `i` must not be on the border.
+#[inline]
+fn is_edge(g: &Gradient, w: usize, i: usize, thr: f32) -> bool {
+    let m = g.mag[i];
+    if m <= thr {
+        return false;
+    }
+    let (ax, ay) = (g.gx[i].abs(), g.gy[i].abs());
+    // tan(22.5 deg) = 0.4142.
+    let step = if ay <= 0.4142 * ax {
+        1
+    } else if ax <= 0.4142 * ay {
+        w
+    } else if (g.gx[i] > 0.0) == (g.gy[i] > 0.0) {
+        w + 1
+    } else {
+        w - 1
+    };
+    m >= g.mag[i - step] && m >= g.mag[i + step]
 }
 
 /// An edge pixel near the candidate circle.
@@ -227,7 +248,7 @@ fn radius_and_support(
     for v in v_lo..=v_hi {
         for u in u_lo..=u_hi {
             let i = u + w * v;
-            if g.mag[i] > edge_thr {
+            if is_edge(g, w, i, edge_thr) {
                 ws.edges.push(Edge {
                     u: u as f64,
                     v: v as f64,

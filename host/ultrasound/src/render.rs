@@ -44,7 +44,7 @@ impl Default for RenderParams {
             wall_mm: 0.8,
             frame_period_s: 0.1,
             dropout_probability: 0.05,
-            attenuation_db_per_mm: 0.25,
+            attenuation_db_per_mm: 0.1,
             dynamic_range_db: 40.0,
         }
     }

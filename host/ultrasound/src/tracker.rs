@@ -155,8 +155,13 @@ pub enum NoDetection {
     EmptyImage,
     /// No gradient at all after thresholding and smoothing.
     NoEdges,
-    /// The best candidate's edges cover too few sectors of its circle.
-    LowSupport { support: f64 },
+    /// The best candidate's edges cover too few sectors of its circle (the
+    /// candidate is given, full-image pixels, for inspection only).
+    LowSupport {
+        support: f64,
+        center_px: [f64; 2],
+        radius_px: f64,
+    },
 }
 
 /// The result of one frame.
@@ -254,16 +259,18 @@ impl Tracker {
         let hp = self.params.hough();
         let c = hough::detect(&self.grad, w, h, &hp, &mut self.hough_ws)
             .ok_or(NoDetection::NoEdges)?;
+        let center_px = [
+            c.center_px[0] + roi.u0 as f64,
+            c.center_px[1] + roi.v0 as f64,
+        ];
         if c.support < hp.min_support {
-            return Err(NoDetection::LowSupport { support: c.support });
+            return Err(NoDetection::LowSupport {
+                support: c.support,
+                center_px,
+                radius_px: c.radius_px,
+            });
         }
-        Ok(Circle {
-            center_px: [
-                c.center_px[0] + roi.u0 as f64,
-                c.center_px[1] + roi.v0 as f64,
-            ],
-            ..c
-        })
+        Ok(Circle { center_px, ..c })
     }
 
     /// Processes one frame taken at `t_s` (seconds, any origin, increasing).

@@ -7,15 +7,18 @@ Prints one JSON object: {"opencv": version, "params": {...}, "frames":
 strongest circle per frame (OpenCV sorts by accumulator votes).
 
 Preprocessing (--preprocess):
+  blur:   Gaussian smoothing, --sigma px (default; OpenCV's best here);
   thesis: the tracker's own first stages: threshold at the mean of the
-          non-zero pixels (values above kept), Gaussian sigma 1 px;
-  blur:   Gaussian sigma 1 px only (no threshold);
+          non-zero pixels (values above kept), then the Gaussian (worse for
+          OpenCV: Canny then sees every thresholded speckle grain);
   none:   the frame as read.
 Parameters (HOUGH_GRADIENT): dp=1 (full-resolution accumulator), minDist =
 image diagonal (one circle per frame), param1 = Canny high threshold
-(default 100, low = 50), param2 = accumulator threshold (default 15: low,
+(default 200, low = 100), param2 = accumulator threshold (default 15: low,
 so a circle is found whenever one is there; the strongest is taken),
-minRadius/maxRadius = floor/ceil of --radius-px.
+minRadius/maxRadius = floor/ceil of --radius-px. The defaults (blur, sigma
+1.5, param1 200) are the best of a grid (preprocess x sigma 1..3 x param1
+60..400) on a rendered sequence of seed 3, a seed the CI test does not use.
 Needs: pip install opencv-python-headless numpy
 """
 import argparse
@@ -44,9 +47,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--images", required=True)
     ap.add_argument("--radius-px", required=True, help="R1,R2")
-    ap.add_argument("--preprocess", default="thesis", choices=["thesis", "blur", "none"])
-    ap.add_argument("--sigma", type=float, default=1.0)
-    ap.add_argument("--param1", type=float, default=100.0)
+    ap.add_argument("--preprocess", default="blur", choices=["thesis", "blur", "none"])
+    ap.add_argument("--sigma", type=float, default=1.5)
+    ap.add_argument("--param1", type=float, default=200.0)
     ap.add_argument("--param2", type=float, default=15.0)
     a = ap.parse_args()
     r1, r2 = (float(x) for x in a.radius_px.split(","))
