@@ -48,7 +48,9 @@ fn render_then_track_prints_one_json_line_per_frame() {
         }
         if t["dropout"] == true {
             assert!(l["center_px"].is_null(), "frame {i}: {l}");
-            assert_eq!(l["no_detection"]["reason"], "empty_image");
+            // Black, or only the faint near-field band (in the crop or not).
+            let why = &l["no_detection"]["reason"];
+            assert!(why == "empty_image" || why == "low_support", "frame {i}: {l}");
         } else if let Some(c) = l["center_px"].as_array() {
             let (u, v) = (c[0].as_f64().unwrap(), c[1].as_f64().unwrap());
             let tc = t["center_px"].as_array().unwrap();

@@ -5,7 +5,9 @@
 //! variance 0.1, the thesis's "diagonal, normalised"), `R = 1`. The two axes
 //! are independent (diagonal Q and R), so they are filtered separately.
 //! Initialisation (the thesis leaves it open): the first measurement, zero
-//! velocity and acceleration, `P0 = I`.
+//! velocity and acceleration, `P0 = diag(R, 100, 10)`: the velocity is
+//! unknown (a vessel may move several pixels per frame), so the first
+//! frames learn it quickly instead of lagging behind it.
 
 use nalgebra::{Matrix3, RowVector3, Vector3};
 
@@ -18,6 +20,9 @@ pub struct KalmanParams {
     pub measurement_var: f64,
     /// Nominal frame period (s): `dt = (t - t_prev) / frame_period_s` frames.
     pub frame_period_s: f64,
+    /// Diagonal of P0 (position, velocity, acceleration variances) at the
+    /// first measurement.
+    pub initial_var: [f64; 3],
 }
 
 impl Default for KalmanParams {
@@ -26,6 +31,7 @@ impl Default for KalmanParams {
             process_var: 0.1,
             measurement_var: 1.0,
             frame_period_s: 0.1,
+            initial_var: [1.0, 100.0, 10.0],
         }
     }
 }
@@ -38,10 +44,10 @@ pub struct Axis {
 }
 
 impl Axis {
-    fn new(z: f64) -> Self {
+    fn new(z: f64, p0: [f64; 3]) -> Self {
         Self {
             x: Vector3::new(z, 0.0, 0.0),
-            p: Matrix3::identity(),
+            p: Matrix3::from_diagonal(&Vector3::from(p0)),
         }
     }
 
@@ -116,7 +122,10 @@ impl CentreFilter {
     pub fn update(&mut self, z: [f64; 2], t_s: f64) -> [f64; 2] {
         let (q, r) = (self.params.process_var, self.params.measurement_var);
         match self.state.as_mut() {
-            None => self.state = Some(([Axis::new(z[0]), Axis::new(z[1])], t_s)),
+            None => {
+                let p0 = self.params.initial_var;
+                self.state = Some(([Axis::new(z[0], p0), Axis::new(z[1], p0)], t_s));
+            }
             Some((axes, t_prev)) => {
                 let dt = dt_frames(self.params.frame_period_s, *t_prev, t_s);
                 for (axis, zi) in axes.iter_mut().zip(z) {
@@ -159,11 +168,15 @@ mod tests {
 
     #[test]
     fn one_step_matches_the_hand_computation() {
-        // P0 = I, Q = 0.1 I, dt = 1: P- = A A^T + Q
+        // P0 = I (set here; the default is diag(1, 100, 10)), Q = 0.1 I,
+        // dt = 1: P- = A A^T + Q
         //   = [[2.35, 1.5, 0.5], [1.5, 2.1, 1.0], [0.5, 1.0, 1.1]];
         // K = P-[:, 0] / (2.35 + 1) = [2.35, 1.5, 0.5] / 3.35;
         // x = [10, 0, 0] + K * (13.35 - 10) = [12.35, 1.5, 0.5].
-        let mut f = CentreFilter::new(KalmanParams::default());
+        let mut f = CentreFilter::new(KalmanParams {
+            initial_var: [1.0; 3],
+            ..KalmanParams::default()
+        });
         f.update([10.0, -4.0], 0.0);
         let out = f.update([13.35, -4.0], 0.1);
         assert!((out[0] - 12.35).abs() < 1e-12, "{out:?}");

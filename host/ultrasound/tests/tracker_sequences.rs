@@ -29,7 +29,16 @@ fn rendered_sequence_is_tracked_within_a_pixel() {
         if f.dropout {
             // Dropout: no detection, said why, the filter coasts, the track stays.
             assert!(r.detection.is_none(), "frame {}", f.frame);
-            assert_eq!(r.no_detection, Some(NoDetection::EmptyImage));
+            // Black, or only the faint near-field band when the crop has it.
+            assert!(
+                matches!(
+                    r.no_detection,
+                    Some(NoDetection::EmptyImage | NoDetection::LowSupport { .. })
+                ),
+                "frame {}: {:?}",
+                f.frame,
+                r.no_detection
+            );
             assert!(r.filtered_center_px.is_some(), "frame {}", f.frame);
             assert!(matches!(r.state, TrackState::Tracking { missed: 1.. }));
         } else {
