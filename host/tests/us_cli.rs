@@ -17,24 +17,45 @@ fn scratch(name: &str) -> PathBuf {
 fn render_then_track_prints_one_json_line_per_frame() {
     let dir = scratch("cli");
     let out = Command::new(NAVI)
-        .args(["us", "render", "--seed", "2", "--frames", "12", "--size", "160x128"])
+        .args([
+            "us", "render", "--seed", "2", "--frames", "12", "--size", "160x128",
+        ])
         .args(["--radius-mm", "3", "--dropout", "0.2", "--out"])
         .arg(&dir)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let truth: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("truth.json")).unwrap()).unwrap();
     let tframes = truth["frames"].as_array().unwrap();
     assert_eq!(tframes.len(), 12);
-    assert!(tframes.iter().any(|f| f["dropout"] == true), "seed 2 has a dropout");
+    assert!(
+        tframes.iter().any(|f| f["dropout"] == true),
+        "seed 2 has a dropout"
+    );
     let out = Command::new(NAVI)
-        .args(["us", "track", "--radius-mm", "2.6,3.4", "--pixel-mm", "0.2", "--json"])
+        .args([
+            "us",
+            "track",
+            "--radius-mm",
+            "2.6,3.4",
+            "--pixel-mm",
+            "0.2",
+            "--json",
+        ])
         .arg("--images")
         .arg(&dir)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
         .unwrap()
         .lines()
@@ -50,7 +71,10 @@ fn render_then_track_prints_one_json_line_per_frame() {
             assert!(l["center_px"].is_null(), "frame {i}: {l}");
             // Black, or only the faint near-field band (in the crop or not).
             let why = &l["no_detection"]["reason"];
-            assert!(why == "empty_image" || why == "low_support", "frame {i}: {l}");
+            assert!(
+                why == "empty_image" || why == "low_support",
+                "frame {i}: {l}"
+            );
         } else if let Some(c) = l["center_px"].as_array() {
             let (u, v) = (c[0].as_f64().unwrap(), c[1].as_f64().unwrap());
             let tc = t["center_px"].as_array().unwrap();
@@ -70,7 +94,15 @@ fn a_bad_png_frame_is_refused_with_a_reason() {
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("frame_0000.png"), b"\x89PNG\r\n\x1a\ngarbage").unwrap();
     let out = Command::new(NAVI)
-        .args(["us", "track", "--radius-mm", "3,4", "--pixel-mm", "0.2", "--images"])
+        .args([
+            "us",
+            "track",
+            "--radius-mm",
+            "3,4",
+            "--pixel-mm",
+            "0.2",
+            "--images",
+        ])
         .arg(&dir)
         .output()
         .unwrap();
@@ -90,7 +122,15 @@ fn bad_arguments_are_refused_with_a_reason() {
         ("3,4", "0", "pixel size"),
     ] {
         let out = Command::new(NAVI)
-            .args(["us", "track", "--radius-mm", radius, "--pixel-mm", pixel, "--images"])
+            .args([
+                "us",
+                "track",
+                "--radius-mm",
+                radius,
+                "--pixel-mm",
+                pixel,
+                "--images",
+            ])
             .arg(&dir)
             .output()
             .unwrap();
@@ -99,7 +139,15 @@ fn bad_arguments_are_refused_with_a_reason() {
         assert!(err.contains(want), "{radius} {pixel}: {err}");
     }
     let out = Command::new(NAVI)
-        .args(["us", "track", "--radius-mm", "3,4", "--pixel-mm", "0.2", "--images"])
+        .args([
+            "us",
+            "track",
+            "--radius-mm",
+            "3,4",
+            "--pixel-mm",
+            "0.2",
+            "--images",
+        ])
         .arg(&dir)
         .output()
         .unwrap();

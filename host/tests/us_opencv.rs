@@ -66,7 +66,8 @@ fn tracker_is_no_worse_than_opencv_hough_circles_and_kalman_is_steadier() {
         println!("skipped: opencv missing (pip install opencv-python-headless numpy; NAVI_REQUIRE_OPENCV=1 makes this fail)");
         return;
     }
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("ultrasound/tests/python/opencv_hough.py");
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("ultrasound/tests/python/opencv_hough.py");
     let mut rows_all: Vec<(String, Vec<Row>)> = Vec::new();
     for (seed, size) in [(11u64, "256x256"), (12, "256x256"), (13, "360x600")] {
         let dir: PathBuf =
@@ -79,10 +80,17 @@ fn tracker_is_no_worse_than_opencv_hough_circles_and_kalman_is_steadier() {
             .arg(&dir)
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let truth: Truth =
             serde_json::from_slice(&std::fs::read(dir.join("truth.json")).unwrap()).unwrap();
-        let (r1, r2) = (0.875 * truth.params.radius_mm, 1.125 * truth.params.radius_mm);
+        let (r1, r2) = (
+            0.875 * truth.params.radius_mm,
+            1.125 * truth.params.radius_mm,
+        );
         let out = Command::new(NAVI)
             .args(["us", "track", "--json", "--pixel-mm"])
             .arg(truth.params.pixel_mm.to_string())
@@ -92,20 +100,31 @@ fn tracker_is_no_worse_than_opencv_hough_circles_and_kalman_is_steadier() {
             .arg(&dir)
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
             .unwrap()
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
         let raw: Track = lines.iter().map(|l| point(&l["center_px"])).collect();
-        let filt: Track = lines.iter().map(|l| point(&l["filtered_center_px"])).collect();
+        let filt: Track = lines
+            .iter()
+            .map(|l| point(&l["filtered_center_px"]))
+            .collect();
         let out = Command::new(python())
             .arg(&script)
             .arg("--images")
             .arg(&dir)
             .arg("--radius-px")
-            .arg(format!("{},{}", r1 / truth.params.pixel_mm, r2 / truth.params.pixel_mm))
+            .arg(format!(
+                "{},{}",
+                r1 / truth.params.pixel_mm,
+                r2 / truth.params.pixel_mm
+            ))
             .output()
             .unwrap();
         assert!(
@@ -140,7 +159,10 @@ fn tracker_is_no_worse_than_opencv_hough_circles_and_kalman_is_steadier() {
             row("navi Kalman", &filt, &raw),
             row("OpenCV", &cv_track, &cv_track),
         ];
-        println!("seed {seed} {size}, opencv {} {}", cv["opencv"], cv["params"]);
+        println!(
+            "seed {seed} {size}, opencv {} {}",
+            cv["opencv"], cv["params"]
+        );
         rows_all.push((format!("seed {seed} {size}"), rows));
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -168,7 +190,12 @@ fn tracker_is_no_worse_than_opencv_hough_circles_and_kalman_is_steadier() {
             raw.err.max_px,
             cv.err.max_px
         );
-        assert!(raw.err.n + 3 >= cv.err.n, "{seq}: {} found vs OpenCV {}", raw.err.n, cv.err.n);
+        assert!(
+            raw.err.n + 3 >= cv.err.n,
+            "{seq}: {} found vs OpenCV {}",
+            raw.err.n,
+            cv.err.n
+        );
         assert!(
             kal.jitter_err < raw.jitter_err,
             "{seq}: Kalman jitter {} not below raw {}",

@@ -93,7 +93,10 @@ fn real_ultrasound_frames_are_tracked_without_error() {
             let (c, r) = if l["center_px"].is_array() {
                 (&l["center_px"], &l["radius_px"])
             } else if l["no_detection"]["center_px"].is_array() {
-                (&l["no_detection"]["center_px"], &l["no_detection"]["radius_px"])
+                (
+                    &l["no_detection"]["center_px"],
+                    &l["no_detection"]["radius_px"],
+                )
             } else {
                 continue;
             };

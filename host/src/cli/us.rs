@@ -78,8 +78,12 @@ fn parse_pair(s: &str) -> anyhow::Result<(f64, f64)> {
         .split_once(',')
         .with_context(|| format!("--radius-mm {s:?}: give R1,R2 in mm, e.g. 3.5,4.5"))?;
     Ok((
-        a.trim().parse().with_context(|| format!("R1 {a:?} is not a number"))?,
-        b.trim().parse().with_context(|| format!("R2 {b:?} is not a number"))?,
+        a.trim()
+            .parse()
+            .with_context(|| format!("R1 {a:?} is not a number"))?,
+        b.trim()
+            .parse()
+            .with_context(|| format!("R2 {b:?} is not a number"))?,
     ))
 }
 

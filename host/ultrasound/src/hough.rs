@@ -88,7 +88,7 @@ pub fn detect(
     }
     let mean_mag = g.mag.iter().sum::<f32>() / n as f32;
     let edge_thr = mean_mag * p.edge_factor;
-    if !(mean_mag > 0.0) {
+    if !mean_mag.is_finite() || mean_mag <= 0.0 {
         return None;
     }
     ws.acc.clear();
@@ -130,11 +130,8 @@ pub fn detect(
         ws.kernel_sigma = p.accumulator_sigma_px;
     }
     gaussian::blur(acc, w, h, &ws.kernel, &mut ws.scratch);
-    let (imax, &peak) = acc
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(b.1))?;
-    if !(peak > 0.0) {
+    let (imax, &peak) = acc.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))?;
+    if !peak.is_finite() || peak <= 0.0 {
         return None;
     }
     let (um, vm) = (imax % w, imax / w);
@@ -157,8 +154,7 @@ pub fn detect(
         0.0
     };
     let (cu, cv) = (um as f64 + du, vm as f64 + dv);
-    let (center_px, radius_px, support) =
-        radius_and_support(g, w, h, edge_thr, [cu, cv], p, ws);
+    let (center_px, radius_px, support) = radius_and_support(g, w, h, edge_thr, [cu, cv], p, ws);
     Some(Circle {
         center_px,
         radius_px,
@@ -264,8 +260,8 @@ fn radius_and_support(
     for e in &ws.edges {
         let (d, cos) = radial(e, c);
         if d >= rlo && d <= rhi && cos.abs() >= RADIAL_COS {
-            hists[usize::from(cos < 0.0)][(((d - rlo) / BIN_PX).round() as usize).min(nbins - 1)] +=
-                e.m;
+            hists[usize::from(cos < 0.0)]
+                [(((d - rlo) / BIN_PX).round() as usize).min(nbins - 1)] += e.m;
         }
     }
     let peak_of = |h: &[f64]| h.iter().cloned().fold(0.0, f64::max);
@@ -277,7 +273,7 @@ fn radius_and_support(
     let Some((bmax, &hmax)) = hist.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)) else {
         return (c, p.r_min_px, 0.0);
     };
-    if !(hmax > 0.0) {
+    if !hmax.is_finite() || hmax <= 0.0 {
         return (c, p.r_min_px, 0.0);
     }
     let mut r = rlo + bmax as f64 * BIN_PX;
@@ -389,8 +385,16 @@ mod tests {
             let c = detect(&g, 80, 72, &p, &mut ws).expect("circle");
             let err = (c.center_px[0] - cu).hypot(c.center_px[1] - cv);
             worst = worst.max(err);
-            assert!(err < 0.15, "case {k}: centre {:?} vs ({cu}, {cv})", c.center_px);
-            assert!((c.radius_px - r).abs() < 0.5, "case {k}: radius {}", c.radius_px);
+            assert!(
+                err < 0.15,
+                "case {k}: centre {:?} vs ({cu}, {cv})",
+                c.center_px
+            );
+            assert!(
+                (c.radius_px - r).abs() < 0.5,
+                "case {k}: radius {}",
+                c.radius_px
+            );
             assert!(c.support > 0.95, "case {k}: support {}", c.support);
         }
         println!("worst sub-pixel centre error {worst:.3} px");

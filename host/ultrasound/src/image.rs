@@ -23,7 +23,10 @@ pub struct GreyImage {
 #[non_exhaustive]
 pub enum ImageError {
     /// The file could not be read.
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     /// The bytes are not a PNG the decoder accepts (truncated, bad CRC, not PNG).
     BadPng { reason: String },
     /// Zero width or height, or a side above [`MAX_SIDE_PX`].
@@ -145,7 +148,14 @@ impl GreyImage {
                 })
             }
         };
-        let needed = w * h * channels * if depth == png::BitDepth::Sixteen { 2 } else { 1 };
+        let needed = w
+            * h
+            * channels
+            * if depth == png::BitDepth::Sixteen {
+                2
+            } else {
+                1
+            };
         if bytes.len() < needed {
             return Err(ImageError::BadPng {
                 reason: format!("{} bytes of pixel data, {needed} needed", bytes.len()),
@@ -281,7 +291,10 @@ mod tests {
         assert!(err.to_string().contains("PNG"), "{err}");
         let good = GreyImage::filled(8, 8, 7.0).unwrap().encode_png8();
         let truncated = GreyImage::decode_png(&good[..good.len() - 20]).unwrap_err();
-        assert!(matches!(truncated, ImageError::BadPng { .. }), "{truncated}");
+        assert!(
+            matches!(truncated, ImageError::BadPng { .. }),
+            "{truncated}"
+        );
     }
 
     #[test]

@@ -75,7 +75,7 @@ pub struct Rng(u64);
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self(seed ^ 0x5EED_0F_0A11_CE55)
+        Self(seed ^ 0x005E_ED0F_0A11_CE55)
     }
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -234,7 +234,11 @@ fn render_dropout(p: &RenderParams, rng: &mut Rng) -> Result<GreyImage, ImageErr
 }
 
 /// Writes the frames as 8-bit PNG and `truth.json` into `dir` (created).
-pub fn write_sequence(dir: &std::path::Path, frames: &[GreyImage], truth: &Truth) -> std::io::Result<()> {
+pub fn write_sequence(
+    dir: &std::path::Path,
+    frames: &[GreyImage],
+    truth: &Truth,
+) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     for (img, t) in frames.iter().zip(&truth.frames) {
         img.write_png8(&dir.join(&t.file))?;

@@ -18,11 +18,7 @@ pub fn png_frames(dir: &Path) -> Result<Vec<PathBuf>, ImageError> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(io)?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.is_file()
-                && p.extension()
-                    .is_some_and(|e| e.eq_ignore_ascii_case("png"))
-        })
+        .filter(|p| p.is_file() && p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
         .collect();
     files.sort();
     Ok(files)
@@ -102,7 +98,10 @@ mod tests {
         assert_eq!(jitter_px(&line), 0.0);
         let zig = vec![Some([0.0, 0.0]), Some([1.0, 0.0]), Some([0.0, 0.0]), None];
         assert!((jitter_px(&zig) - 2.0).abs() < 1e-12);
-        let e = error_stats(&[Some([3.0, 4.0]), None], &[Some([0.0, 0.0]), Some([1.0, 1.0])]);
+        let e = error_stats(
+            &[Some([3.0, 4.0]), None],
+            &[Some([0.0, 0.0]), Some([1.0, 1.0])],
+        );
         assert_eq!((e.n, e.mean_px, e.max_px), (1, 5.0, 5.0));
     }
 }

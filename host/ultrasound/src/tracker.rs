@@ -64,7 +64,10 @@ impl fmt::Display for ParamError {
                 "radius interval {r_min}..{r_max} refused: give 0 < R1 <= R2 (e.g. --radius-mm 4,6)"
             ),
             Self::BadPixelSize { pixel_mm } => {
-                write!(f, "pixel size {pixel_mm} mm refused: give a positive --pixel-mm")
+                write!(
+                    f,
+                    "pixel size {pixel_mm} mm refused: give a positive --pixel-mm"
+                )
             }
             Self::NotPositive { what, value } => {
                 write!(f, "{what} = {value} refused: it must be positive")
@@ -114,7 +117,10 @@ impl TrackerParams {
         for (what, value) in [
             ("motion per frame (px)", self.motion_px_per_frame),
             ("gaussian sigma (px)", f64::from(self.gaussian_sigma_px)),
-            ("accumulator sigma (px)", f64::from(self.accumulator_sigma_px)),
+            (
+                "accumulator sigma (px)",
+                f64::from(self.accumulator_sigma_px),
+            ),
             ("edge factor", f64::from(self.edge_factor)),
             ("process variance", self.kalman.process_var),
             ("measurement variance", self.kalman.measurement_var),
@@ -257,8 +263,8 @@ impl Tracker {
         gaussian::blur(&mut self.work, w, h, &self.kernel, &mut self.scratch);
         self.grad.compute(&self.work, w, h);
         let hp = self.params.hough();
-        let c = hough::detect(&self.grad, w, h, &hp, &mut self.hough_ws)
-            .ok_or(NoDetection::NoEdges)?;
+        let c =
+            hough::detect(&self.grad, w, h, &hp, &mut self.hough_ws).ok_or(NoDetection::NoEdges)?;
         let center_px = [
             c.center_px[0] + roi.u0 as f64,
             c.center_px[1] + roi.v0 as f64,

@@ -53,15 +53,17 @@ fn rendered_sequence_is_tracked_within_a_pixel() {
     // Jitter over the frames where both exist, of the error against truth
     // (the motion's own curvature is not noise) and of the track itself.
     let both = |a: &[Option<[f64; 2]>], b: &[Option<[f64; 2]>]| -> Vec<Option<[f64; 2]>> {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| x.and(*y).and(*x))
-            .collect()
+        a.iter().zip(b).map(|(x, y)| x.and(*y).and(*x)).collect()
     };
     let minus = |a: &[Option<[f64; 2]>]| -> Vec<Option<[f64; 2]>> {
         a.iter()
             .zip(&gt)
-            .map(|(x, g)| Some([x.as_ref()?[0] - g.as_ref()?[0], x.as_ref()?[1] - g.as_ref()?[1]]))
+            .map(|(x, g)| {
+                Some([
+                    x.as_ref()?[0] - g.as_ref()?[0],
+                    x.as_ref()?[1] - g.as_ref()?[1],
+                ])
+            })
             .collect()
     };
     let (raw_b, filt_b) = (both(&raw, &filt), both(&filt, &raw));
@@ -72,7 +74,11 @@ fn rendered_sequence_is_tracked_within_a_pixel() {
         jitter_px(&filt_b)
     );
     println!("raw {e_raw:?} jitter {j_raw:.3}; filtered {e_filt:?} jitter {j_filt:.3}");
-    assert!(e_raw.n as f64 >= 0.9 * visible as f64, "{} of {visible}", e_raw.n);
+    assert!(
+        e_raw.n as f64 >= 0.9 * visible as f64,
+        "{} of {visible}",
+        e_raw.n
+    );
     assert!(e_raw.mean_px < 0.8 && e_raw.max_px < 2.5, "{e_raw:?}");
     assert!(e_filt.mean_px < 1.5, "{e_filt:?}");
     assert!(j_filt < j_raw, "Kalman jitter {j_filt} vs raw {j_raw}");
