@@ -252,7 +252,7 @@ impl Tracker {
 
     /// Threshold, smoothing, gradient and Hough on `roi`; circle in
     /// full-image pixels.
-    fn measure(&mut self, img: &GreyImage, roi: Rect) -> Result<Circle, NoDetection> {
+    fn measure(&mut self, img: &GreyImage, roi: Rect, scale: f64) -> Result<Circle, NoDetection> {
         let (w, h) = (roi.width, roi.height);
         self.work.clear();
         for v in roi.v0..roi.v0 + h {
@@ -262,7 +262,9 @@ impl Tracker {
         threshold::threshold_at_nonzero_mean(&mut self.work).ok_or(NoDetection::EmptyImage)?;
         gaussian::blur(&mut self.work, w, h, &self.kernel, &mut self.scratch);
         self.grad.compute(&self.work, w, h);
-        let hp = self.params.hough();
+        let mut hp = self.params.hough();
+        hp.r_min_px /= scale;
+        hp.r_max_px /= scale;
         let c =
             hough::detect(&self.grad, w, h, &hp, &mut self.hough_ws).ok_or(NoDetection::NoEdges)?;
         let center_px = [
@@ -279,10 +281,56 @@ impl Tracker {
         Ok(Circle { center_px, ..c })
     }
 
+    /// [`Self::measure`], coarse to fine when the region is much larger
+    /// than a tracking crop and the circle large enough (radius >= 12 px):
+    /// the search runs on the region downsampled 2x (2x2 means, radii
+    /// halved), then the full-resolution pipeline runs on a crop of side
+    /// `2 (r_max + margin)` around the coarse centre, which also decides
+    /// the support. A quarter of the pixels for the same sub-pixel result:
+    /// full-image searches (first frame, re-acquisition) are as fast as
+    /// tracking frames.
+    fn search(&mut self, img: &GreyImage, roi: Rect) -> Result<Circle, NoDetection> {
+        let crop_side = 2.0 * (self.params.motion_px_per_frame + self.params.r_max_px);
+        let big = (roi.width * roi.height) as f64 > 1.5 * crop_side * crop_side;
+        if !big || self.params.r_min_px < 12.0 || roi.width < 8 || roi.height < 8 {
+            return self.measure(img, roi, 1.0);
+        }
+        let (w2, h2) = (roi.width / 2, roi.height / 2);
+        let mut px = Vec::with_capacity(w2 * h2);
+        let full = img.pixels();
+        for j in 0..h2 {
+            let r0 = roi.u0 + img.width() * (roi.v0 + 2 * j);
+            let r1 = r0 + img.width();
+            for i in 0..w2 {
+                let (a, b) = (r0 + 2 * i, r1 + 2 * i);
+                px.push(0.25 * (full[a] + full[a + 1] + full[b] + full[b + 1]));
+            }
+        }
+        let Ok(small) = GreyImage::from_pixels(w2, h2, px) else {
+            return self.measure(img, roi, 1.0);
+        };
+        let coarse = match self.measure(&small, Rect::full(w2, h2), 2.0) {
+            Ok(c) => c.center_px,
+            Err(NoDetection::LowSupport { center_px, .. }) => center_px,
+            Err(e) => return Err(e),
+        };
+        let u = roi.u0 as f64 + 2.0 * coarse[0] + 0.5;
+        let v = roi.v0 as f64 + 2.0 * coarse[1] + 0.5;
+        let margin = (0.25 * self.params.r_max_px).max(6.0);
+        let fine = Rect::around(
+            u,
+            v,
+            2.0 * (self.params.r_max_px + margin),
+            img.width(),
+            img.height(),
+        );
+        self.measure(img, fine, 1.0)
+    }
+
     /// Processes one frame taken at `t_s` (seconds, any origin, increasing).
     pub fn process(&mut self, img: &GreyImage, t_s: f64) -> FrameResult {
         let roi = self.roi(img, t_s);
-        let measured = self.measure(img, roi);
+        let measured = self.search(img, roi);
         // The one transition of the track state.
         let (state, filtered) = match (self.state, &measured) {
             // A detection starts or continues the track.
