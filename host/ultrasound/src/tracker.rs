@@ -5,8 +5,9 @@
 //! radius interval, then the constant-acceleration Kalman filter.
 //!
 //! Track states (one transition, in [`Tracker::process`]):
-//! - `Searching`: no track; the whole image is searched; a detection starts
-//!   the track and initialises the filter.
+//! - `Searching`: no track; the whole image is searched (coarse to fine,
+//!   see `Tracker::search`); a detection starts the track and initialises
+//!   the filter.
 //! - `Tracking { missed }`: the crop is centred on the filter's prediction
 //!   for this frame; each frame without a detection (dropout, lost contact,
 //!   low support) counts a miss, the filter coasts on its prediction and the
