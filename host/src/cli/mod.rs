@@ -16,6 +16,7 @@ mod kin;
 mod register;
 mod sim;
 mod ur5;
+mod us;
 mod web;
 
 /// Command-line interface of the Navi-Robot host.
@@ -138,6 +139,9 @@ pub enum Command {
     Ur5(ur5::Ur5Args),
     /// Fluoroscopy: camera calibration from board images, synthetic renders.
     Fluoro(fluoro::FluoroArgs),
+    /// Ultrasound circle tracking (Hough + Kalman) over PNG frames, and
+    /// synthetic B-mode sequences with ground truth.
+    Us(us::UsArgs),
 }
 
 /// Options shared by every command.
@@ -189,6 +193,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ct(args) => ct::run(&args, &ctx),
         Command::Ur5(args) => ur5::run(&args, &ctx),
         Command::Fluoro(args) => fluoro::run(&args, &ctx),
+        Command::Us(args) => us::run(&args, &ctx),
     }
 }
 
