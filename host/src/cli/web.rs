@@ -38,11 +38,41 @@ pub struct WebArgs {
     /// Joints of the emulated arm (in-process server only).
     #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u8).range(1..=6))]
     pub joints: u8,
+    /// Show the CT view of a synthetic phantom with this seed.
+    #[arg(long, value_name = "SEED", conflicts_with = "ct")]
+    pub phantom: Option<u64>,
+    /// Show the CT view of the DICOM series in DIR.
+    #[arg(long, value_name = "DIR")]
+    pub ct: Option<std::path::PathBuf>,
+    /// Diameter of the skin markers the CT view detects, mm.
+    #[arg(long, default_value_t = crate::web::ct::DEFAULT_MARKER_DIAMETER_MM)]
+    pub marker_diameter_mm: f64,
+    /// CT-to-robot registration (`navi register --json` output): needed to
+    /// plan from points picked on the CT slices.
+    #[arg(long, value_name = "FILE")]
+    pub registration: Option<std::path::PathBuf>,
 }
 
 pub fn run_web(args: &WebArgs, ctx: &Context) -> anyhow::Result<()> {
     // Refuse a bad --listen/--token before touching the arm.
     check_listen(args.listen, args.token.as_deref())?;
+    let registration = args
+        .registration
+        .as_deref()
+        .map(crate::workflow::ct::Registration::load)
+        .transpose()?;
+    let ct_source = match (&args.phantom, &args.ct) {
+        (Some(seed), _) => Some(crate::web::ct::CtSource::Phantom { seed: *seed }),
+        (None, Some(dir)) => Some(crate::web::ct::CtSource::Dir(dir.clone())),
+        (None, None) => None,
+    };
+    let ct = ct_source
+        .map(|s| crate::web::ct::load(&s, args.marker_diameter_mm))
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("navi web: {e}"))?;
+    let limits = crate::kinematics::JointLimits::from_arm_config(
+        &crate::arm_config::ArmConfig::load_or_default(ctx.arm_config.as_deref())?,
+    );
     let socket = ctx.server.clone().unwrap_or_else(default_socket_path);
     let stop = super::stop_on_signals("navi-web-signals")?;
     let mut server_thread = None;
@@ -115,6 +145,10 @@ pub fn run_web(args: &WebArgs, ctx: &Context) -> anyhow::Result<()> {
             // A line for people and scripts, after the server's `socket`.
             println!("web http://{addr}/{token_query}");
         }),
+        ct,
+        registration,
+        limits,
+        model: crate::kinematics::NaviModel::nominal(),
     });
     // The web view ended (signal or error): an in-process server locks the arm.
     stop.store(true, Ordering::Relaxed);

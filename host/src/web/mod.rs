@@ -14,6 +14,8 @@
 //! Refusals are HTTP 403 with a reason; a bad request is a 400 and changes
 //! nothing.
 
+pub mod ct;
+pub mod plan;
 pub mod scene;
 
 use std::io::{BufRead, BufReader, Write};
@@ -34,8 +36,12 @@ use axum::Router;
 use serde_json::{json, Value};
 use tokio::sync::broadcast;
 
-use crate::kinematics::{JointVector, JOINTS};
+use crate::arm::Route;
+use crate::kinematics::{JointLimits, JointVector, NaviModel, JOINTS};
 use crate::server::client::ServerClient;
+use crate::workflow::ct::Registration;
+use ct::{CtView, SliceView};
+use plan::{Decision, Plans};
 
 /// Telemetry rate the view subscribes at, Hz (smooth drawing, light load).
 pub const VIEW_TELEMETRY_HZ: f64 = 25.0;
@@ -318,6 +324,11 @@ struct App {
     access: Access,
     socket: PathBuf,
     live: Live,
+    ct: Option<CtView>,
+    registration: Option<Registration>,
+    limits: JointLimits,
+    model: NaviModel,
+    plans: Mutex<Plans>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -334,6 +345,14 @@ pub struct WebOptions {
     pub stop: Arc<AtomicBool>,
     /// Called with the bound address once the server accepts connections.
     pub on_listening: Box<dyn FnOnce(SocketAddr) + Send>,
+    /// The loaded CT series (the CT view), if any.
+    pub ct: Option<CtView>,
+    /// CT-to-robot registration: needed to plan from CT picks.
+    pub registration: Option<Registration>,
+    /// Joint limits plans are checked against (the arm configuration's).
+    pub limits: JointLimits,
+    /// The model plans are made on (nominal or calibrated).
+    pub model: NaviModel,
 }
 
 /// The page's telemetry message: the sample plus the arm drawn at it.
@@ -501,6 +520,7 @@ async fn pump(app: Arc<App>, mut socket: WebSocket) {
     let first: Vec<String> = [
         lock(&app.live.hello).clone(),
         lock(&app.live.status).clone(),
+        Some(plan_message(&app)),
     ]
     .into_iter()
     .flatten()
@@ -595,6 +615,323 @@ async fn command_handler(
         .into_response()
 }
 
+fn json_response(status: StatusCode, body: Value) -> Response {
+    (
+        status,
+        [(header::CONTENT_TYPE, "application/json")],
+        body.to_string(),
+    )
+        .into_response()
+}
+
+/// A plan for the page: with its CT points as voxel indices when a series
+/// is loaded (the slice overlays).
+fn plan_json(app: &App, p: &plan::WebPlan) -> Value {
+    let mut v = p.to_json();
+    if let (Some(ct), "ct") = (&app.ct, p.source) {
+        v["entry_ijk"] = json!(ct.ijk(&p.plan.entry_ct_mm));
+        v["target_ijk"] = json!(ct.ijk(&p.plan.target_ct_mm));
+    }
+    v
+}
+
+fn plan_message(app: &App) -> String {
+    let plan = lock(&app.plans)
+        .current
+        .as_ref()
+        .map(|p| plan_json(app, p));
+    json!({"type": "plan", "plan": plan}).to_string()
+}
+
+fn parse_body(body: &[u8]) -> Result<Value, Refusal> {
+    let v: Value = serde_json::from_slice(body)
+        .map_err(|e| Refusal::bad_request(format!("the body is not JSON: {e}")))?;
+    if v.is_object() {
+        Ok(v)
+    } else {
+        Err(Refusal::bad_request("the body must be a JSON object"))
+    }
+}
+
+/// The arm's joints from the latest status (plans start from there), or
+/// why there are none.
+fn current_joints(app: &App) -> Result<JointVector, Refusal> {
+    let refuse = |why: String| Refusal {
+        status: 409,
+        kind: "refused",
+        reason: why,
+    };
+    let m = lock(&app.live.status)
+        .clone()
+        .ok_or_else(|| refuse("no status from the arm server yet; is navi serve running?".into()))?;
+    let v: Value = serde_json::from_str(&m).map_err(|e| refuse(e.to_string()))?;
+    let status: crate::arm::StatusOut =
+        serde_json::from_value(v["status"].clone()).map_err(|e| refuse(e.to_string()))?;
+    crate::workflow::ct::joints_for_plan(&status).map_err(|e| refuse(e.to_string()))
+}
+
+/// Makes a plan current and tells the pages.
+fn create_plan(
+    app: &App,
+    source: &'static str,
+    rcs_from_frame: &nalgebra::Isometry3<f64>,
+    entry_mm: [f64; 3],
+    target_mm: [f64; 3],
+) -> Response {
+    let from = match current_joints(app) {
+        Ok(q) => q,
+        Err(r) => return r.into_response(),
+    };
+    let accuracy = app.registration.as_ref().map(|r| &r.accuracy);
+    let made = lock(&app.plans)
+        .create(
+            source,
+            rcs_from_frame,
+            entry_mm,
+            target_mm,
+            &app.model,
+            &app.limits,
+            &from,
+            accuracy.filter(|_| source == "ct"),
+        )
+        .map(|p| plan_json(app, p));
+    match made {
+        Ok(p) => {
+            let _ = app.live.tx.send(plan_message(app));
+            json_response(StatusCode::OK, json!({"ok": true, "plan": p}))
+        }
+        Err(e) => json_response(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            json!({"ok": false, "kind": "plan_refused", "error": e}),
+        ),
+    }
+}
+
+async fn plan_get(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), false) {
+        return r.into_response();
+    }
+    let plan = lock(&app.plans)
+        .current
+        .as_ref()
+        .map(|p| plan_json(&app, p));
+    json_response(StatusCode::OK, json!({"ok": true, "plan": plan}))
+}
+
+/// `POST /api/plan {"entry_rcs_mm": [..], "target_rcs_mm": [..]}`.
+async fn plan_post(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+    body: Bytes,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), true) {
+        return r.into_response();
+    }
+    let v = match parse_body(&body) {
+        Ok(v) => v,
+        Err(r) => return r.into_response(),
+    };
+    let (e, t) = match (
+        plan::point(&v, "entry_rcs_mm"),
+        plan::point(&v, "target_rcs_mm"),
+    ) {
+        (Ok(e), Ok(t)) => (e, t),
+        (Err(r), _) | (_, Err(r)) => return Refusal::bad_request(r).into_response(),
+    };
+    create_plan(&app, "robot", &nalgebra::Isometry3::identity(), e, t)
+}
+
+/// `POST /api/ct/plan {"entry_ijk": [..], "target_ijk": [..]}` (voxel
+/// indices picked on the slices).
+async fn ct_plan_post(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+    body: Bytes,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), true) {
+        return r.into_response();
+    }
+    let Some(view) = &app.ct else {
+        return no_ct();
+    };
+    let v = match parse_body(&body) {
+        Ok(v) => v,
+        Err(r) => return r.into_response(),
+    };
+    let lps = |field| {
+        plan::point(&v, field).and_then(|ijk| view.lps(ijk).map(|p| [p.x, p.y, p.z]))
+    };
+    let (e, t) = match (lps("entry_ijk"), lps("target_ijk")) {
+        (Ok(e), Ok(t)) => (e, t),
+        (Err(r), _) | (_, Err(r)) => return Refusal::bad_request(r).into_response(),
+    };
+    let Some(reg) = &app.registration else {
+        return json_response(
+            StatusCode::CONFLICT,
+            json!({"ok": false, "kind": "needs_registration",
+                   "error": "planning from CT needs a CT-to-robot registration: start navi web with --registration reg.json (from navi register --json)",
+                   "entry_ct_mm": e, "target_ct_mm": t}),
+        );
+    };
+    create_plan(&app, "ct", &reg.rcs_from_ct, e, t)
+}
+
+/// `POST /api/plan/execute {"plan_id": N}` then `POST /api/plan/confirm
+/// {"plan_id": N}`: only the second moves the arm.
+async fn plan_step(
+    State(app): State<Arc<App>>,
+    axum::extract::Path(step): axum::extract::Path<String>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+    body: Bytes,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), true) {
+        return r.into_response();
+    }
+    let id = match parse_body(&body).and_then(|v| plan::plan_id(&v).map_err(Refusal::bad_request)) {
+        Ok(id) => id,
+        Err(r) => return r.into_response(),
+    };
+    let now = std::time::Instant::now();
+    let decision = match step.as_str() {
+        "execute" => lock(&app.plans).execute(id, now),
+        "confirm" => lock(&app.plans).confirm(id, now),
+        other => {
+            return Refusal::bad_request(format!(
+                "unknown plan step {other:?}: use execute, then confirm"
+            ))
+            .into_response()
+        }
+    };
+    match decision {
+        Decision::ConfirmNeeded { plan_id } => json_response(
+            StatusCode::ACCEPTED,
+            json!({"ok": true, "confirm_required": true, "plan_id": plan_id,
+                   "expires_in_s": plan::CONFIRM_WINDOW.as_secs(),
+                   "next": "POST /api/plan/confirm with the same plan_id to move the arm"}),
+        ),
+        Decision::Refused(why) => json_response(
+            StatusCode::CONFLICT,
+            json!({"ok": false, "kind": "refused", "error": why}),
+        ),
+        Decision::Run(plan) => {
+            let route = Route {
+                server: Some(app.socket.clone()),
+                port: None,
+                arm_config: None,
+            };
+            let app2 = app.clone();
+            let outcome = tokio::task::spawn_blocking(move || {
+                crate::workflow::ct::execute(&plan, &route, &app2.model, &app2.limits)
+            })
+            .await;
+            match outcome {
+                Ok(Ok(placed)) => json_response(
+                    StatusCode::OK,
+                    json!({"ok": true, "plan_id": id, "q_rad": placed.q_rad.0,
+                           "entry_error_mm": placed.entry_error_mm,
+                           "target_error_mm": placed.target_error_mm,
+                           "axis_error_deg": placed.axis_error_deg}),
+                ),
+                Ok(Err(e)) => json_response(
+                    StatusCode::CONFLICT,
+                    json!({"ok": false, "kind": "refused", "error": e.to_string()}),
+                ),
+                Err(e) => json_response(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    json!({"ok": false, "kind": "server", "error": e.to_string()}),
+                ),
+            }
+        }
+    }
+}
+
+fn no_ct() -> Response {
+    json_response(
+        StatusCode::NOT_FOUND,
+        json!({"ok": false, "kind": "no_ct",
+               "error": "no CT series is loaded: start navi web with --phantom SEED or --ct DIR"}),
+    )
+}
+
+async fn ct_info(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), false) {
+        return r.into_response();
+    }
+    match &app.ct {
+        Some(v) => {
+            let mut info = v.info();
+            info["registered"] = json!(app.registration.is_some());
+            // The markers in the robot frame, for the 3D view.
+            if let Some(reg) = &app.registration {
+                info["markers_rcs_mm"] = json!(v
+                    .markers_lps_mm
+                    .iter()
+                    .map(|m| {
+                        let p = reg.rcs_from_ct.transform_point(&(*m).into());
+                        [p.x, p.y, p.z]
+                    })
+                    .collect::<Vec<_>>());
+            }
+            json_response(StatusCode::OK, info)
+        }
+        None => no_ct(),
+    }
+}
+
+/// `GET /api/ct/slice?view=axial&index=N[&level=HU&width=HU]`: a PNG.
+async fn ct_slice(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    RawQuery(query): RawQuery,
+) -> Response {
+    if let Err(r) = app.access.check(&headers, query.as_deref(), false) {
+        return r.into_response();
+    }
+    let Some(v) = &app.ct else {
+        return no_ct();
+    };
+    let q = query.unwrap_or_default();
+    let get = |k: &str| {
+        q.split('&')
+            .find_map(|kv| kv.strip_prefix(k).and_then(|r| r.strip_prefix('=')))
+    };
+    let Some(view) = get("view").and_then(SliceView::parse) else {
+        return Refusal::bad_request("view must be axial, sagittal or coronal").into_response();
+    };
+    let Some(index) = get("index").and_then(|i| i.parse::<usize>().ok()) else {
+        return Refusal::bad_request("index must be a slice number").into_response();
+    };
+    let num = |k, d| get(k).map_or(Ok(d), |s: &str| s.parse::<f32>());
+    let (Ok(level), Ok(width)) = (
+        num("level", ct::WINDOW_LEVEL_HU),
+        num("width", ct::WINDOW_WIDTH_HU),
+    ) else {
+        return Refusal::bad_request("level and width are numbers of HU").into_response();
+    };
+    match v.slice_png(view, index, level, width) {
+        Ok(png) => (
+            [
+                (header::CONTENT_TYPE, "image/png"),
+                (header::CACHE_CONTROL, "no-cache"),
+            ],
+            png,
+        )
+            .into_response(),
+        Err(e) => Refusal::bad_request(e).into_response(),
+    }
+}
+
 /// The routes of the web view.
 fn router(app: Arc<App>) -> Router {
     Router::new()
@@ -612,6 +949,11 @@ fn router(app: Arc<App>) -> Router {
         )
         .route("/ws", get(ws_handler))
         .route("/api/status", get(status_handler))
+        .route("/api/plan", get(plan_get).post(plan_post))
+        .route("/api/plan/{step}", post(plan_step))
+        .route("/api/ct", get(ct_info))
+        .route("/api/ct/slice", get(ct_slice))
+        .route("/api/ct/plan", post(ct_plan_post))
         .route("/api/{name}", post(command_handler))
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
         .with_state(app)
@@ -646,6 +988,11 @@ pub fn run(opts: WebOptions) -> Result<(), WebError> {
             hello: Mutex::new(None),
             status: Mutex::new(None),
         },
+        ct: opts.ct,
+        registration: opts.registration,
+        limits: opts.limits,
+        model: opts.model,
+        plans: Mutex::new(Plans::default()),
     });
     {
         let app = app.clone();

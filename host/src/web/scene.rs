@@ -121,7 +121,9 @@ pub fn scene(q: &JointVector) -> Result<Scene, KinematicsError> {
         t = t.then(&rz(q.0[j + 1] + offset_rad[j])).then(&after_q[j]);
     }
     let tool = push(&mut points, "tool", &t.translation_mm);
-    let tip = t.transform_point(&Vector3::new(0.0, 0.0, NEEDLE_DRAW_MM));
+    // The needle runs along the tool frame's +x (NCS convention, as
+    // targeting plans it), not its z.
+    let tip = t.transform_point(&Vector3::new(NEEDLE_DRAW_MM, 0.0, 0.0));
     let needle = push(&mut points, "needle", &tip);
     let mut links = vec![
         (base, col, "base"),
@@ -179,6 +181,17 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn needle_is_drawn_along_the_models_needle_axis() {
+        let q = JointVector([0.2, -0.3, 0.4, 0.1, -0.2, 0.3]);
+        let s = scene(&q).unwrap();
+        let p = |n: &str| Vector3::from(s.points.iter().find(|p| p.name == n).unwrap().p_mm);
+        let drawn = (p("needle") - p("tool")) / NEEDLE_DRAW_MM;
+        let model = NaviModel::nominal().tool_in_base(&q).unwrap();
+        let axis = model.rotation.column(0).into_owned();
+        assert!((drawn - axis).norm() < 1e-9, "{drawn:?} vs {axis:?}");
     }
 
     #[test]

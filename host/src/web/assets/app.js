@@ -38,7 +38,8 @@ const LINK_STYLE = {
 const PLOT_SECONDS = 10;
 
 // What tests read (window.naviView): counts and the latest data.
-const view = { scenes: 0, statuses: 0, scene: null, status: null, lastError: null };
+const view = { scenes: 0, statuses: 0, scene: null, status: null, lastError: null,
+  plan: null, plans: 0, ct: null, picks: { entry: null, target: null }, confirm: null };
 window.naviView = view;
 
 // ---- camera ---------------------------------------------------------------
@@ -119,6 +120,7 @@ function draw() {
     // q5 and q6 share an origin: put q6's label below.
     ctx.fillText("q" + (k + 1), pp[0] + 9, k === 5 ? pp[1] + 20 : pp[1] - 9);
   });
+  drawPlan();
   const tip = s.points.find((q) => q.name === "needle");
   const tool = s.points.find((q) => q.name === "tool");
   const tp = tip && project(tip.p_mm), op = tool && project(tool.p_mm);
@@ -129,8 +131,43 @@ function draw() {
     ctx.fillStyle = "#c00070";
     ctx.textAlign = "center";
     ctx.fillText("needle axis", (tp[0] + op[0]) / 2 + side * nx * 14, (tp[1] + op[1]) / 2 + side * ny * 14 + 4);
+    ctx.fillStyle = "#444";
+    ctx.fillText("needle guide", op[0] - side * nx * 16, op[1] - side * ny * 16 + 4);
     ctx.textAlign = "left";
   }
+}
+
+function dot3d(p, colour, label, dy) {
+  const pp = project(p);
+  if (!pp) return;
+  ctx.fillStyle = colour;
+  ctx.beginPath();
+  ctx.arc(pp[0], pp[1], 6, 0, 2 * Math.PI);
+  ctx.fill();
+  ctx.font = "bold 13px sans-serif";
+  ctx.fillText(label, pp[0] + 10, pp[1] + (dy || 4));
+}
+
+// The plan: planned needle axis (dashed, through entry and target), the
+// insertion path entry -> target with its depth, and the two points.
+function drawPlan() {
+  const p = view.plan;
+  if (!p) return;
+  const e = p.entry_rcs_mm, t = p.target_rcs_mm, a = p.needle_axis_rcs;
+  const back = e.map((c, n) => c - 250 * a[n]);
+  ctx.setLineDash([8, 6]);
+  line(back, e, "#e69500", 2);
+  ctx.setLineDash([]);
+  line(e, t, "#e65100", 5);
+  dot3d(e, "#1b8a3a", "entry", -8);
+  dot3d(t, "#d01010", "target", 14);
+  const pe = project(e), pt = project(t);
+  if (pe && pt) {
+    ctx.fillStyle = "#e65100";
+    ctx.font = "13px sans-serif";
+    ctx.fillText("path " + p.depth_mm.toFixed(1) + " mm (plan " + p.id + ")", (pe[0] + pt[0]) / 2 + 12, (pe[1] + pt[1]) / 2 + 4);
+  }
+  for (const m of (view.ct && view.ct.markers_rcs_mm) || []) dot3d(m, "#7b1fa2", "");
 }
 
 function depthOf(pts, l) {
@@ -285,6 +322,8 @@ function connect() {
       drawPlot();
     } else if (m.type === "status") {
       view.status = m.status; view.statuses += 1; renderStatus(m.status);
+    } else if (m.type === "plan") {
+      view.plan = m.plan; view.plans += 1; draw(); drawCt(); planButtons();
     } else if (m.type === "link") {
       linkBadge.textContent = "no arm server: " + m.error;
       linkBadge.className = "link bad";
@@ -297,6 +336,198 @@ function connect() {
   };
 }
 
+// ---- CT view --------------------------------------------------------------
+// Slices come from the server as windowed PNGs at the voxel grid; this
+// draws them at their physical aspect ratio and overlays the markers, the
+// picks and the plan. A click picks a voxel (two in-plane indices from the
+// click, the third from the slice shown).
+const CT_VIEWS = ["axial", "sagittal", "coronal"];
+const ctImages = {};
+const ctMessage = document.getElementById("ct-message");
+
+function ctSay(text, isError) {
+  ctMessage.textContent = text;
+  ctMessage.className = "message" + (isError ? " err" : "");
+}
+
+function apiGet(path) {
+  const headers = token ? { "X-Navi-Token": token } : {};
+  return fetch(path, { headers });
+}
+
+async function post(path, body) {
+  const headers = { "Content-Type": "application/json" };
+  if (token) headers["X-Navi-Token"] = token;
+  const r = await fetch(path, { method: "POST", headers, body: JSON.stringify(body || {}) });
+  let v;
+  try { v = await r.json(); } catch (e) { v = { ok: false, error: "HTTP " + r.status }; }
+  v.http_status = r.status;
+  return v;
+}
+
+// In-plane axes (voxel axis of columns, of rows, the fixed one) and
+// whether rows count down from the last index (superior at the top).
+const CT_AXES = { axial: [0, 1, 2, false], sagittal: [1, 2, 0, true], coronal: [0, 2, 1, true] };
+
+function ctGeometry(name) {
+  const ct = view.ct, [c, r] = CT_AXES[name];
+  const w = ct.dims[c], h = ct.dims[r];
+  const wm = w * ct.spacing_mm[c], hm = h * ct.spacing_mm[r];
+  const canvas = document.getElementById("ct-" + name);
+  const scale = Math.min(300 / wm, 300 / hm);
+  canvas.width = Math.round(wm * scale);
+  canvas.height = Math.round(hm * scale);
+  return { canvas, w, h, sx: canvas.width / w, sy: canvas.height / h };
+}
+
+// Canvas position of a (fractional) voxel index in one view.
+function ctToCanvas(name, ijk, g) {
+  const [c, r, , flip] = CT_AXES[name];
+  const row = flip ? view.ct.dims[r] - 1 - ijk[r] : ijk[r];
+  return [(ijk[c] + 0.5) * g.sx, (row + 0.5) * g.sy];
+}
+
+function ctFromCanvas(name, x, y, g) {
+  const [c, r, f, flip] = CT_AXES[name];
+  const ijk = [0, 0, 0];
+  ijk[c] = x / g.sx - 0.5;
+  const row = y / g.sy - 0.5;
+  ijk[r] = flip ? view.ct.dims[r] - 1 - row : row;
+  ijk[f] = view.ct.index[name];
+  return ijk;
+}
+
+function ctDot(c, p, colour, radius, ring) {
+  c.beginPath();
+  c.arc(p[0], p[1], radius, 0, 2 * Math.PI);
+  if (ring) { c.strokeStyle = colour; c.lineWidth = 2; c.stroke(); } else { c.fillStyle = colour; c.fill(); }
+}
+
+function drawCt() {
+  if (!view.ct) return;
+  for (const name of CT_VIEWS) {
+    const g = ctGeometry(name), c = g.canvas.getContext("2d");
+    const img = ctImages[name];
+    c.imageSmoothingEnabled = true;
+    if (img && img.complete && img.naturalWidth) c.drawImage(img, 0, 0, g.canvas.width, g.canvas.height);
+    const [, , f] = CT_AXES[name];
+    const here = view.ct.index[name];
+    // Markers: a ring where the slice cuts the sphere, a small dot beyond.
+    for (const m of view.ct.markers) {
+      const dist = Math.abs(m.ijk[f] - here) * view.ct.spacing_mm[f];
+      const rmm = view.ct.marker_diameter_mm / 2;
+      const p = ctToCanvas(name, m.ijk, g);
+      if (dist < rmm) ctDot(c, p, "#00e5ff", Math.sqrt(rmm * rmm - dist * dist) * g.sx / view.ct.spacing_mm[CT_AXES[name][0]] + 2, true);
+      else ctDot(c, p, "#00e5ff", 2.5, false);
+    }
+    const plan = view.plan && view.plan.source === "ct" ? view.plan : null;
+    const e = plan ? plan.entry_ijk : view.picks.entry, t = plan ? plan.target_ijk : view.picks.target;
+    if (e && t) {
+      const pe = ctToCanvas(name, e, g), pt = ctToCanvas(name, t, g);
+      c.strokeStyle = "#ff9800"; c.lineWidth = 2; c.setLineDash(plan ? [] : [4, 3]);
+      c.beginPath(); c.moveTo(pe[0], pe[1]); c.lineTo(pt[0], pt[1]); c.stroke();
+      c.setLineDash([]);
+    }
+    if (e) ctDot(c, ctToCanvas(name, e, g), "#39d353", 4, false);
+    if (t) ctDot(c, ctToCanvas(name, t, g), "#ff3b30", 4, false);
+  }
+}
+
+function loadSlice(name) {
+  const img = new Image();
+  img.onload = () => { view.ct.loaded[name] = view.ct.index[name]; drawCt(); };
+  img.onerror = () => { ctSay("slice " + name + " failed to load", true); };
+  img.src = "/api/ct/slice?view=" + name + "&index=" + view.ct.index[name] + (token ? "&token=" + encodeURIComponent(token) : "");
+  ctImages[name] = img;
+  const [, , f] = CT_AXES[name];
+  document.getElementById("ct-" + name + "-label").textContent = view.ct.index[name] + " / " + (view.ct.dims[f] - 1);
+}
+
+async function initCt() {
+  const r = await apiGet("/api/ct");
+  if (r.status === 404) return; // no series loaded: the section stays hidden
+  const ct = await r.json();
+  if (!r.ok) { ctSay("CT: " + ct.error, true); return; }
+  ct.index = {}; ct.loaded = {};
+  view.ct = ct;
+  document.getElementById("ct").hidden = false;
+  document.getElementById("ct-source").textContent = "(" + ct.source + ", " + ct.markers.length + " markers" +
+    (ct.registered ? ", registered)" : ", no registration: planning needs --registration)");
+  for (const name of CT_VIEWS) {
+    const [, , f] = CT_AXES[name];
+    // Start at the first marker's slice so the views show one.
+    const m = ct.markers[0];
+    ct.index[name] = m ? Math.round(m.ijk[f]) : Math.floor(ct.dims[f] / 2);
+    const input = document.getElementById("ct-" + name + "-index");
+    input.min = 0; input.max = ct.dims[f] - 1; input.value = ct.index[name];
+    input.addEventListener("input", () => { ct.index[name] = Number(input.value); loadSlice(name); });
+    const canvas = document.getElementById("ct-" + name);
+    canvas.addEventListener("click", (ev) => {
+      const rect = canvas.getBoundingClientRect();
+      pick(ctFromCanvas(name, ev.clientX - rect.left, ev.clientY - rect.top, ctGeometry(name)));
+    });
+    loadSlice(name);
+  }
+}
+
+function pickMode() { return document.querySelector("input[name=pick]:checked").value; }
+
+function pick(ijk) {
+  const mode = pickMode();
+  view.picks[mode] = ijk.map((v) => Math.round(v * 100) / 100);
+  ctSay(mode + " at voxel " + view.picks[mode].map((v) => v.toFixed(1)).join(", "), false);
+  // After the entry, the next click picks the target.
+  if (mode === "entry") document.querySelector("input[name=pick][value=target]").checked = true;
+  drawCt();
+}
+window.naviPick = (mode, ijk) => {
+  document.querySelector("input[name=pick][value=" + mode + "]").checked = true;
+  pick(ijk);
+};
+
+async function planFromPicks() {
+  const { entry, target } = view.picks;
+  if (!entry || !target) { ctSay("pick an entry and a target first", true); return null; }
+  const v = await post("/api/ct/plan", { entry_ijk: entry, target_ijk: target });
+  if (v.ok) ctSay("plan " + v.plan.id + ": depth " + v.plan.depth_mm.toFixed(1) + " mm; check it in the 3D view, then Execute", false);
+  else { view.lastError = v.error; ctSay(v.error, true); }
+  return v;
+}
+
+function planButtons() {
+  document.getElementById("plan-execute").disabled = !view.plan;
+  const pending = view.confirm && view.plan && view.confirm === view.plan.id;
+  document.getElementById("plan-confirm").hidden = !pending;
+  document.getElementById("plan-cancel").hidden = !pending;
+}
+
+async function executePlan() {
+  if (!view.plan) return null;
+  const v = await post("/api/plan/execute", { plan_id: view.plan.id });
+  if (v.ok && v.confirm_required) {
+    view.confirm = v.plan_id;
+    ctSay("plan " + v.plan_id + " moves the arm: press Confirm within " + v.expires_in_s + " s", false);
+  } else { view.lastError = v.error; ctSay(v.error, true); }
+  planButtons();
+  return v;
+}
+
+async function confirmPlan() {
+  const id = view.confirm;
+  view.confirm = null;
+  planButtons();
+  ctSay("moving to plan " + id + "…", false);
+  const v = await post("/api/plan/confirm", { plan_id: id });
+  if (v.ok) ctSay("placed (plan " + id + "): entry error " + v.entry_error_mm.toFixed(2) + " mm, axis error " + v.axis_error_deg.toFixed(2) + "°", false);
+  else { view.lastError = v.error; ctSay(v.error, true); }
+  return v;
+}
+
+document.getElementById("ct-plan").addEventListener("click", planFromPicks);
+document.getElementById("plan-execute").addEventListener("click", executePlan);
+document.getElementById("plan-confirm").addEventListener("click", confirmPlan);
+document.getElementById("plan-cancel").addEventListener("click", () => { view.confirm = null; planButtons(); ctSay("not executed", false); });
+
 // For the browser test: how many canvas pixels differ from the background.
 view.inkPixels = () => {
   const d = ctx.getImageData(0, 0, canvas.width, canvas.height).data;
@@ -308,3 +539,4 @@ view.inkPixels = () => {
 draw();
 drawPlot();
 connect();
+initCt();
