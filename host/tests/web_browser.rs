@@ -133,6 +133,14 @@ impl Cdp {
         }
     }
 
+    /// A real mouse click in the middle of the element `id`.
+    fn click_id(&mut self, id: &str) {
+        let r = self.eval(&format!(
+            "(() => {{ const e = document.getElementById('{id}'); e.scrollIntoView({{block: 'center'}}); const r = e.getBoundingClientRect(); return {{x: r.x + r.width / 2, y: r.y + r.height / 2}}; }})()"
+        ));
+        self.click(r["x"].as_f64().unwrap(), r["y"].as_f64().unwrap());
+    }
+
     fn click(&mut self, x: f64, y: f64) {
         for kind in ["mousePressed", "mouseReleased"] {
             self.call(
@@ -400,4 +408,276 @@ fn live_view_in_headless_chromium() {
         "browser: view followed the CLI move {} ms after it ended; E-stop click to every joint locked {estop_ms} ms",
         lag.as_millis()
     );
+}
+
+/// Starts chromium and opens `url` on a 1280 x 1000 page.
+fn open_page(chromium: &PathBuf, url: &str) -> (Browser, Cdp) {
+    let (browser, page_ws) = launch(chromium);
+    let (ws, _) = tungstenite::connect(page_ws.as_str()).expect("CDP connects");
+    if let MaybeTlsStream::Plain(s) = ws.get_ref() {
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    }
+    let mut cdp = Cdp {
+        ws,
+        next_id: 1,
+        errors: Vec::new(),
+    };
+    for m in ["Runtime.enable", "Log.enable", "Page.enable"] {
+        cdp.call(m, json!({}));
+    }
+    cdp.call(
+        "Emulation.setDeviceMetricsOverride",
+        json!({"width": 1280, "height": 1000, "deviceScaleFactor": 1, "mobile": false}),
+    );
+    cdp.call("Page.navigate", json!({"url": url}));
+    (browser, cdp)
+}
+
+fn screenshot_dir() -> PathBuf {
+    let dir = std::env::var_os("NAVI_WEB_SCREENSHOT_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/web-screenshots")
+        });
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A screenshot of the page region of element `id` (plus `pad` pixels).
+fn shot_of(cdp: &mut Cdp, id: &str, pad: f64, name: &str) -> Vec<u8> {
+    let r = cdp.eval(&format!(
+        "(() => {{ const r = document.getElementById('{id}').getBoundingClientRect(); return {{x: r.x, y: r.y + window.scrollY, w: r.width, h: r.height}}; }})()"
+    ));
+    let clip = json!({"x": (r["x"].as_f64().unwrap() - pad).max(0.0), "y": (r["y"].as_f64().unwrap() - pad).max(0.0),
+        "width": r["w"].as_f64().unwrap() + 2.0 * pad, "height": r["h"].as_f64().unwrap() + 2.0 * pad, "scale": 1});
+    let shot = cdp.call(
+        "Page.captureScreenshot",
+        json!({"format": "png", "clip": clip, "captureBeyondViewport": true}),
+    );
+    let png = base64::engine::general_purpose::STANDARD
+        .decode(shot["data"].as_str().unwrap())
+        .unwrap();
+    assert!(png.starts_with(b"\x89PNG"));
+    std::fs::write(screenshot_dir().join(name), &png).unwrap();
+    png
+}
+
+/// Angles at which the nominal arm's needle point is the planned entry.
+const PLAN_Q_RAD: [f64; 6] = [0.1, 0.2, -0.3, 0.2, 0.4, 0.1];
+/// Voxels picked on the phantom's axial slice: entry near the skin, target inside.
+const ENTRY_IJK: [f64; 3] = [80.0, 40.0, 24.0];
+const TARGET_IJK: [f64; 3] = [80.0, 72.0, 24.0];
+
+/// reg.json mapping the picks onto a plan the arm reaches: the CT entry
+/// onto the needle point at PLAN_Q_RAD, the CT entry->target direction onto
+/// its needle axis.
+fn registration_for_picks(dir: &std::path::Path) -> PathBuf {
+    use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion};
+    let ct = navi::web::ct::load(&navi::web::ct::CtSource::Phantom { seed: 1 }, 12.0).unwrap();
+    let e = ct.lps(ENTRY_IJK).unwrap();
+    let t = ct.lps(TARGET_IJK).unwrap();
+    let tool = navi::kinematics::NaviModel::nominal()
+        .tool_in_base(&navi::kinematics::JointVector(PLAN_Q_RAD))
+        .unwrap();
+    let x = tool.rotation.column(0).into_owned();
+    let r = Rotation3::rotation_between(&(t - e), &x).unwrap();
+    let shift = tool.translation_mm - r * e;
+    let iso = Isometry3::from_parts(
+        Translation3::from(shift),
+        UnitQuaternion::from_rotation_matrix(&r),
+    );
+    let m = iso.to_homogeneous();
+    let rows: Vec<Vec<f64>> = (0..4).map(|i| (0..4).map(|j| m[(i, j)]).collect()).collect();
+    let path = dir.join("reg.json");
+    std::fs::write(&path, json!({"fixed_from_moving": rows}).to_string()).unwrap();
+    path
+}
+
+const CT_STATE: &str = r#"(() => {
+  const v = window.naviView || {};
+  const ct = v.ct;
+  if (!ct || !ct.loaded) return { ok: false };
+  const loaded = ['axial', 'sagittal', 'coronal'].filter(n => ct.loaded[n] !== undefined);
+  // Grey (CT) pixels and the markers' cyan rings on each slice canvas.
+  const ink = {};
+  for (const n of ['axial', 'sagittal', 'coronal']) {
+    const c = document.getElementById('ct-' + n);
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let grey = 0, cyan = 0;
+    for (let i = 0; i < d.length; i += 4) {
+      const [r, g, b] = [d[i], d[i + 1], d[i + 2]];
+      if (r > 40 && Math.abs(r - g) < 8 && Math.abs(g - b) < 8) grey++;
+      if (r < 60 && g > 180 && b > 200) cyan++;
+    }
+    ink[n] = { grey, cyan, w: c.width, h: c.height };
+  }
+  return { ok: loaded.length === 3 && !document.getElementById('ct').hidden, loaded, ink,
+           markers: ct.markers.length, registered: ct.registered };
+})()"#;
+
+#[test]
+fn ct_view_plan_and_confirm_in_headless_chromium() {
+    let Some(chromium) = find_chromium() else {
+        if std::env::var("NAVI_REQUIRE_CHROMIUM").as_deref() == Ok("1") {
+            panic!("chromium missing but NAVI_REQUIRE_CHROMIUM=1: apt-get install chromium");
+        }
+        let _ = writeln!(
+            std::io::stderr(),
+            "skipped: chromium missing (apt-get install chromium)"
+        );
+        return;
+    };
+    let regdir = temp_dir("ct-reg");
+    let reg = registration_for_picks(&regdir.0);
+    let _arm = one_arm();
+    let web = start(
+        "ct",
+        &[
+            "--listen",
+            "127.0.0.1:0",
+            "--phantom",
+            "1",
+            "--registration",
+            reg.to_str().unwrap(),
+        ],
+    );
+    let (_browser, mut cdp) = open_page(&chromium, &web.url);
+    cdp.wait_for("page shows the arm", PAGE_STATE, Duration::from_secs(20));
+
+    // The CT view: three slices drawn, the phantom's markers listed and ringed.
+    let st = cdp.wait_for("CT slices load", CT_STATE, Duration::from_secs(20));
+    assert_eq!(st["markers"], 4, "{st}");
+    for n in ["axial", "sagittal", "coronal"] {
+        let ink = &st["ink"][n];
+        let area = ink["w"].as_f64().unwrap() * ink["h"].as_f64().unwrap();
+        assert!(
+            ink["grey"].as_f64().unwrap() > 0.2 * area,
+            "{n} slice shows the body: {st}"
+        );
+    }
+    // The axial view opens at the first marker's slice: its ring shows;
+    // the others show the markers at least as dots.
+    assert!(st["ink"]["axial"]["cyan"].as_u64().unwrap() > 40, "{st}");
+    for n in ["sagittal", "coronal"] {
+        assert!(st["ink"][n]["cyan"].as_u64().unwrap() > 0, "{n}: {st}");
+    }
+
+    // Pick entry then target with real clicks on the axial slice, at the
+    // chosen voxels (the axial view is at the first marker's slice: move it).
+    cdp.eval(&format!(
+        "(() => {{ const i = document.getElementById('ct-axial-index'); i.value = {k}; i.dispatchEvent(new Event('input')); return 1; }})()",
+        k = ENTRY_IJK[2]
+    ));
+    cdp.wait_for(
+        "axial slice moves",
+        &format!("({{ ok: window.naviView.ct.loaded.axial === {} }})", ENTRY_IJK[2]),
+        Duration::from_secs(5),
+    );
+    for ijk in [ENTRY_IJK, TARGET_IJK] {
+        let p = cdp.eval(&format!(
+            "(() => {{ const c = document.getElementById('ct-axial'); const r = c.getBoundingClientRect();
+               const g = ctGeometry('axial'); const p = ctToCanvas('axial', {ijk:?}, g);
+               return {{ x: r.left + p[0], y: r.top + p[1] }}; }})()"
+        ));
+        cdp.click(p["x"].as_f64().unwrap(), p["y"].as_f64().unwrap());
+    }
+    let picks = cdp.eval("window.naviView.picks");
+    for (k, (want, name)) in [(ENTRY_IJK, "entry"), (TARGET_IJK, "target")]
+        .iter()
+        .enumerate()
+    {
+        let got: Vec<f64> = serde_json::from_value(picks[name].clone()).unwrap();
+        for a in 0..3 {
+            assert!((got[a] - want[a]).abs() < 0.6, "{k} {name}: {picks}");
+        }
+    }
+    // Plan: the page shows it in the 3D scene data and on the slices.
+    cdp.click_id("ct-plan");
+    let plan = cdp.wait_for(
+        "the CT plan reaches the page",
+        "(() => { const p = window.naviView.plan; return { ok: !!p && p.source === 'ct', plan: p }; })()",
+        Duration::from_secs(10),
+    )["plan"]
+        .clone();
+    let depth_mm = plan["depth_mm"].as_f64().unwrap();
+    let ct = navi::web::ct::load(&navi::web::ct::CtSource::Phantom { seed: 1 }, 12.0).unwrap();
+    let want_depth = (ct.lps(TARGET_IJK).unwrap() - ct.lps(ENTRY_IJK).unwrap()).norm();
+    assert!(
+        (depth_mm - want_depth).abs() < 1.5,
+        "depth {depth_mm} vs the picks' {want_depth}"
+    );
+    let plan_q: Vec<f64> = serde_json::from_value(plan["q_rad"].clone()).unwrap();
+    let id = plan["id"].as_u64().unwrap();
+
+    // Orange path pixels in the 3D view (the insertion path).
+    let orange = cdp.eval(
+        "(() => { const c = document.getElementById('view'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+           let n = 0; for (let i = 0; i < d.length; i += 4) if (Math.abs(d[i] - 230) < 20 && Math.abs(d[i + 1] - 81) < 30 && d[i + 2] < 40) n++; return n; })()",
+    );
+    assert!(orange.as_u64().unwrap() > 20, "path drawn: {orange}");
+    shot_of(&mut cdp, "view", 0.0, "web-plan-3d-arm.png");
+    cdp.click_id("focus-plan");
+    shot_of(&mut cdp, "view", 0.0, "web-plan-3d.png");
+    shot_of(&mut cdp, "ct", 4.0, "web-ct-view.png");
+
+    // Execute: the first request only asks; nothing moves.
+    let before = server_status(&web.socket);
+    cdp.click_id("plan-execute");
+    cdp.wait_for(
+        "the confirm button appears",
+        "({ ok: !document.getElementById('plan-confirm').hidden, confirm: window.naviView.confirm })",
+        Duration::from_secs(5),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let still = server_status(&web.socket);
+    for j in 0..6 {
+        let a = before["joints"][j]["angle_rad"].as_f64().unwrap();
+        let b = still["joints"][j]["angle_rad"].as_f64().unwrap();
+        assert!((a - b).abs() < 1e-3, "nothing moved before the confirm");
+    }
+    // A confirm from elsewhere (no Origin) is refused; one naming another plan too.
+    let r = http(
+        &web.addr,
+        "POST",
+        "/api/plan/confirm",
+        &["Content-Type: application/json"],
+        json!({"plan_id": id}).to_string().as_bytes(),
+    );
+    assert_eq!(r.status, 403, "{}", r.body);
+    // The confirm: the arm moves to the plan's joints and locks.
+    cdp.click_id("plan-confirm");
+    let t0 = Instant::now();
+    loop {
+        let st = server_status(&web.socket);
+        let at: Vec<f64> = (0..6)
+            .map(|j| st["joints"][j]["angle_rad"].as_f64().unwrap_or(f64::NAN))
+            .collect();
+        if at.iter().zip(&plan_q).all(|(a, b)| (a - b).abs() < 0.01)
+            && st["joints"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|j| j["brake"] == "Locked")
+        {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "arm at the plan {plan_q:?}: {at:?}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let placed = cdp.wait_for(
+        "the page reports the placement",
+        "(() => { const t = document.getElementById('ct-message').textContent; return { ok: t.startsWith('placed'), t }; })()",
+        Duration::from_secs(10),
+    );
+    shot_of(&mut cdp, "view", 0.0, "web-placed-3d.png");
+    cdp.eval("1");
+    assert!(cdp.errors.is_empty(), "console errors: {:#?}", cdp.errors);
+    // A second confirm of the same ticket is refused (it was used up); the
+    // browser logs the 409, so this comes after the console check.
+    let again = cdp.eval(&format!("post('/api/plan/confirm', {{plan_id: {id}}})"));
+    assert_eq!(again["http_status"], 409, "{again}");
+    println!("ct view: plan {id} depth {depth_mm:.1} mm, placed: {}", placed["t"]);
 }

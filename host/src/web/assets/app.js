@@ -98,7 +98,7 @@ function draw() {
   const links = s.links.slice().sort((l, m) => depthOf(pts, m) - depthOf(pts, l));
   for (const [i, j, kind] of links) {
     const [colour, width] = LINK_STYLE[kind] || ["#000", 3];
-    line(pts[i], pts[j], colour, width * (4000 / cam.dist));
+    line(pts[i], pts[j], colour, width * Math.min(1.6, 4000 / cam.dist));
   }
   // Joint axes and markers.
   const jointNames = ["O1", "J2", "J3", "J4", "J5", "J6"];
@@ -159,16 +159,33 @@ function drawPlan() {
   line(back, e, "#e69500", 2);
   ctx.setLineDash([]);
   line(e, t, "#e65100", 5);
-  dot3d(e, "#1b8a3a", "entry", -8);
-  dot3d(t, "#d01010", "target", 14);
+  for (const m of (view.ct && view.ct.markers_rcs_mm) || []) dot3d(m, "#7b1fa2", "");
+  dot3d(e, "#1b8a3a", "");
+  dot3d(t, "#d01010", "");
   const pe = project(e), pt = project(t);
   if (pe && pt) {
+    // Labels on the far side of each point, away from the path.
+    const dx = pt[0] - pe[0], dy = pt[1] - pe[1], n = Math.hypot(dx, dy) || 1;
+    ctx.font = "bold 13px sans-serif";
+    ctx.textAlign = "center";
+    ctx.fillStyle = "#1b8a3a";
+    ctx.fillText("entry", pe[0] - 22 * dx / n, pe[1] - 22 * dy / n + 4);
+    ctx.fillStyle = "#d01010";
+    ctx.fillText("target", pt[0] + 26 * dx / n, pt[1] + 26 * dy / n + 4);
+    ctx.textAlign = "left";
     ctx.fillStyle = "#e65100";
     ctx.font = "13px sans-serif";
-    ctx.fillText("path " + p.depth_mm.toFixed(1) + " mm (plan " + p.id + ")", (pe[0] + pt[0]) / 2 + 12, (pe[1] + pt[1]) / 2 + 4);
+    ctx.fillText("plan " + p.id + ": path " + p.depth_mm.toFixed(1) + " mm", 12, canvas.height - 14);
   }
-  for (const m of (view.ct && view.ct.markers_rcs_mm) || []) dot3d(m, "#7b1fa2", "");
 }
+
+// Centres the camera on the plan, close up (the button beside the view).
+function focusPlan() {
+  if (!view.plan) return;
+  cam = { ...cam, target: view.plan.entry_rcs_mm.slice(), dist: 900 };
+  draw();
+}
+window.naviFocusPlan = focusPlan;
 
 function depthOf(pts, l) {
   const a = project(pts[l[0]]), b = project(pts[l[1]]);
@@ -187,7 +204,7 @@ window.addEventListener("mousemove", (e) => {
 });
 canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
-  cam.dist = Math.max(1200, Math.min(20000, cam.dist * Math.exp(e.deltaY * 0.001)));
+  cam.dist = Math.max(300, Math.min(20000, cam.dist * Math.exp(e.deltaY * 0.001)));
   draw();
 }, { passive: false });
 canvas.addEventListener("dblclick", () => { cam = { ...DEFAULT_CAM }; draw(); });
@@ -455,9 +472,10 @@ async function initCt() {
     (ct.registered ? ", registered)" : ", no registration: planning needs --registration)");
   for (const name of CT_VIEWS) {
     const [, , f] = CT_AXES[name];
-    // Start at the first marker's slice so the views show one.
+    // The axial view starts at the first marker's slice (its ring shows),
+    // the others at the middle of the series.
     const m = ct.markers[0];
-    ct.index[name] = m ? Math.round(m.ijk[f]) : Math.floor(ct.dims[f] / 2);
+    ct.index[name] = m && name === "axial" ? Math.round(m.ijk[f]) : Math.floor(ct.dims[f] / 2);
     const input = document.getElementById("ct-" + name + "-index");
     input.min = 0; input.max = ct.dims[f] - 1; input.value = ct.index[name];
     input.addEventListener("input", () => { ct.index[name] = Number(input.value); loadSlice(name); });
@@ -524,6 +542,7 @@ async function confirmPlan() {
 }
 
 document.getElementById("ct-plan").addEventListener("click", planFromPicks);
+document.getElementById("focus-plan").addEventListener("click", focusPlan);
 document.getElementById("plan-execute").addEventListener("click", executePlan);
 document.getElementById("plan-confirm").addEventListener("click", confirmPlan);
 document.getElementById("plan-cancel").addEventListener("click", () => { view.confirm = null; planButtons(); ctSay("not executed", false); });
