@@ -12,6 +12,8 @@
 //! - [`igtl`]: OpenIGTLink codec and `navi igtl serve`, the bridge to 3D
 //!   Slicer and other navigation software (`host/docs/IGTL.md`);
 //! - [`web`]: `navi web`, the live view in a browser, attached to the server;
+//! - [`report`]: `navi report`, HTML reports with SVG figures (calibration,
+//!   trials, bus cycle, hand-eye);
 //! - [`workflow`]: clinical workflows (CT-guided biopsy: touch probe, plan
 //!   and place from CT coordinates);
 //! - `cli`: the `navi` command-line tool, one module per command group.
@@ -24,6 +26,7 @@ pub mod cli;
 pub mod igtl;
 pub mod kinematics;
 pub mod link;
+pub mod report;
 pub mod server;
 pub mod web;
 pub mod workflow;

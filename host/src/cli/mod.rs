@@ -10,8 +10,9 @@ mod ct_workflow;
 mod fluoro_stereo;
 mod handeye;
 mod igtl;
-mod kin;
+pub(crate) mod kin;
 mod register;
+mod report;
 mod sim;
 mod web;
 
@@ -115,6 +116,8 @@ pub enum Command {
     /// Two-view fluoroscopy geometry (epiline, triangulate); moves under `navi fluoro`.
     #[command(hide = true)]
     FluoroStereo(fluoro_stereo::FluoroStereoArgs),
+    /// HTML reports with SVG figures: calibration, trial, bus, handeye.
+    Report(report::ReportArgs),
     /// Fluoroscopy targeting trials on the emulated arm; becomes `navi trial fluoro`.
     #[command(hide = true)]
     TrialFluoro(fluoro_stereo::TrialFluoroArgs),
@@ -153,6 +156,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => sim::run_serve(&args, &ctx),
         Command::Sim(args) => sim::run_sim_command(&args, &ctx),
         Command::Web(args) => web::run_web(&args, &ctx),
+        Command::Report(args) => report::run(&args, &ctx),
         Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),
         Command::Ik(args) => kin::ik(&args, &ctx),
