@@ -487,7 +487,9 @@ fn registration_for_picks(dir: &std::path::Path) -> PathBuf {
         UnitQuaternion::from_rotation_matrix(&r),
     );
     let m = iso.to_homogeneous();
-    let rows: Vec<Vec<f64>> = (0..4).map(|i| (0..4).map(|j| m[(i, j)]).collect()).collect();
+    let rows: Vec<Vec<f64>> = (0..4)
+        .map(|i| (0..4).map(|j| m[(i, j)]).collect())
+        .collect();
     let path = dir.join("reg.json");
     std::fs::write(&path, json!({"fixed_from_moving": rows}).to_string()).unwrap();
     path
@@ -570,7 +572,10 @@ fn ct_view_plan_and_confirm_in_headless_chromium() {
     ));
     cdp.wait_for(
         "axial slice moves",
-        &format!("({{ ok: window.naviView.ct.loaded.axial === {} }})", ENTRY_IJK[2]),
+        &format!(
+            "({{ ok: window.naviView.ct.loaded.axial === {} }})",
+            ENTRY_IJK[2]
+        ),
         Duration::from_secs(5),
     );
     for ijk in [ENTRY_IJK, TARGET_IJK] {
@@ -679,5 +684,8 @@ fn ct_view_plan_and_confirm_in_headless_chromium() {
     // browser logs the 409, so this comes after the console check.
     let again = cdp.eval(&format!("post('/api/plan/confirm', {{plan_id: {id}}})"));
     assert_eq!(again["http_status"], 409, "{again}");
-    println!("ct view: plan {id} depth {depth_mm:.1} mm, placed: {}", placed["t"]);
+    println!(
+        "ct view: plan {id} depth {depth_mm:.1} mm, placed: {}",
+        placed["t"]
+    );
 }

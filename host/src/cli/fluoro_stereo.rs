@@ -521,7 +521,9 @@ pub fn run_trial(args: &TrialFluoroArgs, ctx: &Context) -> anyhow::Result<()> {
 
     let mut records = Vec::with_capacity(cfg.trials);
     let mut start_poses = Vec::with_capacity(cfg.trials);
+    let bar = crate::report::progress::Progress::bar(cfg.trials as u64, "trials", ctx.json);
     for i in 0..cfg.trials {
+        bar.inc();
         let (entry_rcs, target_rcs) = rig.sample_case(&mut rng);
         // The encoders give the needle in RCS; the true pose is the same
         // (the emulated arm's model is the nominal one).

@@ -429,8 +429,14 @@ pub fn run_collect(args: &CollectArgs, ctx: &Context) -> anyhow::Result<()> {
             model: NaviModel::nominal(),
             say: !ctx.json,
         };
+        // A bar on a terminal; the per-pose line otherwise (as before).
+        let bar = crate::report::progress::Progress::bar(plan.len() as u64, "poses", ctx.json);
         let progress = |i: usize, _: &navi_handeye::PosePair| {
-            eprintln!("pose {}/{} recorded", i + 1, plan.len())
+            if bar.is_shown() {
+                bar.inc();
+            } else {
+                eprintln!("pose {}/{} recorded", i + 1, plan.len())
+            }
         };
         Ok(match &mut recorded {
             Some(t) => collect::collect(&mut robot, t, &plan, progress)?,

@@ -494,7 +494,9 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
         .with_context(|| format!("cannot read {}", args.poses.display()))?;
     let measurements =
         read_poses_csv(&text).with_context(|| format!("{}", args.poses.display()))?;
+    let spinner = crate::report::progress::Progress::spinner("calibrating", ctx.json);
     let report = calibrate(&measurements, &initial, &CalibrationOptions::default())?;
+    drop(spinner);
     std::fs::write(
         &args.params_out,
         format!("{}\n", json!({ "dk": report.params.0.to_vec() })),

@@ -44,7 +44,11 @@ pub fn phases(timing: &BusTiming, tx: &Transaction, t0_ns: u64) -> Vec<Phase> {
             read_len,
         } => {
             push("address", byte, &mut t);
-            push("data", timing.clock_periods_ns(9 * write_len as u64), &mut t);
+            push(
+                "data",
+                timing.clock_periods_ns(9 * write_len as u64),
+                &mut t,
+            );
             push(
                 "start",
                 (timing.t_su_sta_ns() + timing.t_hd_sta_ns()) as u64,
@@ -64,7 +68,10 @@ pub fn cycle(joints: u8, timing: &BusTiming) -> Vec<(String, Vec<Phase>)> {
     let mut t = 0;
     let mut rows = Vec::new();
     let latch = Transaction::write(GeneralCall::LEN);
-    rows.push(("LATCH (general call)".to_string(), phases(timing, &latch, t)));
+    rows.push((
+        "LATCH (general call)".to_string(),
+        phases(timing, &latch, t),
+    ));
     t += timing.transaction_time_ns(&latch);
     let read = Transaction::read(LatchedReply::LEN);
     for j in 1..=joints {
@@ -113,7 +120,10 @@ fn figure(rows: &[(String, Vec<Phase>)], budget_us: Option<f64>) -> Result<Strin
             .y_label_formatter(&|y| {
                 let f = y.fract();
                 if (f - 0.5).abs() < 0.01 {
-                    labels.get(n - 1 - (*y as usize)).cloned().unwrap_or_default()
+                    labels
+                        .get(n - 1 - (*y as usize))
+                        .cloned()
+                        .unwrap_or_default()
                 } else {
                     String::new()
                 }
@@ -125,7 +135,10 @@ fn figure(rows: &[(String, Vec<Phase>)], budget_us: Option<f64>) -> Result<Strin
             chart
                 .draw_series(ph.iter().map(|p| {
                     Rectangle::new(
-                        [(p.start_ns as f64 / 1000.0, y0), (p.end_ns as f64 / 1000.0, y0 + 0.7)],
+                        [
+                            (p.start_ns as f64 / 1000.0, y0),
+                            (p.end_ns as f64 / 1000.0, y0 + 0.7),
+                        ],
                         colour(p.what).filled(),
                     )
                 }))
@@ -136,11 +149,16 @@ fn figure(rows: &[(String, Vec<Phase>)], budget_us: Option<f64>) -> Result<Strin
                 .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())
                 .map_err(draw_err)?
                 .label(what)
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour(what).filled()));
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour(what).filled())
+                });
         }
         if let Some(b) = budget_us {
             chart
-                .draw_series(LineSeries::new([(b, 0.0), (b, n as f64)], RED.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    [(b, 0.0), (b, n as f64)],
+                    RED.stroke_width(2),
+                ))
                 .map_err(draw_err)?
                 .label("cycle budget")
                 .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], RED.stroke_width(2)));
@@ -163,12 +181,21 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
     let joints = v["joints"]
         .as_u64()
         .filter(|j| (1..=navi_protocol::MAX_JOINTS as u64).contains(j))
-        .ok_or_else(|| bad(input, "\"joints\" is missing or out of range: give navi bus-budget --json output"))?
-        as u8;
+        .ok_or_else(|| {
+            bad(
+                input,
+                "\"joints\" is missing or out of range: give navi bus-budget --json output",
+            )
+        })? as u8;
     let clock_hz = v["clock_hz"]
         .as_u64()
         .and_then(|c| u32::try_from(c).ok())
-        .ok_or_else(|| bad(input, "\"clock_hz\" is missing: give navi bus-budget --json output"))?;
+        .ok_or_else(|| {
+            bad(
+                input,
+                "\"clock_hz\" is missing: give navi bus-budget --json output",
+            )
+        })?;
     let timing = BusTiming::for_clock_hz(clock_hz).map_err(|e| bad(input, e.to_string()))?;
     let model_us = full_state_cycle_ns(joints, &timing) as f64 / 1000.0;
     if let Some(c) = v["cycle_us"].as_f64() {
@@ -179,7 +206,9 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
             ));
         }
     }
-    let budget_us = v["budget_us"].as_f64().filter(|b| b.is_finite() && *b > 0.0);
+    let budget_us = v["budget_us"]
+        .as_f64()
+        .filter(|b| b.is_finite() && *b > 0.0);
     let rows = cycle(joints, &timing);
     Ok(Report {
         title: "Bus cycle report".into(),
@@ -206,7 +235,11 @@ mod tests {
 
     #[test]
     fn phases_add_up_to_the_models_transaction_time() {
-        for tx in [Transaction::write(3), Transaction::read(4), Transaction::write_read(1, 2)] {
+        for tx in [
+            Transaction::write(3),
+            Transaction::read(4),
+            Transaction::write_read(1, 2),
+        ] {
             let p = phases(&BusTiming::FAST, &tx, 100);
             assert_eq!(
                 p.last().unwrap().end_ns - 100,

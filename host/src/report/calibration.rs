@@ -60,7 +60,12 @@ fn standard_errors(
 
 fn histogram(before: &[f64], after: &[f64]) -> Result<String, ReportError> {
     use plotters::prelude::*;
-    let max = before.iter().chain(after).copied().fold(0.0_f64, f64::max).max(1e-6);
+    let max = before
+        .iter()
+        .chain(after)
+        .copied()
+        .fold(0.0_f64, f64::max)
+        .max(1e-6);
     let bins = 20usize;
     let width = max / bins as f64;
     let count = |v: &[f64]| {
@@ -102,7 +107,9 @@ fn histogram(before: &[f64], after: &[f64]) -> Result<String, ReportError> {
                 }))
                 .map_err(draw_err)?
                 .label(label)
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled())
+                });
         }
         chart
             .configure_series_labels()
@@ -118,7 +125,13 @@ fn histogram(before: &[f64], after: &[f64]) -> Result<String, ReportError> {
 fn per_pose(before: &[f64], after: &[f64]) -> Result<String, ReportError> {
     use plotters::prelude::*;
     let n = before.len();
-    let top = before.iter().chain(after).copied().fold(0.0_f64, f64::max).max(1e-6) * 1.1;
+    let top = before
+        .iter()
+        .chain(after)
+        .copied()
+        .fold(0.0_f64, f64::max)
+        .max(1e-6)
+        * 1.1;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, FIGURE_SIZE).into_drawing_area();
@@ -148,7 +161,9 @@ fn per_pose(before: &[f64], after: &[f64]) -> Result<String, ReportError> {
                 }))
                 .map_err(draw_err)?
                 .label(label)
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled())
+                });
         }
         chart
             .configure_series_labels()
@@ -186,8 +201,10 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
     let initial = ErrorParams::NOMINAL;
     let rep = calibrate(&measurements, &initial, &CalibrationOptions::default())
         .map_err(|e| bad(input, e.to_string()))?;
-    let before = position_errors_mm(&initial, &measurements).map_err(|e| bad(input, e.to_string()))?;
-    let after = position_errors_mm(&rep.params, &measurements).map_err(|e| bad(input, e.to_string()))?;
+    let before =
+        position_errors_mm(&initial, &measurements).map_err(|e| bad(input, e.to_string()))?;
+    let after =
+        position_errors_mm(&rep.params, &measurements).map_err(|e| bad(input, e.to_string()))?;
     let se = standard_errors(&rep.params, &measurements, &rep.identified, &after);
     let rows: Vec<Vec<String>> = rep
         .identified
@@ -246,8 +263,14 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
                 rep.condition,
                 rep.iterations
             ),
-            format!("before: mean {:.4} mm, std {:.4} mm, max {:.4} mm", b.mean_mm, b.std_mm, b.max_mm),
-            format!("after: mean {:.4} mm, std {:.4} mm, max {:.4} mm", a.mean_mm, a.std_mm, a.max_mm),
+            format!(
+                "before: mean {:.4} mm, std {:.4} mm, max {:.4} mm",
+                b.mean_mm, b.std_mm, b.max_mm
+            ),
+            format!(
+                "after: mean {:.4} mm, std {:.4} mm, max {:.4} mm",
+                a.mean_mm, a.std_mm, a.max_mm
+            ),
             format!("fixed (not identifiable): {:?}", rep.fixed),
         ],
         table: Some((

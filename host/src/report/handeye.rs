@@ -68,7 +68,12 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
     let head: Vec<&str> = lines
         .next()
-        .ok_or_else(|| bad(input, "empty: give a table like host/handeye/docs/table41.csv"))?
+        .ok_or_else(|| {
+            bad(
+                input,
+                "empty: give a table like host/handeye/docs/table41.csv",
+            )
+        })?
         .split(',')
         .map(str::trim)
         .collect();
@@ -80,7 +85,12 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
             )
         })
     };
-    let (cp, cm, cr, ct) = (col("poses")?, col("method")?, col("rot_deg_mean")?, col("trans_mm_mean")?);
+    let (cp, cm, cr, ct) = (
+        col("poses")?,
+        col("method")?,
+        col("rot_deg_mean")?,
+        col("trans_mm_mean")?,
+    );
     let mut rot = Curves::new();
     let mut trans = Curves::new();
     for (n, line) in lines.enumerate() {
@@ -89,14 +99,21 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
             f.get(c)
                 .and_then(|s| s.parse::<f64>().ok())
                 .filter(|x| x.is_finite())
-                .ok_or_else(|| bad(input, format!("row {}: column {} is not a number", n + 2, head[c])))
+                .ok_or_else(|| {
+                    bad(
+                        input,
+                        format!("row {}: column {} is not a number", n + 2, head[c]),
+                    )
+                })
         };
         let method = f
             .get(cm)
             .ok_or_else(|| bad(input, format!("row {}: too few columns", n + 2)))?
             .to_string();
         let poses = num(cp)?;
-        rot.entry(method.clone()).or_default().push((poses, num(cr)?));
+        rot.entry(method.clone())
+            .or_default()
+            .push((poses, num(cr)?));
         trans.entry(method).or_default().push((poses, num(ct)?));
     }
     if rot.is_empty() {
@@ -110,16 +127,26 @@ pub fn build(input: &Path) -> Result<Report, ReportError> {
         .map(|(m, pts)| {
             let last = pts.last().copied().unwrap_or((0.0, 0.0));
             let t = trans[m].last().copied().unwrap_or((0.0, 0.0));
-            vec![m.clone(), format!("{}", last.0), format!("{:.3}", last.1), format!("{:.3}", t.1)]
+            vec![
+                m.clone(),
+                format!("{}", last.0),
+                format!("{:.3}", last.1),
+                format!("{:.3}", t.1),
+            ]
         })
         .collect();
     Ok(Report {
         title: "Hand-eye calibration report".into(),
         summary: vec![format!("from {}: {} methods", input.display(), rot.len())],
         table: Some((
-            ["method", "most poses", "rotation error (deg)", "translation error (mm)"]
-                .map(String::from)
-                .to_vec(),
+            [
+                "method",
+                "most poses",
+                "rotation error (deg)",
+                "translation error (mm)",
+            ]
+            .map(String::from)
+            .to_vec(),
             rows,
         )),
         figures: vec![

@@ -11,6 +11,7 @@
 pub mod bus;
 pub mod calibration;
 pub mod handeye;
+pub mod progress;
 pub mod trial;
 
 use std::fmt;
@@ -71,8 +72,8 @@ pub(crate) fn read(path: &Path) -> Result<String, ReportError> {
 }
 
 pub(crate) fn read_json(path: &Path) -> Result<serde_json::Value, ReportError> {
-    let v: serde_json::Value = serde_json::from_str(&read(path)?)
-        .map_err(|e| bad(path, format!("not JSON: {e}")))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&read(path)?).map_err(|e| bad(path, format!("not JSON: {e}")))?;
     if !v.is_object() {
         return Err(bad(path, "the top level is not a JSON object"));
     }
@@ -217,7 +218,10 @@ pub(crate) fn bar_chart(
         chart
             .draw_series(bars.iter().enumerate().map(|(i, (_, v))| {
                 let mut r = Rectangle::new(
-                    [(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), *v)],
+                    [
+                        (SegmentValue::Exact(i), 0.0),
+                        (SegmentValue::Exact(i + 1), *v),
+                    ],
                     RGBColor(43, 93, 156).filled(),
                 );
                 r.set_margin(0, 0, 3, 3);
@@ -227,7 +231,14 @@ pub(crate) fn bar_chart(
         if let Some(e) = error_bars {
             chart
                 .draw_series(bars.iter().enumerate().map(|(i, (_, v))| {
-                    ErrorBar::new_vertical(SegmentValue::CenterOf(i), v - e[i], *v, v + e[i], BLACK.stroke_width(2), 8)
+                    ErrorBar::new_vertical(
+                        SegmentValue::CenterOf(i),
+                        v - e[i],
+                        *v,
+                        v + e[i],
+                        BLACK.stroke_width(2),
+                        8,
+                    )
                 }))
                 .map_err(draw_err)?;
         }

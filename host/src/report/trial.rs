@@ -32,7 +32,10 @@ pub fn read_run(path: &Path) -> Result<TrialRun, ReportError> {
         })?;
     let count = |k: &str| {
         v[k].as_u64().map(|n| n as usize).ok_or_else(|| {
-            bad(path, format!("\"{k}\" is missing or not a count; give trial --json output"))
+            bad(
+                path,
+                format!("\"{k}\" is missing or not a count; give trial --json output"),
+            )
         })
     };
     let (trials, hits) = (count("trials")?, count("hits")?);
@@ -46,7 +49,12 @@ pub fn read_run(path: &Path) -> Result<TrialRun, ReportError> {
             t["error_mm"]
                 .as_f64()
                 .filter(|e| e.is_finite() && *e >= 0.0)
-                .ok_or_else(|| bad(path, format!("per_trial[{i}].error_mm is not a distance in mm")))
+                .ok_or_else(|| {
+                    bad(
+                        path,
+                        format!("per_trial[{i}].error_mm is not a distance in mm"),
+                    )
+                })
         })
         .collect::<Result<Vec<_>, _>>()?;
     if hits > trials || errors_mm.len() != trials {
@@ -108,7 +116,11 @@ fn figure(runs: &[TrialRun]) -> Result<String, ReportError> {
         chart
             .draw_series(runs.iter().flat_map(|r| {
                 r.errors_mm.iter().map(move |&e| {
-                    let c = if e <= r.sphere_mm / 2.0 { blue } else { RGBColor(214, 39, 40) };
+                    let c = if e <= r.sphere_mm / 2.0 {
+                        blue
+                    } else {
+                        RGBColor(214, 39, 40)
+                    };
                     Circle::new((r.sphere_mm, e), 3, c.mix(0.6).filled())
                 })
             }))

@@ -79,19 +79,18 @@ pub fn load(source: &CtSource, marker_diameter_mm: f64) -> Result<CtView, String
         CtSource::Phantom { seed } => {
             // 160 x 160 x 48 at 1.25 x 1.25 x 2.5 mm: the default phantom's
             // field of view at a grid that generates quickly.
-            let mut spec = PhantomSpec::for_grid([160, 160, 48], [1.25, 1.25, 2.5], Orientation::Axial);
+            let mut spec =
+                PhantomSpec::for_grid([160, 160, 48], [1.25, 1.25, 2.5], Orientation::Axial);
             spec.seed = *seed;
             spec.supersampling = 2;
             let (v, _truth) =
                 generate(&spec).map_err(|e| format!("cannot generate the phantom: {e}"))?;
             (v, format!("phantom seed {seed}"))
         }
-        CtSource::Dir(dir) => {
-            return Err(format!(
-                "cannot load {}: this build has no DICOM loader (navi_ct::dicom); use --phantom SEED",
-                dir.display()
-            ))
-        }
+        CtSource::Dir(dir) => return Err(format!(
+            "cannot load {}: this build has no DICOM loader (navi_ct::dicom); use --phantom SEED",
+            dir.display()
+        )),
     };
     let markers = find_markers(&volume, &MarkerParams::new(marker_diameter_mm))
         .map_err(|e| format!("marker detection failed: {e}"))?;
@@ -192,7 +191,9 @@ impl CtView {
             enc.set_color(png::ColorType::Grayscale);
             enc.set_depth(png::BitDepth::Eight);
             let mut writer = enc.write_header().map_err(|e| e.to_string())?;
-            writer.write_image_data(&pixels).map_err(|e| e.to_string())?;
+            writer
+                .write_image_data(&pixels)
+                .map_err(|e| e.to_string())?;
         }
         Ok(out)
     }

@@ -636,10 +636,7 @@ fn plan_json(app: &App, p: &plan::WebPlan) -> Value {
 }
 
 fn plan_message(app: &App) -> String {
-    let plan = lock(&app.plans)
-        .current
-        .as_ref()
-        .map(|p| plan_json(app, p));
+    let plan = lock(&app.plans).current.as_ref().map(|p| plan_json(app, p));
     json!({"type": "plan", "plan": plan}).to_string()
 }
 
@@ -661,9 +658,9 @@ fn current_joints(app: &App) -> Result<JointVector, Refusal> {
         kind: "refused",
         reason: why,
     };
-    let m = lock(&app.live.status)
-        .clone()
-        .ok_or_else(|| refuse("no status from the arm server yet; is navi serve running?".into()))?;
+    let m = lock(&app.live.status).clone().ok_or_else(|| {
+        refuse("no status from the arm server yet; is navi serve running?".into())
+    })?;
     let v: Value = serde_json::from_str(&m).map_err(|e| refuse(e.to_string()))?;
     let status: crate::arm::StatusOut =
         serde_json::from_value(v["status"].clone()).map_err(|e| refuse(e.to_string()))?;
@@ -764,9 +761,7 @@ async fn ct_plan_post(
         Ok(v) => v,
         Err(r) => return r.into_response(),
     };
-    let lps = |field| {
-        plan::point(&v, field).and_then(|ijk| view.lps(ijk).map(|p| [p.x, p.y, p.z]))
-    };
+    let lps = |field| plan::point(&v, field).and_then(|ijk| view.lps(ijk).map(|p| [p.x, p.y, p.z]));
     let (e, t) = match (lps("entry_ijk"), lps("target_ijk")) {
         (Ok(e), Ok(t)) => (e, t),
         (Err(r), _) | (_, Err(r)) => return Refusal::bad_request(r).into_response(),

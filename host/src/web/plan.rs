@@ -217,7 +217,10 @@ mod tests {
         assert!(matches!(p.confirm(1, t0), Decision::Refused(_)));
         // In time: runs.
         p.execute(1, t0);
-        assert!(matches!(p.confirm(1, t0 + Duration::from_secs(1)), Decision::Run(_)));
+        assert!(matches!(
+            p.confirm(1, t0 + Duration::from_secs(1)),
+            Decision::Run(_)
+        ));
         // Late: refused.
         p.execute(1, t0);
         assert!(matches!(
