@@ -246,3 +246,124 @@ fn beyond_loopback_needs_a_token_and_every_request_checks_it() {
     assert_eq!(r.status, 200, "{r:?}");
     assert!(all_estopped(&r.json()["result"]));
 }
+
+/// A plan posted in the robot frame: token and Origin rules on every
+/// step, execute only hands out a confirmation, the confirm must name the
+/// same plan, and only then the emulated arm moves (read back from the
+/// arm server).
+#[test]
+fn plan_execute_needs_the_token_and_a_confirm_naming_the_plan() {
+    use navi::kinematics::{JointVector, NaviModel};
+    let _arm = one_arm();
+    const TOKEN: &str = "0123456789abcdef-plan";
+    let web = start("plan", &["--listen", "0.0.0.0:0", "--token", TOKEN]);
+    let a = web.addr.as_str();
+    let origin = format!("Origin: http://{a}");
+    let tok = format!("X-Navi-Token: {TOKEN}");
+    let ok_headers = [
+        origin.as_str(),
+        tok.as_str(),
+        "Content-Type: application/json",
+    ];
+    wait_status(a, &[&tok]);
+
+    let q_plan = [0.1, 0.2, -0.3, 0.2, 0.4, 0.1];
+    let tool = NaviModel::nominal()
+        .tool_in_base(&JointVector(q_plan))
+        .unwrap();
+    let e = tool.translation_mm;
+    let t = e + tool.rotation.column(0).into_owned() * 40.0;
+    let body =
+        serde_json::json!({"entry_rcs_mm": [e.x, e.y, e.z], "target_rcs_mm": [t.x, t.y, t.z]})
+            .to_string();
+
+    // No token: refused; no Origin: refused.
+    let r = http(a, "POST", "/api/plan", &[origin.as_str()], body.as_bytes());
+    assert_eq!(r.status, 403, "{}", r.body);
+    let r = http(a, "POST", "/api/plan", &[tok.as_str()], body.as_bytes());
+    assert_eq!(r.status, 403, "{}", r.body);
+    // Bad points: 400.
+    let r = http(
+        a,
+        "POST",
+        "/api/plan",
+        &ok_headers,
+        br#"{"entry_rcs_mm": [1, 2]}"#,
+    );
+    assert_eq!(r.status, 400, "{}", r.body);
+    let r = http(a, "POST", "/api/plan", &ok_headers, body.as_bytes());
+    assert_eq!(r.status, 200, "{}", r.body);
+    let plan = r.json()["plan"].clone();
+    let id = plan["id"].as_u64().unwrap();
+    assert!((plan["depth_mm"].as_f64().unwrap() - 40.0).abs() < 1e-6);
+    // It is the current plan for every page.
+    let r = http(a, "GET", "/api/plan", &[&tok], b"");
+    assert_eq!(r.json()["plan"]["id"], id);
+    // No CT loaded: the CT endpoints say how to load one.
+    let r = http(a, "GET", "/api/ct", &[&tok], b"");
+    assert_eq!(r.json()["loaded"], false);
+    assert!(r.body.contains("--phantom"), "{}", r.body);
+    let r = http(
+        a,
+        "POST",
+        "/api/ct/plan",
+        &ok_headers,
+        br#"{"entry_ijk": [1, 1, 1], "target_ijk": [2, 2, 2]}"#,
+    );
+    assert_eq!(r.status, 404, "{}", r.body);
+
+    let step = |name: &str, headers: &[&str], id: u64| {
+        http(
+            a,
+            "POST",
+            &format!("/api/plan/{name}"),
+            headers,
+            format!("{{\"plan_id\": {id}}}").as_bytes(),
+        )
+    };
+    let q_now = || -> Vec<f64> {
+        let st = wait_status(a, &[&tok]);
+        (0..6)
+            .map(|j| st["joints"][j]["angle_rad"].as_f64().unwrap())
+            .collect()
+    };
+    let home = q_now();
+    // Confirm before execute, execute without the token: refused.
+    assert_eq!(step("confirm", &ok_headers, id).status, 409);
+    assert_eq!(step("execute", &[origin.as_str()], id).status, 403);
+    // Execute: a ticket, nothing moves.
+    let r = step("execute", &ok_headers, id);
+    assert_eq!(r.status, 202, "{}", r.body);
+    assert_eq!(r.json()["confirm_required"], true);
+    std::thread::sleep(Duration::from_millis(500));
+    for (x, y) in q_now().iter().zip(&home) {
+        assert!((x - y).abs() < 1e-3, "nothing moved before the confirm");
+    }
+    // A confirm naming another plan is refused and uses the ticket up.
+    let r = step("confirm", &ok_headers, id + 1);
+    assert_eq!(r.status, 409, "{}", r.body);
+    assert_eq!(step("confirm", &ok_headers, id).status, 409);
+    // Execute, confirm without the token (refused, ticket kept), confirm.
+    assert_eq!(step("execute", &ok_headers, id).status, 202);
+    assert_eq!(step("confirm", &[origin.as_str()], id).status, 403);
+    let r = step("confirm", &ok_headers, id);
+    assert_eq!(r.status, 200, "{}", r.body);
+    assert!(
+        r.json()["entry_error_mm"].as_f64().unwrap() < 1.0,
+        "{}",
+        r.body
+    );
+    let want: Vec<f64> = serde_json::from_value(plan["q_rad"].clone()).unwrap();
+    let t0 = Instant::now();
+    loop {
+        let q = q_now();
+        if q.iter().zip(&want).all(|(x, y)| (x - y).abs() < 0.01) {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "arm at the plan: {q:?} vs {want:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

@@ -87,10 +87,12 @@ pub fn load(source: &CtSource, marker_diameter_mm: f64) -> Result<CtView, String
                 generate(&spec).map_err(|e| format!("cannot generate the phantom: {e}"))?;
             (v, format!("phantom seed {seed}"))
         }
-        CtSource::Dir(dir) => return Err(format!(
+        CtSource::Dir(dir) => {
+            return Err(format!(
             "cannot load {}: this build has no DICOM loader (navi_ct::dicom); use --phantom SEED",
             dir.display()
-        )),
+        ))
+        }
     };
     let markers = find_markers(&volume, &MarkerParams::new(marker_diameter_mm))
         .map_err(|e| format!("marker detection failed: {e}"))?;

@@ -866,6 +866,7 @@ async fn ct_info(
     match &app.ct {
         Some(v) => {
             let mut info = v.info();
+            info["loaded"] = json!(true);
             info["registered"] = json!(app.registration.is_some());
             // The markers in the robot frame, for the 3D view.
             if let Some(reg) = &app.registration {
@@ -880,7 +881,12 @@ async fn ct_info(
             }
             json_response(StatusCode::OK, info)
         }
-        None => no_ct(),
+        // Not an error for the page (no console noise): it hides the view.
+        None => json_response(
+            StatusCode::OK,
+            json!({"loaded": false,
+                   "reason": "no CT series is loaded: start navi web with --phantom SEED or --ct DIR"}),
+        ),
     }
 }
 

@@ -462,9 +462,9 @@ function loadSlice(name) {
 
 async function initCt() {
   const r = await apiGet("/api/ct");
-  if (r.status === 404) return; // no series loaded: the section stays hidden
   const ct = await r.json();
   if (!r.ok) { ctSay("CT: " + ct.error, true); return; }
+  if (!ct.loaded) return; // no series: the section stays hidden
   ct.index = {}; ct.loaded = {};
   view.ct = ct;
   document.getElementById("ct").hidden = false;
