@@ -67,7 +67,11 @@ pub fn run_web(args: &WebArgs, ctx: &Context) -> anyhow::Result<()> {
         (None, None) => None,
     };
     let ct = ct_source
-        .map(|s| crate::web::ct::load(&s, args.marker_diameter_mm))
+        .map(|s| {
+            let _spinner =
+                crate::report::progress::Progress::spinner("loading the CT series", ctx.json);
+            crate::web::ct::load(&s, args.marker_diameter_mm)
+        })
         .transpose()
         .map_err(|e| anyhow::anyhow!("navi web: {e}"))?;
     let limits = crate::kinematics::JointLimits::from_arm_config(
