@@ -602,7 +602,9 @@ pub fn run_calibrate(args: &CalibrateArgs, ctx: &Context) -> anyhow::Result<()> 
     if args.needle {
         return run_calibrate_needle(args, ctx, &initial, &measurements);
     }
+    let spinner = crate::report::progress::Progress::spinner("calibrating", ctx.json);
     let report = calibrate(&measurements, &initial, &CalibrationOptions::default())?;
+    drop(spinner);
     std::fs::write(
         &args.params_out,
         format!("{}\n", json!({ "dk": report.params.0.to_vec() })),

@@ -12,8 +12,9 @@ mod fluoro;
 mod fluoro_stereo;
 mod handeye;
 mod igtl;
-mod kin;
+pub(crate) mod kin;
 mod register;
+mod report;
 mod sim;
 mod ur5;
 mod us;
@@ -131,7 +132,8 @@ pub enum Command {
     /// Trials of a whole workflow on the emulated arm, like the thesis's
     /// Tables 6-7: `navi trial fluoro`, `navi trial ct`.
     Trial(TrialArgs),
-    /// CT images in (DICOM folders, C-STORE receiver).
+    /// The CT workflow: DICOM in (folders, C-STORE receiver), skin
+    /// markers, phantoms, touch probe, plan and place.
     Ct(ct::CtArgs),
 
     // UR5 (issue 15): RTDE/URScript client and the emulated controller.
@@ -142,6 +144,8 @@ pub enum Command {
     /// Ultrasound circle tracking (Hough + Kalman) over PNG frames, and
     /// synthetic B-mode sequences with ground truth.
     Us(us::UsArgs),
+    /// HTML reports with SVG figures: calibration, trial, bus, handeye.
+    Report(report::ReportArgs),
 }
 
 /// Options shared by every command.
@@ -177,6 +181,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => sim::run_serve(&args, &ctx),
         Command::Sim(args) => sim::run_sim_command(&args, &ctx),
         Command::Web(args) => web::run_web(&args, &ctx),
+        Command::Report(args) => report::run(&args, &ctx),
         Command::Demo(args) => sim::run_demo(&args, &ctx),
         Command::Fk(args) => kin::fk(&args, &ctx),
         Command::Ik(args) => kin::ik(&args, &ctx),
