@@ -13,6 +13,7 @@ mod igtl;
 mod kin;
 mod register;
 mod sim;
+mod trial_ct;
 mod web;
 
 /// Command-line interface of the Navi-Robot host.
@@ -118,6 +119,9 @@ pub enum Command {
     /// Fluoroscopy targeting trials on the emulated arm; becomes `navi trial fluoro`.
     #[command(hide = true)]
     TrialFluoro(fluoro_stereo::TrialFluoroArgs),
+    /// CT targeting trials (Table 7) on the emulated arm; becomes `navi trial ct`.
+    #[command(hide = true)]
+    TrialCt(trial_ct::TrialCtArgs),
 }
 
 /// Options shared by every command.
@@ -166,6 +170,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Register(args) => register::run(&args, &ctx),
         Command::FluoroStereo(args) => fluoro_stereo::run(&args, &ctx),
         Command::TrialFluoro(args) => fluoro_stereo::run_trial(&args, &ctx),
+        Command::TrialCt(args) => trial_ct::run(&args, &ctx),
     }
 }
 

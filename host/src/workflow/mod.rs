@@ -7,3 +7,5 @@
 //!   through a CT-to-robot registration (5.4 with targeting, 4.7).
 
 pub mod ct;
+pub mod ct_trial;
+pub mod emulated_run;
