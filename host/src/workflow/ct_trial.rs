@@ -122,6 +122,15 @@ pub struct CtTrialConfig {
     pub localizer_std_mm: f64,
     /// Largest tilt of the needle path from the anterior direction, deg.
     pub max_entry_tilt_deg: f64,
+    /// Strategy II: how far before the entry (along the path) the operator
+    /// guides the needle before the localizer is read, mm (the marker
+    /// frame's lever to the target grows with it).
+    pub reading_standoff_mm: f64,
+    /// A new phantom (CT scan) per trial (seed `seed * 1000 + trial`);
+    /// false: one scan per run (seed `seed * 1000`), as the thesis scanned
+    /// its board once for 24 trials. Placement, entry, tremor and
+    /// localizer noise differ per trial either way.
+    pub phantom_per_trial: bool,
 }
 
 fn ser_strategy<S: serde::Serializer>(s: &Strategy, ser: S) -> Result<S::Ok, S::Error> {
@@ -148,6 +157,8 @@ impl CtTrialConfig {
             hand_speed_rad_s: 0.5,
             localizer_std_mm: 0.7,
             max_entry_tilt_deg: 20.0,
+            reading_standoff_mm: 60.0,
+            phantom_per_trial: false,
         }
     }
 
@@ -175,6 +186,7 @@ impl CtTrialConfig {
             (self.tremor_rad, "tremor_rad"),
             (self.localizer_std_mm, "--localizer-std-mm"),
             (self.max_entry_tilt_deg, "max_entry_tilt_deg"),
+            (self.reading_standoff_mm, "reading_standoff_mm"),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(what);
@@ -431,6 +443,45 @@ fn erf(x: f64) -> f64 {
     y.copysign(x)
 }
 
+/// A CT scan as the workflow uses it: the phantom's truth and the markers
+/// detected in its volume (the volume itself is dropped after detection).
+#[derive(Debug, Clone)]
+struct Scan {
+    spec: PhantomSpec,
+    truth: PhantomTruth,
+    /// Markers as detected in CT (unordered), LPS mm.
+    detected_ct: Vec<Vector3<f64>>,
+    ct_marker_error_mm: f64,
+}
+
+fn scan(cfg: &CtTrialConfig, trial: usize, phantom_seed: u64) -> Result<Scan, CtTrialError> {
+    let spec = phantom_spec(cfg, phantom_seed);
+    let (volume, truth) = phantom::generate(&spec)
+        .map_err(|e| CtTrialError::new(Some(trial), Stage::Phantom, e.to_string()))?;
+    let found = find_markers(&volume, &MarkerParams::new(cfg.marker_diameter_mm))
+        .map_err(|e| CtTrialError::new(Some(trial), Stage::Markers, e.to_string()))?;
+    drop(volume);
+    if found.len() != truth.markers.len() {
+        return Err(CtTrialError::new(
+            Some(trial),
+            Stage::Markers,
+            format!(
+                "found {} markers, the phantom has {}",
+                found.len(),
+                truth.markers.len()
+            ),
+        ));
+    }
+    let detected_ct: Vec<Vector3<f64>> = found.iter().map(|m| m.center_lps_mm).collect();
+    let ct_marker_error_mm = marker_error(&detected_ct, &truth);
+    Ok(Scan {
+        spec,
+        truth,
+        detected_ct,
+        ct_marker_error_mm,
+    })
+}
+
 /// Everything of one trial that is fixed before the arm moves.
 struct Scene {
     truth: PhantomTruth,
@@ -464,7 +515,7 @@ pub const PLACEMENT_ATTEMPTS: usize = 60;
 fn build_scene(
     cfg: &CtTrialConfig,
     trial: usize,
-    phantom_seed: u64,
+    scan: Scan,
     rng: &mut SplitMix64,
     true_model: &NaviModel,
     model: &NaviModel,
@@ -472,25 +523,12 @@ fn build_scene(
     probe: &ProbeSettings,
     from_q: &JointVector,
 ) -> Result<Scene, CtTrialError> {
-    let spec = phantom_spec(cfg, phantom_seed);
-    let (volume, truth) = phantom::generate(&spec)
-        .map_err(|e| CtTrialError::new(Some(trial), Stage::Phantom, e.to_string()))?;
-    let found = find_markers(&volume, &MarkerParams::new(cfg.marker_diameter_mm))
-        .map_err(|e| CtTrialError::new(Some(trial), Stage::Markers, e.to_string()))?;
-    drop(volume);
-    if found.len() != truth.markers.len() {
-        return Err(CtTrialError::new(
-            Some(trial),
-            Stage::Markers,
-            format!(
-                "found {} markers, the phantom has {}",
-                found.len(),
-                truth.markers.len()
-            ),
-        ));
-    }
-    let detected_ct: Vec<Vector3<f64>> = found.iter().map(|m| m.center_lps_mm).collect();
-    let ct_marker_error_mm = marker_error(&detected_ct, &truth);
+    let Scan {
+        spec,
+        truth,
+        detected_ct,
+        ct_marker_error_mm,
+    } = scan;
     let bead = truth
         .targets
         .iter()
@@ -677,6 +715,7 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
     let mut q = run.encoders().map_err(arm_err(0))?;
     let mut noise = GaussianRng::new(cfg.seed.wrapping_mul(7919).wrapping_add(11));
     let mut records = Vec::with_capacity(cfg.trials);
+    let mut shared_scan: Option<Scan> = None;
     let mut residual_sum = 0.0;
     let mut residual_n = 0usize;
     let residual_at = |q: &JointVector| -> Option<f64> {
@@ -686,11 +725,24 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
     };
     for i in 0..cfg.trials {
         let trial = i + 1;
-        let phantom_seed = cfg.seed.wrapping_mul(1000).wrapping_add(i as u64);
+        let phantom_seed = cfg
+            .seed
+            .wrapping_mul(1000)
+            .wrapping_add(if cfg.phantom_per_trial { i as u64 } else { 0 });
+        let this_scan = match &shared_scan {
+            Some(s) => s.clone(),
+            None => {
+                let s = scan(cfg, trial, phantom_seed)?;
+                if !cfg.phantom_per_trial {
+                    shared_scan = Some(s.clone());
+                }
+                s
+            }
+        };
         let scene = build_scene(
             cfg,
             trial,
-            phantom_seed,
+            this_scan,
             &mut rng,
             &true_model,
             &model,
@@ -760,6 +812,29 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                 )
             }
             Strategy::Localizer => {
+                // The operator guides the end-effector into the scene: the
+                // needle `reading_standoff_mm` before the entry, along the
+                // path (planned on the true placement: the operator sees
+                // the patient), then the localizer is read.
+                let entry_rcs = scene.rcs_from_ct.transform_point(&scene.entry_ct.into()).coords;
+                let target_rcs = scene.rcs_from_ct.transform_point(&scene.target_ct.into()).coords;
+                let along = (target_rcs - entry_rcs).normalize();
+                let standoff = crate::kinematics::targeting::plan(
+                    &model,
+                    &(entry_rcs - along * cfg.reading_standoff_mm),
+                    &target_rcs,
+                    &q,
+                    &limits,
+                    &crate::kinematics::ik::IkOptions::default(),
+                )
+                .map_err(|e| {
+                    CtTrialError::new(
+                        Some(trial),
+                        Stage::Placement,
+                        format!("the reading pose before the entry: {e}"),
+                    )
+                })?;
+                q = run.move_to(&q, &standoff, &limits).map_err(arm_err(trial))?;
                 // The needle where the arm is now: true geometry for what
                 // the localizer sees, the calibrated model for what the
                 // software believes (eq. 83's rcs_from_needle).
