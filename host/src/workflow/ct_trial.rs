@@ -324,11 +324,8 @@ fn marker_layout(z_max_mm: f64) -> Vec<MarkerPlacement> {
 
 /// The phantom of trial `trial_seed`.
 pub fn phantom_spec(cfg: &CtTrialConfig, trial_seed: u64) -> PhantomSpec {
-    let mut spec = PhantomSpec::for_grid(
-        cfg.phantom_dims,
-        cfg.voxel_mm,
-        phantom::Orientation::Axial,
-    );
+    let mut spec =
+        PhantomSpec::for_grid(cfg.phantom_dims, cfg.voxel_mm, phantom::Orientation::Axial);
     let fov_k = cfg.phantom_dims[2] as f64 * cfg.voxel_mm[2];
     let z_max = (0.5 * fov_k - cfg.marker_diameter_mm).max(0.0) * 0.6;
     spec.markers = marker_layout(z_max);
@@ -372,7 +369,13 @@ fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
 /// Where the entry lies: the ray from `target` along `dir` (in the axial
 /// plane and along z) leaves the body's elliptic cylinder (semi-axes `a`,
 /// `b` about `centre`), mm along the ray.
-fn exit_distance_mm(target: &Vector3<f64>, dir: &Vector3<f64>, centre: &Vector3<f64>, a: f64, b: f64) -> Option<f64> {
+fn exit_distance_mm(
+    target: &Vector3<f64>,
+    dir: &Vector3<f64>,
+    centre: &Vector3<f64>,
+    a: f64,
+    b: f64,
+) -> Option<f64> {
     let p = target - centre;
     // (px + s dx)^2 / a^2 + (py + s dy)^2 / b^2 = 1, the positive root.
     let qa = dir.x * dir.x / (a * a) + dir.y * dir.y / (b * b);
@@ -404,7 +407,8 @@ fn home_axes() -> (Vector3<f64>, Vector3<f64>) {
 fn random_rcs_from_ct(rng: &mut SplitMix64, target_ct: &Vector3<f64>) -> Isometry3<f64> {
     let (h, g) = home_axes();
     let r0 = nalgebra::Matrix3::from_columns(&[h.cross(&g), h, g]);
-    let yaw = Rotation3::from_axis_angle(&Vector3::z_axis(), uniform(rng, -30.0, 30.0).to_radians());
+    let yaw =
+        Rotation3::from_axis_angle(&Vector3::z_axis(), uniform(rng, -30.0, 30.0).to_radians());
     let tilt = Rotation3::from_euler_angles(
         uniform(rng, -5.0, 5.0).to_radians(),
         0.0,
@@ -558,7 +562,9 @@ fn build_scene(
         let mut aimed = Vec::new();
         if cfg.strategy == Strategy::TouchProbe {
             for (i, m) in truth.markers.iter().enumerate() {
-                let marker_rcs = rcs_from_ct.transform_point(&v3(m.center_lps_mm).into()).coords;
+                let marker_rcs = rcs_from_ct
+                    .transform_point(&v3(m.center_lps_mm).into())
+                    .coords;
                 let axis = rcs_from_ct.rotation * -v3(m.outward_normal_lps);
                 match ct::probe_joints_for_marker(true_model, probe, &marker_rcs, &axis, limits) {
                     Ok(q) => aimed.push(q),
@@ -774,12 +780,12 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                 for (k, aimed) in scene.aimed.iter().enumerate() {
                     let qt = touch_in_process(&mut run, aimed, cfg, phantom_seed * 16 + k as u64)
                         .map_err(|e| {
-                            CtTrialError::new(
-                                Some(trial),
-                                Stage::Registration,
-                                format!("touching marker {}: {e:#}", k + 1),
-                            )
-                        })?;
+                        CtTrialError::new(
+                            Some(trial),
+                            Stage::Registration,
+                            format!("touching marker {}: {e:#}", k + 1),
+                        )
+                    })?;
                     let (_, _, m) = ct::marker_from_joints(&model, &probe, &qt).map_err(|e| {
                         CtTrialError::new(Some(trial), Stage::Registration, e.to_string())
                     })?;
@@ -800,8 +806,8 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                     .zip(&markers_true_rcs)
                     .map(|(t, m)| (t - m).norm())
                     .collect();
-                let fle = (touch_err.iter().map(|e| e * e).sum::<f64>() / touch_err.len() as f64)
-                    .sqrt();
+                let fle =
+                    (touch_err.iter().map(|e| e * e).sum::<f64>() / touch_err.len() as f64).sqrt();
                 let tre = fitzpatrick_tre_mm(&scene.detected_ct, fle, &scene.target_ct)
                     .unwrap_or(f64::NAN);
                 (
@@ -816,8 +822,14 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                 // needle `reading_standoff_mm` before the entry, along the
                 // path (planned on the true placement: the operator sees
                 // the patient), then the localizer is read.
-                let entry_rcs = scene.rcs_from_ct.transform_point(&scene.entry_ct.into()).coords;
-                let target_rcs = scene.rcs_from_ct.transform_point(&scene.target_ct.into()).coords;
+                let entry_rcs = scene
+                    .rcs_from_ct
+                    .transform_point(&scene.entry_ct.into())
+                    .coords;
+                let target_rcs = scene
+                    .rcs_from_ct
+                    .transform_point(&scene.target_ct.into())
+                    .coords;
                 let along = (target_rcs - entry_rcs).normalize();
                 let standoff = crate::kinematics::targeting::plan(
                     &model,
@@ -834,7 +846,9 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                         format!("the reading pose before the entry: {e}"),
                     )
                 })?;
-                q = run.move_to(&q, &standoff, &limits).map_err(arm_err(trial))?;
+                q = run
+                    .move_to(&q, &standoff, &limits)
+                    .map_err(arm_err(trial))?;
                 // The needle where the arm is now: true geometry for what
                 // the localizer sees, the calibrated model for what the
                 // software believes (eq. 83's rcs_from_needle).
@@ -853,9 +867,8 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                     residual_n += 1;
                 }
                 let bench = SimulatedScene::bench();
-                let true_ct: [Point; 3] = std::array::from_fn(|k| {
-                    Point::from(v3(scene.truth.markers[k].center_lps_mm))
-                });
+                let true_ct: [Point; 3] =
+                    std::array::from_fn(|k| Point::from(v3(scene.truth.markers[k].center_lps_mm)));
                 let sim = SimulatedScene {
                     rcs_from_ct: scene.rcs_from_ct,
                     rcs_from_needle: rcs_from_needle_true,
@@ -867,10 +880,18 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
                 // The CT side: the detected markers, matched to the
                 // localizer's by their distances; the pelvis marker is the
                 // most inferior one (lowest S).
+                // Tolerance as MatchOptions asks: 3 sqrt(2) times the
+                // per-axis error (the localizer's; CT's is far smaller),
+                // plus 1 mm; the layout's distances differ by 10+ mm.
+                let options = MatchOptions {
+                    tolerance_mm: (3.0 * std::f64::consts::SQRT_2 * cfg.localizer_std_mm + 1.0)
+                        .max(MatchOptions::default().tolerance_mm),
+                    ..MatchOptions::default()
+                };
                 let c = find_correspondence(
                     &readings.patient_markers_in_loc,
                     &pts(&scene.detected_ct),
-                    &MatchOptions::default(),
+                    &options,
                 )
                 .map_err(reg_err)?;
                 for &(fixed, moving) in &c.registration.pairs {
@@ -906,9 +927,8 @@ pub fn run(cfg: &CtTrialConfig) -> Result<CtTrialReport, CtTrialError> {
             .rcs_from_ct
             .transform_point(&scene.target_ct.into())
             .coords;
-        let registration_error_mm = (rcs_from_ct.transform_point(&scene.target_ct.into()).coords
-            - target_true_rcs)
-            .norm();
+        let registration_error_mm =
+            (rcs_from_ct.transform_point(&scene.target_ct.into()).coords - target_true_rcs).norm();
         let q_now = run.encoders().map_err(arm_err(trial))?;
         let plan = ct::plan_from_ct(
             &rcs_from_ct,
