@@ -615,25 +615,46 @@ fn arm_err(trial: usize) -> impl Fn(anyhow::Error) -> CtTrialError {
 /// Emulated time the hand may take to seat the probe.
 const HAND_TIMEOUT_S: f64 = 20.0;
 
-/// Strategy I's touch on the in-process arm: the hand seats the probe at
-/// `aimed` (with tremor) and lets go; the encoders are sampled like
-/// [`ct::touch`] does (a still window of [`TOUCH_SAMPLES`] at 100 Hz, the
-/// same [`ct::average_samples`]). Returns the averaged angles.
-fn touch_in_process(
+/// Times the hand is asked to seat the probe before the touch gives up.
+const HAND_ATTEMPTS: u64 = 3;
+
+enum SeatError {
+    /// Joint (1-based) the hand reported blocked.
+    Blocked(usize),
+    Other(anyhow::Error),
+}
+
+impl From<anyhow::Error> for SeatError {
+    fn from(e: anyhow::Error) -> Self {
+        Self::Other(e)
+    }
+}
+
+impl From<crate::arm::ArmError> for SeatError {
+    fn from(e: crate::arm::ArmError) -> Self {
+        Self::Other(e.into())
+    }
+}
+
+/// One hand motion to `aimed` with tremor, waited for until the hand lets go.
+fn seat_probe(
     run: &mut EmulatedRun,
     aimed: &JointVector,
     cfg: &CtTrialConfig,
     tremor_seed: u64,
-) -> anyhow::Result<JointVector> {
-    let id = run.hand.guide(HandMotion {
-        targets_rad: aimed.0.iter().map(|v| Some(*v)).collect(),
-        speed_rad_s: cfg.hand_speed_rad_s,
-        tremor: Tremor {
-            amplitude_rad: cfg.tremor_rad,
-            frequency_hz: navi_hil::arm::hand::TREMOR_HZ_DEFAULT,
-            seed: tremor_seed,
-        },
-    })?;
+) -> Result<(), SeatError> {
+    let id = run
+        .hand
+        .guide(HandMotion {
+            targets_rad: aimed.0.iter().map(|v| Some(*v)).collect(),
+            speed_rad_s: cfg.hand_speed_rad_s,
+            tremor: Tremor {
+                amplitude_rad: cfg.tremor_rad,
+                frequency_hz: navi_hil::arm::hand::TREMOR_HZ_DEFAULT,
+                seed: tremor_seed,
+            },
+        })
+        .map_err(|e| SeatError::Other(e.into()))?;
     let started = run.now();
     loop {
         run.arm.hold(std::time::Duration::from_millis(20))?;
@@ -644,12 +665,41 @@ fn touch_in_process(
                 .iter()
                 .position(|j| j.outcome == JointHandOutcome::Blocked)
             {
-                anyhow::bail!("the hand could not move joint {} (blocked)", j + 1);
+                return Err(SeatError::Blocked(j + 1));
             }
-            break;
+            return Ok(());
         }
         if (run.now() - started).as_secs_f64() > HAND_TIMEOUT_S {
-            anyhow::bail!("the hand did not seat the probe in {HAND_TIMEOUT_S} s");
+            return Err(SeatError::Other(anyhow::anyhow!(
+                "the hand did not seat the probe in {HAND_TIMEOUT_S} s"
+            )));
+        }
+    }
+}
+
+/// Strategy I's touch on the in-process arm: the hand seats the probe at
+/// `aimed` (with tremor) and lets go; the encoders are sampled like
+/// [`ct::touch`] does (a still window of [`TOUCH_SAMPLES`] at 100 Hz, the
+/// same [`ct::average_samples`]). Returns the averaged angles.
+fn touch_in_process(
+    run: &mut EmulatedRun,
+    aimed: &JointVector,
+    cfg: &CtTrialConfig,
+    tremor_seed: u64,
+) -> anyhow::Result<JointVector> {
+    // A joint the hand reports blocked is guided again (a person tries
+    // again): the hand model calls a joint blocked when it has not moved
+    // 1e-4 rad 50 ms into a motion, which a very short move can trip.
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        match seat_probe(run, aimed, cfg, tremor_seed.wrapping_add(attempt)) {
+            Ok(()) => break,
+            Err(SeatError::Blocked(_)) if attempt < HAND_ATTEMPTS => {}
+            Err(SeatError::Blocked(j)) => anyhow::bail!(
+                "the hand could not move joint {j} in {HAND_ATTEMPTS} attempts (blocked: check that the arm is passive)"
+            ),
+            Err(SeatError::Other(e)) => return Err(e),
         }
     }
     let mut window = std::collections::VecDeque::with_capacity(TOUCH_SAMPLES);

@@ -5,6 +5,8 @@
 //! - [`ct`]: CT-guided biopsy (thesis chapter 5): the touch probe of
 //!   registration strategy I (5.2), and plan and place from CT coordinates
 //!   through a CT-to-robot registration (5.4 with targeting, 4.7).
+//! - [`ct_trial`]: the thesis's Table 7 trials, chapter 5 end to end many
+//!   times on the in-process emulated arm ([`emulated_run`]).
 
 pub mod ct;
 pub mod ct_trial;
