@@ -16,6 +16,7 @@ pub(crate) mod kin;
 mod register;
 mod report;
 mod sim;
+mod trial_ct;
 mod ur5;
 mod us;
 mod web;
@@ -60,6 +61,10 @@ pub enum TrialCommand {
     /// Stereo fluoroscopy targeting (chapters 3-4, Table 6): C-arm
     /// calibration, two views, triangulation, needle placement.
     Fluoro(fluoro_stereo::TrialFluoroArgs),
+    /// CT-guided biopsy (chapter 5, Table 7): phantom CT, markers found,
+    /// registration by strategy I (touch probe) or II (localizer),
+    /// needle placed, hit or miss on the target sphere.
+    Ct(trial_ct::TrialCtArgs),
 }
 
 /// Every `navi` subcommand.
@@ -194,6 +199,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Register(args) => register::run(&args, &ctx),
         Command::Trial(args) => match &args.command {
             TrialCommand::Fluoro(a) => fluoro_stereo::run_trial(a, &ctx),
+            TrialCommand::Ct(a) => trial_ct::run(a, &ctx),
         },
         Command::Ct(args) => ct::run(&args, &ctx),
         Command::Ur5(args) => ur5::run(&args, &ctx),
