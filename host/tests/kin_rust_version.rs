@@ -1,7 +1,7 @@
 //! The workspace's declared `rust-version` is the real minimum: at least
 //! the highest `rust-version` any resolved dependency declares (issue 17:
 //! it said 1.85 while nalgebra 0.34 needs 1.87). Reads `cargo metadata`
-//! offline from the lock file; nothing is downloaded.
+//! offline from the lock file for this platform; nothing is downloaded.
 
 use std::process::Command;
 
@@ -12,8 +12,18 @@ fn version(v: &str) -> Vec<u64> {
 #[test]
 fn declared_rust_version_covers_every_dependency() {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    // Only this platform's dependencies: those are the ones built (and so
+    // on disk); the others (e.g. Windows-only crates) may never have been
+    // downloaded, and offline metadata would fail on them.
+    let rustc = std::env::var("RUSTC").unwrap_or_else(|_| "rustc".into());
+    let vv = Command::new(rustc).arg("-vV").output().expect("rustc -vV runs");
+    let host = String::from_utf8_lossy(&vv.stdout)
+        .lines()
+        .find_map(|l| l.strip_prefix("host: ").map(str::to_owned))
+        .expect("rustc -vV names the host");
     let out = Command::new(cargo)
         .args(["metadata", "--format-version", "1", "--offline", "--locked"])
+        .args(["--filter-platform", &host])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .expect("cargo metadata runs");
