@@ -7,3 +7,4 @@
 //!   through a CT-to-robot registration (5.4 with targeting, 4.7).
 
 pub mod ct;
+pub mod us_servo;
