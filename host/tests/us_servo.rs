@@ -46,11 +46,18 @@ fn dropout_burst_longer_than_the_deadman_stops_the_robot() {
         ..short()
     };
     let r = run_trial(&cfg).expect("trial runs");
-    eprintln!("{} peak {} final {}", r.stopped_by, r.peak_joint_speed_rad_s, r.emulator_final_joint_speed_rad_s);
+    eprintln!(
+        "{} peak {} final {}",
+        r.stopped_by, r.peak_joint_speed_rad_s, r.emulator_final_joint_speed_rad_s
+    );
     assert_eq!(r.stop_kind, "deadman", "{}", r.stopped_by);
     assert!(r.stopped_by.contains("deadman"), "{}", r.stopped_by);
     // It was moving before the burst, and the emulator shows it stopped.
-    assert!(r.peak_joint_speed_rad_s > 1e-3, "{}", r.peak_joint_speed_rad_s);
+    assert!(
+        r.peak_joint_speed_rad_s > 1e-3,
+        "{}",
+        r.peak_joint_speed_rad_s
+    );
     assert!(r.emulator_final_joint_speed_rad_s < 1e-9);
     assert!(r.emulator_stopped_within_s.is_some());
     // Stopped inside the burst: no frame after it was processed.

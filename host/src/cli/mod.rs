@@ -16,6 +16,7 @@ mod kin;
 mod register;
 mod sim;
 mod ur5;
+mod ur5_servo;
 mod us;
 mod web;
 
@@ -142,6 +143,12 @@ pub enum Command {
     /// Ultrasound circle tracking (Hough + Kalman) over PNG frames, and
     /// synthetic B-mode sequences with ground truth.
     Us(us::UsArgs),
+    /// `navi ur5 servo` (moved there at merge): image-based UR5 servoing.
+    #[command(hide = true)]
+    Ur5Servo(ur5_servo::Ur5ServoArgs),
+    /// `navi trial ur5-us` (moved there at merge): the servo trial on the emulator.
+    #[command(hide = true)]
+    TrialUr5Us(ur5_servo::TrialUr5UsArgs),
 }
 
 /// Options shared by every command.
@@ -194,6 +201,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ur5(args) => ur5::run(&args, &ctx),
         Command::Fluoro(args) => fluoro::run(&args, &ctx),
         Command::Us(args) => us::run(&args, &ctx),
+        Command::Ur5Servo(args) => ur5_servo::run_servo(&args, &ctx),
+        Command::TrialUr5Us(args) => ur5_servo::run_trial_cmd(&args, &ctx),
     }
 }
 

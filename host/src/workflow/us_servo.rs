@@ -122,11 +122,7 @@ impl CentringLaw {
 /// A stream of B-mode frames. `next_frame` is called at the frame rate with
 /// the probe pose at acquisition; `Ok(None)`: no new image now.
 pub trait ImageSource {
-    fn next_frame(
-        &mut self,
-        t_s: f64,
-        flange_in_base: &Pose,
-    ) -> Result<Option<GreyImage>, String>;
+    fn next_frame(&mut self, t_s: f64, flange_in_base: &Pose) -> Result<Option<GreyImage>, String>;
     /// True when the stream has ended for good.
     fn ended(&self) -> bool;
 }
@@ -282,10 +278,7 @@ impl DirImages {
             .map_err(|e| format!("cannot read {}: {e}", self.dir.display()))?;
         let mut files: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.extension()
-                    .is_some_and(|x| x.eq_ignore_ascii_case("png"))
-            })
+            .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
             .collect();
         files.sort();
         self.files = files;
@@ -419,7 +412,8 @@ impl<'a> ClosedLoopProbe<'a> {
                 dropout_probability: 0.0,
                 ..RenderParams::default()
             };
-            let (mut frames, truth) = render_sequence(&p).map_err(|e| TrialError::Render(e.to_string()))?;
+            let (mut frames, truth) =
+                render_sequence(&p).map_err(|e| TrialError::Render(e.to_string()))?;
             let c = truth.frames[0].center_px;
             let ok = (c[0] - w as f64).abs() < 0.3 * w as f64
                 && (c[1] - h as f64).abs() < 0.3 * h as f64;
@@ -474,11 +468,7 @@ impl<'a> ClosedLoopProbe<'a> {
 }
 
 impl ImageSource for ClosedLoopProbe<'_> {
-    fn next_frame(
-        &mut self,
-        t_s: f64,
-        flange_in_base: &Pose,
-    ) -> Result<Option<GreyImage>, String> {
+    fn next_frame(&mut self, t_s: f64, flange_in_base: &Pose) -> Result<Option<GreyImage>, String> {
         if self.k >= self.frames {
             return Ok(None);
         }
@@ -648,9 +638,12 @@ pub fn run_trial(cfg: &TrialConfig) -> Result<TrialReport, TrialError> {
         ..Default::default()
     })
     .map_err(TrialError::Emulator)?;
-    let mut client =
-        navi_ur5::client::Ur5Client::connect(sim.rtde_addr(), sim.script_addr(), Duration::from_secs(3))
-            .map_err(TrialError::Connect)?;
+    let mut client = navi_ur5::client::Ur5Client::connect(
+        sim.rtde_addr(),
+        sim.script_addr(),
+        Duration::from_secs(3),
+    )
+    .map_err(TrialError::Connect)?;
     let state = client.state().map_err(TrialError::Connect)?;
     let start_pose = flange_in_base(&state.actual_q_rad);
 
@@ -697,7 +690,13 @@ pub fn run_trial(cfg: &TrialConfig) -> Result<TrialReport, TrialError> {
     };
     let mut source = UsServoSource::new(probe, tracker, cfg.geometry, law, cfg.frame_period_s);
     let max = Duration::from_secs_f64(cfg.frames as f64 * cfg.frame_period_s + 2.0);
-    let report = servo::run(&mut client.rtde, &mut client.script, &mut source, cfg.servo, max);
+    let report = servo::run(
+        &mut client.rtde,
+        &mut client.script,
+        &mut source,
+        cfg.servo,
+        max,
+    );
     let stopped_at = Instant::now();
 
     // The emulator's own view: wait (bounded) until every joint is still.
