@@ -179,7 +179,8 @@ pub fn run_servo(a: &Ur5ServoArgs, ctx: &Context) -> anyhow::Result<()> {
 /// `navi trial ur5-us`.
 pub fn run_trial_cmd(a: &TrialUr5UsArgs, ctx: &Context) -> anyhow::Result<()> {
     let (x, z) = parse_pair(&a.start_offset_mm, "--start-offset-mm")?;
-    if !(0.0..=1.0).contains(&a.dropout) || !(a.gain > 0.0) || a.frames == 0 {
+    let ok = (0.0..=1.0).contains(&a.dropout) && a.gain > 0.0 && a.gain.is_finite();
+    if !ok || a.frames == 0 {
         bail!("--dropout must be in 0..=1, --gain > 0, --frames > 0");
     }
     let mut bursts = Vec::new();
