@@ -60,9 +60,11 @@ fn dropout_burst_longer_than_the_deadman_stops_the_robot() {
     );
     assert!(r.emulator_final_joint_speed_rad_s < 1e-9);
     assert!(r.emulator_stopped_within_s.is_some());
-    // Stopped inside the burst: no frame after it was processed.
-    assert!(r.frames <= 8 + 10, "{} frames", r.frames);
-    assert!(r.frames >= 8 + 5, "{} frames", r.frames);
+    // Stopped one deadman bound (200 ms = 5 frames) after the last frame
+    // with a detection (frame 7), not after the tracker's coasting
+    // predictions ran out: the Kalman prediction is no measurement.
+    assert!(r.frames <= 8 + 6, "{} frames", r.frames);
+    assert!(r.frames >= 8 + 1, "{} frames", r.frames);
 }
 
 #[test]
