@@ -11,6 +11,8 @@ struct SimProc {
     child: Child,
     rtde: String,
     script: String,
+    /// Kept open: the emulator exits when its stdout closes.
+    _out: BufReader<std::process::ChildStdout>,
 }
 
 impl Drop for SimProc {
@@ -46,6 +48,7 @@ fn start_sim() -> SimProc {
         child,
         rtde: rtde.unwrap(),
         script: script.unwrap(),
+        _out: out,
     }
 }
 
@@ -101,9 +104,17 @@ fn servo_plays_a_folder_against_the_emulator() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["frames"], 20, "{v}");
-    assert!(v["detections"].as_u64().unwrap() >= 15, "{v}");
-    assert_eq!(v["stopped_by"], "sequence finished (20 frames)");
+    assert_eq!(
+        v["stopped_by"], "sequence finished (20 frames)",
+        "{}",
+        v["stopped_by"]
+    );
+    assert_eq!(v["frames"], 20);
+    assert!(
+        v["detections"].as_u64().unwrap() >= 15,
+        "{}",
+        v["detections"]
+    );
     // The structure moved off the middle column: the probe was commanded.
     let moving = v["series"]
         .as_array()
