@@ -64,7 +64,7 @@ fn dropout_burst_longer_than_the_deadman_stops_the_robot() {
     // with a detection (frame 7), not after the tracker's coasting
     // predictions ran out: the Kalman prediction is no measurement.
     assert!(r.frames <= 8 + 6, "{} frames", r.frames);
-    assert!(r.frames >= 8 + 1, "{} frames", r.frames);
+    assert!(r.frames > 8, "{} frames", r.frames);
 }
 
 #[test]
