@@ -93,3 +93,31 @@ fn protective_stop_mid_run_stops_the_loop_in_words() {
     assert!(r.emulator_final_joint_speed_rad_s < 1e-9);
     assert!(r.frames <= 13, "{} frames", r.frames);
 }
+
+#[test]
+fn follows_a_breathing_structure_and_keeps_the_axial_distance() {
+    // 4 mm lateral and 4 mm axial, 6 s period, starting centred: without
+    // servoing the error would reach 5.7 mm; proportional control (gain
+    // 2/s) lags by about A w / k = 4 * 1.05 / 2 = 2.1 mm per axis at most.
+    let cfg = TrialConfig {
+        start_offset_mm: [0.0, 0.0],
+        structure_motion: Some(([4.0, 4.0], 6.0)),
+        dropout_probability: 0.0,
+        frames: 75,
+        ..TrialConfig::default()
+    };
+    let r = run_trial(&cfg).expect("trial runs");
+    eprintln!(
+        "moving: mean {:.3} max {:.3} final {:.3}",
+        r.centring_error_mm.mean, r.centring_error_mm.max, r.centring_error_mm.last
+    );
+    assert_eq!(r.stop_kind, "finished", "{}", r.stopped_by);
+    assert!(r.centring_error_mm.max < 3.0, "{:?}", r.centring_error_mm);
+    // The probe really moved with it (closed loop: both axes).
+    let moved = r
+        .series
+        .iter()
+        .map(|f| f.probe_velocity_mm_s[2].abs())
+        .fold(0.0, f64::max);
+    assert!(moved > 1.0, "{moved}");
+}

@@ -85,6 +85,12 @@ pub struct TrialUr5UsArgs {
     /// Settled: the centring error stays within this, mm.
     #[arg(long, default_value_t = 0.5)]
     pub settle_mm: f64,
+    /// Breathing-like motion of the structure, amplitude in the start probe
+    /// frame, mm: LATERAL,AXIAL (with --motion-period-s).
+    #[arg(long)]
+    pub motion_mm: Option<String>,
+    #[arg(long, default_value_t = 6.0)]
+    pub motion_period_s: f64,
 }
 
 fn parse_pair(s: &str, what: &str) -> anyhow::Result<(f64, f64)> {
@@ -193,6 +199,16 @@ pub fn run_trial_cmd(a: &TrialUr5UsArgs, ctx: &Context) -> anyhow::Result<()> {
             None => bail!("--dropout-burst: expected FIRST:LEN (frames), got {b:?}"),
         }
     }
+    let structure_motion = match &a.motion_mm {
+        Some(m) => {
+            let (lat, ax) = parse_pair(m, "--motion-mm")?;
+            if !(a.motion_period_s > 0.0 && a.motion_period_s.is_finite()) {
+                bail!("--motion-period-s must be > 0");
+            }
+            Some(([lat, ax], a.motion_period_s))
+        }
+        None => None,
+    };
     let d = TrialConfig::default();
     let cfg = TrialConfig {
         seed: a.seed,
@@ -208,6 +224,7 @@ pub fn run_trial_cmd(a: &TrialUr5UsArgs, ctx: &Context) -> anyhow::Result<()> {
         dropout_bursts: bursts,
         protective_stop_at_frame: a.protective_stop_at_frame,
         settle_mm: a.settle_mm,
+        structure_motion,
         ..d
     };
     let r = run_trial(&cfg)?;

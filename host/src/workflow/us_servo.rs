@@ -337,6 +337,9 @@ pub struct ClosedLoopProbe<'a> {
     field_center_px: [f64; 2],
     pub geometry: ProbeGeometry,
     structure_in_base_mm: Vector3<f64>,
+    /// Sinusoidal motion of the structure (breathing): amplitude in the
+    /// start probe frame (mm, base-frame vector after rotation) and period.
+    motion_in_base_mm: Option<(Vector3<f64>, f64)>,
     target_depth_mm: f64,
     dropout: Vec<bool>,
     frames: usize,
@@ -427,6 +430,7 @@ impl<'a> ClosedLoopProbe<'a> {
                 geometry,
                 structure_in_base_mm: flange_in_base.translation_mm
                     + flange_in_base.rotation * structure_in_probe_mm,
+                motion_in_base_mm: None,
                 target_depth_mm,
                 frames: dropout.len(),
                 dropout,
@@ -435,6 +439,21 @@ impl<'a> ClosedLoopProbe<'a> {
                 truth: Vec::new(),
             });
         }
+    }
+
+    /// Moves the structure by `amplitude_in_probe_mm * sin(2 pi t / period_s)`
+    /// (amplitude in the start probe frame of `flange_in_base`).
+    pub fn with_motion(
+        mut self,
+        flange_in_base: &Pose,
+        amplitude_in_probe_mm: Vector3<f64>,
+        period_s: f64,
+    ) -> Self {
+        if period_s > 0.0 && period_s.is_finite() {
+            self.motion_in_base_mm =
+                Some((flange_in_base.rotation * amplitude_in_probe_mm, period_s));
+        }
+        self
     }
 
     fn window(&self, center_px: [f64; 2]) -> Result<GreyImage, String> {
@@ -478,7 +497,11 @@ impl ImageSource for ClosedLoopProbe<'_> {
             f(k);
         }
         let p = flange_in_base.inverse();
-        let s = p.translation_mm + p.rotation * self.structure_in_base_mm;
+        let mut s_base = self.structure_in_base_mm;
+        if let Some((a, period)) = self.motion_in_base_mm {
+            s_base += a * (std::f64::consts::TAU * t_s / period).sin();
+        }
+        let s = p.translation_mm + p.rotation * s_base;
         let c = self.geometry.probe_to_image_px(&s);
         let dropout = self.dropout[k];
         self.truth.push(TruthLog {
@@ -528,6 +551,9 @@ pub struct TrialConfig {
     pub protective_stop_at_frame: Option<usize>,
     /// Settled: the true centring error stays at or below this to the end.
     pub settle_mm: f64,
+    /// Structure motion: (lateral, axial) amplitude in the start probe
+    /// frame (mm) and period (s); `None`: static.
+    pub structure_motion: Option<([f64; 2], f64)>,
 }
 
 impl Default for TrialConfig {
@@ -552,6 +578,7 @@ impl Default for TrialConfig {
             dropout_bursts: Vec::new(),
             protective_stop_at_frame: None,
             settle_mm: 0.5,
+            structure_motion: None,
         }
     }
 }
@@ -670,6 +697,9 @@ pub fn run_trial(cfg: &TrialConfig) -> Result<TrialReport, TrialError> {
         cfg.target_depth_mm,
         dropout,
     )?;
+    if let Some((a, period_s)) = cfg.structure_motion {
+        probe = probe.with_motion(&start_pose, Vector3::new(a[0], 0.0, a[1]), period_s);
+    }
     let pstop = cfg.protective_stop_at_frame;
     let sim_ref = &sim;
     probe.on_frame = Some(Box::new(move |k| {
