@@ -16,7 +16,10 @@ fn declared_rust_version_covers_every_dependency() {
     // on disk); the others (e.g. Windows-only crates) may never have been
     // downloaded, and offline metadata would fail on them.
     let rustc = std::env::var("RUSTC").unwrap_or_else(|_| "rustc".into());
-    let vv = Command::new(rustc).arg("-vV").output().expect("rustc -vV runs");
+    let vv = Command::new(rustc)
+        .arg("-vV")
+        .output()
+        .expect("rustc -vV runs");
     let host = String::from_utf8_lossy(&vv.stdout)
         .lines()
         .find_map(|l| l.strip_prefix("host: ").map(str::to_owned))

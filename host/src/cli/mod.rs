@@ -18,6 +18,7 @@ mod report;
 mod sim;
 mod trial_ct;
 mod ur5;
+mod ur5_servo;
 mod us;
 mod web;
 
@@ -65,6 +66,9 @@ pub enum TrialCommand {
     /// registration by strategy I (touch probe) or II (localizer),
     /// needle placed, hit or miss on the target sphere.
     Ct(trial_ct::TrialCtArgs),
+    /// Ultrasound servoing (UR5 thesis 3.5): the emulated UR5 centres its
+    /// probe over a structure tracked in rendered B-mode frames.
+    Ur5Us(ur5_servo::TrialUr5UsArgs),
 }
 
 /// Every `navi` subcommand.
@@ -200,6 +204,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Trial(args) => match &args.command {
             TrialCommand::Fluoro(a) => fluoro_stereo::run_trial(a, &ctx),
             TrialCommand::Ct(a) => trial_ct::run(a, &ctx),
+            TrialCommand::Ur5Us(a) => ur5_servo::run_trial_cmd(a, &ctx),
         },
         Command::Ct(args) => ct::run(&args, &ctx),
         Command::Ur5(args) => ur5::run(&args, &ctx),

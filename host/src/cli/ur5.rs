@@ -45,6 +45,10 @@ pub enum Ur5Command {
     /// integration, fault injection. Prints `rtde ADDR` and `script ADDR`;
     /// stdin commands: pstop, estop, unlock, power-on, drop, late MS, quit.
     Sim(SimArgs),
+    /// Image-based servoing: the tracked circle in an ultrasound image
+    /// sequence centres the probe over the structure at a kept depth
+    /// (qdot = J^-1 nu, speed/acceleration limits, deadman, safety stop).
+    Servo(super::ur5_servo::Ur5ServoArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -92,6 +96,10 @@ pub struct SimArgs {
 pub fn run(args: &Ur5Args, ctx: &Context) -> anyhow::Result<()> {
     if let Ur5Command::Sim(s) = &args.command {
         return run_sim(s, ctx);
+    }
+    // The servo has its own --host/--ports (`navi ur5 servo --host H ...`).
+    if let Ur5Command::Servo(s) = &args.command {
+        return super::ur5_servo::run_servo(s, ctx);
     }
     let rtde = resolve(&args.host, args.rtde_port)?;
     let script = resolve(&args.host, args.script_port)?;
@@ -167,7 +175,8 @@ pub fn run(args: &Ur5Args, ctx: &Context) -> anyhow::Result<()> {
             c.stop(*a);
             println!("stopj({a}) sent");
         }
-        Ur5Command::Sim(_) => unreachable!("handled above"),
+        // Both returned above, before connecting.
+        Ur5Command::Sim(_) | Ur5Command::Servo(_) => {}
     }
     Ok(())
 }

@@ -11,3 +11,4 @@
 pub mod ct;
 pub mod ct_trial;
 pub mod emulated_run;
+pub mod us_servo;
