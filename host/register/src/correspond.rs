@@ -137,14 +137,31 @@ pub fn find_correspondence(
             });
         }
     }
-    check_layout(fixed, "fixed")?;
-    check_layout(moving, "moving")?;
     let moving_is_small = moving.len() <= fixed.len();
     let (small, large) = if moving_is_small {
         (moving, fixed)
     } else {
         (fixed, moving)
     };
+    // The layout that is registered is the smaller set and its match in the
+    // larger one (same distances, so the same shape): the larger set as a
+    // whole is not checked, or a stray point far away (another blob in the
+    // CT, a second tool) would make a good layout look collinear.
+    let (small_name, large_name) = if moving_is_small {
+        ("moving", "fixed")
+    } else {
+        ("fixed", "moving")
+    };
+    check_layout(small, small_name)?;
+    if let Some(index) = large
+        .iter()
+        .position(|p| !p.coords.iter().all(|c| c.is_finite()))
+    {
+        return Err(RegistrationError::NotFinite {
+            set: large_name,
+            index,
+        });
+    }
     let found = search(&dist(small), &dist(large), tol, options.max_nodes)?;
     let mut fits: Vec<PointRegistration> = found
         .into_iter()

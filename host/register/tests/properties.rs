@@ -2,7 +2,8 @@
 
 use nalgebra::{Isometry3, Vector3};
 use navi_register::noise::GaussianRng;
-use navi_register::{find_correspondence, register_paired, MatchOptions, Point};
+use navi_register::rigid::check_layout;
+use navi_register::{find_correspondence, register_paired, MatchOptions, Point, MIN_SPREAD_RATIO};
 use proptest::prelude::*;
 
 fn pose_strategy() -> impl Strategy<Value = Isometry3<f64>> {
@@ -13,8 +14,10 @@ fn pose_strategy() -> impl Strategy<Value = Isometry3<f64>> {
         .prop_map(|(t, r)| Isometry3::new(Vector3::from(t), Vector3::from(r)))
 }
 
-/// A random layout of `n` markers in a 300 mm box (kept only if well spread
-/// and, up to 4 markers, with inter-marker distances at least 4 mm apart).
+/// A random layout of `n` markers in a 300 mm box (kept only if well spread,
+/// with a margin over the collinearity refusal so the tests' noise cannot
+/// push it below, and, up to 4 markers, with inter-marker distances at
+/// least 4 mm apart).
 fn layout(seed: u64, n: usize) -> Vec<Point> {
     let mut rng = GaussianRng::new(seed);
     loop {
@@ -37,7 +40,11 @@ fn layout(seed: u64, n: usize) -> Vec<Point> {
         // Small layouts could be near-isosceles (two assignments within the
         // 2 mm tolerance); from 5 markers a near-symmetry is vanishingly rare.
         let distinct = d[0] > 30.0 && (n > 4 || d.windows(2).all(|w| w[1] - w[0] > 4.0));
-        if distinct && register_paired(&p, &p).is_ok() {
+        // 2x the refusal's ratio: 0.2-0.5 mm of noise on a layout just
+        // above 0.05 could make it near-collinear (a CI seed found one).
+        let spread =
+            check_layout(&p, "layout").is_ok_and(|s| s[1] / s[0] >= 2.0 * MIN_SPREAD_RATIO);
+        if distinct && spread {
             return p;
         }
     }
