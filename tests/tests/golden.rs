@@ -520,6 +520,32 @@ fn the_master_decodes_every_golden_host_frame() {
                     }
                 }
             }
+            ("read_master_config", HostToMaster::ReadMasterConfig) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                let running = arm.master().master.config().to_settings();
+                assert_eq!(
+                    reply,
+                    MasterToHost::MasterConfig {
+                        reply_to: seq,
+                        running,
+                        source: navi_protocol::link::ConfigSource::DefaultsBlank,
+                        restart_pending: false,
+                    },
+                    "{}",
+                    v.name
+                );
+                assert!(cmds.is_empty(), "{}: {cmds:?}", v.name);
+            }
+            ("save_master_config_defaults", HostToMaster::SaveMasterConfig { settings }) => {
+                let mut arm = settled_arm(|_, _| {});
+                let (reply, cmds) = golden_request(&mut arm, v);
+                assert_eq!(reply, ack(seq), "{}", v.name);
+                // The master's own store, not the joints: no bus command.
+                assert!(cmds.is_empty(), "{}: {cmds:?}", v.name);
+                let stored = arm.master_mut().stored_config().expect("stored");
+                assert_eq!(&stored.to_settings(), settings, "{}", v.name);
+            }
             _ => panic!("{}: a golden host frame this test does not check", v.name),
         }
         checked += 1;
