@@ -340,7 +340,7 @@ mod tests {
         let mut w = TargetStuckWatch::new(TARGET_STUCK_MS);
         // Running chain: busy at some samples, but an event every cycle.
         for ms in 0..100u32 {
-            assert!(!w.check(ms, ms % 2 == 0, false, ms));
+            assert!(!w.check(ms, ms.is_multiple_of(2), false, ms));
         }
         // Idle bus, no events: never stuck.
         for ms in 100..200u32 {

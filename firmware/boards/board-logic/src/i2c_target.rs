@@ -669,7 +669,7 @@ mod tests {
             // Every cycle: the LATCH general call (an interrupt for us)
             // while the bus is busy with the other joints.
             t.regs.busy = true;
-            if ms % 2 == 0 {
+            if ms.is_multiple_of(2) {
                 address(&mut t, &mut core, true, false);
                 stop(&mut t, &mut core);
             }

@@ -350,10 +350,10 @@ async fn main(_spawner: Spawner) {
         });
         watchdog.pet();
         polls = polls.wrapping_add(1);
-        if polls % HEARTBEAT_POLLS == 0 {
+        if polls.is_multiple_of(HEARTBEAT_POLLS) {
             led.toggle();
         }
-        if polls % POLL_STATS_POLLS == 0 {
+        if polls.is_multiple_of(POLL_STATS_POLLS) {
             defmt::debug!(
                 "longest poll: {=u32} cycles ({=u32} us)",
                 max_poll_cycles,
